@@ -12,7 +12,7 @@ from matplotlib.figure import Figure
 
 from robots.error_model import ARCSEC
 
-from .residuals import SourceFit, binned_by_joint, binned_joint_errors
+from analysis.residuals import SourceFit, binned_by_joint, binned_joint_errors
 
 MM = 1e3
 

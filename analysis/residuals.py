@@ -48,8 +48,8 @@ from robots.kinematics import geometric_jacobian
 
 from robots.transforms import fit_rigid_transform
 
-from .attribution import (MM, Column, contributions_by, error_stats_mm, identifiable_columns,
-                          joint_position_jacobian, sensitivity_columns, variance_shares)
+from analysis.attribution import (MM, Column, contributions_by, error_stats_mm, identifiable_columns,
+                                  joint_position_jacobian, sensitivity_columns, variance_shares)
 
 ORDER_WORDS = {1: "once per revolution", 2: "twice per revolution", 3: "three times per revolution",
                4: "four times per revolution"}

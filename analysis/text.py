@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import pandas as pd
 
-from .attribution import Attribution
-from .residuals import ORDER_WORDS, UNEXPLAINED, SourceFit
+from analysis.attribution import Attribution
+from analysis.residuals import ORDER_WORDS, UNEXPLAINED, SourceFit
 
 
 def _pct(share: float) -> str:

@@ -3,7 +3,7 @@ error (RPE), with the conventions of the evo package (Grupp, github.com/MichaelG
 so that the numbers agree with ``evo_ape`` / ``evo_rpe`` on the same files.
 
 Pure math on arrays: timestamps (N,) in s and poses (N, 4, 4) (or positions (N, 3) where
-only positions matter); files are read elsewhere (TUM files: ``compensation.vio.tum``).
+only positions matter); files are read elsewhere (TUM files: ``compensation.io.tum``).
 
 Conventions (evo's):
 - Alignment maps the estimate onto the reference: p_ref ~ s R p_est + t, least squares

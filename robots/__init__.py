@@ -2,6 +2,6 @@
 
 The bottom layer: it imports nothing from trajectories, analysis or compensation.
 """
-from .description import DescriptionError, Robot, bundled_names, load_robot, parse_robot, save_robot
+from robots.description import DescriptionError, Robot, bundled_names, load_robot, parse_robot, save_robot
 
 __all__ = ["DescriptionError", "Robot", "bundled_names", "load_robot", "parse_robot", "save_robot"]

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .transforms import xyz_rpy_to_transform, transform_to_xyz_rpy
+from robots.transforms import xyz_rpy_to_transform, transform_to_xyz_rpy
 
 
 class DescriptionError(ValueError):
@@ -316,5 +316,5 @@ def robot_to_dict(robot: Robot, length_unit: str = "mm", angle_unit: str = "deg"
 
 
 def save_robot(robot: Robot, path: str | Path) -> None:
-    from .io import atomic_write_text  # noqa: PLC0415  (io sits beside, imported late to stay light)
+    from robots.io import atomic_write_text  # noqa: PLC0415  (io sits beside, imported late to stay light)
     atomic_write_text(Path(path), yaml.safe_dump(robot_to_dict(robot), sort_keys=False))

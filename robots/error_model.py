@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .description import Robot
-from .kinematics import _BLOCK, _as_configurations, _blocks, _chain, _cos_sin, _jacobian_block, _model_theta, \
-    link_frames
+from robots.description import Robot
+from robots.kinematics import (_BLOCK, _as_configurations, _blocks, _chain, _cos_sin, _jacobian_block,
+                               _model_theta, link_frames)
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 ARCSEC = np.pi / (180.0 * 3600.0)
@@ -164,7 +164,7 @@ def backlash_offset(width: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """Controller-angle offset (N, n) of the dead band: -direction x width / 2.
 
     direction: +1/-1 per joint (the sign of its last motion), (N, n) or (n,); values in
-    between (a play operator's state, robots.true_robot.backlash_state) take up part of the band.
+    between (a play operator's state, compensation.cell.true_robot.backlash_state) take up part of the band.
     """
     d = np.asarray(direction, dtype=float)
     if np.any(np.abs(d) > 1.0 + 1e-12):
@@ -284,3 +284,34 @@ def predict_poses(robot: Robot, q: np.ndarray, target: str | None = None,
     """The model's prediction of the tool pose at controller angles q, using every term it has
     (its backlash given the direction (N, n) each joint last moved, e.g. last_move_directions(q))."""
     return tool_pose_with_errors(robot, error_terms_of(robot), q, target, direction)
+
+
+BACKLASH_TAKE_UP = 3.0  # the band is taken up over this many times its own travel (soft play)
+
+
+def backlash_state(q_from: np.ndarray, q_to: np.ndarray, state_from: np.ndarray, width: np.ndarray,
+                   take_up: float = BACKLASH_TAKE_UP) -> np.ndarray:
+    """Backlash state after a monotonic joint move q_from -> q_to, a fraction in [-1, 1].
+
+    The joint output sits at ``cmd - state x width / 2``: state +1 after a motion in +
+    (the output lags by half the band), -1 after one in -. On a move in direction d the
+    state goes from s0 to d as a quintic smoothstep of the distance x the command has
+    moved, over L = take_up x |d - s0| x width / 2. A hard play (take_up = 1) would hold the
+    output still and then release it with a velocity step (an acceleration impulse in the
+    IMU); with take_up = 3 the output keeps moving forward at 0.375 to 1 times the command's
+    velocity and its velocity and acceleration stay continuous. After a move longer than
+    L the state is d exactly; shorter reversals leave it in between. Evaluated at the
+    command of any instant of a move it gives the state along the move. Joints without
+    backlash keep state 0. Works on (..., n) arrays.
+    """
+    width = np.asarray(width, dtype=float)
+    q_from, q_to = np.asarray(q_from, dtype=float), np.asarray(q_to, dtype=float)
+    s0 = np.asarray(state_from, dtype=float)
+    d = np.sign(q_to - q_from)
+    travel = np.abs(d - s0)
+    L = take_up * travel * 0.5 * width
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.clip(np.abs(q_to - q_from) / np.where(L > 0, L, 1.0), 0.0, 1.0)
+    smooth = u * u * u * (10.0 - 15.0 * u + 6.0 * u * u)
+    s = np.where((d != 0) & (L > 0), s0 + (d - s0) * smooth, s0)
+    return np.where(width > 0, np.clip(s, -1.0, 1.0), 0.0)

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .description import Robot
-from .transforms import make_transform, rot_x, rot_y, rotation_error, rotvec_to_matrix, trans
+from robots.description import Robot
+from robots.transforms import make_transform, rot_x, rot_y, rotation_error, rotvec_to_matrix, trans
 
 JOINT_PARAMETERS = ("a", "alpha", "d", "theta_offset", "beta")
 FRAME_PARAMETERS = ("tx", "ty", "tz", "rx", "ry", "rz")

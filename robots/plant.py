@@ -51,9 +51,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .description import DescriptionError, Robot
-from .transforms import (make_transform, rot_x, rot_y, rot_z, trans,
-                         transform_to_xyz_rpy, xyz_rpy_to_transform)
+from robots.description import DescriptionError, Robot
+from robots.transforms import make_transform, rot_x, rot_y, rot_z, trans, transform_to_xyz_rpy, xyz_rpy_to_transform
 
 # --------------------------------------------------------------------------------------
 # Chain geometry from the DH table
@@ -411,7 +410,7 @@ def parse_cell(data: Any, origin: str = "<memory>") -> Cell:
     for key in ("name", "units"):
         if key not in data:
             fail(key, "missing required key")
-    from .description import ANGLE_UNITS, LENGTH_UNITS  # noqa: PLC0415
+    from robots.description import ANGLE_UNITS, LENGTH_UNITS  # noqa: PLC0415
     units = data["units"]
     if not isinstance(units, dict) or units.get("length") not in LENGTH_UNITS or units.get("angle") not in ANGLE_UNITS:
         fail("units", "expected {length: mm|m, angle: deg|rad}")
@@ -543,7 +542,7 @@ def _build(robot: Robot, cell, *, renderer: bool = False, meshcat=None):
     builder = RobotDiagramBuilder(time_step=0.0)
     plant, scene_graph = builder.plant(), builder.scene_graph()
     if renderer:
-        from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams  # noqa: PLC0415
+        from pydrake.geometry import MakeRenderEngineVtk  # noqa: PLC0415
         scene_graph.AddRenderer("vtk", MakeRenderEngineVtk(_vtk_params()))
     (model,) = builder.parser().AddModelsFromString(urdf, "urdf")
     # the cell: objects on the world body, floor and pedestal on a body welded to the world
@@ -837,7 +836,7 @@ def _render_matplotlib(robot: Robot, q_controller, objects: list[CellObject], pa
     import matplotlib  # noqa: PLC0415
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure  # noqa: PLC0415
-    from .kinematics import link_frames  # noqa: PLC0415
+    from robots.kinematics import link_frames  # noqa: PLC0415
 
     fig = Figure(figsize=(width / 100, height / 100), dpi=100)
     ax = fig.add_subplot(projection="3d")

@@ -182,8 +182,8 @@ def test_binned_statistics_and_hot_spots_find_a_planted_region(kr210, rng):
 # --------------------------------------------------------------------------- the reference cell
 
 def cell_measurements(nominal, sources, n=300, seed=11, pose_seed=8):
-    from compensation.sensors.tracker import TrackerModel  # noqa: PLC0415
-    from robots.true_robot import draw_true_robot  # noqa: PLC0415
+    from compensation.cell.tracker import TrackerModel  # noqa: PLC0415
+    from compensation.cell.true_robot import draw_true_robot  # noqa: PLC0415
     truth = draw_true_robot(nominal, seed, sources)
     q = workspace_sample(nominal, n, seed=pose_seed)
     dirs = last_move_directions(q)
@@ -193,7 +193,7 @@ def cell_measurements(nominal, sources, n=300, seed=11, pose_seed=8):
 
 
 def test_true_robot_single_compliance_source_on_joint_3(kr210):
-    from robots.true_robot import ErrorSources  # noqa: PLC0415
+    from compensation.cell.true_robot import ErrorSources  # noqa: PLC0415
     sources = ErrorSources().only("compliance", "repeatability").replace(
         compliance_deg_per_kNm=(0, 0, 0.02, 0, 0, 0), compliance_spread=0.0)
     truth, q, measured = cell_measurements(kr210, sources)
@@ -204,7 +204,7 @@ def test_true_robot_single_compliance_source_on_joint_3(kr210):
 
 
 def test_true_robot_single_gear_source_on_joint_2(kr210):
-    from robots.true_robot import ErrorSources  # noqa: PLC0415
+    from compensation.cell.true_robot import ErrorSources  # noqa: PLC0415
     terms = ErrorTerms.zeros(6)
     terms.gear[1, 2:] = ARCMIN * np.array([np.cos(1.0), np.sin(1.0)])
     # the true robot keeps the nominal's own error terms when its gear draw is off
@@ -227,10 +227,10 @@ def write_measurements_csv(path, q, positions, ids=None):
 
 
 def test_attribute_command_end_to_end(tmp_path, kr210):
-    from robots.true_robot import ErrorSources  # noqa: PLC0415
+    from compensation.cell.true_robot import ErrorSources  # noqa: PLC0415
     sources = ErrorSources().only("base", "compliance", "gear", "backlash", "repeatability")
-    from compensation.sensors.tracker import TrackerModel  # noqa: PLC0415
-    from robots.true_robot import draw_true_robot  # noqa: PLC0415
+    from compensation.cell.tracker import TrackerModel  # noqa: PLC0415
+    from compensation.cell.true_robot import draw_true_robot  # noqa: PLC0415
     truth = draw_true_robot(kr210, 11, sources)
     q = workspace_sample(kr210, 150, seed=8)
     # then revisit ten poses three times each, for ISO 9283 figures
@@ -307,8 +307,8 @@ def test_nominal_robot_named_by_the_model(kr210):
 def test_full_cell_ranking_matches_the_truths_own_decomposition(kr210, seed):
     # every error source of the reference cell on; the nominal model registered to the
     # tracker frame by a rigid fit, as `compensate attribute` does
-    from compensation.sensors.tracker import TrackerModel  # noqa: PLC0415
-    from robots.true_robot import draw_true_robot  # noqa: PLC0415
+    from compensation.cell.tracker import TrackerModel  # noqa: PLC0415
+    from compensation.cell.true_robot import draw_true_robot  # noqa: PLC0415
     truth = draw_true_robot(kr210, seed)
     q = workspace_sample(kr210, 300, seed=seed + 10)
     dirs = last_move_directions(q)

@@ -1,7 +1,7 @@
-"""Tracker calibration (compensation.calibration, compensate calibrate / poses).
+"""Tracker calibration (compensation.calibration.identification, compensate calibrate / poses).
 
-Truths come from the reference cell's true robot (robots.true_robot) with the sources each
-test names, measured with the AT960 noise model (compensation.sensors.tracker); held-out
+Truths come from the reference cell's true robot (compensation.cell.true_robot) with the sources each
+test names, measured with the AT960 noise model (compensation.cell.tracker); held-out
 errors are against the true tool point of each visit.
 """
 from __future__ import annotations
@@ -13,14 +13,18 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from compensation.calibration import CalibrationError, CalibrationOptions, Measurements, calibrate, \
-    candidate_parameters, error_statistics, initial_frames, initial_state, predict, structural_identifiability
+from compensation.calibration.identification import (CalibrationError, CalibrationOptions, Measurements,
+                                                     calibrate, candidate_parameters, error_statistics,
+                                                     initial_frames, initial_state, predict,
+                                                     structural_identifiability)
 from compensation.cli import cli
-from compensation.pose_planning import PosePlanOptions, plan_poses
-from compensation.sensors.tracker import Measurements as TrackerMeasurements, TrackerModel, write_measurements
+from compensation.calibration.pose_planning import PosePlanOptions, plan_poses
+from compensation.io.measurements import Measurements as TrackerMeasurements, write_measurements
+from compensation.cell.tracker import TrackerModel
 from robots.description import load_robot, parse_robot
 from robots.error_model import ARCSEC
-from robots.true_robot import ErrorSources, backlash_state, draw_true_robot, with_tool
+from compensation.cell.true_robot import ErrorSources, draw_true_robot, with_tool
+from robots.error_model import backlash_state
 from robots.transforms import xyz_rpy_to_transform
 
 GEOMETRY_SOURCES = ("dh_lengths", "dh_angles", "hayati_beta", "base", "tool")

@@ -8,12 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from compensation.sensors import camera as cam_mod
-from compensation.sensors.boards import (CharucoTarget, TagBoard, board_texture, boards_from_dict,
-                                         boards_to_dict, dictionary)
-from compensation.sensors.camera import (MEASURED_CORNER_BIAS, CameraModel, RenderSettings, corner_errors,
-                                         detect_tags, distort_normalized, fit_corner_bias, look_at, project,
-                                         render_clean, render_image, truth_corners, undistort_pixels)
+from compensation.cell import renderer
+from compensation.vision.boards import (CharucoTarget, TagBoard, board_texture, boards_from_dict,
+                                        boards_to_dict, dictionary)
+from compensation.vision.camera import (MEASURED_CORNER_BIAS, CameraModel, detect_tags, distort_normalized,
+                                        look_at, project, undistort_pixels)
+from compensation.cell.renderer import (RenderSettings, corner_errors, fit_corner_bias, render_clean,
+                                        render_image, truth_corners)
 from robots.transforms import make_transform, rot_x, rot_y, xyz_rpy_to_transform
 
 CAM = CameraModel()
@@ -187,7 +188,7 @@ def test_board_partly_behind_the_camera(board):
     along = np.stack([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], axis=1)  # z along board x, y into it
     T_board_cam = make_transform(along @ rot_x(np.deg2rad(-50.0))[:3, :3], [0.12, 0.095, -0.07])
     T = board.T_world_board @ T_board_cam
-    view = cam_mod._plan(CAM, T, board, RenderSettings())
+    view = renderer._plan(CAM, T, board, RenderSettings())
     assert view.masked
     truth = truth_corners(CAM, T, [board])
     det = detect_tags(CAM, render_image(CAM, T, [board], np.random.default_rng(6)))

@@ -4,16 +4,15 @@ path accuracy along a milling contour; refusals and unreachable targets."""
 import numpy as np
 import pandas as pd
 import pytest
-import yaml
 from click.testing import CliRunner
 
 from analysis.iso9283 import normal_plane_points, path_characteristics
-from compensation.calibration import CalibrationOptions, Measurements, calibrate
+from compensation.calibration.identification import CalibrationOptions, Measurements, calibrate
 from compensation.cli import cli
-from compensation.correction import (CalibratedModel, controller_model, correct_job,
-                                     correct_targets, lin_interpolation_errors, solve_nominal)
-from compensation.scenario import build_run, generate_poses, parse_scenario, stream_rng
-from robots.description import load_robot, robot_to_dict, save_robot
+from compensation.correction.joint_space import (CalibratedModel, controller_model, correct_job,
+                                                 correct_targets, lin_interpolation_errors, solve_nominal)
+from compensation.cell.scenario import build_run, generate_poses, parse_scenario, stream_rng
+from robots.description import load_robot, save_robot
 from robots.io import poses_frame
 from robots.kinematics import tool_pose
 from robots.transforms import make_transform, rotation_error, rotvec_to_matrix
@@ -40,7 +39,7 @@ def cell():
 
 def true_states(true, q):
     """The true robot's backlash states along the commands run in order (its own play model)."""
-    from robots.true_robot import backlash_state
+    from robots.error_model import backlash_state
     out, state, prev = np.empty_like(q), np.ones(q.shape[1]), q[0]
     for k in range(len(q)):
         state = backlash_state(prev, q[k], state, true.backlash)

@@ -14,7 +14,7 @@ from robots.description import load_robot, parse_robot, robot_to_dict, save_robo
 from robots.error_model import (ErrorTerms, backlash_offset, effective_angles, error_terms_of,
                                 last_move_directions, predict_poses, with_error_terms)
 from robots.kinematics import tool_pose
-from robots.true_robot import ErrorSources, draw_true_robot
+from compensation.cell.true_robot import ErrorSources, draw_true_robot
 
 WIDTH_DEG = [0.01, 0.02, 0.03, 0, 0, 0]
 

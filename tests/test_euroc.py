@@ -9,11 +9,12 @@ import cv2
 import numpy as np
 import pytest
 
-from compensation.sensors.boards import TagBoard, boards_to_dict
-from compensation.sensors.camera import CameraModel
-from compensation.sensors.encoders import JointStream
-from compensation.sensors.euroc import GroundTruth, read_euroc, write_euroc
-from compensation.sensors.imu import ImuModel, imu_times, simulate_imu
+from compensation.vision.boards import TagBoard, boards_to_dict
+from compensation.vision.camera import CameraModel
+from compensation.io.joint_stream import JointStream
+from compensation.io.euroc import GroundTruth, read_euroc, write_euroc
+from compensation.vio.imu_model import ImuModel, imu_times
+from compensation.cell.imu import simulate_imu
 from robots.io import TableError
 from robots.transforms import xyz_rpy_to_transform
 

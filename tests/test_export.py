@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from compensation.cli import cli
-from compensation.export import abb_confdata, export_program, kuka_status_turn, zyx_euler_deg
+from compensation.correction.export import abb_confdata, export_program, kuka_status_turn, zyx_euler_deg
 from robots.description import load_robot, save_robot
 from robots.transforms import make_transform, rpy_to_matrix
 

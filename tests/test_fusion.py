@@ -12,9 +12,10 @@ import json
 import numpy as np
 import pytest
 
-from compensation.board_poses import BoardPoseOptions, board_facing, view_poses
-from compensation.fusion import FusionOptions, FusionState, JointTrajectory, PoseObservations, apply_fusion_step, \
-    calibrate_from_camera, camera_parameters, camera_poses, fuse, inputs_from_log, _model_state
+from compensation.fusion.board_poses import BoardPoseOptions, board_facing, view_poses
+from compensation.fusion.program import (FusionOptions, FusionState, JointTrajectory, PoseObservations,
+                                         apply_fusion_step, calibrate_from_camera, camera_parameters,
+                                         camera_poses, fuse, inputs_from_log, _model_state)
 from robots.description import load_robot
 from robots.error_model import last_move_directions
 from robots.transforms import invert_transform, rotvec_to_matrix, xyz_rpy_to_transform
@@ -35,7 +36,7 @@ def _boards():
 @pytest.fixture(scope="module")
 def views():
     """60 board views of the KR 210 (joint angles, the board each looks at), no repeatability."""
-    from compensation.sensors.camera import CameraModel
+    from compensation.vision.camera import CameraModel
     robot = load_robot("kuka_kr210_r2700").replace(repeatability_mm=0.0)
     boards = _boards()
     q, board, _, _, _ = view_poses(robot, MOUNT, CameraModel(), boards, 150, BoardPoseOptions(collision=False),
@@ -45,7 +46,7 @@ def views():
 
 def _truth(robot, Z, params, start, rng, scale=1.0):
     """A true state: the start with a random step on the kept parameters (data-sheet sizes)."""
-    from compensation.fusion import prior_sigma
+    from compensation.fusion.program import prior_sigma
     sig = np.array([prior_sigma(p) if np.isfinite(prior_sigma(p)) else (1e-3 if p.kind == "length" else 1e-3)
                     for p in params])
     step = rng.normal(size=len(params)) * sig * scale
@@ -80,7 +81,7 @@ def _synthetic(views, layers=("geometry",), seed=0, sigma=(0.0, 0.0)):
 
 
 def _deviations(result, truth, params):
-    from compensation.fusion import FusionProblem
+    from compensation.fusion.program import FusionProblem
     pr = FusionProblem(result.obs, None, params, result.start)
     return pr.prior(result.state), pr.prior(truth)
 
@@ -124,7 +125,7 @@ def test_noisy_poses_within_three_sigma(views):
 def _run_with_motion(views, seed, offset_s):
     """Stops plus single frames while moving (the true camera pose at the true time, stamped with
     the offset), the encoder stream quantised: a pose-level run that observes the time offset."""
-    from compensation.sensors.encoders import EncoderModel
+    from compensation.cell.encoders import EncoderModel
     from trajectories.motion import plan_program
     robot, boards, q, board = views
     rng = np.random.default_rng(seed)
@@ -201,7 +202,7 @@ def short_log(tmp_path_factory):
     """A short rendered log of the reference cell: the first 40 stops of the fusion calibration
     run's poses, 0.12 s dwells, frames captured at the dwells only (real rendering and
     detection; about 500 frames)."""
-    from compensation.scenario import load_scenario, scenarios_dir, simulate_run
+    from compensation.cell.scenario import load_scenario, scenarios_dir, simulate_run
     sc = load_scenario(scenarios_dir() / "fusion_calibration_kr210.yaml")
     sc.poses.n = 40
     sc.camera = dict(sc.camera, capture="dwell")
@@ -213,7 +214,7 @@ def short_log(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def short_inputs(short_log):
-    from compensation.fusion import FrontendSettings
+    from compensation.fusion.program import FrontendSettings
     out, _ = short_log
     return inputs_from_log(out, FrontendSettings(frames_per_stop=12, workers=2), cache_dir=out)
 
@@ -225,7 +226,7 @@ def _fuse(inputs, robot):
 def _gt_camera(log_dir, t):
     """True camera poses of the log at times t (s from the log's t0, the true clock)."""
     from scipy.spatial.transform import Rotation, Slerp
-    from compensation.sensors.euroc import read_euroc
+    from compensation.io.euroc import read_euroc
     log = read_euroc(log_dir, check_images=False)
     gt = log.groundtruth
     tg = log.time_s(gt.stamps_ns)
@@ -335,7 +336,7 @@ def test_compensate_fuse_end_to_end(short_log):
     report = json.loads((dest / "fusion.json").read_text())
     assert report["nuisances"]["time_offset"]["estimated"] is False
     assert report["run"]["stops_used"] >= 38
-    from compensation.vio.tum import read_tum
+    from compensation.io.tum import read_tum
     t, T = read_tum(dest / "corrected_poses.tum")
     assert len(t) > 50 and np.all(np.isfinite(T))
     # registered in the command group

@@ -1,4 +1,4 @@
-"""Hand-eye calibration (compensation.vio.handeye): board PnP with a consistent covariance,
+"""Hand-eye calibration (compensation.vision.handeye): board PnP with a consistent covariance,
 X = T_flange_cam and Z = T_world_base recovered within 3 sigma on simulated data with
 known truth, first guesses from OpenCV, bad input, and the log path on rendered frames."""
 from __future__ import annotations
@@ -8,14 +8,14 @@ import pandas as pd
 import pytest
 from scipy.stats import chi2
 
-from compensation.scenario import build_run, camera_setup, default_board_poses, parse_scenario, simulate_run
-from compensation.sensors.boards import default_boards
-from compensation.sensors.camera import CameraModel, project
-from compensation.sensors.euroc import read_euroc
-from compensation.vio.handeye import (board_pose, boxminus, boxplus, calibrate_hand_eye, conjugation_jacobian,
-                                      flange_poses, hand_eye_from_log, mean_pose)
+from compensation.cell.scenario import build_run, camera_setup, default_board_poses, parse_scenario, simulate_run
+from compensation.vision.boards import default_boards
+from compensation.vision.camera import CameraModel, project
+from compensation.io.euroc import read_euroc
+from compensation.vision.handeye import (board_pose, boxminus, boxplus, calibrate_hand_eye,
+                                         conjugation_jacobian, flange_poses, hand_eye_from_log, mean_pose)
 from robots.description import load_robot
-from robots.transforms import invert_transform, rotvec_to_matrix, xyz_rpy_to_transform
+from robots.transforms import xyz_rpy_to_transform
 
 CAMERA = CameraModel()
 ROBOT = load_robot("kuka_kr6_r900")

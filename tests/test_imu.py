@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from compensation.sensors.imu import (G, ImuModel, ImuTruth, allan_deviation, imu_times, integrate_imu,
-                                      simulate_imu, true_imu_signals)
+from compensation.vio.imu_model import G, ImuModel, imu_times
+from compensation.cell.imu import ImuTruth, allan_deviation, integrate_imu, simulate_imu, true_imu_signals
 from robots.transforms import rotvec_to_matrix
 
 MODEL = ImuModel()

@@ -1,4 +1,4 @@
-"""Camera intrinsic calibration (compensation.vio.intrinsics) on rendered views of the
+"""Camera intrinsic calibration (compensation.vision.intrinsics) on rendered views of the
 reference cell's camera: the truth is recovered within 3 sigma of OpenCV's standard
 deviations, and within tight absolute bounds."""
 from __future__ import annotations
@@ -6,12 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from compensation.sensors.boards import CharucoTarget, TagBoard, boards_to_dict
-from compensation.sensors.camera import CameraModel, look_at, project, render_image
-from compensation.sensors.euroc import write_euroc
-from compensation.sensors.imu import ImuData, ImuModel
-from compensation.vio.intrinsics import (CalibrationViews, calibrate_from_images, calibrate_from_log,
-                                         calibrate_intrinsics, collect_views, detect_charuco, reprojection_errors)
+from compensation.vision.boards import CharucoTarget, TagBoard, boards_to_dict
+from compensation.vision.camera import CameraModel, look_at, project
+from compensation.cell.renderer import render_image
+from compensation.io.euroc import write_euroc
+from compensation.vio.imu_model import ImuData, ImuModel
+from compensation.vision.intrinsics import (CalibrationViews, calibrate_from_images, calibrate_from_log,
+                                            calibrate_intrinsics, collect_views, detect_charuco,
+                                            reprojection_errors)
 from robots.transforms import rotvec_to_matrix
 
 CAMERA = CameraModel()  # the reference cell's: 1280 x 1024, fx = fy = 1100, k1 -0.28, k2 0.07, p 1e-4

@@ -1,6 +1,5 @@
 """Unit-carrying table columns: accepted units, refused columns, one-line errors."""
 import numpy as np
-import pandas as pd
 import pytest
 
 from robots.io import TableError, joint_angles, lengths, quaternions, read_table, times

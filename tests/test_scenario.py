@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,15 +9,16 @@ import yaml
 from click.testing import CliRunner
 
 from compensation.cli import cli, main
-from compensation.scenario import (ScenarioError, _table_top, build_run, bundled_scenarios, default_scenario, generate_poses,
-                                   load_scenario, nominal_robot, parse_scenario, scenarios_dir, simulate_tracker_run)
-from compensation.sensors.encoders import read_joint_stream
-from compensation.sensors.tracker import read_measurements
+from compensation.cell.scenario import (ScenarioError, _table_top, build_run, bundled_scenarios,
+                                        default_scenario, generate_poses, load_scenario, nominal_robot,
+                                        parse_scenario, scenarios_dir, simulate_tracker_run)
+from compensation.io.joint_stream import read_joint_stream
+from compensation.io.measurements import read_measurements
 from robots.description import load_robot
 from robots.error_model import predict_poses
 from robots.kinematics import tool_pose
 from robots.transforms import invert_transform
-from robots.true_robot import draw_true_robot
+from compensation.cell.true_robot import draw_true_robot
 
 SCENARIOS = scenarios_dir()
 
@@ -264,8 +264,8 @@ def test_body_kinematics_integrate_to_the_true_motion():
 
 def test_camera_imu_log(tmp_path):
     """The EuRoC log of a short run: camera on its own clock, IMU, ground truth, boards in view."""
-    from compensation.scenario import camera_setup, simulate_run
-    from compensation.sensors.euroc import read_euroc
+    from compensation.cell.scenario import camera_setup, simulate_run
+    from compensation.io.euroc import read_euroc
     import cv2
     data = {"robot": "kuka_kr6_r900", "seed": 3, "errors": {"seed": 6},
             "poses": {"kind": "line", "n": 2, "start_deg": [10, -90, 100, 0, 70, 0], "spacing_mm": 20},

@@ -103,7 +103,7 @@ def test_quick_study_camera_only_baseline(tmp_path, capsys):
     assert report["info"]["capture"] == "dwell" and "real detection" in report["info"]["camera_path"]
     assert "tracker_vs_truth" in report["info"] and not (out / "run" / "cam0" / "data").exists()
     assert abs(table.iloc[-1]["absolute_error_mm"] - report["estimators"]["pnp"]["figures"]["mean_abs_error_mm"]) < 1e-6
-    from compensation.vio.tum import read_tum
+    from compensation.io.tum import read_tum
     t, T = read_tum(out / "trajectory_pnp.tum")
     assert len(t) == report["estimators"]["pnp"]["figures"]["frames_solved"] and T.shape[1:] == (4, 4)
 

@@ -6,10 +6,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from compensation.sensors.clock import DEFAULT_EPOCH_NS, draw_clock
-from compensation.sensors.encoders import (EncoderModel, JointStream, read_joint_stream, simulate_encoders,
-                                           write_joint_stream)
-from compensation.sensors.tracker import Measurements, TrackerModel, read_measurements, write_measurements
+from compensation.cell.clock import DEFAULT_EPOCH_NS, draw_clock
+from compensation.cell.encoders import EncoderModel, simulate_encoders
+from compensation.io.joint_stream import JointStream, read_joint_stream, write_joint_stream
+from compensation.io.measurements import Measurements, read_measurements, write_measurements
+from compensation.cell.tracker import TrackerModel
 from robots.io import TableError
 
 

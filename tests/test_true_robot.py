@@ -10,8 +10,9 @@ from robots.description import load_robot, parse_robot
 from robots.error_model import ARCSEC, gear_basis, predict_poses
 from robots.kinematics import geometric_jacobian, link_frames, tool_pose
 from robots.transforms import invert_transform, matrix_to_rotvec, xyz_rpy_to_transform
-from robots.true_robot import (ErrorSources, ErrorSourcesError, backlash_state, draw_true_robot,
-                               parallel_axis_joints, with_tool)
+from compensation.cell.true_robot import (ErrorSources, ErrorSourcesError, draw_true_robot,
+                                          parallel_axis_joints, with_tool)
+from robots.error_model import backlash_state
 
 ARCMIN = 60 * ARCSEC
 REFLECTOR = xyz_rpy_to_transform([0.060, 0.040, 0.100], [0, 0, 0])

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import yaml
 
-from compensation.sensors.imu import ImuData
+from compensation.vio.imu_model import ImuData
 from compensation.vio.camera_residual import (camera_jacobians, camera_residual, huber_cost, huber_weights,
                                               predicted_image_velocity)
 from compensation.vio.estimator import (FLAG_BITS, VioOptions, compose_preintegrated, flag_names, run_vio, so3_exp,
                                         so3_log)
 from compensation.vio.marginalization import MarginalPrior, schur_complement
 from compensation.vio.preintegration import ImuNoise, Preintegrated
-from compensation.vio.tum import read_covariance, read_tum, write_covariance, write_tum
+from compensation.io.tum import read_covariance, read_tum, write_covariance, write_tum
 from robots.transforms import make_transform, matrix_to_rotvec, rotvec_to_matrix
 
 # ------------------------------------------------------------------------------------
@@ -218,9 +218,9 @@ POSES = "q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg\n10,-90,100,0,70,0\n14,-87,97
 def short_log(tmp_path_factory):
     """A 3.2 s log (319 frames, 100 Hz; IMU 200 Hz) of the reference cell's KR 6 with the
     paper's camera + IMU, rendered and detected for real (~20 s)."""
-    from compensation.scenario import load_scenario, simulate_run
-    from compensation.sensors.euroc import read_euroc
-    from compensation.vio.frontend import FrontendOptions, detect_log
+    from compensation.cell.scenario import load_scenario, simulate_run
+    from compensation.io.euroc import read_euroc
+    from compensation.vision.frontend import FrontendOptions, detect_log
     d = tmp_path_factory.mktemp("vio")
     (d / "poses.csv").write_text(POSES)
     (d / "scenario.yaml").write_text(yaml.safe_dump(SCENARIO))

@@ -14,7 +14,7 @@ Timeline of a program (times in s from the start of the program):
 
 The robot starts at rest at ``q_start`` (default: the first stop, so move 0 lasts 0 s).
 During settle and dwell it stands still at the stop; sensors sample during the dwell.
-Every move is monotonic in every joint, which :mod:`robots.true_robot` uses for backlash.
+Every move is monotonic in every joint, which :mod:`compensation.cell.true_robot` uses for backlash.
 """
 from __future__ import annotations
 

@@ -37,9 +37,9 @@ import pandas as pd
 
 from robots.description import Robot
 from robots.kinematics import inverse_kinematics, link_frames, tool_pose
-from robots.transforms import make_transform, matrix_to_rotvec, rotation_error, rotvec_to_matrix
+from robots.transforms import make_transform, matrix_to_rotvec, rotvec_to_matrix
 
-from .jobs import Job, JobTargets, job_robot, job_targets
+from trajectories.jobs import Job, JobTargets, job_robot, job_targets
 
 KINDS = ("approach", "machining", "transit")
 CORNER_DEG = 10.0  # a LIN path turning more than this between moves stops (rests) at the corner

@@ -19,8 +19,8 @@ from robots.error_model import error_terms_of, last_move_directions, predict_pos
 from robots.io import atomic_write_bytes, atomic_write_csv, atomic_write_text
 from robots.transforms import fit_rigid_transform
 
-from ..cli import UserInputError
-from ..sensors.tracker import Measurements, read_measurements
+from compensation.cli import UserInputError
+from compensation.io.measurements import Measurements, read_measurements
 
 REGISTER_ABOVE_MM = 20.0  # --register auto: a raw RMS above this is a frame mismatch, not a robot error
 MM = 1e3

@@ -36,9 +36,9 @@ def _vector_mm(text: str | None, name: str) -> np.ndarray | None:
 
 
 def read_calibration_measurements(path: str, n_joints: int):
-    """The measurements CSV (compensation.sensors.tracker's reader) as calibration Measurements."""
-    from compensation.calibration import Measurements  # noqa: PLC0415
-    from compensation.sensors.tracker import read_measurements  # noqa: PLC0415
+    """The measurements CSV (compensation.cell.tracker's reader) as calibration Measurements."""
+    from compensation.calibration.identification import Measurements  # noqa: PLC0415
+    from compensation.io.measurements import read_measurements  # noqa: PLC0415
     m = read_measurements(path, n_joints)
     return Measurements.from_columns(m.q, m.positions, m.target)
 
@@ -127,7 +127,7 @@ def command(robot_name, model_path, measurements_path, out_dir, terms, only, fol
       compensate calibrate --robot kuka_kr210_r2700 --measurements m.csv --terms geometry --out geo
       compensate calibrate --model calib/model.yaml --measurements new.csv --only base,tool --out calib2
     """
-    from compensation.calibration import CalibrationOptions, calibrate  # noqa: PLC0415
+    from compensation.calibration.identification import CalibrationOptions, calibrate  # noqa: PLC0415
 
     if (robot_name is None) == (model_path is None):
         raise click.UsageError("give exactly one of --robot (a fresh calibration) or --model (refit a model)")

@@ -13,7 +13,7 @@ def load_model_and_controller(model_arg: str, nominal_arg: str | None):
     model (the nominal registered in the model's world: its base and tool)."""
     from robots.description import DescriptionError, bundled_names, load_robot  # noqa: PLC0415
 
-    from ..correction import controller_model  # noqa: PLC0415
+    from compensation.correction.joint_space import controller_model  # noqa: PLC0415
 
     model = load_robot(model_arg)
     if nominal_arg:
@@ -62,7 +62,7 @@ def refuse(lines: list[str], total: int, what: str, force: bool) -> None:
     if len(lines) > 50:
         click.echo(f"  ... and {len(lines) - 50} more", err=True)
     if not force:
-        from ..cli import UserInputError  # noqa: PLC0415
+        from compensation.cli import UserInputError  # noqa: PLC0415
         raise UserInputError(f"{len(lines)} of {total} {what} refused (first: {lines[0]}); nothing written "
                              "(--force writes them with status=refused)")
     click.echo(f"  --force: writing {len(lines)} refused {what} with status=refused", err=True)
@@ -117,7 +117,7 @@ def _correct_targets(model, controller, targets_path, out: Path, force, no_colli
     from robots.transforms import make_transform, quaternion_wxyz_to_matrix  # noqa: PLC0415
     from trajectories.planning import CollisionModel, PlanningError, choose_configuration  # noqa: PLC0415
 
-    from ..correction import correct_targets  # noqa: PLC0415
+    from compensation.correction.joint_space import correct_targets  # noqa: PLC0415
 
     df = read_table(targets_path)
     p = lengths(df, ("x", "y", "z"), targets_path)
@@ -162,7 +162,7 @@ def _correct_job(model, controller, job_path, out: Path, tolerance_m, force, no_
     from robots.io import atomic_write_csv, atomic_write_text, poses_frame  # noqa: PLC0415
     from trajectories.jobs import load_job  # noqa: PLC0415
 
-    from ..correction import correct_job  # noqa: PLC0415
+    from compensation.correction.joint_space import correct_job  # noqa: PLC0415
 
     job = load_job(job_path)
     jc = correct_job(model, controller, job, tolerance_m=tolerance_m, collision=not no_collision,

@@ -26,7 +26,7 @@ def command(traj_dir, fmt, out_path, targets):
     """
     from robots.io import atomic_write_text  # noqa: PLC0415
 
-    from ..export import export_program  # noqa: PLC0415
+    from compensation.correction.export import export_program  # noqa: PLC0415
 
     out = Path(out_path)
     files = export_program(traj_dir, fmt, name=out.stem, targets=targets)

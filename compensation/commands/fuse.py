@@ -10,12 +10,12 @@ import pandas as pd
 from robots.description import load_robot, save_robot
 from robots.io import atomic_write_csv, atomic_write_text
 
-from .calibrate import _finite, _json_default, _split
+from compensation.commands.calibrate import _finite, _json_default, _split
 
 
 def write_outputs(result, out_dir: Path, log_t0_ns: int = 0) -> list[str]:
     """model.yaml, fusion.json, residuals.csv, corrected_poses.tum (+ covariance) in out_dir, atomically."""
-    from compensation.vio.tum import write_covariance, write_tum  # noqa: PLC0415
+    from compensation.io.tum import write_covariance, write_tum  # noqa: PLC0415
     out_dir.mkdir(parents=True, exist_ok=True)
     save_robot(result.robot, out_dir / "model.yaml")
     atomic_write_text(out_dir / "fusion.json",
@@ -81,7 +81,7 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
     The model's base is in the boards' frame: to use it with a tracker, register it on 10
     poses with `compensate calibrate --model DIR/model.yaml --measurements M.csv --only base,tool`
     (the reflector's offset on the flange is not seen by the camera). Plan the run's poses so
-    the boards stay in view (compensation.board_poses).
+    the boards stay in view (compensation.fusion.board_poses).
 
     \b
     Outputs in DIR:
@@ -95,7 +95,7 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
       compensate simulate --scenario fusion_calibration_kr210 --out run
       compensate fuse --robot run/nominal.yaml --log run --out fused
     """
-    from compensation.fusion import FrontendSettings, FusionOptions, fuse, inputs_from_log  # noqa: PLC0415
+    from compensation.fusion.program import FrontendSettings, FusionOptions, fuse, inputs_from_log  # noqa: PLC0415
 
     say = lambda text: click.echo(f"fuse: {text}")  # noqa: E731
     robot = load_robot(robot_name)
@@ -109,7 +109,7 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
                                f"{robot.n_joints}")
     vio = None
     if use_vio or camera == "vio":
-        from compensation.sensors.euroc import read_euroc  # noqa: PLC0415
+        from compensation.io.euroc import read_euroc  # noqa: PLC0415
         from compensation.vio.estimator import run_vio  # noqa: PLC0415
         vio = run_vio(read_euroc(log_dir), progress=say, cache_dir=out)
     options = FusionOptions(layers=layers, folds=folds, free_boards=free_boards,

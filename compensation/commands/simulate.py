@@ -61,7 +61,7 @@ def command(scenario_path, robot_name, n_poses, seed, out_dir, no_camera, force)
       compensate simulate --scenario calibration_kr210 --out calib_run
       compensate simulate --scenario my_cell.yaml --seed 2 --out run2
     """
-    from compensation.scenario import default_scenario, load_scenario, simulate_run  # noqa: PLC0415
+    from compensation.cell.scenario import default_scenario, load_scenario, simulate_run  # noqa: PLC0415
 
     start = time.perf_counter()
     if scenario_path and (robot_name or n_poses is not None):
@@ -71,7 +71,7 @@ def command(scenario_path, robot_name, n_poses, seed, out_dir, no_camera, force)
     if scenario_path:
         scenario = load_scenario(scenario_path)
         if seed is not None:
-            from compensation.scenario import parse_scenario  # noqa: PLC0415
+            from compensation.cell.scenario import parse_scenario  # noqa: PLC0415
             import yaml  # noqa: PLC0415
             path = Path(scenario.origin)
             data = yaml.safe_load(path.read_text())

@@ -47,15 +47,15 @@ def command(model_arg, nominal_arg, job_path, box_text, in_base, step, rpy_text,
     Parquet) on a Cartesian box with one tool orientation, or on a joint-space grid
     around a job, and report the table's own interpolation error on held-out points
     (interpolated correction against the exact one). Load it with
-    compensation.table.load(T)(targets).
+    compensation.correction.table.load(T)(targets).
 
     \b
     Examples:
       compensate table --model calib/model.yaml --box 1500,1900,-200,200,0,300 --step 20 --out table.csv
       compensate table --model calib/model.yaml --job plate_drilling --joint-step 1 --out job_table.parquet
     """
-    from ..table import cartesian_table, joint_table, write_table  # noqa: PLC0415
-    from .correct import load_model_and_controller  # noqa: PLC0415
+    from compensation.correction.table import cartesian_table, joint_table, write_table  # noqa: PLC0415
+    from compensation.commands.correct import load_model_and_controller  # noqa: PLC0415
 
     if (job_path is None) == (box_text is None):
         raise click.UsageError("give exactly one of --job J.yaml and --box x0,x1,y0,y1,z0,z1")

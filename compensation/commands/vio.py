@@ -99,10 +99,10 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
     """
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small dense solves: threads only cost here
     from compensation.cli import UserInputError  # noqa: PLC0415
-    from compensation.sensors.euroc import read_euroc  # noqa: PLC0415
+    from compensation.io.euroc import read_euroc  # noqa: PLC0415
     from compensation.vio.estimator import FLAG_BITS, VioOptions, run_vio  # noqa: PLC0415
-    from compensation.vio.frontend import CACHE_NAME, FrontendOptions, detect_log  # noqa: PLC0415
-    from compensation.vio.tum import write_covariance, write_tum  # noqa: PLC0415
+    from compensation.vision.frontend import CACHE_NAME, FrontendOptions, detect_log  # noqa: PLC0415
+    from compensation.io.tum import write_covariance, write_tum  # noqa: PLC0415
     from robots.io import atomic_write_csv, atomic_write_text  # noqa: PLC0415
 
     start = time.perf_counter()

@@ -11,7 +11,7 @@
    AprilTags around the work area: four face-up on the table, one on the fixture's top, and
    three vertical on stands (left, right, and behind the table), so that the views span the
    joint space.
-3. The calibration run: compensation.board_poses.plan_board_poses (camera 0.35-0.8 m from a
+3. The calibration run: compensation.fusion.board_poses.plan_board_poses (camera 0.35-0.8 m from a
    board, within 40 deg of its normal, any roll; greedy D-optimal on the fusion's pose
    Jacobian; nearest neighbour + 2-opt), 0.3 s settle + 0.5 s dwell per stop at half speed.
    The tracker measures the same stops (for the tracker calibration on the same poses).
@@ -32,7 +32,7 @@
    the camera cannot separate are absorbed the same way), the time offset against the clock's
    truth, each in units of its reported standard deviation.
 
-Writes analysis/benchmarks/results/fusion_kr210.json.
+Writes benchmarks/results/fusion_kr210.json.
 """
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ import pandas as pd
 import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
-RESULTS = ROOT / "analysis" / "benchmarks" / "results" / "fusion_kr210.json"
+RESULTS = ROOT / "benchmarks" / "results" / "fusion_kr210.json"
 SCENARIOS = ROOT / "trajectories" / "scenarios"
 CALIBRATION = SCENARIOS / "fusion_calibration_kr210.yaml"
 VALIDATION = SCENARIOS / "fusion_validation_kr210.yaml"
@@ -79,7 +79,7 @@ PROGRAM = {"dwell_s": 0.5, "settle_s": 0.3, "speed": 0.5, "lead_in_s": 1.0, "tai
 
 
 def board_layout():
-    from compensation.board_poses import board_facing  # noqa: PLC0415
+    from compensation.fusion.board_poses import board_facing  # noqa: PLC0415
     return [board_facing(c, nrm, up, 24 * k, name) for k, (name, c, nrm, up) in enumerate(BOARDS)]
 
 
@@ -93,11 +93,11 @@ def _write_joints(q: np.ndarray, path: Path) -> None:
 
 def write_scenarios(n_poses: int = 120, n_validation: int = 70, progress=print) -> dict:
     """Plan the calibration run's poses and draw the validation poses; write the two scenarios."""
-    from compensation.board_poses import BoardPoseOptions, plan_board_poses, view_poses  # noqa: PLC0415
-    from compensation.pose_planning import order_poses  # noqa: PLC0415
-    from compensation.scenario import nominal_robot, parse_scenario  # noqa: PLC0415
-    from compensation.sensors.boards import boards_to_dict  # noqa: PLC0415
-    from compensation.sensors.camera import CameraModel  # noqa: PLC0415
+    from compensation.fusion.board_poses import BoardPoseOptions, plan_board_poses, view_poses  # noqa: PLC0415
+    from compensation.calibration.pose_planning import order_poses  # noqa: PLC0415
+    from compensation.cell.scenario import nominal_robot, parse_scenario  # noqa: PLC0415
+    from compensation.vision.boards import boards_to_dict  # noqa: PLC0415
+    from compensation.vision.camera import CameraModel  # noqa: PLC0415
     from robots.io import atomic_write_text  # noqa: PLC0415
     from robots.transforms import xyz_rpy_to_transform  # noqa: PLC0415
 
@@ -144,7 +144,7 @@ def write_scenarios(n_poses: int = 120, n_validation: int = 70, progress=print) 
 {layout_text}
 # Four boards lie on the table, one on the fixture's top, three stand vertical (left, right,
 # behind the table) so that the views span the joint space. The poses
-# ({cal_csv.name}) are compensation.board_poses.plan_board_poses: the camera 0.35-0.8 m
+# ({cal_csv.name}) are compensation.fusion.board_poses.plan_board_poses: the camera 0.35-0.8 m
 # from a board, within 40 deg of its normal, any roll about the optical axis, collision-free,
 # 12+ whole tags in view; greedy D-optimal on the fusion's camera-pose Jacobian; ordered by
 # nearest neighbour + 2-opt. {len(plan.q)} stops, estimated robot time {plan.duration_s / 60:.1f} min
@@ -154,7 +154,7 @@ def write_scenarios(n_poses: int = 120, n_validation: int = 70, progress=print) 
 """
     head_val = f"""# Held-out validation of the camera-calibrated KR 210 (issue 6): the same cell as
 # fusion_calibration_kr210.yaml (errors seed {ERRORS_SEED}), {len(qv)} poses drawn from the same viewpoint
-# distribution as the calibration views (compensation.board_poses.view_poses, another seed,
+# distribution as the calibration views (compensation.fusion.board_poses.view_poses, another seed,
 # no selection, >= 2 deg from every calibration pose on some joint): poses where the robot
 # works, over the boards' work area. Measured by the laser tracker only (no camera).
 # Regenerate: python -m compensation.studies.fusion_kr210 --write-scenarios
@@ -169,7 +169,7 @@ def write_scenarios(n_poses: int = 120, n_validation: int = 70, progress=print) 
 
 def _simulate(scenario_path, out: Path, camera: bool, progress) -> object:
     """Run a scenario into out (reused when a complete run of the same scenario is there)."""
-    from compensation.scenario import build_run, load_scenario, simulate_run  # noqa: PLC0415
+    from compensation.cell.scenario import build_run, load_scenario, simulate_run  # noqa: PLC0415
     sc = load_scenario(scenario_path)
     done = out / ".complete"
     if done.exists() and done.read_text() == yaml.safe_dump(sc.to_dict(), sort_keys=True) + f"camera={camera}":
@@ -185,8 +185,8 @@ def _simulate(scenario_path, out: Path, camera: bool, progress) -> object:
 
 
 def _measurements(run_dir: Path):
-    from compensation.calibration import Measurements  # noqa: PLC0415
-    from compensation.sensors.tracker import read_measurements  # noqa: PLC0415
+    from compensation.calibration.identification import Measurements  # noqa: PLC0415
+    from compensation.io.measurements import read_measurements  # noqa: PLC0415
     m = read_measurements(run_dir / "measurements.csv")
     truth = pd.read_csv(run_dir / "truth_positions.csv")[["x_mm", "y_mm", "z_mm"]].to_numpy() * 1e-3
     return Measurements.from_columns(m.q, m.positions, m.target), truth
@@ -194,7 +194,8 @@ def _measurements(run_dir: Path):
 
 def _evaluate(models: dict, data, truth, reg: np.ndarray, floor: np.ndarray) -> dict:
     """Held-out errors (vs the true tool point) of every model on the poses not used to register."""
-    from compensation.calibration import CalibrationOptions, calibrate, error_statistics, predict  # noqa: PLC0415
+    from compensation.calibration.identification import (CalibrationOptions, calibrate, error_statistics,
+                                                         predict)  # noqa: PLC0415
     ev = np.setdiff1d(np.arange(len(data)), reg)
     test = data.subset(ev)
     out = {}
@@ -220,10 +221,10 @@ def _evaluate(models: dict, data, truth, reg: np.ndarray, floor: np.ndarray) -> 
 def registration_poses(robot, data, n: int = 10) -> np.ndarray:
     """The n poses (indices into data) that best determine the registration (the board -> tracker
     transform and the reflector offset, 9 parameters): greedy D-optimal on their position Jacobian
-    (compensation.pose_planning.greedy_d_optimal), as a user picks the registration poses."""
-    from compensation.calibration import Measurements, candidate_parameters, initial_state, \
-        predict_and_jacobian  # noqa: PLC0415
-    from compensation.pose_planning import greedy_d_optimal  # noqa: PLC0415
+    (compensation.calibration.pose_planning.greedy_d_optimal), as a user picks the registration poses."""
+    from compensation.calibration.identification import (Measurements, candidate_parameters, initial_state,
+                                                         predict_and_jacobian)  # noqa: PLC0415
+    from compensation.calibration.pose_planning import greedy_d_optimal  # noqa: PLC0415
     fake = Measurements(data.q, np.zeros_like(data.p))
     state = initial_state(robot, fake)
     params = candidate_parameters(state.robot, ("tool",), (), frames=("base", "tool"))
@@ -235,7 +236,7 @@ def registration_poses(robot, data, n: int = 10) -> np.ndarray:
 def _gauge_truth(calib, true, run, X_true, boards, R_level, progress):
     """The program solved on exact camera poses of the true robot at the same stops (no
     repeatability, no camera noise): the truth of the nuisances in the program's gauge."""
-    from compensation.fusion import FusionOptions, calibrate_from_camera  # noqa: PLC0415
+    from compensation.fusion.program import FusionOptions, calibrate_from_camera  # noqa: PLC0415
     from robots.transforms import invert_transform  # noqa: PLC0415
     obs = calib.obs
     stops = obs.stop >= 0
@@ -266,7 +267,7 @@ def _trajectory_errors(fused, log_dir: Path, stop_ranges) -> dict:
     """Camera position / rotation errors of the fused, model-only and camera-only trajectories
     against the log's ground truth, at the frames with a camera pose (stops and moving apart)."""
     from scipy.spatial.transform import Rotation, Slerp  # noqa: PLC0415
-    from compensation.sensors.euroc import read_euroc  # noqa: PLC0415
+    from compensation.io.euroc import read_euroc  # noqa: PLC0415
     from robots.transforms import matrix_to_rotvec  # noqa: PLC0415
     log = read_euroc(log_dir, check_images=False)
     gt = log.groundtruth
@@ -298,13 +299,14 @@ def _trajectory_errors(fused, log_dir: Path, stop_ranges) -> dict:
 
 def _corner_accuracy(log_dir: Path, run, n_frames: int = 24) -> dict:
     """The detector's corner error on frames of this run's stops against the projected truth."""
-    from compensation.sensors.camera import corner_errors, detect_tags, truth_corners  # noqa: PLC0415
-    from compensation.sensors.euroc import read_euroc  # noqa: PLC0415
+    from compensation.cell.renderer import corner_errors, truth_corners  # noqa: PLC0415
+    from compensation.vision.camera import detect_tags  # noqa: PLC0415
+    from compensation.io.euroc import read_euroc  # noqa: PLC0415
     log = read_euroc(log_dir, check_images=False)
     t_true = log.cam_times_s - run.clock.camera_offset_s
     idx = np.nonzero(run.motion.is_dwelling(t_true))[0]
     idx = idx[np.linspace(0, len(idx) - 1, min(n_frames, len(idx))).round().astype(int)]
-    from compensation.scenario import camera_setup  # noqa: PLC0415
+    from compensation.cell.scenario import camera_setup  # noqa: PLC0415
     setup = camera_setup(run.scenario, run.nominal)
     T_cam = run.flange_pose_at(t_true[idx]) @ setup.T_flange_cam
     errs, outs = [], []
@@ -318,16 +320,16 @@ def _corner_accuracy(log_dir: Path, run, n_frames: int = 24) -> dict:
     return {"frames": len(idx), "tags": int(len(e)), "mean_px": e.reshape(-1, 2).mean(axis=0).tolist(),
             "outward_px": float((e * u).sum(-1).mean()), "rms_px": float(np.sqrt(np.mean(n ** 2))),
             "p95_px": float(np.percentile(n, 95)), "max_px": float(n.max()),
-            "note": "edge refiner (compensation.sensors.camera.detect_tags) on the rendered frames of this run's "
+            "note": "edge refiner (compensation.vision.camera.detect_tags) on the rendered frames of this run's "
                     "dwells, against the projected true corners: every camera figure of this study comes from "
                     "rendered images and this detector (no corner-level shortcut)"}
 
 
 def run_study(out_dir: Path, progress=print, folds: int = 5, with_vio: bool = False) -> dict:
-    from compensation.calibration import CalibrationOptions, calibrate  # noqa: PLC0415
+    from compensation.calibration.identification import CalibrationOptions, calibrate  # noqa: PLC0415
     from compensation.commands.fuse import write_outputs  # noqa: PLC0415
-    from compensation.fusion import FrontendSettings, FusionOptions, fuse, inputs_from_log  # noqa: PLC0415
-    from compensation.scenario import camera_setup, load_scenario, nominal_robot, scenarios_dir  # noqa: PLC0415
+    from compensation.fusion.program import FrontendSettings, FusionOptions, fuse, inputs_from_log  # noqa: PLC0415
+    from compensation.cell.scenario import camera_setup, load_scenario, nominal_robot, scenarios_dir  # noqa: PLC0415
     from robots.transforms import xyz_rpy_to_transform  # noqa: PLC0415
 
     out_dir = Path(out_dir)
@@ -377,7 +379,7 @@ def run_study(out_dir: Path, progress=print, folds: int = 5, with_vio: bool = Fa
         variants[name] = r
         progress(f"{name}: solve {r.summary['solver']['solve_seconds']:.1f} s")
     if with_vio:
-        from compensation.sensors.euroc import read_euroc  # noqa: PLC0415
+        from compensation.io.euroc import read_euroc  # noqa: PLC0415
         from compensation.vio.estimator import run_vio  # noqa: PLC0415
         t0 = time.perf_counter()
         vio = run_vio(read_euroc(out_dir / "calibration"), progress=lambda m: progress("  vio: " + m),

@@ -3,7 +3,7 @@ nine repetitions; the distance between consecutive stops measured by the camera 
 by the laser tracker (the ground truth, exactly as in the paper).
 
     compensate study table1 --out DIR [--repetitions 9] [--seed S] [--quick] [--estimator vio|pnp|both]
-    python -m compensation.studies.table1 [same options]   (also writes analysis/benchmarks/results/table1.json)
+    python -m compensation.studies.table1 [same options]   (also writes benchmarks/results/table1.json)
 
 The experiment
 - One run of the bundled scenario ``paper_table1`` (KUKA KR 6 R900 class, the full cell:
@@ -25,7 +25,7 @@ The experiment
   mean translation) and taken to the tracker reflector with the nominal lever arm
   (flange -> IMU mount of imu0/sensor.yaml, flange -> reflector of nominal.yaml).
   ``pnp`` is the camera-only baseline: per frame, PnP on every detected tag corner of the
-  known boards (compensation.vio.handeye.board_pose), averaged the same way, taken to the
+  known boards (compensation.vision.handeye.board_pose), averaged the same way, taken to the
   reflector with the nominal flange -> camera mount (cam0/sensor.yaml).
 - The comparison is frame-free (REFERENCE_CELL.md): distances between consecutive stops of
   one repetition (stops 1-2, ..., 9-10: nine 20 mm moves), the tracker's against the
@@ -63,7 +63,7 @@ import pandas as pd
 from robots.io import atomic_write_csv, atomic_write_text
 from robots.transforms import invert_transform
 
-RESULTS = Path(__file__).resolve().parents[2] / "analysis" / "benchmarks" / "results" / "table1.json"
+RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "table1.json"
 SCENARIO = "paper_table1"
 ESTIMATORS = ("vio", "pnp")
 TARGET_MEAN_ABS_MM = 0.10
@@ -97,7 +97,7 @@ class Table1Options:
 
 def table1_scenario(options: Table1Options):
     """The bundled paper_table1 scenario with the study's repetitions, stops, seed, capture."""
-    from compensation.scenario import load_scenario  # noqa: PLC0415
+    from compensation.cell.scenario import load_scenario  # noqa: PLC0415
     sc = load_scenario(SCENARIO)
     sc = sc.replace()
     sc.poses.n = int(options.stops)
@@ -155,7 +155,7 @@ def average_stops(stamps_ns: np.ndarray, T: np.ndarray, windows_ns: np.ndarray, 
     """Per window: the mean pose of the samples inside it (chordal mean rotation, mean
     translation) taken to a point at T_pose_point (4 x 4 or a point (3,)): (M, 3) points
     (NaN where no sample), (M,) sample counts, (M,) RMS scatter of the per-sample points."""
-    from compensation.vio.handeye import mean_pose  # noqa: PLC0415
+    from compensation.vision.handeye import mean_pose  # noqa: PLC0415
     stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
     lever = np.asarray(T_pose_point, dtype=float)
     p_lever = lever[:3, 3] if lever.shape == (4, 4) else lever
@@ -267,8 +267,8 @@ def pnp_estimate(log, windows_ns: np.ndarray, refine: str = "edges", workers: in
     """The camera-only baseline: board PnP of every frame inside a window (detections: one
     {tag id: corners} per frame of the log, e.g. the VIO front end's; None: detect here).
     Returns {stamps_ns, T_world_cam (N, 4, 4), n_tags (N,), frames (N,), seconds}."""
-    from compensation.sensors.camera import detect_tags  # noqa: PLC0415
-    from compensation.vio.handeye import board_pose  # noqa: PLC0415
+    from compensation.vision.camera import detect_tags  # noqa: PLC0415
+    from compensation.vision.handeye import board_pose  # noqa: PLC0415
     say = progress or (lambda _m: None)
     stamps = np.asarray(log.cam_stamps_ns, dtype=np.int64)
     inside = np.zeros(len(stamps), bool)
@@ -339,8 +339,8 @@ def analyse_run(run_dir: str | Path, estimators=("vio",), options: Table1Options
                 progress: Callable[[str], None] | None = None) -> Table1Result:
     """Table I from a run directory (tracker measurements.csv, nominal.yaml and the EuRoC
     log, as ``compensate simulate`` writes them; truth_positions.csv is used when present)."""
-    from compensation.sensors.euroc import read_euroc  # noqa: PLC0415
-    from compensation.sensors.tracker import read_measurements  # noqa: PLC0415
+    from compensation.io.euroc import read_euroc  # noqa: PLC0415
+    from compensation.io.measurements import read_measurements  # noqa: PLC0415
     from robots.description import load_robot  # noqa: PLC0415
     options = options or Table1Options()
     say = progress or (lambda _m: None)
@@ -386,7 +386,7 @@ def analyse_run(run_dir: str | Path, estimators=("vio",), options: Table1Options
             raise ValueError(f"unknown estimator '{name}' (one of {', '.join(ESTIMATORS)})")
     detections = None
     if "vio" in estimators:  # the VIO detects every frame: once, shared with the baseline
-        from compensation.vio.frontend import FrontendOptions, detect_log  # noqa: PLC0415
+        from compensation.vision.frontend import FrontendOptions, detect_log  # noqa: PLC0415
         detections, det_stats = detect_log(log, FrontendOptions(refine=options.refine), cache_dir=run_dir,
                                            progress=progress)
         info["detection"] = _jsonable(det_stats)
@@ -487,7 +487,7 @@ def run_study(out_dir: str | Path, options: Table1Options | None = None, run_dir
               progress: Callable[[str], None] | None = None, command: str | None = None) -> dict:
     """Simulate the experiment (unless run_dir gives an existing run), analyse it with each
     estimator, write DIR/table1.csv, moves.csv, table1.json; returns the JSON dict."""
-    from compensation.scenario import simulate_run  # noqa: PLC0415
+    from compensation.cell.scenario import simulate_run  # noqa: PLC0415
     options = options or Table1Options()
     say = progress or (lambda _m: None)
     out = Path(out_dir)
@@ -510,7 +510,7 @@ def run_study(out_dir: str | Path, options: Table1Options | None = None, run_dir
         atomic_write_csv(result.tables[name][list(TABLE_COLUMNS)], out / f"table1_{name}.csv", float_format="%.6f")
         atomic_write_csv(result.moves[name], out / f"moves_{name}.csv", float_format="%.6f")
     for name, (stamps, T, what) in result.trajectories.items():
-        from compensation.vio.tum import write_tum  # noqa: PLC0415
+        from compensation.io.tum import write_tum  # noqa: PLC0415
         write_tum(out / f"trajectory_{name}.tum", np.asarray(stamps, dtype=np.int64) * 1e-9, T,
                   comments=[f"{what}; t: s since 1970 ({'camera' if name == 'pnp' else 'IMU'} clock)"])
     primary = options.estimators[0]

@@ -5,8 +5,8 @@
 1. The cell: KUKA KR 210 R2700, the reflector 72 mm off the flange axis (the scenario's
    default tool point), every error source of REFERENCE_CELL.md on (DH, Hayati beta, base
    anywhere, tool offset, compliance, gear, backlash, per-visit repeatability), the AT960
-   tracker noise model; compensation.scenario runs it (true robot, motion, tracker).
-2. Training: `compensate poses`' selection (compensation.pose_planning.plan_poses) of 120
+   tracker noise model; compensation.cell.scenario runs it (true robot, motion, tracker).
+2. Training: `compensate poses`' selection (compensation.calibration.pose_planning.plan_poses) of 120
    poses for the tracker's position as a user would know it (rounded to 0.1 m), run in the
    cell, measured by the tracker.
 3. Held-out: 200 random poses of the same cell (same true robot), another seed, another run.
@@ -22,7 +22,7 @@
    and the model's prediction, mean / RMS / P95 / max (mm); also against the tracker's
    held-out measurements (what a user can check).
 
-Writes analysis/benchmarks/results/tracker_calibration.json (and the runs under --out).
+Writes benchmarks/results/tracker_calibration.json (and the runs under --out).
 """
 from __future__ import annotations
 
@@ -42,18 +42,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from compensation.calibration import CalibrationOptions, Measurements, calibrate, directions_from_sequence, \
-    error_statistics, predict
-from compensation.pose_planning import PosePlanOptions, plan_poses
+from compensation.calibration.identification import (CalibrationOptions, Measurements, calibrate,
+                                                     error_statistics, predict)
+from compensation.calibration.pose_planning import PosePlanOptions, plan_poses
 from robots.io import atomic_write_csv, atomic_write_text
 from robots.transforms import invert_transform
 
-RESULTS = Path(__file__).resolve().parents[2] / "analysis" / "benchmarks" / "results" / "tracker_calibration.json"
+RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "tracker_calibration.json"
 TARGETS = {"heldout_mean_mm": 0.05, "heldout_max_mm": 0.15}
 
 
 def _scenario(name: str, poses: dict, seed: int, errors_seed: int, base_dir: Path):
-    from compensation.scenario import parse_scenario  # noqa: PLC0415
+    from compensation.cell.scenario import parse_scenario  # noqa: PLC0415
     return parse_scenario({"name": name, "robot": "kuka_kr210_r2700", "seed": seed,
                            "errors": {"seed": errors_seed, "sources": {}}, "poses": poses,
                            "program": {"dwell_s": 1.0, "settle_s": 0.5, "speed": 0.5}},
@@ -61,15 +61,15 @@ def _scenario(name: str, poses: dict, seed: int, errors_seed: int, base_dir: Pat
 
 
 def _measurements(path: Path) -> Measurements:
-    from compensation.sensors.tracker import read_measurements  # noqa: PLC0415
+    from compensation.io.measurements import read_measurements  # noqa: PLC0415
     m = read_measurements(path)
     return Measurements.from_columns(m.q, m.positions, m.target)
 
 
 def run_study(out_dir: Path, n_train: int = 120, n_heldout: int = 200, errors_seed: int = 210,
               progress=print) -> dict:
-    from compensation.scenario import nominal_robot, simulate_tracker_run  # noqa: PLC0415
-    from robots.true_robot import draw_true_robot  # noqa: PLC0415
+    from compensation.cell.scenario import nominal_robot, simulate_tracker_run  # noqa: PLC0415
+    from compensation.cell.true_robot import draw_true_robot  # noqa: PLC0415
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

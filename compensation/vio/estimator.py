@@ -90,7 +90,7 @@ import scipy.linalg
 
 from compensation.vio.camera_residual import camera_jacobians, camera_residual, huber_cost, huber_weights, \
     predicted_image_velocity
-from compensation.vio.frontend import FrameObservations, FrontendOptions, board_corners, detect_log, observations
+from compensation.vision.frontend import FrameObservations, FrontendOptions, board_corners, detect_log, observations
 from compensation.vio.imu_residual import ImuState, imu_sqrt_information, whitened
 from compensation.vio.marginalization import MarginalPrior, schur_complement
 from compensation.vio.preintegration import ImuNoise, Preintegrated, preintegrate_intervals
@@ -1283,7 +1283,7 @@ def run_vio(log, options: VioOptions | None = None, progress: Callable[[str], No
             detections: list[dict] | None = None, cache_dir=None) -> VioResult:
     """Estimate the IMU (body) and camera poses at every camera frame of a EuRoC log.
 
-    log: a ``compensation.sensors.euroc.EurocLog`` (camera, T_imu_cam prior, IMU, boards;
+    log: a ``compensation.io.euroc.EurocLog`` (camera, T_imu_cam prior, IMU, boards;
     stamps need not increase: frames that go back are skipped and flagged).
     detections: one {tag id: (4, 2) px} per frame (``frontend.detect_log``); None runs the
     detector (cached in ``cache_dir`` when given). progress: called with one-line messages.

@@ -394,7 +394,7 @@ def hand_eye_from_log(log, robot, boards=None, frames=None, sigma_flange=None, m
     The camera's stamps carry the camera clock offset; at the stops, where the flange
     stands still, it does not matter: pass frames taken at rest (the default spreads
     frames over the whole log and keeps those where the joints are still)."""
-    from compensation.sensors.camera import detect_tags  # noqa: PLC0415
+    from compensation.vision.camera import detect_tags  # noqa: PLC0415
     if log.joints is None:
         raise ValueError(f"{log.root}: the log has no joints stream (joints/data.csv): no flange poses")
     boards = boards if boards is not None else log.boards

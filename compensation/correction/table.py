@@ -31,7 +31,7 @@ from robots.description import Robot
 from robots.kinematics import tool_pose
 from robots.transforms import make_transform, matrix_to_quaternion_wxyz, quaternion_wxyz_to_matrix, rpy_to_matrix
 
-from .correction import CalibratedModel, correct_targets, solve_nominal
+from compensation.correction.joint_space import CalibratedModel, correct_targets, solve_nominal
 
 
 class TableFileError(ValueError):

@@ -28,7 +28,7 @@ from typing import Callable
 
 import numpy as np
 
-from compensation.sensors.camera import CameraModel, detect_tags, undistort_pixels
+from compensation.vision.camera import CameraModel, detect_tags, undistort_pixels
 
 CACHE_NAME = "detections.npz"
 _CACHE_VERSION = 1

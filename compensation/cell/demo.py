@@ -6,8 +6,8 @@
    every 4th of them with --quick): rendered images, real AprilTag detection, IMU, encoders;
    the laser tracker measures the same stops (ground truth, and the tracker calibration).
 3. A validation run: held-out poses of the same working region, measured by the tracker.
-4. Tracker calibration (compensation.calibration) and camera-IMU fusion
-   (compensation.fusion: the Drake MathematicalProgram) of the same robot.
+4. Tracker calibration (compensation.calibration.identification) and camera-IMU fusion
+   (compensation.fusion.program: the Drake MathematicalProgram) of the same robot.
 5. The models on the held-out poses: uncompensated (nominal, base and reflector fitted),
    tracker-calibrated, camera-IMU calibrated (registered to the tracker frame on 10 poses,
    which are not counted), and the floor (the true robot's deterministic model).
@@ -42,7 +42,7 @@ REGISTRATION_POSES = 10
 
 def _derived_scenario(name: str, out: Path, every: int, limit: int | None, capture: str | None) -> Path:
     """A copy of a bundled scenario with a subset of its poses (and the camera capture mode)."""
-    from compensation.scenario import scenarios_dir  # noqa: PLC0415
+    from compensation.cell.scenario import scenarios_dir  # noqa: PLC0415
     src = scenarios_dir() / f"{name}.yaml"
     data = yaml.safe_load(src.read_text())
     poses = pd.read_csv(scenarios_dir() / data["poses"]["path"])
@@ -60,7 +60,7 @@ def _derived_scenario(name: str, out: Path, every: int, limit: int | None, captu
 
 
 def _true_states(true, q):
-    from robots.true_robot import backlash_state  # noqa: PLC0415
+    from robots.error_model import backlash_state  # noqa: PLC0415
     out, state, prev = np.empty_like(q), np.ones(q.shape[1]), q[0]
     for k in range(len(q)):
         state = backlash_state(prev, q[k], state, true.backlash)
@@ -71,9 +71,9 @@ def _true_states(true, q):
 def drilling_errors(model, nominal, true, job_name: str, progress) -> dict:
     """Plan and correct a drilling job with `model`, run the nominal and the corrected
     programs on the true robot, and measure every hole (entry and bottom) in mm."""
-    from compensation.calibration import error_statistics  # noqa: PLC0415
-    from compensation.correction import controller_model, correct_job  # noqa: PLC0415
-    from robots.true_robot import with_tool  # noqa: PLC0415
+    from compensation.calibration.identification import error_statistics  # noqa: PLC0415
+    from compensation.correction.joint_space import controller_model, correct_job  # noqa: PLC0415
+    from compensation.cell.true_robot import with_tool  # noqa: PLC0415
     from trajectories.jobs import load_job  # noqa: PLC0415
 
     job = load_job(job_name).for_robot(nominal.name)
@@ -116,12 +116,12 @@ def drilling_errors(model, nominal, true, job_name: str, progress) -> dict:
 
 
 def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str], None] = print) -> dict:
-    from compensation.calibration import CalibrationOptions, calibrate  # noqa: PLC0415
+    from compensation.calibration.identification import CalibrationOptions, calibrate  # noqa: PLC0415
     from compensation.commands.calibrate import write_outputs as write_calibration  # noqa: PLC0415
     from compensation.commands.fuse import write_outputs as write_fusion  # noqa: PLC0415
-    from compensation.fusion import FrontendSettings, FusionOptions, fuse, inputs_from_log  # noqa: PLC0415
+    from compensation.fusion.program import FrontendSettings, FusionOptions, fuse, inputs_from_log  # noqa: PLC0415
     from compensation.report import build_report  # noqa: PLC0415
-    from compensation.scenario import load_scenario, nominal_robot  # noqa: PLC0415
+    from compensation.cell.scenario import load_scenario, nominal_robot  # noqa: PLC0415
     from compensation.studies.fusion_kr210 import _evaluate, _measurements, _simulate  # noqa: PLC0415
 
     started = time.perf_counter()

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import itertools
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -47,7 +46,7 @@ from robots.error_model import ARCSEC, GEAR_TERMS, ErrorTerms, backlash_offset, 
 from robots.error_model import last_move_directions
 from robots.error_model import last_move_directions as directions_from_sequence  # noqa: F401  (the old name)
 from robots.kinematics import JOINT_PARAMETERS, identification_jacobian, link_frames
-from robots.transforms import fit_rigid_transform, matrix_to_rotvec, rotvec_to_matrix, transform_to_xyz_rpy
+from robots.transforms import fit_rigid_transform, matrix_to_rotvec, transform_to_xyz_rpy
 
 LAYERS = ("geometry", "compliance", "gear", "backlash")
 GROUPS = ("base", "tool") + LAYERS  # what --only may name

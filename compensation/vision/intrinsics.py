@@ -1,12 +1,12 @@
 """Camera intrinsic calibration from views of a calibration board (issue 5, item 1).
 
-Two kinds of board (compensation.sensors.boards):
+Two kinds of board (compensation.vision.boards):
 
 - a ChArUco board (``CharucoTarget``): chessboard corners found by OpenCV's
   ``cv2.aruco.CharucoDetector`` (markers give the identities, the corners are saddle
   points refined by ``cornerSubPix``: no model of the camera is needed to find them);
 - an AprilTag grid of known geometry (``TagBoard``): the tags' four corners each, found by
-  ``compensation.sensors.camera.detect_tags``. Its default "edges" refiner fits the tag
+  ``compensation.vision.camera.detect_tags``. Its default "edges" refiner fits the tag
   sides in undistorted coordinates and so needs a camera model: without one the OpenCV
   sub-pixel refiner (with its measured inward bias removed) gives a first calibration, and
   ``refine_with_edges`` re-detects with the edge fit through that first model.
@@ -17,7 +17,7 @@ also returns the standard deviations of the intrinsics (from the Jacobian and th
 variance) and the per-view RMS. The model is OpenCV's / EuRoC's radial-tangential one
 (k1, k2, p1, p2; k3 held at 0 unless asked for, as the reference cell's camera has none).
 
-Pixels follow OpenCV (and compensation.sensors.camera): the centre of the first pixel is
+Pixels follow OpenCV (and compensation.vision.camera): the centre of the first pixel is
 (0, 0). Arrays in, arrays out; ``calibrate_from_log`` is the edge that reads a EuRoC log.
 """
 from __future__ import annotations
@@ -114,7 +114,7 @@ def detect_grid(image: np.ndarray, board, camera=None, refine: str | None = None
     """Tag corners of an AprilTag grid (TagBoard): (point ids = 4 * tag index on the board +
     corner, pixels (n, 2)). refine defaults to "edges" with a camera model, "subpix" (bias
     corrected) without one."""
-    from compensation.sensors.camera import CameraModel, detect_tags  # noqa: PLC0415
+    from compensation.vision.camera import CameraModel, detect_tags  # noqa: PLC0415
     refine = refine or ("edges" if camera is not None else "subpix")
     if refine == "edges" and camera is None:
         raise ValueError("detect_grid: the edges refiner needs a camera model (a first calibration)")
@@ -180,8 +180,8 @@ class IntrinsicsResult:
                 "p2": float(d[3]), "k3": float(d[4])}
 
     def camera(self, base=None):
-        """A compensation.sensors.camera.CameraModel with these intrinsics (rate and noise from base)."""
-        from compensation.sensors.camera import CameraModel  # noqa: PLC0415
+        """A compensation.vision.camera.CameraModel with these intrinsics (rate and noise from base)."""
+        from compensation.vision.camera import CameraModel  # noqa: PLC0415
         base = base or CameraModel(width=self.image_size[0], height=self.image_size[1])
         return replace(base, width=self.image_size[0], height=self.image_size[1], **self.values)
 
@@ -261,10 +261,10 @@ def calibrate_from_images(images, board, image_size: tuple[int, int] | None = No
 
 
 def calibrate_from_log(log, board=None, max_views: int = 40, **options) -> IntrinsicsResult:
-    """Calibrate the camera of a EuRoC log (compensation.sensors.euroc.EurocLog, or its
+    """Calibrate the camera of a EuRoC log (compensation.io.euroc.EurocLog, or its
     directory) from its frames of a board (default: the log's ChArUco target if it lists
     one, else its first tag grid). Uses at most max_views frames spread over the log."""
-    from compensation.sensors.euroc import EurocLog, read_euroc  # noqa: PLC0415
+    from compensation.io.euroc import EurocLog, read_euroc  # noqa: PLC0415
     log = log if isinstance(log, EurocLog) else read_euroc(log)
     if board is None:
         boards = log.boards

@@ -1,6 +1,6 @@
 """Calibration benchmark: full-model identification of the KR 210 from 500 tracker poses.
 
-    python analysis/benchmarks/calibration.py [--poses 500] [--seed 3]
+    python benchmarks/calibration.py [--poses 500] [--seed 3]
 
 The problem: the KUKA KR 210 R2700 of the full reference cell (every error source on),
 500 random poses inside the joint limits visited in order (backlash, repeatability) and
@@ -9,7 +9,7 @@ tool point), compliance, gear harmonics (and backlash in a second row), from the
 closed-form initial frames, weighted by the tracker's error model.
 
 Timed, best of three:
-- ours: compensation.calibration.fit (damped Gauss-Newton / LM with analytic Jacobians),
+- ours: compensation.calibration.identification.fit (damped Gauss-Newton / LM with analytic Jacobians),
   with the robust loss (IRLS + outlier rejection, what `compensate calibrate` runs) and
   with the plain least-squares loss (the same problem the baseline solves);
 - baseline: scipy.optimize.least_squares(method="lm") with finite-difference Jacobians
@@ -17,7 +17,7 @@ Timed, best of three:
   solver with our analytic Jacobian, to separate the Jacobian from the solver.
 Printed: total time, iterations, time per iteration and per Jacobian, the ratio to the
 baseline, and the agreement of the solutions. Results go to
-analysis/benchmarks/results/calibration.txt.
+benchmarks/results/calibration.txt.
 
 Timings pin BLAS to one thread (OPENBLAS_NUM_THREADS=1, set below before numpy is
 imported): threaded BLAS makes them swing widely on a small machine.
@@ -37,22 +37,24 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 from scipy.optimize import least_squares  # noqa: E402
 
-from compensation.calibration import CalibrationOptions, Measurements, apply_step, calibrate, \
-    candidate_parameters, fit, initial_frames, initial_state, measurement_sigma, predict, predict_and_jacobian, \
-    structural_identifiability  # noqa: E402
-from compensation.sensors.tracker import TrackerModel  # noqa: E402
+from compensation.calibration.identification import (CalibrationOptions, Measurements, apply_step, calibrate,
+                                                     candidate_parameters, fit, initial_frames, initial_state,
+                                                     measurement_sigma, predict, predict_and_jacobian,
+                                                     structural_identifiability)  # noqa: E402
+from compensation.cell.tracker import TrackerModel  # noqa: E402
 from robots import load_robot  # noqa: E402
 from robots.transforms import xyz_rpy_to_transform  # noqa: E402
-from robots.true_robot import backlash_state, draw_true_robot, with_tool  # noqa: E402
+from robots.error_model import backlash_state  # noqa: E402
+from compensation.cell.true_robot import draw_true_robot, with_tool  # noqa: E402
 
 TARGET_S = 0.5
-RESULTS = ROOT / "analysis" / "benchmarks" / "results" / "calibration.txt"
+RESULTS = ROOT / "benchmarks" / "results" / "calibration.txt"
 
 
 def best_time(fn, repeats=3):

@@ -1,6 +1,6 @@
 """Calibration poses for the camera on the tool: the tag boards in view, informative, quick.
 
-The camera-IMU calibration (compensation.fusion) sees the robot only through the tag
+The camera-IMU calibration (compensation.fusion.program) sees the robot only through the tag
 boards, so its poses must keep a board in view at a distance where the corners are
 precise (REFERENCE_CELL.md: 0.3 to 1.0 m). Several boards around the work area (on the
 table, on the fixture, on vertical stands) let the poses span the joint space.
@@ -13,9 +13,9 @@ table, on the fixture, on vertical stands) let the poses span the joint space.
    limits, collision-free in the cell (robots.plant, Drake) and when at least
    ``min_tags`` whole tags of the boards project into the image (the nominal camera).
 2. Selection: greedy D-optimal design on the fusion's own measurement model (camera pose
-   Jacobian of compensation.fusion, 6 rows per pose, weighted by the stop's expected pose
+   Jacobian of compensation.fusion.program, 6 rows per pose, weighted by the stop's expected pose
    noise: repeatability and the camera), scaled by the parameters' a-priori sizes.
-3. Order: compensation.pose_planning.order_poses (nearest neighbour + 2-opt on move time);
+3. Order: compensation.calibration.pose_planning.order_poses (nearest neighbour + 2-opt on move time);
    robot time from trajectories.motion.estimate_duration. With ``max_duration_s`` the
    number of poses is cut until the program fits.
 
@@ -113,7 +113,7 @@ def sample_views(boards, n: int, rng: np.random.Generator, options: BoardPoseOpt
 
 def tags_in_view(camera, T_world_cam: np.ndarray, boards, margin_px: float = 8.0) -> np.ndarray:
     """(N,) number of whole tags (all four corners in the image, in front, the board facing the camera)."""
-    from .sensors.camera import project  # noqa: PLC0415
+    from compensation.vision.camera import project  # noqa: PLC0415
     counts = np.zeros(len(T_world_cam), dtype=int)
     for b in boards:
         P = b.corners_world().reshape(-1, 3)
@@ -206,8 +206,8 @@ def _observability(G: np.ndarray) -> float:
 def plan_board_poses(robot: Robot, T_flange_cam: np.ndarray, camera, boards,
                      options: BoardPoseOptions | None = None) -> BoardPosePlan:
     """Feasible, D-optimal, travel-ordered camera calibration poses (robot base frame = world of the boards)."""
-    from .fusion import information_blocks  # noqa: PLC0415
-    from .pose_planning import greedy_d_optimal, order_poses  # noqa: PLC0415
+    from compensation.fusion.program import information_blocks  # noqa: PLC0415
+    from compensation.calibration.pose_planning import greedy_d_optimal, order_poses  # noqa: PLC0415
     from trajectories.motion import estimate_duration  # noqa: PLC0415
 
     options = options or BoardPoseOptions()
@@ -254,10 +254,10 @@ def _drop_least(G: np.ndarray, sel: np.ndarray) -> np.ndarray:
 
 def board_facing(centre, normal, up=(0.0, 0.0, 1.0), first_id: int = 0, name: str = "board", cols: int = 6,
                  rows: int = 4):
-    """A tag board (compensation.sensors.boards.TagBoard, 40 mm tags) whose grid centre is at
+    """A tag board (compensation.vision.boards.TagBoard, 40 mm tags) whose grid centre is at
     ``centre`` and whose printed side faces ``normal`` (both in the frame the board is placed in),
     its rows along the horizontal that ``up`` defines (or the x axis for a board lying flat)."""
-    from .sensors.boards import TagBoard  # noqa: PLC0415
+    from compensation.vision.boards import TagBoard  # noqa: PLC0415
     z = -np.asarray(normal, dtype=float)
     z /= np.linalg.norm(z)
     up = np.asarray(up, dtype=float)
@@ -280,7 +280,7 @@ def camera_cell(scenario, robot: Robot | None = None):
     ``plan_board_poses(robot.replace(base=np.eye(4)), X, camera, boards, BoardPoseOptions(n=..., seed=...,
     dwell_s=..., settle_s=..., speed=..., max_duration_s=...))`` instead of the tracker planner,
     then write plan.q and print plan.duration_s as it does today."""
-    from .scenario import Scenario, camera_setup, load_scenario, nominal_robot  # noqa: PLC0415
+    from compensation.cell.scenario import Scenario, camera_setup, load_scenario, nominal_robot  # noqa: PLC0415
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     robot = robot if robot is not None else nominal_robot(sc)
     setup = camera_setup(sc, robot)

@@ -9,13 +9,13 @@ Layout of a log directory (EuRoC's ``mav0``; the reader also accepts its parent)
                            resolution, rate_hz, T_BS (camera -> body = IMU frame)
     imu0/data.csv          #timestamp [ns],w_RS_S_x [rad s^-1],...,a_RS_S_z [m s^-2]
     imu0/sensor.yaml       noise densities and random walks (Kalibr names), rate_hz, T_BS = I
-    joints/data.csv        controller joint stream (compensation.sensors.encoders), optional
+    joints/data.csv        controller joint stream (compensation.cell.encoders), optional
     state_groundtruth_estimate0/data.csv   #timestamp, p_RS_R_x [m], ..., q_RS_w [], ...,
                            v_RS_R_x [m s^-1], ..., b_w_RS_S_x [rad s^-1], ..., b_a_RS_S_x [m s^-2]
                            (the IMU/body pose in the world R), optional
 
 Stamps are integer nanoseconds. The IMU (with the encoders and the tracker) is on the true
-clock; the camera's stamps carry its unknown offset (compensation.sensors.clock: an image
+clock; the camera's stamps carry its unknown offset (compensation.cell.clock: an image
 taken at true time t is stamped t + camera_offset_s). The writer stamps what it is given.
 
 The reader validates and fails with one line naming the file and the row: a missing file
@@ -39,8 +39,8 @@ import yaml
 from robots.io import TableError, atomic_write_csv, atomic_write_text
 from robots.transforms import matrix_to_quaternion_wxyz, quaternion_wxyz_to_matrix
 
-from .camera import CameraModel
-from .imu import ImuData, ImuModel
+from compensation.vision.camera import CameraModel
+from compensation.vio.imu_model import ImuData, ImuModel
 
 TIMESTAMP = "#timestamp [ns]"
 IMU_COLUMNS = [("w_RS_S_x", "rad s^-1"), ("w_RS_S_y", "rad s^-1"), ("w_RS_S_z", "rad s^-1"),
@@ -99,7 +99,7 @@ class EurocLog:
 
     @property
     def boards(self) -> list:
-        from .boards import boards_from_dict  # noqa: PLC0415
+        from compensation.vision.boards import boards_from_dict  # noqa: PLC0415
         return boards_from_dict(self.cam_extras.get("boards", []))
 
 
@@ -221,7 +221,7 @@ def write_euroc(out_dir: str | Path, camera: CameraModel, cam_stamps_ns: np.ndar
     encoders.JointStream. extras: more keys for cam0/sensor.yaml (e.g. boards, truth of the
     time offset), imu_extras likewise for imu0/sensor.yaml. The data.csv files are written
     atomically after their data, so a log cut short has no cam0/data.csv."""
-    from .encoders import write_joint_stream  # noqa: PLC0415
+    from compensation.io.joint_stream import write_joint_stream  # noqa: PLC0415
 
     out = Path(out_dir)
     cam_stamps = _check_stamps(cam_stamps_ns, "camera")
@@ -425,7 +425,7 @@ def read_imu_yaml(path: Path) -> tuple[ImuModel, dict]:
 
 def read_euroc(log_dir: str | Path, check_images: bool = True) -> EurocLog:
     """Read and validate a EuRoC-layout log (the mav0 directory or its parent)."""
-    from .encoders import read_joint_stream  # noqa: PLC0415
+    from compensation.io.joint_stream import read_joint_stream  # noqa: PLC0415
 
     root = Path(log_dir)
     if not root.exists():

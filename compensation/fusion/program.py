@@ -6,10 +6,10 @@ Decision variables (a local chart around the current estimate, so that every rot
 stays a rotation by construction: rotation-vector perturbations composed onto the
 current frames after each step):
 
-- the robot's error parameters, the calibration layers of compensation.calibration
+- the robot's error parameters, the calibration layers of compensation.calibration.identification
   (geometric DH deviations with Hayati beta, joint compliance under gravity, gear
   harmonics, backlash), after the same identifiability analysis (pivoted QR with "absorbed
-  by" explanations, compensation.calibration.analyse_identifiability);
+  by" explanations, compensation.calibration.identification.analyse_identifiability);
 - the board (world) -> robot base transform (6);
 - the camera -> flange transform, the hand-eye (6): translation along the flange axes,
   rotation about the camera axes;
@@ -24,7 +24,7 @@ Costs:
   tag corners of the frames, against the model's pose T_board_world T_world_base F(q)
   T_flange_cam. At a stop the corners of each tag are averaged over the dwell's frames
   (a tag whose corners leave its median, or an id seen in few of the frames, is dropped:
-  a misread tag), then one PnP per board in view (compensation.vio.handeye.board_pose,
+  a misread tag), then one PnP per board in view (compensation.vision.handeye.board_pose,
   tags that miss the fit rejected) gives the pose and its covariance from the corner
   noise with a 0.01 px systematic floor (averaging frames does not remove the static
   part of the detector's error). While moving, single frames at 10 Hz, at the encoders'
@@ -73,8 +73,9 @@ from robots.error_model import ARCSEC, gravity_torques
 from robots.kinematics import geometric_jacobian, identification_jacobian, link_frames
 from robots.transforms import invert_transform, matrix_to_rotvec, rotvec_to_matrix
 
-from .calibration import DEG, LAYERS, Measurements, ModelState, Param, analyse_identifiability, apply_step, \
-    calibrated_robot, candidate_parameters, error_statistics, initial_state
+from compensation.calibration.identification import (DEG, LAYERS, Measurements, ModelState, Param,
+                                                     analyse_identifiability, apply_step, calibrated_robot,
+                                                     candidate_parameters, error_statistics, initial_state)
 
 # a-priori sizes (1 sigma) of the parameters, REFERENCE_CELL.md and data sheets
 PRIOR_SIGMA = {
@@ -356,7 +357,7 @@ class FusionProblem:
     """The residuals of the program, their analytic Jacobians, priors and bounds.
 
     obs: the camera observations; traj: the encoder stream (for the moving frames).
-    params: the decision variables (robot Params of compensation.calibration, then the
+    params: the decision variables (robot Params of compensation.calibration.identification, then the
     nuisances of nuisance_parameters); start: the nominal state the priors refer to.
     """
 
@@ -681,7 +682,7 @@ def backlash_widths(model: ModelState) -> np.ndarray:
 def structural_camera_identifiability(robot: Robot, T_flange_cam: np.ndarray, params: list[Param],
                                       tolerance: float = 1e-6, n_samples: int = 120, seed: int = 7):
     """Which of params camera poses separate on random configurations (their 6-row Jacobian through
-    compensation.calibration.analyse_identifiability: pivoted QR, absorbed-by)."""
+    compensation.calibration.identification.analyse_identifiability: pivoted QR, absorbed-by)."""
     rng = np.random.default_rng(seed)
     q = rng.uniform(robot.q_min, robot.q_max, size=(n_samples, robot.n_joints))
     direction = rng.choice([-1.0, 1.0], size=q.shape)
@@ -735,9 +736,9 @@ def camera_parameters(state: FusionState, obs: PoseObservations, layers: tuple[s
 def closed_form_frames(robot: Robot, obs: PoseObservations, boards: np.ndarray,
                        T_flange_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, str]:
     """First guesses of the hand-eye X and the board -> base transform Z from the stops:
-    compensation.vio.handeye (OpenCV's hand-eye and robot-world solvers, refined by least
+    compensation.vision.handeye (OpenCV's hand-eye and robot-world solvers, refined by least
     squares) on the nominal flange poses; with X given, Z alone (mean of B X^-1 A^-1)."""
-    from .vio.handeye import calibrate_hand_eye, flange_poses, mean_pose  # noqa: PLC0415
+    from compensation.vision.handeye import calibrate_hand_eye, flange_poses, mean_pose  # noqa: PLC0415
     stops = obs.stop >= 0
     if stops.sum() < 3:
         raise FusionError(f"{int(stops.sum())} stop observations: at least 3 (better 30+) are needed")
@@ -748,7 +749,7 @@ def closed_form_frames(robot: Robot, obs: PoseObservations, boards: np.ndarray,
     if T_flange_cam is None:
         he = calibrate_hand_eye(A, B, sigma_flange=(2e-4, 5e-4))
         X = he.T_flange_cam
-        method = f"compensation.vio.handeye ({he.method} first guess, refined)"
+        method = f"compensation.vision.handeye ({he.method} first guess, refined)"
     else:
         X, method = T_flange_cam.copy(), "given"
     Z = mean_pose(B @ invert_transform(X) @ invert_transform(A))
@@ -779,7 +780,7 @@ class FusionOptions:
     motion_floor: tuple[float, float] = (2e-4, 1e-4)  # m, rad: what the static model misses while moving
     # (backlash being taken up, the encoders' interpolation): the moving frames then observe the time
     # offset (0.5 m/s x 10 us = 5 um) without outweighing the stops on the robot's parameters
-    T_flange_cam: np.ndarray | None = None  # hand-eye first guess (None: compensation.vio.handeye)
+    T_flange_cam: np.ndarray | None = None  # hand-eye first guess (None: compensation.vision.handeye)
     rank_tolerance: float = 1e-6
     progress: Callable[[str], None] | None = None
 
@@ -949,7 +950,7 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
 class FrontendSettings:
     """How the log's frames become observations."""
 
-    refine: str = "edges"  # compensation.sensors.camera.detect_tags refiner (0.02 px, unbiased)
+    refine: str = "edges"  # compensation.vision.camera.detect_tags refiner (0.02 px, unbiased)
     frames_per_stop: int = 20  # frames averaged at each stop (spread over the dwell)
     motion_rate_hz: float = 10.0  # frames used while moving (for the time offset)
     min_stop_s: float = 0.25  # encoders still for at least this long: a stop
@@ -968,8 +969,8 @@ class FusionInputs:
     """What the fusion reads from a log (arrays, no files): the camera, the boards (log frame),
     the encoder stream, per-frame detections of the selected frames, the IMU."""
 
-    camera: object  # compensation.sensors.camera.CameraModel
-    boards: list  # compensation.sensors.boards.TagBoard, poses in the log's (world) frame
+    camera: object  # compensation.vision.camera.CameraModel
+    boards: list  # compensation.vision.boards.TagBoard, poses in the log's (world) frame
     T_imu_cam: np.ndarray
     t_joints: np.ndarray  # (M,) s, encoder clock (the log's t0)
     q_joints: np.ndarray  # (M, n) encoder angles
@@ -1040,8 +1041,9 @@ def select_frames(t_frames: np.ndarray, stops: np.ndarray, settings: FrontendSet
 def _detect(log, frames: np.ndarray, settings: FrontendSettings, cache_dir=None, progress=None) -> tuple[dict, float]:
     """Detections {frame: {tag: corners}} of the chosen frames (the VIO front end's cache of
     the whole log is used when it is there)."""
-    from .sensors.camera import detect_tags  # noqa: PLC0415
-    from .vio.frontend import CACHE_NAME, FrontendOptions, _cache_key, load_detections, save_detections  # noqa: PLC0415
+    from compensation.vision.camera import detect_tags  # noqa: PLC0415
+    from compensation.vision.frontend import (CACHE_NAME, FrontendOptions, _cache_key, load_detections,
+                                              save_detections)  # noqa: PLC0415
     started = time.perf_counter()
     import hashlib  # noqa: PLC0415
     key = hashlib.sha1(f"{len(log.image_paths)}/{settings.refine}/".encode() + np.asarray(frames, np.int64).tobytes()
@@ -1081,7 +1083,7 @@ def inputs_from_log(log_dir, settings: FrontendSettings | None = None, cache_dir
                     progress: Callable[[str], None] | None = None, detect: bool = True) -> FusionInputs:
     """Read a EuRoC log with its joints stream and detect the tags of the frames the fusion uses
     (detect=False: no detection, for camera poses from the VIO)."""
-    from .sensors.euroc import read_euroc  # noqa: PLC0415
+    from compensation.io.euroc import read_euroc  # noqa: PLC0415
     settings = settings or FrontendSettings()
     log = read_euroc(log_dir, check_images=False)
     if log.joints is None:
@@ -1111,7 +1113,7 @@ def _board_at_origin(board):
 
 
 def _my_cov(T_board_cam: np.ndarray, cov_xi: np.ndarray) -> np.ndarray:
-    """compensation.vio.handeye's pose covariance (xi = (w, v) in the camera frame, right
+    """compensation.vision.handeye's pose covariance (xi = (w, v) in the camera frame, right
     perturbation) as the covariance of [position, rotation vector] of a left perturbation in the
     board frame (this module's convention)."""
     R = T_board_cam[:3, :3]
@@ -1124,10 +1126,10 @@ def _my_cov(T_board_cam: np.ndarray, cov_xi: np.ndarray) -> np.ndarray:
 def robust_board_pose(camera, detections: dict, board, min_tags: int, outlier_px: float,
                       sigma_px: float | None = None):
     """(T_board_cam, cov (this module's convention), tags used, tags rejected, rms px) by PnP on
-    the board's detected tags (compensation.vio.handeye.board_pose), dropping tags whose corners
+    the board's detected tags (compensation.vision.handeye.board_pose), dropping tags whose corners
     miss the fit (a wrongly identified tag) and refitting; None with fewer than min_tags tags."""
-    from .sensors.camera import project  # noqa: PLC0415
-    from .vio.handeye import board_pose  # noqa: PLC0415
+    from compensation.vision.camera import project  # noqa: PLC0415
+    from compensation.vision.handeye import board_pose  # noqa: PLC0415
     b0 = _board_at_origin(board)
     corners = b0.corners_by_id("world")
     dets = {i: c for i, c in detections.items() if int(i) in corners}
@@ -1288,7 +1290,7 @@ def observations_from_vio(vio, inputs: FusionInputs, settings: FrontendSettings 
     estimator's poses at a stop share its errors, averaging does not shrink them), and the moving
     frames at settings.motion_rate_hz. Times are the VIO's state times (IMU clock), so the time
     offset the program estimates is what is left between the VIO's clock and the encoders'."""
-    from .vio.handeye import mean_pose  # noqa: PLC0415
+    from compensation.vision.handeye import mean_pose  # noqa: PLC0415
     settings = settings or FrontendSettings()
     traj = JointTrajectory(inputs.t_joints, inputs.q_joints)
     stops = find_stops(inputs.t_joints, inputs.q_joints, settings.min_stop_s)
@@ -1643,7 +1645,7 @@ class FusionResult:
 
 
 class _FitView:
-    """What compensation.calibration.parameter_table reads of a fit."""
+    """What compensation.calibration.identification.parameter_table reads of a fit."""
 
     def __init__(self, state: ModelState, params: list[Param], std: np.ndarray):
         self.state, self.params, self.std = state, params, std
@@ -1699,7 +1701,7 @@ def fuse(robot: Robot, inputs: FusionInputs, options: FusionOptions | None = Non
     frames, per-board PnP, averaged at the stops: the default) or "vio" (the VIO's poses, averaged
     at the stops). vio: a VIO result; with it the fused trajectory combines the model with the
     VIO's poses."""
-    from .calibration import parameter_table  # noqa: PLC0415
+    from compensation.calibration.identification import parameter_table  # noqa: PLC0415
     options = options or FusionOptions()
     settings = settings or FrontendSettings()
     say = options.progress or (lambda _m: None)
@@ -1824,7 +1826,7 @@ def fuse(robot: Robot, inputs: FusionInputs, options: FusionOptions | None = Non
         "levelling": lev.as_dict() if lev is not None else None,
         "frontend": report.as_dict(),
         "camera_observations": "VIO poses (compensation.vio), stop averages and moving frames" if camera == "vio"
-        else "per-board PnP of the tags' corners (compensation.vio.handeye.board_pose), corners averaged over "
+        else "per-board PnP of the tags' corners (compensation.vision.handeye.board_pose), corners averaged over "
              "each dwell, single frames while moving",
         "solver": {"program": "pydrake MathematicalProgram: the linearised costs (QuadraticCost) and the parameter "
                               "bounds (BoundingBoxConstraint), updated at every Gauss-Newton/LM iteration",

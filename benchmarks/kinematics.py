@@ -1,6 +1,6 @@
 """Kinematics benchmark: batched numpy FK and IK of the KUKA KR 210 R2700 against Drake.
 
-    python analysis/benchmarks/kinematics.py [--configurations 100000] [--drake-ik-points 50]
+    python benchmarks/kinematics.py [--configurations 100000] [--drake-ik-points 50]
 
 For random configurations inside the joint limits it measures, in one run:
 - batched forward kinematics (robots.kinematics.tool_pose, and link_frames for every link
@@ -11,7 +11,7 @@ For random configurations inside the joint limits it measures, in one run:
   InverseKinematics solved point by point with SNOPT on a sample of the same targets from
   the same seeds, both to 1e-6 m and 1e-6 rad (Drake: a position box of +-1e-6 m per axis
   and an orientation constraint of 1e-6 rad; ours: the norm of each error below 1e-6).
-The ratios are printed and written to analysis/benchmarks/results/kinematics.txt.
+The ratios are printed and written to benchmarks/results/kinematics.txt.
 
 Timings pin BLAS to one thread (OPENBLAS_NUM_THREADS=1, set below before numpy is
 imported): threaded BLAS makes them swing widely on a small machine.
@@ -31,7 +31,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
@@ -137,7 +137,7 @@ def drake_ik(rp, targets: np.ndarray, seeds: np.ndarray, *, tight: bool, repeats
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="example: python analysis/benchmarks/kinematics.py --drake-ik-points 50")
+                                     epilog="example: python benchmarks/kinematics.py --drake-ik-points 50")
     parser.add_argument("--configurations", type=int, default=100_000)
     parser.add_argument("--drake-fk-points", type=int, default=2000)
     parser.add_argument("--drake-ik-points", type=int, default=50)

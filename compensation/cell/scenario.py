@@ -9,7 +9,7 @@ A scenario file (every key but ``robot`` optional; defaults shown)::
     seed: 1                      # the run's noise (tracker, repeatability, sensors)
     errors:
       seed: 1                    # the true robot and the camera clock offset (default: seed)
-      sources: {}                # robots.true_robot.ErrorSources overrides, e.g. {gear: false}
+      sources: {}                # compensation.cell.true_robot.ErrorSources overrides, e.g. {gear: false}
     tool: {xyz_mm: [60, 40, 100], rpy_deg: [0, 0, 0]}
                                  # nominal tool point in the flange frame = the tracker
                                  # reflector (72 mm off the flange axis; calibration needs
@@ -35,7 +35,7 @@ A scenario file (every key but ``robot`` optional; defaults shown)::
     clock: {max_offset_ms: 5}
     camera: {model: {...}, mount: {xyz_mm, rpy_deg}, capture: all, render: {...}}
     imu: {model: {...}, mount: {xyz_mm, rpy_deg}, oversample: 5}
-    boards: default              # or a list of compensation.sensors.boards dicts (base frame)
+    boards: default              # or a list of compensation.vision.boards dicts (base frame)
                                  # (camera_setup documents these three; without a camera
                                  # section the run has no camera + IMU log)
 
@@ -48,9 +48,9 @@ Outputs of :func:`simulate_tracker_run` in ``out_dir``:
 - ``scenario.yaml``     the resolved scenario (every default and seed written out)
 - ``poses.csv``         the pose program (controller angles of the stops)
 - ``truth_positions.csv`` noise-free true positions at every measured visit
-- ``joints/data.csv``   the 250 Hz encoder stream (compensation.sensors.encoders)
+- ``joints/data.csv``   the 250 Hz encoder stream (compensation.cell.encoders)
 
-and of :func:`simulate_camera_log` (the EuRoC layout of compensation.sensors.euroc, in the
+and of :func:`simulate_camera_log` (the EuRoC layout of compensation.io.euroc, in the
 same directory): ``cam0/`` (PNG frames stamped on the camera clock, sensor.yaml with the
 intrinsics, T_BS = IMU -> camera, the boards in the world frame and the true time offset),
 ``imu0/`` and ``state_groundtruth_estimate0/`` (the IMU's true pose and velocity).
@@ -75,14 +75,17 @@ from robots.description import DescriptionError, Robot, bundled_names, load_robo
 from robots.error_model import error_terms_of, with_error_terms
 from robots.io import TableError, atomic_write_csv, atomic_write_text, joint_angles, read_table
 from robots.kinematics import inverse_kinematics, tool_pose
-from robots.transforms import invert_transform, make_transform, transform_to_xyz_rpy, xyz_rpy_to_transform
-from robots.true_robot import ErrorSources, ErrorSourcesError, TrueRobot, backlash_state, draw_true_robot, \
-    stream_rng, with_tool
+from robots.transforms import invert_transform, make_transform, xyz_rpy_to_transform
+from compensation.cell.true_robot import (ErrorSources, ErrorSourcesError, TrueRobot, draw_true_robot,
+                                          stream_rng, with_tool)
+from robots.error_model import backlash_state
 from trajectories.motion import ProgramMotion, plan_program
 
-from .sensors.clock import DEFAULT_MAX_OFFSET_S, CellClock, draw_clock
-from .sensors.encoders import EncoderModel, simulate_encoders, write_joint_stream
-from .sensors.tracker import Measurements, TrackerModel, write_measurements
+from compensation.cell.clock import DEFAULT_MAX_OFFSET_S, CellClock, draw_clock
+from compensation.cell.encoders import EncoderModel, simulate_encoders
+from compensation.io.joint_stream import write_joint_stream
+from compensation.io.measurements import Measurements, write_measurements
+from compensation.cell.tracker import TrackerModel
 
 DEFAULT_REFLECTOR_MM = (60.0, 40.0, 100.0)
 TOP_KEYS = ("name", "description", "robot", "seed", "errors", "tool", "targets", "tracker", "poses",
@@ -329,7 +332,7 @@ def parse_scenario(data: Any, origin: str = "<memory>", base_dir: Path | None = 
         if data.get(key) is not None:
             _mapping(data[key], key, fail, keys)
     if data.get("boards") is not None and data["boards"] != "default" and not isinstance(data["boards"], list):
-        fail("boards", "expected 'default' or a list of boards (compensation.sensors.boards dicts, base frame)")
+        fail("boards", "expected 'default' or a list of boards (compensation.vision.boards dicts, base frame)")
     for key in ("camera", "imu", "boards"):
         if data.get(key) is not None:
             setattr(sc, key, copy.deepcopy(data[key]))
@@ -647,7 +650,7 @@ class CellRun:
                                        displacement=self.displacements)
 
     def _backlash_at(self, t: np.ndarray, q_cmd: np.ndarray) -> np.ndarray:
-        """Backlash state (N, n) along the continuous motion (robots.true_robot.backlash_state)."""
+        """Backlash state (N, n) along the continuous motion (compensation.cell.true_robot.backlash_state)."""
         k, _ = self.motion.segment(t)
         init = np.broadcast_to(self.motion.initial_direction, self.backlash_states.shape[1:])
         prev_state = np.where((k >= 1)[:, None], self.backlash_states[np.clip(k - 1, 0, None)], init[None])
@@ -683,7 +686,7 @@ class CellRun:
         Derivatives by central differences of the true pose over +-h (exact for the
         quintic moves up to ~1e-9 relative; a backlash take-up, where the joint output
         starts with a velocity step, is smoothed over +-h). This is the callable form
-        ``compensation.sensors.imu.true_imu_signals`` takes.
+        ``compensation.cell.imu.true_imu_signals`` takes.
         """
         from robots.transforms import matrix_to_rotvec  # noqa: PLC0415
         t = np.atleast_1d(np.asarray(t, dtype=float))
@@ -799,7 +802,7 @@ def camera_modules_available() -> bool:
 
 
 # ------------------------------------------------------------------------------------
-# camera + IMU log (compensation.sensors.camera, imu, euroc)
+# camera + IMU log (compensation.vision.camera, imu, euroc)
 
 DEFAULT_CAMERA_MOUNT = {"xyz_mm": [0.0, 80.0, 50.0], "rpy_deg": [0.0, 0.0, 0.0]}  # optical axis along flange z
 DEFAULT_IMU_MOUNT = {"xyz_mm": [0.0, 60.0, 20.0], "rpy_deg": [0.0, 0.0, 0.0]}
@@ -807,11 +810,11 @@ DEFAULT_IMU_MOUNT = {"xyz_mm": [0.0, 60.0, 20.0], "rpy_deg": [0.0, 0.0, 0.0]}
 
 @dataclass
 class CameraSetup:
-    camera: Any  # compensation.sensors.camera.CameraModel
+    camera: Any  # compensation.vision.camera.CameraModel
     T_flange_cam: np.ndarray
     capture: str  # all | dwell
     render: Any  # RenderSettings
-    imu: Any  # compensation.sensors.imu.ImuModel
+    imu: Any  # compensation.cell.imu.ImuModel
     T_flange_imu: np.ndarray
     oversample: int
     boards_base: list  # boards with their poses in the robot base frame
@@ -864,12 +867,13 @@ def camera_setup(sc: Scenario, nominal: Robot) -> CameraSetup:
     its internal samples; a point sample would alias short accelerations such as a backlash
     take-up)}.
     boards: omitted or 'default': two 6 x 4 boards of 40 mm tags face-up on the table;
-    otherwise a list of compensation.sensors.boards dicts whose poses are in the robot's
+    otherwise a list of compensation.vision.boards dicts whose poses are in the robot's
     base frame (the cell moves with the robot; the log records them in the world frame).
     """
-    from .sensors.boards import boards_from_dict, default_boards  # noqa: PLC0415
-    from .sensors.camera import CameraModel, RenderSettings  # noqa: PLC0415
-    from .sensors.imu import ImuModel  # noqa: PLC0415
+    from compensation.vision.boards import boards_from_dict, default_boards  # noqa: PLC0415
+    from compensation.vision.camera import CameraModel  # noqa: PLC0415
+    from compensation.cell.renderer import RenderSettings  # noqa: PLC0415
+    from compensation.vio.imu_model import ImuModel  # noqa: PLC0415
     origin = sc.origin
     cam = sc.camera or {}
     imu = sc.imu or {}
@@ -910,7 +914,8 @@ def camera_times(run: CellRun, setup: CameraSetup) -> np.ndarray:
 
 def imu_readings(run: CellRun, setup: CameraSetup, t: np.ndarray | None = None):
     """(ImuTruth at the IMU times, ImuData): the IMU on the flange along the true motion."""
-    from .sensors.imu import ImuTruth, imu_times, simulate_imu, true_imu_signals  # noqa: PLC0415
+    from compensation.cell.imu import ImuTruth, simulate_imu, true_imu_signals  # noqa: PLC0415
+    from compensation.vio.imu_model import imu_times  # noqa: PLC0415
     model = setup.imu
     t = imu_times(0.0, run.motion.duration, model.rate_hz) if t is None else np.asarray(t, dtype=float)
 
@@ -935,9 +940,9 @@ def simulate_camera_log(run: CellRun, out_dir: str | Path, progress: Callable[[s
     """Write the EuRoC log of the run into out_dir: cam0 (rendered PNGs, camera clock),
     imu0, state_groundtruth_estimate0 (the IMU's true pose and velocity); joints/data.csv
     is the encoder stream simulate_tracker_run writes. Returns the files written."""
-    from .sensors.boards import boards_to_dict  # noqa: PLC0415
-    from .sensors.camera import render_frames  # noqa: PLC0415
-    from .sensors.euroc import GroundTruth, write_euroc  # noqa: PLC0415
+    from compensation.vision.boards import boards_to_dict  # noqa: PLC0415
+    from compensation.cell.renderer import render_frames  # noqa: PLC0415
+    from compensation.io.euroc import GroundTruth, write_euroc  # noqa: PLC0415
     say = progress or (lambda _msg: None)
     sc = run.scenario
     setup = camera_setup(sc, run.nominal)
@@ -984,7 +989,7 @@ def simulate_run(scenario: Scenario, out_dir: str | Path, camera: bool = True,
         result.camera = "skipped: the scenario has no camera section"
         return result
     if not camera_modules_available():
-        result.camera = "skipped: the camera/IMU simulator (compensation.sensors.camera, imu, euroc) is not installed"
+        result.camera = "skipped: the camera/IMU simulator (compensation.vision.camera, imu, euroc) is not installed"
         say(f"camera: {result.camera}")
         return result
     start = time.perf_counter()

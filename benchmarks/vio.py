@@ -1,12 +1,12 @@
 """Visual-inertial estimator benchmark: back-end speed as a multiple of real time, and tag
 detection time per frame.
 
-    python analysis/benchmarks/vio.py [--log DIR] [--also-log DIR ...] [--repeat 5] [--out FILE]
+    python benchmarks/vio.py [--log DIR] [--also-log DIR ...] [--repeat 5] [--out FILE]
 
 On one core (OPENBLAS_NUM_THREADS=1 set below before numpy is imported: the window's dense
 solves are ~100 x 100, threaded BLAS only adds overhead and makes timings swing on a shared
 machine; OpenCV pinned to one thread), for a 100 Hz camera and a 200 Hz IMU:
-- detection (compensation.vio.frontend / camera.detect_tags with the edge refiner and its
+- detection (compensation.vision.frontend / camera.detect_tags with the edge refiner and its
   bias correction): ms per frame on one core, excluded from the real-time target;
 - the back end (compensation.vio.estimator.run_vio with the detections given: corner
   observations, preintegration, the sliding-window solves, marginalisation, covariances,
@@ -18,7 +18,7 @@ machine; OpenCV pinned to one thread), for a 100 Hz camera and a 200 Hz IMU:
   both estimates are compared (they must agree well inside their uncertainty).
 The log: --log DIR (any EuRoC log with boards), or by default the short reference-cell log
 of tests/test_vio.py rendered into a temporary directory (~20 s). Results go to
-analysis/benchmarks/results/vio.txt.
+benchmarks/results/vio.txt.
 """
 from __future__ import annotations
 
@@ -38,14 +38,14 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
-from compensation.sensors.camera import detect_tags  # noqa: E402
-from compensation.sensors.euroc import read_euroc  # noqa: E402
+from compensation.vision.camera import detect_tags  # noqa: E402
+from compensation.io.euroc import read_euroc  # noqa: E402
 from compensation.vio.estimator import VioOptions, run_vio  # noqa: E402
-from compensation.vio.frontend import FrontendOptions, detect_log  # noqa: E402
+from compensation.vision.frontend import FrontendOptions, detect_log  # noqa: E402
 from robots.transforms import matrix_to_rotvec  # noqa: E402
 
 # the short log of tests/test_vio.py: 3.2 s, three stops with rotations about every axis
@@ -62,7 +62,7 @@ POSES = "q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg\n10,-90,100,0,70,0\n14,-87,97
 
 
 def _make_log(tmp: Path) -> Path:
-    from compensation.scenario import load_scenario, simulate_run  # noqa: PLC0415
+    from compensation.cell.scenario import load_scenario, simulate_run  # noqa: PLC0415
     (tmp / "poses.csv").write_text(POSES)
     (tmp / "scenario.yaml").write_text(yaml.safe_dump(SCENARIO))
     simulate_run(load_scenario(tmp / "scenario.yaml"), tmp / "log")
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     ap.add_argument("--detect-frames", type=int, default=60, help="frames timed for detection on one core")
     ap.add_argument("--also-log", action="append", default=[], metavar="DIR",
                     help="another log timed with the default options (back end only), e.g. a paper_table1 run")
-    ap.add_argument("--out", default=str(ROOT / "analysis" / "benchmarks" / "results" / "vio.txt"))
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "vio.txt"))
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     lines = []

@@ -11,7 +11,7 @@ from, registered in the model's world frame (its base and tool, see
 :func:`controller_model`) -- after a tracker calibration the controller is given the base
 frame and the tool point, and what remains for the correction is everything else.
 
-Speed (100 000 targets a second is the target, analysis/benchmarks/correction.py):
+Speed (100 000 targets a second is the target, benchmarks/correction.py):
 
 - the nominal solve is a batched Newton iteration (full step, fresh Jacobian), each target
   leaving the batch once it has converged; the rows it cannot solve (a far seed, a
@@ -107,11 +107,11 @@ directions_in_order = last_move_directions
 
 def backlash_sequence(q: np.ndarray, widths: np.ndarray, initial: np.ndarray | None = None) -> np.ndarray:
     """(N, n) backlash state at each row when the rows are run in order, by the play model
-    of robots.true_robot.backlash_state (the one home of the backlash model): +1 after a
+    of compensation.cell.true_robot.backlash_state (the one home of the backlash model): +1 after a
     move in + longer than the take-up, -1 after one in -, in between after a short
     reversal. Before the first row every joint is taken to have moved in +. A loop over
     the rows (about 10 us a row): the slow part of a correction with backlash."""
-    from robots.true_robot import backlash_state  # noqa: PLC0415
+    from robots.error_model import backlash_state  # noqa: PLC0415
 
     q = np.atleast_2d(np.asarray(q, dtype=float))
     widths = np.asarray(widths, dtype=float)
@@ -562,7 +562,7 @@ def lin_interpolation_errors(model: Robot, nominal: Robot, q_a: np.ndarray, q_b:
     d = None
     if direction is not None and np.any(cal.backlash):
         # the play model sample by sample: a joint may turn round inside a move
-        from robots.true_robot import backlash_state  # noqa: PLC0415
+        from robots.error_model import backlash_state  # noqa: PLC0415
         qc = q_cmd.reshape(K, S, n)
         states = np.empty_like(qc)
         state, prev = np.asarray(direction, dtype=float).copy(), q_a

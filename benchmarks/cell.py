@@ -1,23 +1,23 @@
 """Camera benchmark of the reference cell: images rendered and tags detected per second.
 
-    python analysis/benchmarks/cell.py [--frames 60] [--bias-poses 24] [--no-vtk] [--no-example]
+    python benchmarks/cell.py [--frames 60] [--bias-poses 24] [--no-vtk] [--no-example]
 
 For 1280 x 1024 frames of two 6 x 4 boards of 40 mm tags in view (0.6-0.9 m, the camera
 moving and turning), on one core (OpenCV pinned to one thread, OPENBLAS_NUM_THREADS=1
 set below before numpy is imported: threaded BLAS and OpenCV make timings swing on a
 small machine), it measures in one run:
-- rendering (compensation.sensors.camera.render_image: ray casting with 2 x 2 samples a
+- rendering (compensation.vision.camera.render_image: ray casting with 2 x 2 samples a
   pixel, plus noise), its parts, and the PNG encoding of the log writer; against Drake's
   RenderEngineVtk (EGL) rendering the same boards as textured boxes at the same
   resolution (a pinhole without distortion: VTK has none), the baseline;
-- detection (compensation.sensors.camera.detect_tags) with each refiner, in frames and
+- detection (compensation.vision.camera.detect_tags) with each refiner, in frames and
   tags per second, against OpenCV's AprilTag refiner with its default parameters;
 - corner accuracy against the projected truth, per refiner, over poses spanning the
   cell's range (0.3-1.0 m, frontal to 40 degrees oblique): the fitted bias (the numbers
   behind camera.MEASURED_CORNER_BIAS) and the residual errors after removing it; and
   the same for the VTK render;
 - the time a 30 s, 100 Hz log costs (render + PNG per frame, for 3000 frames).
-Results go to analysis/benchmarks/results/cell.txt; one frame, downscaled, to
+Results go to benchmarks/results/cell.txt; one frame, downscaled, to
 docs/camera_example.png for the README.
 """
 from __future__ import annotations
@@ -38,13 +38,14 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
-from compensation.sensors import camera as cam  # noqa: E402
-from compensation.sensors.boards import TagBoard, dictionary  # noqa: E402
-from compensation.sensors.euroc import PNG_PARAMS  # noqa: E402
+from compensation.vision import camera as cam  # noqa: E402
+from compensation.cell import renderer  # noqa: E402
+from compensation.vision.boards import TagBoard, dictionary  # noqa: E402
+from compensation.io.euroc import PNG_PARAMS  # noqa: E402
 from robots.transforms import make_transform, rot_x, rot_y, rotvec_to_matrix  # noqa: E402
 
 CAMERA = cam.CameraModel()
@@ -101,7 +102,7 @@ def _timed(fn, items, repeat: int = 1):
     return float(np.median(per)), results
 
 
-def _vtk_renderer(camera: cam.CameraModel, boards, settings: cam.RenderSettings, tmp: Path):
+def _vtk_renderer(camera: cam.CameraModel, boards, settings: renderer.RenderSettings, tmp: Path):
     """Drake RenderEngineVtk (EGL) rendering the boards as textured boxes; None if unavailable."""
     try:
         from pydrake.geometry import (Box, ClippingRange, ColorRenderCamera, GeometryInstance, LightParameter,  # noqa: PLC0415
@@ -111,7 +112,7 @@ def _vtk_renderer(camera: cam.CameraModel, boards, settings: cam.RenderSettings,
         from pydrake.systems.sensors import CameraInfo  # noqa: PLC0415
     except ImportError:
         return None
-    textures = cam.TextureCache(settings)
+    textures = renderer.TextureCache(settings)
     sg = SceneGraph()
     params = RenderEngineVtkParams(backend="EGL")
     params.default_clear_color = [settings.background / 255.0] * 3
@@ -152,16 +153,16 @@ def _vtk_renderer(camera: cam.CameraModel, boards, settings: cam.RenderSettings,
 def _accuracy(camera, items, rng, refine, images=None):
     errs, outs, found, total = [], [], 0, 0
     for k, (T, b) in enumerate(items):
-        img = cam.render_image(camera, T, [b], rng) if images is None else images[k]
+        img = renderer.render_image(camera, T, [b], rng) if images is None else images[k]
         det = cam.detect_tags(camera, img, refine, correct_bias=False)
-        truth = cam.truth_corners(camera, T, [b])
-        _, e, u = cam.corner_errors(det, truth)
+        truth = renderer.truth_corners(camera, T, [b])
+        _, e, u = renderer.corner_errors(det, truth)
         errs.append(e)
         outs.append(u)
         found += len(e)
         total += len(truth)
     e, u = np.concatenate(errs), np.concatenate(outs)
-    bias = cam.fit_corner_bias(e, u)
+    bias = renderer.fit_corner_bias(e, u)
     after = (e - np.asarray(bias.offset_px) - bias.outward_px * u).reshape(-1, 2)
     norm = np.linalg.norm(after, axis=1)
     raw = np.linalg.norm(e.reshape(-1, 2), axis=1)
@@ -181,7 +182,7 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(2024)
     boards = _boards()
     poses = _path(args.frames)
-    settings = cam.RenderSettings()
+    settings = renderer.RenderSettings()
     lines = [f"# Camera benchmark, reference cell ({platform.processor() or platform.machine()}, "
              f"python {platform.python_version()}, OpenCV {cv2.__version__}, one thread)",
              f"# {CAMERA.width} x {CAMERA.height}, two 6 x 4 boards of 40 mm tags in view at 0.6-0.9 m, "
@@ -194,11 +195,11 @@ def main(argv=None) -> int:
         lines.append(s)
 
     t0 = time.perf_counter()
-    cam.render_image(CAMERA, poses[0], boards, rng)
+    renderer.render_image(CAMERA, poses[0], boards, rng)
     say(f"first frame (rays of every sub-pixel undistorted, texture pyramids): {time.perf_counter() - t0:.2f} s, once per process")
-    t_render, images = _timed(lambda T: cam.render_image(CAMERA, T, boards, rng), poses, 3)
-    t_clean, cleans = _timed(lambda T: cam.render_clean(CAMERA, T, boards), poses, 3)
-    t_noise, _ = _timed(lambda c: cam.add_noise(CAMERA, c, rng), cleans[:10], 3)
+    t_render, images = _timed(lambda T: renderer.render_image(CAMERA, T, boards, rng), poses, 3)
+    t_clean, cleans = _timed(lambda T: renderer.render_clean(CAMERA, T, boards), poses, 3)
+    t_noise, _ = _timed(lambda c: renderer.add_noise(CAMERA, c, rng), cleans[:10], 3)
     t_png, sizes = _timed(lambda im: len(cv2.imencode(".png", im, PNG_PARAMS)[1]), images[:10], 3)
     n_tags = [len(cam.detect_tags(CAMERA, im)) for im in images]
     say("")
@@ -243,7 +244,7 @@ def main(argv=None) -> int:
     say("  refiner   found   raw rms | fitted bias: offset (x, y), outward | after correction: mean (x, y), "
         "mean |e|, rms, p95, max   [px]")
     items = _bias_poses(args.bias_poses, np.random.default_rng(7))
-    renders = [cam.render_image(CAMERA, T, [b], rng) for T, b in items]
+    renders = [renderer.render_image(CAMERA, T, [b], rng) for T, b in items]
     for refine in ("edges", "subpix", "apriltag", "contour", "none"):
         bias, s = _accuracy(CAMERA, items, rng, refine, renders)
         say(f"  {refine:9s} {s['found']:4d}/{s['total']:<4d} {s['raw_rms']:6.3f} | ({bias.offset_px[0]:+.3f}, "
@@ -254,7 +255,7 @@ def main(argv=None) -> int:
         wall = [(b.T_world_board @ T, b) for T, b in items[:8]]
         with tempfile.TemporaryDirectory() as tmp:
             vtk1 = _vtk_renderer(flat, [items[0][1]], settings, Path(tmp))
-            vtk_imgs = [cam.add_noise(flat, vtk1(T).astype(np.float32), rng) for T, _ in wall]
+            vtk_imgs = [renderer.add_noise(flat, vtk1(T).astype(np.float32), rng) for T, _ in wall]
         bias, s = _accuracy(flat, wall, rng, "edges", vtk_imgs)
         say(f"  VTK render, edges refiner, no distortion: found {s['found']}/{s['total']}, raw rms {s['raw_rms']:.3f}, "
             f"bias ({bias.offset_px[0]:+.3f}, {bias.offset_px[1]:+.3f}), {bias.outward_px:+.3f} "
@@ -269,7 +270,7 @@ def main(argv=None) -> int:
         say("")
         say(f"example frame: {out.relative_to(ROOT)} ({small.shape[1]} x {small.shape[0]}, "
             f"{out.stat().st_size / 1e3:.0f} kB, downscaled 2x from a 1280 x 1024 render)")
-    res = ROOT / "analysis" / "benchmarks" / "results" / "cell.txt"
+    res = ROOT / "benchmarks" / "results" / "cell.txt"
     res.parent.mkdir(parents=True, exist_ok=True)
     res.write_text("\n".join(lines) + "\n")
     print(f"written {res.relative_to(ROOT)}")

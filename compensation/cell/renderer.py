@@ -1,14 +1,5 @@
-"""The tool camera: a global-shutter pinhole with radial-tangential distortion, a renderer
-of the cell's tag boards through it, and OpenCV's AprilTag detector with a measured
-corner-bias correction.
-
-Conventions
-- Camera frame: OpenCV's (x right, y down, z along the optical axis). ``T_world_cam``
-  maps camera coordinates to world coordinates.
-- Pixels: OpenCV's ``projectPoints`` convention, the centre of pixel (row 0, column 0) is
-  at (0.0, 0.0). The renderer integrates each pixel over [u - 0.5, u + 0.5] x [v - 0.5,
-  v + 0.5] around that centre, so a rendered corner sits exactly where ``project`` puts it.
-- Distortion: OpenCV's (k1, k2, p1, p2, k3), EuRoC's "radial-tangential".
+"""The reference cell's renderer: the tool camera's images of the tag boards, and the
+detector's accuracy against the projected truth.
 
 Rendering (``render_image``) is ray casting, not rasterisation: every (sub)pixel's ray is
 undistorted once per camera (cached, iterated to 1e-12 px), intersected with each board's
@@ -25,115 +16,23 @@ clipped to the part in front of the camera. Then additive Gaussian noise of
 ink black and the background grey are ``RenderSettings``. The image is the instant at its
 timestamp (no motion blur: global shutter, short exposure).
 
-Measured (analysis/benchmarks/results/cell.txt): 12 ms a 1280 x 1024 frame with two boards
+Measured (benchmarks/results/cell.txt): 12 ms a 1280 x 1024 frame with two boards
 on one core, 12x faster than Drake's RenderEngineVtk at the same size (which has no lens
 distortion and puts pixel centres at +0.5 px); tag corners found by ``detect_tags`` lie
 0.02 px rms from the projected truth, without bias, from 0.3 to 1.0 m.
-
-Timestamps: the camera-IMU time offset is the caller's business: an image exposed at
-true time t is logged with stamp t + t_offset (see ``compensation.sensors.euroc``), the
-renderer only needs the pose at the true time.
 """
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 
 import cv2
 import numpy as np
 
-from robots.transforms import invert_transform, make_transform
+from robots.transforms import invert_transform
+from compensation.vision.camera import CameraModel, CornerBias, detect_tags, project
 
-from .boards import dictionary
-
-# ------------------------------------------------------------------------------------
-# camera model
-
-
-@dataclass(frozen=True)
-class CameraModel:
-    """Intrinsics, distortion, rate and image noise of the tool camera (reference cell)."""
-
-    width: int = 1280
-    height: int = 1024
-    fx: float = 1100.0
-    fy: float = 1100.0
-    cx: float = 639.5                # image centre, pixel-centre-at-0 convention
-    cy: float = 511.5
-    k1: float = -0.28
-    k2: float = 0.07
-    p1: float = 1e-4
-    p2: float = 1e-4
-    k3: float = 0.0
-    rate_hz: float = 100.0
-    noise_sigma: float = 2.0         # grey levels, additive Gaussian on the 8-bit image
-    shutter: str = "global"
-
-    def __post_init__(self):
-        if self.width < 8 or self.height < 8 or self.fx <= 0 or self.fy <= 0:
-            raise ValueError("camera: width, height >= 8 and positive focal lengths are required")
-        if self.shutter != "global":
-            raise ValueError(f"camera: shutter '{self.shutter}' is not modelled (only 'global')")
-        if self.rate_hz <= 0 or self.noise_sigma < 0:
-            raise ValueError("camera: rate_hz must be positive and noise_sigma >= 0")
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-    @property
-    def dist(self) -> np.ndarray:
-        """OpenCV distortion vector (k1, k2, p1, p2, k3)."""
-        return np.array([self.k1, self.k2, self.p1, self.p2, self.k3])
-
-    @property
-    def resolution(self) -> tuple[int, int]:
-        return (self.width, self.height)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "CameraModel":
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"camera: unknown keys {sorted(unknown)}")
-        return cls(**d)
-
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """T_world_cam of a camera at ``eye`` whose optical axis points at ``target``, with
-    image 'up' (-y) as close to ``up`` as possible (OpenCV camera axes)."""
-    eye, target, up = (np.asarray(v, dtype=float) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:
-        raise ValueError("look_at: the viewing direction is parallel to 'up'")
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return make_transform(np.stack([x, y, z], axis=1), eye)
-
-
-def project(camera: CameraModel, T_world_cam: np.ndarray, points_world: np.ndarray):
-    """Pixels of world points (..., 3) -> ((..., 2) pixels, (...,) in_front).
-
-    Uses cv2.projectPoints; pixels of points with z_cam <= 0 are meaningless (in_front False).
-    """
-    P = np.asarray(points_world, dtype=float)
-    flat = P.reshape(-1, 3)
-    T_cw = invert_transform(np.asarray(T_world_cam, dtype=float))
-    z = flat @ T_cw[2, :3] + T_cw[2, 3]
-    if flat.shape[0] == 0:
-        return np.zeros(P.shape[:-1] + (2,)), np.zeros(P.shape[:-1], bool)
-    rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
-    px, _ = cv2.projectPoints(flat.reshape(-1, 1, 3), rvec, T_cw[:3, 3].copy(), camera.K, camera.dist)
-    return px.reshape(P.shape[:-1] + (2,)), (z > 0).reshape(P.shape[:-1])
-
-
-# ------------------------------------------------------------------------------------
-# renderer
+_FRONT_EPS = 1e-4  # m: a board point closer than this to the camera plane forces the masked path
 
 
 @dataclass(frozen=True)
@@ -149,7 +48,7 @@ class RenderSettings:
     texture_blur_texels: float = 1.0  # Gaussian band limit of each texture level (anti-aliasing)
 
 
-_FRONT_EPS = 1e-4  # m: a board point closer than this to the camera plane forces the masked path
+_DEFAULT_TEXTURES: dict[RenderSettings, TextureCache] = {}
 
 
 @functools.lru_cache(maxsize=4)
@@ -202,9 +101,6 @@ class TextureCache:
                 stack[f] = self._finish(level, sigma)
             self._stacks[k] = stack
         return stack[c]
-
-
-_DEFAULT_TEXTURES: dict[RenderSettings, TextureCache] = {}
 
 
 def _default_textures(settings: RenderSettings) -> TextureCache:
@@ -409,269 +305,6 @@ def render_frames(camera: CameraModel, T_world_cams, boards, rng: np.random.Gene
     textures = textures or _default_textures(settings or RenderSettings())
     for T in T_world_cams:
         yield render_image(camera, T, boards, rng, textures, settings)
-
-
-# ------------------------------------------------------------------------------------
-# detection
-
-REFINERS = ("edges", "subpix", "apriltag", "contour", "none")
-_OPENCV_REFINE = {
-    "edges": cv2.aruco.CORNER_REFINE_NONE,  # aruco finds the quads, then our edge fit
-    "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
-    "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
-    "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
-    "none": cv2.aruco.CORNER_REFINE_NONE,
-}
-
-
-@dataclass(frozen=True)
-class CornerBias:
-    """Systematic corner error of a refiner, detected minus true pixel position: a constant
-    ``offset_px`` plus ``outward_px`` along the unit vector from the tag's centre to the
-    corner (negative: the refiner pulls corners inward, shrinking the tag)."""
-
-    offset_px: tuple[float, float] = (0.0, 0.0)
-    outward_px: float = 0.0
-
-    def correct(self, corners: np.ndarray) -> np.ndarray:
-        c = np.asarray(corners, dtype=float)
-        u = c - c.mean(axis=-2, keepdims=True)
-        u /= np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-12)
-        return c - np.asarray(self.offset_px) - self.outward_px * u
-
-
-# Measured on rendered frames of the reference cell by analysis/benchmarks/cell.py (24
-# views of a 6 x 4 board of 40 mm tags, 0.3-1.0 m, 0-40 degrees oblique, noise sigma 2;
-# 576 tags; figures in analysis/benchmarks/results/cell.txt). Residual rms after the
-# correction: edges 0.022 px, subpix 0.11, contour 0.16, apriltag 0.40 (outliers to 1.4 px),
-# none 0.47. The AprilTag refiner's offset is its pixel-centre convention (centres at 0.5).
-MEASURED_CORNER_BIAS = {
-    "edges": CornerBias((0.0, 0.0), 0.0),
-    "subpix": CornerBias((0.0, 0.0), -0.20),
-    "apriltag": CornerBias((0.431, 0.437), -0.027),
-    "contour": CornerBias((0.0, 0.0), -0.71),
-    "none": CornerBias((-0.01, 0.0), -0.52),
-}
-# Per-axis corner noise after the correction (rms / sqrt 2, same measurement), px: the
-# sigma a reprojection residual of each refiner should be weighted with.
-MEASURED_CORNER_SIGMA = {"edges": 0.015, "subpix": 0.08, "apriltag": 0.28, "contour": 0.115, "none": 0.325}
-
-
-def detector_parameters(refine: str = "edges") -> cv2.aruco.DetectorParameters:
-    """DetectorParameters tuned for 1280 x 1024 frames at 100 Hz.
-
-    One adaptive-threshold pass instead of three (window 13 px: tag cells are 4-20 px
-    here); the OpenCV sub-pixel refiner with a window relative to the tag; the AprilTag
-    refiner with quad decimation 2 and a little quad blur (its default costs 0.35-0.5 s a
-    frame on noisy images, issue 5)."""
-    if refine not in REFINERS:
-        raise ValueError(f"refine must be one of {REFINERS}, got '{refine}'")
-    p = cv2.aruco.DetectorParameters()
-    p.adaptiveThreshWinSizeMin = 13
-    p.adaptiveThreshWinSizeMax = 13
-    p.adaptiveThreshWinSizeStep = 10
-    p.cornerRefinementMethod = _OPENCV_REFINE[refine]
-    p.cornerRefinementWinSize = 5
-    p.relativeCornerRefinmentWinSize = 0.3
-    p.cornerRefinementMaxIterations = 30
-    p.cornerRefinementMinAccuracy = 0.05
-    p.aprilTagQuadDecimate = 2.0
-    p.aprilTagQuadSigma = 0.8
-    return p
-
-
-@functools.lru_cache(maxsize=8)
-def _detector(refine: str) -> cv2.aruco.ArucoDetector:
-    return cv2.aruco.ArucoDetector(dictionary(), detector_parameters(refine))
-
-
-def distort_normalized(camera: CameraModel, xy: np.ndarray) -> np.ndarray:
-    """Pixels of normalised (undistorted) image coordinates (..., 2), rad-tan model."""
-    x, y = xy[..., 0], xy[..., 1]
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (camera.k1 + r2 * (camera.k2 + r2 * camera.k3))
-    xd = x * radial + 2.0 * camera.p1 * x * y + camera.p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + camera.p1 * (r2 + 2.0 * y * y) + 2.0 * camera.p2 * x * y
-    return np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], axis=-1)
-
-
-def _undistort_near(camera: CameraModel, px: np.ndarray, guess: np.ndarray, iterations: int = 3) -> np.ndarray:
-    """Normalised coordinates of pixels px (..., 2) by Newton's method from a nearby guess
-    (a few pixels off: converges to ~1e-12 in 2-3 steps; much cheaper than undistortPoints)."""
-    x = np.array(guess, dtype=float)
-    fx, fy = camera.fx, camera.fy
-    k1, k2, k3, p1, p2 = camera.k1, camera.k2, camera.k3, camera.p1, camera.p2
-    for _ in range(iterations):
-        X, Y = x[..., 0], x[..., 1]
-        r2 = X * X + Y * Y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        D = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
-        res = distort_normalized(camera, x) - px
-        a = fx * (radial + D * X * X + 2.0 * p1 * Y + 6.0 * p2 * X)
-        b = fx * (D * X * Y + 2.0 * p1 * X + 2.0 * p2 * Y)
-        c = fy * (D * X * Y + 2.0 * p1 * X + 2.0 * p2 * Y)
-        d = fy * (radial + D * Y * Y + 6.0 * p1 * Y + 2.0 * p2 * X)
-        det = a * d - b * c
-        x[..., 0] -= (d * res[..., 0] - b * res[..., 1]) / det
-        x[..., 1] -= (a * res[..., 1] - c * res[..., 0]) / det
-    return x
-
-
-def undistort_pixels(camera: CameraModel, px: np.ndarray) -> np.ndarray:
-    """Normalised undistorted coordinates of pixels (..., 2), iterated to convergence."""
-    px = np.asarray(px, dtype=float)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-12)
-    n = cv2.undistortPoints(px.reshape(-1, 1, 2), camera.K, camera.dist, None, None, None, crit)
-    return n.reshape(px.shape)
-
-
-_EDGE_SAMPLES = 32      # profiles per tag side
-_PROFILE_POINTS = 21    # samples per profile
-_MIN_CONTRAST = 25.0    # grey levels between the inside and the outside of an edge
-
-
-def _fit_lines(pts: np.ndarray, w: np.ndarray):
-    """Weighted total-least-squares lines through pts (..., M, 2): unit normal (..., 2) and
-    offset (...,) with normal . x = offset (closed-form 2 x 2 eigenvector)."""
-    sw = np.maximum(w.sum(-1), 1e-12)
-    mx = (pts[..., 0] * w).sum(-1) / sw
-    my = (pts[..., 1] * w).sum(-1) / sw
-    dx, dy = pts[..., 0] - mx[..., None], pts[..., 1] - my[..., None]
-    sxx, syy, sxy = (w * dx * dx).sum(-1), (w * dy * dy).sum(-1), (w * dx * dy).sum(-1)
-    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)       # direction of the line
-    normal = np.stack([-np.sin(theta), np.cos(theta)], axis=-1)
-    return normal, normal[..., 0] * mx + normal[..., 1] * my
-
-
-def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray):
-    """One pass of the edge fit from corners ``out`` (n, 4, 2): (new corners, good, moved px)."""
-    H, W = img.shape[:2]
-    n = out.shape[0]
-    cn = undistort_pixels(camera, out)                        # (n, 4, 2) normalised
-    side = np.linalg.norm(np.roll(out, -1, axis=1) - out, axis=-1)  # (n, 4) px
-    # cell size across side i: the neighbouring sides' length / 8 (perspective-aware)
-    cell = 0.5 * (np.roll(side, 1, axis=1) + np.roll(side, -1, axis=1)) / 8.0   # (n, 4)
-    # profile half width: inside, the black border is one cell wide; stay ~1.2 px (the
-    # blur) short of the data bits beyond it
-    hw = np.clip(np.minimum(0.6 * cell, cell - 1.2), 1.2, 3.5)            # (n, 4) px
-    skip = np.clip(np.maximum(np.roll(cell, 1, axis=1), 2.0 + hw) / np.maximum(side, 1e-9), 0.0, 0.4)
-    f = np.linspace(0.0, 1.0, _EDGE_SAMPLES)
-    t = skip[..., None] + (1.0 - 2.0 * skip[..., None]) * f   # (n, 4, M)
-    a, b = cn, np.roll(cn, -1, axis=1)
-    pn = a[:, :, None, :] + t[..., None] * (b - a)[:, :, None, :]      # (n, 4, M, 2)
-    eps = 1e-4 * np.linalg.norm(b - a, axis=-1)[..., None, None]
-    tang = distort_normalized(camera, pn + eps * (b - a)[:, :, None, :]) - \
-        distort_normalized(camera, pn - eps * (b - a)[:, :, None, :])
-    tang /= np.maximum(np.linalg.norm(tang, axis=-1, keepdims=True), 1e-12)
-    p = distort_normalized(camera, pn)                                  # (n, 4, M, 2)
-    normal = np.stack([tang[..., 1], -tang[..., 0]], axis=-1)
-    centre = out.mean(axis=1)[:, None, None, :]
-    flip = ((p - centre) * normal).sum(-1) < 0
-    normal[flip] *= -1.0                                                # outward
-    s = (np.linspace(-1.0, 1.0, _PROFILE_POINTS, dtype=np.float32)[None, None, None, :]
-         * hw[:, :, None, None].astype(np.float32))
-    p32, n32 = p.astype(np.float32), normal.astype(np.float32)
-    qx = p32[..., 0, None] + s * n32[..., 0, None]                    # (n, 4, M, P)
-    qy = p32[..., 1, None] + s * n32[..., 1, None]
-    ends = [(qx[..., k], qy[..., k]) for k in (0, -1)]                 # a profile is a segment
-    inside = np.logical_and.reduce([(x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1) for x, y in ends])
-    prof = cv2.remap(img, qx.reshape(-1, _PROFILE_POINTS), qy.reshape(-1, _PROFILE_POINTS), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE).reshape(qx.shape)
-    dark = 0.5 * (prof[..., 0] + prof[..., 1])
-    bright = 0.5 * (prof[..., -1] + prof[..., -2])
-    contrast = bright - dark
-    step = (2.0 * hw / (_PROFILE_POINTS - 1))[:, :, None]
-    integral = np.trapezoid(prof - dark[..., None], dx=1.0, axis=-1) * step
-    e = hw[:, :, None] - integral / np.where(contrast > 0, contrast, 1.0)
-    valid = inside & (contrast > _MIN_CONTRAST) & (np.abs(e) < hw[:, :, None])
-    edge_px = p + e[..., None] * normal
-    edge_n = _undistort_near(camera, edge_px, pn)
-    w = valid.astype(float)
-    for _rep in range(2):  # fit, drop outliers (> 3.5 robust sigma), refit
-        nrm, off = _fit_lines(edge_n, w)
-        r = (edge_n * nrm[..., None, :]).sum(-1) - off[..., None]
-        scale = np.sqrt((w * r * r).sum(-1) / np.maximum(w.sum(-1), 1))[..., None]
-        w = (valid & (np.abs(r) <= 3.5 * np.maximum(scale, 1e-7))).astype(float)
-    nrm, off = _fit_lines(edge_n, w)
-    good = (w.sum(-1) >= 6).all(-1)
-    # corner i = side i-1 x side i
-    n1, o1 = np.roll(nrm, 1, axis=1), np.roll(off, 1, axis=1)
-    A = np.stack([n1, nrm], axis=-2)                                    # (n, 4, 2, 2)
-    det = np.linalg.det(A)
-    good &= (np.abs(det) > 1e-6).all(-1)
-    A[~good] = np.eye(2)
-    rhs = np.stack([o1, off], axis=-1)
-    xn = np.linalg.solve(A, rhs[..., None])[..., 0]
-    new = distort_normalized(camera, xn)
-    moved = np.linalg.norm(new - out, axis=-1).max(-1)
-    good &= moved < np.maximum(2.0, hw.max(axis=1) + 1.0)
-    return new, good, moved
-
-
-def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.ndarray,
-                         iterations: int = 3, tol_px: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
-    """Corners (n, 4, 2) refined by fitting the tags' four outer edges.
-
-    Each side is sampled by intensity profiles across the edge; the sub-pixel edge position
-    of a profile is where the integrated intensity says the step is (unbiased for any
-    symmetric blur); the edge points are undistorted, a straight line is fitted to each side
-    in normalised coordinates (robust to outliers), neighbouring lines are intersected and
-    the corner is distorted back to pixels. A tag whose corners moved more than tol_px is
-    fitted again from its new corners (the profiles were off-centre), up to ``iterations``
-    passes. Returns (corners, ok): ok is False for tags whose sides could not be fitted
-    (their input corners are returned)."""
-    corners = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
-    n = corners.shape[0]
-    ok = np.ones(n, bool)
-    if n == 0:
-        return corners, ok
-    img = image.astype(np.float32) if image.dtype != np.float32 else image
-    out = corners.copy()
-    active = np.arange(n)
-    for _ in range(iterations):
-        new, good, moved = _edge_fit_once(camera, img, out[active])
-        out[active[good]] = new[good]
-        ok[active[~good]] = False
-        active = active[good & (moved > tol_px)]
-        if active.size == 0:
-            break
-    out[~ok] = corners[~ok]
-    return out, ok
-
-
-def detect_tags(camera: CameraModel, image: np.ndarray, refine: str = "edges",
-                correct_bias: bool = True, bias: CornerBias | None = None) -> dict[int, np.ndarray]:
-    """AprilTag 36h11 tags in an 8-bit image: {tag id: (4, 2) corners in pixels}, aruco order.
-
-    refine: "edges" (default: aruco quads, then ``refine_corners_edges``; unbiased, 0.02 px
-    rms in the cell's range; a tag whose four sides cannot all be fitted is left out), or
-    one of OpenCV's refiners "subpix", "apriltag", "contour", "none". With correct_bias, the
-    refiner's measured bias (``MEASURED_CORNER_BIAS``, or ``bias``) is removed. Tuned
-    DetectorParameters: ``detector_parameters``. A repeated id (two tags of the same id in
-    view) is ambiguous and left out."""
-    if image.ndim != 2 or image.dtype != np.uint8:
-        raise ValueError("detect_tags needs a single-channel uint8 image")
-    corners, ids, _ = _detector(refine).detectMarkers(image)
-    if ids is None or len(ids) == 0:
-        return {}
-    ids = ids.ravel().astype(int)
-    c = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
-    if refine == "edges":  # tags whose sides cannot be fitted (cut by the image border, occluded) are dropped
-        c, ok = refine_corners_edges(camera, image, MEASURED_CORNER_BIAS["none"].correct(c))
-        ids, c = ids[ok], c[ok]
-    if correct_bias:
-        c = (bias or MEASURED_CORNER_BIAS[refine]).correct(c)
-    out: dict[int, np.ndarray] = {}
-    for i, cc in zip(ids, c):
-        if i in out:  # the same id twice: ambiguous, keep neither
-            out[i] = None
-        else:
-            out[i] = cc
-    return {i: cc for i, cc in out.items() if cc is not None}
-
-
-# ------------------------------------------------------------------------------------
-# detection accuracy against the renderer's truth
 
 
 def truth_corners(camera: CameraModel, T_world_cam: np.ndarray, boards) -> dict[int, np.ndarray]:

@@ -56,10 +56,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .description import Robot, robot_to_dict
-from .error_model import ARCSEC, ErrorTerms, effective_angles, error_terms_of, with_error_terms
-from .kinematics import link_frames
-from .transforms import invert_transform, make_transform, quaternion_wxyz_to_matrix, rotvec_to_matrix
+from robots.description import Robot, robot_to_dict
+from robots.error_model import ARCSEC, ErrorTerms, effective_angles, error_terms_of, with_error_terms
+from robots.kinematics import link_frames
+from robots.transforms import invert_transform, make_transform, quaternion_wxyz_to_matrix, rotvec_to_matrix
 
 ARCMIN = 60.0 * ARCSEC
 # Effective joint compliance, deg per kN m (1 deg/kNm = 1.745e-5 rad/(N m)). See the module
@@ -424,32 +424,3 @@ def with_tool(robot: Robot, tool: np.ndarray) -> Robot:
     return robot.replace(tool=tool.copy(), payload_com=com)
 
 
-BACKLASH_TAKE_UP = 3.0  # the band is taken up over this many times its own travel (soft play)
-
-
-def backlash_state(q_from: np.ndarray, q_to: np.ndarray, state_from: np.ndarray, width: np.ndarray,
-                   take_up: float = BACKLASH_TAKE_UP) -> np.ndarray:
-    """Backlash state after a monotonic joint move q_from -> q_to, a fraction in [-1, 1].
-
-    The joint output sits at ``cmd - state x width / 2``: state +1 after a motion in +
-    (the output lags by half the band), -1 after one in -. On a move in direction d the
-    state goes from s0 to d as a quintic smoothstep of the distance x the command has
-    moved, over L = take_up x |d - s0| x width / 2. A hard play (take_up = 1) would hold the
-    output still and then release it with a velocity step (an acceleration impulse in the
-    IMU); with take_up = 3 the output keeps moving forward at 0.375 to 1 times the command's
-    velocity and its velocity and acceleration stay continuous. After a move longer than
-    L the state is d exactly; shorter reversals leave it in between. Evaluated at the
-    command of any instant of a move it gives the state along the move. Joints without
-    backlash keep state 0. Works on (..., n) arrays.
-    """
-    width = np.asarray(width, dtype=float)
-    q_from, q_to = np.asarray(q_from, dtype=float), np.asarray(q_to, dtype=float)
-    s0 = np.asarray(state_from, dtype=float)
-    d = np.sign(q_to - q_from)
-    travel = np.abs(d - s0)
-    L = take_up * travel * 0.5 * width
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u = np.clip(np.abs(q_to - q_from) / np.where(L > 0, L, 1.0), 0.0, 1.0)
-    smooth = u * u * u * (10.0 - 15.0 * u + 6.0 * u * u)
-    s = np.where((d != 0) & (L > 0), s0 + (d - s0) * smooth, s0)
-    return np.where(width > 0, np.clip(s, -1.0, 1.0), 0.0)

@@ -1,12 +1,12 @@
 """Correction benchmark: batched joint-space correction against Drake's InverseKinematics,
 and compensation-table generation with parallel chunks.
 
-    python analysis/benchmarks/correction.py [--targets 100000] [--drake-points 100] [--table-nodes 40000]
+    python benchmarks/correction.py [--targets 100000] [--drake-points 100] [--table-nodes 40000]
 
 In one run, on the KUKA KR 210 R2700 of the reference cell with a calibrated-style model
 (DH errors of REFERENCE_CELL.md size, base and tool frames, compliance, gear and backlash):
 
-- batched correction (compensation.correction.correct_targets: nominal solve, calibrated
+- batched correction (compensation.correction.joint_space.correct_targets: nominal solve, calibrated
   solve with every error term, virtual targets and the per-row checks, no collision check,
   backlash not compensated; a separate line times it with backlash along the row order)
   of N random reachable targets, in targets per second, for two kinds of seeds: the
@@ -16,10 +16,10 @@ In one run, on the KUKA KR 210 R2700 of the reference cell with a calibrated-sty
   limits) point by point on a sample of the same targets from the off seeds. It solves the
   rigid nominal model only, half of what a correction needs (Drake's kinematics carry no
   compliance or gear terms), so the ratio flatters Drake;
-- table generation (compensation.table.cartesian_table) of a Cartesian grid with one
+- table generation (compensation.correction.table.cartesian_table) of a Cartesian grid with one
   process and with joblib chunks on every core, and the speedup.
 
-The figures are printed and written to analysis/benchmarks/results/correction.txt.
+The figures are printed and written to benchmarks/results/correction.txt.
 Timings pin BLAS to one thread (set before numpy is imported), so the parallel chunks,
 not BLAS threads, use the cores.
 """
@@ -38,17 +38,15 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from compensation.correction import CalibratedModel, controller_model, correct_targets  # noqa: E402
-from compensation.table import cartesian_table  # noqa: E402
+from compensation.correction.joint_space import CalibratedModel, controller_model, correct_targets  # noqa: E402
+from compensation.correction.table import cartesian_table  # noqa: E402
 from robots.description import load_robot  # noqa: E402
-from robots.error_model import ErrorTerms, with_error_terms  # noqa: E402
-from robots.kinematics import tool_pose  # noqa: E402
 from robots.transforms import make_transform  # noqa: E402
-from robots.true_robot import draw_true_robot  # noqa: E402
+from compensation.cell.true_robot import draw_true_robot  # noqa: E402
 
 
 def calibrated_style_model(seed: int = 210):
@@ -111,7 +109,7 @@ def main(argv=None) -> int:
     ap.add_argument("--drake-points", type=int, default=100)
     ap.add_argument("--table-nodes", type=int, default=250_000)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", default=str(ROOT / "analysis" / "benchmarks" / "results" / "correction.txt"))
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "correction.txt"))
     args = ap.parse_args(argv)
 
     model, nominal = calibrated_style_model()

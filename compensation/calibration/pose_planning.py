@@ -8,7 +8,7 @@
      through the joint origins: a simple occlusion model),
    - the robot is collision-free in the cell (robots.plant, Drake), when Drake is there.
 2. Selection: greedy D-optimal design on the identification Jacobian of the model to be
-   calibrated (compensation.calibration: geometry with Hayati beta, base, tool, compliance,
+   calibrated (compensation.calibration.identification: geometry with Hayati beta, base, tool, compliance,
    gear), weighted by the tracker's error model and scaled by the parameters' a-priori
    sizes: each step adds the candidate that most increases log det(J^T W J) (matrix
    determinant lemma, 3 x 3 per candidate), which also raises the observability index O1.
@@ -30,8 +30,10 @@ import numpy as np
 from robots.description import Robot
 from robots.kinematics import link_frames
 
-from .calibration import LAYERS, Measurements, ModelState, PRIOR_SCALE, analyse_identifiability, \
-    candidate_parameters, predict_and_jacobian, structural_identifiability, tracker_sigma
+from compensation.calibration.identification import (LAYERS, Measurements, ModelState, PRIOR_SCALE,
+                                                     candidate_parameters,
+                                                     predict_and_jacobian, structural_identifiability,
+                                                     tracker_sigma)
 from robots.error_model import ErrorTerms
 
 

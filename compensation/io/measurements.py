@@ -1,0 +1,83 @@
+"""The measurements table of DESIGN.md (tracker or any other measuring instrument).
+
+One row per measured pose: ``id, t_s, q1_deg ... qN_deg, x_mm, y_mm, z_mm`` and a ``target``
+column when several reflectors are measured. Joint angles are the controller's commanded
+angles at the stop; positions are in the instrument (world) frame. The reader takes
+``_deg``/``_rad`` and ``_mm``/``_m``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from robots.io import TIME, TableError, atomic_write_csv, joint_angles, lengths, read_table
+
+
+@dataclass
+class Measurements:
+    """A measurements table in SI: controller angles (rad) and tracker-frame positions (m)."""
+
+    q: np.ndarray  # (N, n)
+    positions: np.ndarray  # (N, 3)
+    target: np.ndarray | None = None  # (N,) names, when several reflectors were measured
+    id: np.ndarray | None = None  # (N,) pose ids
+    t: np.ndarray | None = None  # (N,) s, measurement times
+
+    def __len__(self) -> int:
+        return self.q.shape[0]
+
+
+def measurements_frame(m: Measurements) -> pd.DataFrame:
+    data = {}
+    if m.id is not None:
+        data["id"] = np.asarray(m.id)
+    if m.t is not None:
+        data["t_s"] = np.asarray(m.t, dtype=float)
+    for i in range(m.q.shape[1]):
+        data[f"q{i + 1}_deg"] = np.rad2deg(m.q[:, i])
+    for k, axis in enumerate("xyz"):
+        data[f"{axis}_mm"] = m.positions[:, k] * 1e3
+    if m.target is not None:
+        data["target"] = np.asarray(m.target, dtype=str)
+    return pd.DataFrame(data)
+
+
+def write_measurements(path: str | Path, m: Measurements) -> None:
+    """Write the measurements CSV atomically (angles 1e-10 deg, positions 1e-7 mm resolution)."""
+    atomic_write_csv(measurements_frame(m), Path(path), float_format="%.10f")
+
+
+def read_measurements(path: str | Path, n_joints: int | None = None) -> Measurements:
+    """Read and validate a measurements CSV; a bad file raises TableError naming file and row."""
+    path = Path(path)
+    df = read_table(path)
+    q = joint_angles(df, path, n_joints)
+    p = lengths(df, ("x", "y", "z"), path)
+    target = None
+    if "target" in df.columns:
+        col = df["target"]
+        missing = col.isna().to_numpy() | (col.astype(str).str.strip() == "").to_numpy()
+        if missing.any():
+            row = int(np.nonzero(missing)[0][0])
+            raise TableError(f"{path}: row {row + 2}: empty target name")
+        target = col.astype(str).str.strip().to_numpy()
+    ids = df["id"].to_numpy() if "id" in df.columns else None
+    t = _measurement_times(df, path)
+    return Measurements(q=q, positions=p, target=target, id=ids, t=t)
+
+
+def _measurement_times(df: pd.DataFrame, path: Path) -> np.ndarray | None:
+    """Optional t_s (or t_ms, t_ns) column: not decreasing (rows of one visit share a time)."""
+    if "t" in df.columns:
+        raise TableError(f"{path}: column t: no unit (name it t_s)")
+    cols = [c for c in df.columns if c.startswith("t_") and c[2:] in TIME]
+    if not cols:
+        return None
+    t = df[cols[0]].to_numpy(dtype=float) * TIME[cols[0][2:]]
+    back = np.nonzero(np.diff(t) < 0)[0]
+    if back.size:
+        raise TableError(f"{path}: row {back[0] + 3}: timestamps go backwards")
+    return t
