@@ -281,3 +281,27 @@ def _same_length(a: np.ndarray, b: np.ndarray) -> None:
     if len(a) != len(b):
         raise ValueError(f"reference and estimate must be associated one to one ({len(a)} vs {len(b)} poses); "
                          "use associate() first")
+
+
+def ground_truth_metrics(t_gt: np.ndarray, T_gt: np.ndarray, t_est: np.ndarray, T_est: np.ndarray) -> dict | None:
+    """ATE (SE(3)-aligned) and RPE of estimated poses against a ground truth sampled at other
+    times: the truth interpolated at the estimate's times (cubic spline on positions, slerp
+    on rotations), over the estimates inside the truth's time span; None with fewer than 3."""
+    from scipy.interpolate import CubicSpline  # noqa: PLC0415
+    from scipy.spatial.transform import Rotation, Slerp  # noqa: PLC0415
+
+    if len(t_gt) < 4:
+        return None
+    ok = (t_est >= t_gt[0]) & (t_est <= t_gt[-1])
+    if ok.sum() < 3:
+        return None
+    t = t_est[ok]
+    p = CubicSpline(t_gt, T_gt[:, :3, 3], axis=0)(t)
+    R = Slerp(t_gt, Rotation.from_matrix(T_gt[:, :3, :3]))(t).as_matrix()
+    T_ref = np.tile(np.eye(4), (len(t), 1, 1))
+    T_ref[:, :3, :3] = R
+    T_ref[:, :3, 3] = p
+    out = evaluate(t, T_ref, t, T_est[ok], max_diff=1e-6, align_mode="se3")
+    raw = np.linalg.norm(T_est[ok, :3, 3] - p, axis=1)
+    out["unaligned_position_error_m"] = {"rmse": float(np.sqrt(np.mean(raw ** 2))), "max": float(raw.max())}
+    return out

@@ -129,7 +129,6 @@ def main(argv=None) -> int:
                                  ("seeds 0.6 deg off on every joint", off, {})):
         t, corr = best_of(lambda: correct_targets(model, controller, targets, seeds, **kwargs), args.repeats)
         rate = args.targets / t
-        err = np.linalg.norm(CalibratedModel(model).pose(corr.q_corrected, None)[:, :3, 3] - targets[:, :3, 3], axis=1)
         lines.append(f"batched correction, {label}: {t:.3f} s = {rate:,.0f} targets/s "
                      f"({100 * corr.reached.mean():.2f} % reached, {100 * corr.ok.mean():.2f} % pass every check)")
         if label.startswith("seeds 0.6"):

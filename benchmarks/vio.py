@@ -86,8 +86,8 @@ def _errors(log, res) -> dict:
     tt = log.cam_extras.get("time_offset_truth") if isinstance(log.cam_extras, dict) else None
     if isinstance(tt, dict):
         out["time_offset_error_ms"] = (res.time_offset_s - float(tt["timeshift_cam_imu_s"])) * 1e3
-    from compensation.commands.vio import _ground_truth_metrics  # noqa: PLC0415
-    gt = _ground_truth_metrics(log, res)
+    from compensation.vio.estimator import ground_truth_metrics  # noqa: PLC0415
+    gt = ground_truth_metrics(log, res)
     if gt is not None:
         out["ate_mm"] = gt["ate"]["rmse"] * 1e3
         out["rpe_mm"] = gt["rpe_translation"]["rmse"] * 1e3

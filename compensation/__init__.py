@@ -1,8 +1,7 @@
-"""Sensors (simulated and file readers), calibration, VIO, fusion, correction, tables,
-exports and the `compensate` CLI: the top layer, which may import every other package."""
-import os
-
-# before anything imports numpy (the console script imports this package first): threaded
-# BLAS on 2 shared cores made calibrate 6x slower
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+"""What runs on a real cell: readers (``io``), the camera as an instrument (``vision``),
+tracker calibration (``calibration``), visual-inertial estimation (``vio``), camera + IMU
+calibration in a Drake MathematicalProgram (``fusion``), correction, tables and robot
+programs (``correction``), attribution and reports, and the `compensate` CLI (``cli``,
+one thin module per command in ``commands``). Apart: the simulated reference cell
+(``cell``), which only the studies (``studies``) and the simulate / demo / study commands
+import. The top layer: it may import every other package."""

@@ -7,12 +7,18 @@ one-line reason and a non-zero exit status; `--debug` shows the traceback instea
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
-import click
+# Before anything imports numpy (the console script imports this module first): threaded
+# BLAS on 2 shared cores made calibrate 6x slower. A library user sets these themselves.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from robots.description import DescriptionError
-from robots.io import TableError
+import click  # noqa: E402
+
+from robots.description import DescriptionError  # noqa: E402
+from robots.io import TableError  # noqa: E402
 
 # The order of `compensate --help`; a module in compensation/commands/ not listed here is
 # still found and listed after these.

@@ -318,3 +318,29 @@ def robot_to_dict(robot: Robot, length_unit: str = "mm", angle_unit: str = "deg"
 def save_robot(robot: Robot, path: str | Path) -> None:
     from robots.io import atomic_write_text  # noqa: PLC0415  (io sits beside, imported late to stay light)
     atomic_write_text(Path(path), yaml.safe_dump(robot_to_dict(robot), sort_keys=False))
+
+
+NOMINAL_KEY = "nominal_description"  # under `calibration:` of a calibrated model: the robot it was calibrated from
+
+
+def with_nominal(model: Robot, nominal: Robot) -> Robot:
+    """The calibrated model carrying the description of the nominal robot it was calibrated
+    from (under ``calibration: nominal_description:``), so that every command can rebuild
+    the controller's model from the model file alone. A nominal that is itself a calibrated
+    model hands on its own nominal."""
+    source = embedded_nominal(nominal) or nominal
+    plain = source.replace(extras={k: v for k, v in source.extras.items()
+                                   if k not in ("calibration", "compliance", "gear", "backlash", "targets")})
+    spec = model.extras.setdefault("calibration", {})
+    spec[NOMINAL_KEY] = robot_to_dict(plain)
+    spec.setdefault("nominal", plain.name)
+    return model
+
+
+def embedded_nominal(model: Robot) -> Robot | None:
+    """The nominal robot a calibrated model carries (see with_nominal), or None."""
+    spec = model.extras.get("calibration")
+    data = spec.get(NOMINAL_KEY) if isinstance(spec, dict) else None
+    if not isinstance(data, dict):
+        return None
+    return parse_robot(data, origin=f"{model.name}: calibration.{NOMINAL_KEY}")

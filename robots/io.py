@@ -6,6 +6,7 @@ names the file and the row or column.
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import tempfile
@@ -56,6 +57,30 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_csv(df: pd.DataFrame, path: Path, float_format: str = "%.9g") -> None:
     atomic_write_text(Path(path), df.to_csv(index=False, float_format=float_format))
+
+
+def json_ready(value):
+    """A value as plain JSON: numpy scalars and arrays as numbers and lists, tuples as
+    lists, dict keys as strings; JSON has no inf or NaN, so such numbers (an infinite
+    condition number) become null."""
+    if isinstance(value, dict):
+        return {str(k): json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_ready(value.tolist())
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def atomic_write_json(path: Path, value) -> None:
+    """``value`` (see json_ready) as indented JSON, atomically."""
+    atomic_write_text(Path(path), json.dumps(json_ready(value), indent=2) + "\n")
 
 
 def read_table(path: str | Path) -> pd.DataFrame:
@@ -186,7 +211,7 @@ def joints_frame(q: np.ndarray, t: np.ndarray | None = None) -> pd.DataFrame:
 
 def poses_frame(T: np.ndarray) -> pd.DataFrame:
     """A poses table from world poses (N, 4, 4): x_mm, y_mm, z_mm, qw, qx, qy, qz."""
-    from .transforms import matrix_to_quaternion_wxyz  # noqa: PLC0415
+    from robots.transforms import matrix_to_quaternion_wxyz  # noqa: PLC0415
     T = np.asarray(T).reshape(-1, 4, 4)
     quat = matrix_to_quaternion_wxyz(T[:, :3, :3])
     return pd.DataFrame({

@@ -295,7 +295,7 @@ def test_attribute_command_help_and_bad_input(tmp_path):
 
 
 def test_nominal_robot_named_by_the_model(kr210):
-    from compensation.commands.attribute import nominal_of  # noqa: PLC0415
+    from compensation.attribution import nominal_of  # noqa: PLC0415
     d = robot_to_dict(kr210)
     d["calibration"] = {"nominal": "kuka_kr210_r2700"}
     from robots.description import parse_robot  # noqa: PLC0415

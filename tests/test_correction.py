@@ -244,3 +244,40 @@ def test_targets_table_unreachable_and_force(kr6, tmp_path):
     model = load_robot(tmp_path / "m.yaml")
     assert np.allclose(CalibratedModel(model).pose(qc)[:, :3, 3], T[:2, :3, 3], atol=1e-6)
     assert np.allclose(tool_pose(r, qc)[:, 0, 3] * 1e3, out["virt_x_mm"][:2], atol=1e-5)
+
+
+def test_correct_a_model_calibrated_from_a_description_file_without_nominal(unseen_robot_dict, tmp_path):
+    """A model calibrated (by the CLI) from a robot description that is not bundled carries
+    its nominal: `correct --model` needs no --nominal, and the controller's model it builds
+    is the nominal geometry (so the corrected commands put the calibrated model on target)."""
+    import yaml
+
+    from robots.description import parse_robot
+
+    nominal = parse_robot(unseen_robot_dict, "unseen.yaml")
+    (tmp_path / "unseen.yaml").write_text(yaml.safe_dump(unseen_robot_dict))
+    truth = nominal.replace(a=nominal.a + [0.0, 0.6e-3, -0.4e-3, 0, 0, 0], d=nominal.d + [0.0, 0, 0, 0.5e-3, 0, 0],
+                            theta_offset=nominal.theta_offset + np.deg2rad([0, 0.04, -0.03, 0.02, 0, 0]))
+    rng = np.random.default_rng(5)
+    q = rng.uniform(nominal.q_min * 0.6, nominal.q_max * 0.6, size=(60, 6))
+    p = tool_pose(truth, q)[:, :3, 3] + rng.normal(0, 5e-6, (60, 3))
+    df = pd.DataFrame({**{f"q{i + 1}_deg": np.rad2deg(q[:, i]) for i in range(6)},
+                       **{f"{a}_mm": p[:, k] * 1e3 for k, a in enumerate("xyz")}})
+    df.to_csv(tmp_path / "m.csv", index=False)
+    result = CliRunner().invoke(cli, ["calibrate", "--robot", str(tmp_path / "unseen.yaml"), "--measurements",
+                                      str(tmp_path / "m.csv"), "--out", str(tmp_path / "cal"), "--terms", "geometry"])
+    assert result.exit_code == 0, result.output
+    T = tool_pose(truth, q[:3] * 0.9)
+    poses_frame(T).to_csv(tmp_path / "t.csv", index=False)
+    result = CliRunner().invoke(cli, ["correct", "--model", str(tmp_path / "cal" / "model.yaml"), "--targets",
+                                      str(tmp_path / "t.csv"), "--out", str(tmp_path / "c.csv"), "--no-collision"])
+    assert result.exit_code == 0, result.output
+    out = pd.read_csv(tmp_path / "c.csv")
+    assert list(out["status"]) == ["ok"] * 3
+    qc = np.deg2rad(out[[f"q{i}_deg" for i in range(1, 7)]].to_numpy())
+    model = load_robot(tmp_path / "cal" / "model.yaml")
+    assert np.abs(CalibratedModel(model).pose(qc)[:, :3, 3] - T[:, :3, 3]).max() < 1e-6
+    # the calibrated model is close to the truth, so the true robot lands within 0.05 mm
+    assert np.linalg.norm(tool_pose(truth, qc)[:, :3, 3] - T[:, :3, 3], axis=1).max() < 5e-5
+    # the virtual targets are the NOMINAL description's poses of the corrected commands
+    assert np.allclose(tool_pose(controller_model(model, nominal), qc)[:, 0, 3] * 1e3, out["virt_x_mm"], atol=1e-5)

@@ -525,7 +525,6 @@ def plan_job(robot: Robot, job: Job, options: PlanOptions | None = None, *, appl
     dense_segments = []  # per segment: list of (dense q (k, n), row fractions, LIN move index)
     prev = q_first
     for rows in targets.segments():
-        seg_name = targets.segment[rows[0]]
         first = rows[0]
         q0, ok0, why0 = solve_sequence(r, targets.poses[first:first + 1], prev, max_joint_step=np.inf)
         if not ok0[0] or arm_configuration(r, q0).key(0) != wanted:

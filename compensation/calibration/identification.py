@@ -40,7 +40,7 @@ from typing import Callable
 import numpy as np
 import scipy.linalg
 
-from robots.description import Robot
+from robots.description import Robot, with_nominal
 from robots.error_model import ARCSEC, GEAR_TERMS, ErrorTerms, backlash_offset, error_terms_of, gear_basis, \
     gravity_torques, with_error_terms
 from robots.error_model import last_move_directions
@@ -1084,6 +1084,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         x for x in LAYERS if (x == "compliance" and np.any(final.state.terms.compliance)) or
         (x == "gear" and np.any(final.state.terms.gear)) or (x == "backlash" and np.any(final.state.terms.backlash)))
     result_robot = calibrated_robot(final.state, data, result_layers)
+    with_nominal(result_robot, robot)
     result_robot.extras.setdefault("calibration", {})
     result_robot.extras["calibration"].update({
         "terms": list(result_layers),

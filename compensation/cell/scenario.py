@@ -997,3 +997,18 @@ def simulate_run(scenario: Scenario, out_dir: str | Path, camera: bool = True,
     result.camera = f"written ({time.perf_counter() - start:.1f} s)"
     result.seconds += time.perf_counter() - start
     return result
+
+
+def camera_cell(scenario, robot: Robot | None = None):
+    """(T_flange_cam, camera model, boards in the robot's base frame) of a scenario's camera and
+    boards sections (a path, a bundled scenario's name or a Scenario): what plan_board_poses needs.
+
+    Hook for ``compensate poses``: with ``--boards SCENARIO`` the command would call
+    ``X, camera, boards = camera_cell(SCENARIO, robot)`` and
+    ``plan_board_poses(robot.replace(base=np.eye(4)), X, camera, boards, BoardPoseOptions(n=..., seed=...,
+    dwell_s=..., settle_s=..., speed=..., max_duration_s=...))`` instead of the tracker planner,
+    then write plan.q and print plan.duration_s as it does today."""
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    robot = robot if robot is not None else nominal_robot(sc)
+    setup = camera_setup(sc, robot)
+    return setup.T_flange_cam, setup.camera, setup.boards_base

@@ -1,38 +1,16 @@
 """`compensate calibrate`: a calibrated model from tracker measurements of the tool point."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
-import numpy as np
-import pandas as pd
 
-from robots.description import load_robot, save_robot
-from robots.io import atomic_write_csv, atomic_write_text
+from robots.description import load_robot
+
+from compensation.commands._parsing import split_list, vector_mm
+from compensation.io.results import write_calibration_outputs
 
 LAYER_HELP = "geometry,compliance,gear,backlash"
-
-
-def _split(text: str | None) -> tuple[str, ...] | None:
-    if text is None:
-        return None
-    text = text.strip()
-    if text.lower() in ("", "none", "frames"):
-        return ()
-    return tuple(t.strip() for t in text.split(",") if t.strip())
-
-
-def _vector_mm(text: str | None, name: str) -> np.ndarray | None:
-    if text is None:
-        return None
-    try:
-        v = np.array([float(x) for x in text.replace(" ", "").split(",")])
-    except ValueError:
-        raise click.BadParameter(f"'{text}' is not three numbers x,y,z (mm)", param_hint=name) from None
-    if v.shape != (3,):
-        raise click.BadParameter(f"expected x,y,z in mm, got {len(v)} numbers", param_hint=name)
-    return v * 1e-3
 
 
 def read_calibration_measurements(path: str, n_joints: int):
@@ -41,37 +19,6 @@ def read_calibration_measurements(path: str, n_joints: int):
     from compensation.io.measurements import read_measurements  # noqa: PLC0415
     m = read_measurements(path, n_joints)
     return Measurements.from_columns(m.q, m.positions, m.target)
-
-
-def write_outputs(result, out_dir: Path) -> list[str]:
-    """model.yaml, calibration.json and residuals.csv in out_dir, each written atomically."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    save_robot(result.robot, out_dir / "model.yaml")
-    atomic_write_text(out_dir / "calibration.json",
-                      json.dumps(_finite(result.summary), indent=2, default=_json_default) + "\n")
-    atomic_write_csv(pd.DataFrame(result.residual_table()), out_dir / "residuals.csv", float_format="%.6f")
-    return ["model.yaml", "calibration.json", "residuals.csv"]
-
-
-def _finite(value):
-    """JSON has no inf or NaN: such numbers (an infinite condition number) become null."""
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    if isinstance(value, (float, np.floating)) and not np.isfinite(value):
-        return None
-    return value
-
-
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, tuple):
-        return list(value)
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 @click.command(name="calibrate")
@@ -136,13 +83,13 @@ def command(robot_name, model_path, measurements_path, out_dir, terms, only, fol
     robot = load_robot(robot_name or model_path)
     data = read_calibration_measurements(measurements_path, robot.n_joints)
     say = lambda text: click.echo(f"calibrate: {text}")  # noqa: E731
-    options = CalibrationOptions(terms=_split(terms), only=_split(only), folds=folds, seed=seed, loss=loss,
+    options = CalibrationOptions(terms=split_list(terms), only=split_list(only), folds=folds, seed=seed, loss=loss,
                                  outlier_threshold=outlier_sigma, progress=say)
-    tracker = _vector_mm(tracker_mm, "--tracker-mm")
+    tracker = vector_mm(tracker_mm, "--tracker-mm")
     if tracker is not None:
         options.tracker_position = tracker
     result = calibrate(robot, data, options)
-    files = write_outputs(result, Path(out_dir))
+    files = write_calibration_outputs(result, Path(out_dir))
     s = result.summary
     ident = s["identifiability"]
     say(f"kept layers: {', '.join(result.layers) or 'none (frames only)'}; {ident['n_parameters']} parameters, "

@@ -7,27 +7,7 @@ import click
 import numpy as np
 import pandas as pd
 
-
-def load_model_and_controller(model_arg: str, nominal_arg: str | None):
-    """The calibrated model, the nominal robot it was calibrated from, and the controller's
-    model (the nominal registered in the model's world: its base and tool)."""
-    from robots.description import DescriptionError, bundled_names, load_robot  # noqa: PLC0415
-
-    from compensation.correction.joint_space import controller_model  # noqa: PLC0415
-
-    model = load_robot(model_arg)
-    if nominal_arg:
-        nominal = load_robot(nominal_arg)
-    else:
-        cal = model.extras.get("calibration") if isinstance(model.extras.get("calibration"), dict) else {}
-        name = cal.get("nominal") if isinstance(cal.get("nominal"), str) else model.name
-        if name not in bundled_names():
-            raise DescriptionError(f"{model_arg}: cannot tell which bundled robot '{model.name}' was calibrated from: "
-                                   "pass --nominal R")
-        nominal = load_robot(name)
-    if nominal.n_joints != model.n_joints:
-        raise DescriptionError(f"--nominal {nominal.name} has {nominal.n_joints} joints, the model {model.n_joints}")
-    return model, nominal, controller_model(model, nominal)
+from compensation.commands._parsing import load_model_and_controller
 
 
 def correction_frame(corr, n: int) -> pd.DataFrame:

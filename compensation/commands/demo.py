@@ -24,7 +24,7 @@ def command(out_dir, quick):
     Example:
       compensate demo --quick --out demo_quick
     """
-    from compensation.cell.demo import run_demo, summary_lines  # noqa: PLC0415
+    from compensation.studies.demo import run_demo, summary_lines  # noqa: PLC0415
 
     summary = run_demo(Path(out_dir), quick=quick, progress=click.echo)
     click.echo("")

@@ -1,40 +1,14 @@
 """`compensate fuse`: calibrate the robot from the tool camera + IMU + encoders, no tracker."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
-import pandas as pd
 
-from robots.description import load_robot, save_robot
-from robots.io import atomic_write_csv, atomic_write_text
+from robots.description import load_robot
 
-from compensation.commands.calibrate import _finite, _json_default, _split
-
-
-def write_outputs(result, out_dir: Path, log_t0_ns: int = 0) -> list[str]:
-    """model.yaml, fusion.json, residuals.csv, corrected_poses.tum (+ covariance) in out_dir, atomically."""
-    from compensation.io.tum import write_covariance, write_tum  # noqa: PLC0415
-    out_dir.mkdir(parents=True, exist_ok=True)
-    save_robot(result.robot, out_dir / "model.yaml")
-    atomic_write_text(out_dir / "fusion.json",
-                      json.dumps(_finite(result.summary), indent=2, default=_json_default) + "\n")
-    atomic_write_csv(pd.DataFrame(result.residual_table()), out_dir / "residuals.csv", float_format="%.6f")
-    files = ["model.yaml", "fusion.json", "residuals.csv"]
-    tr = result.trajectory
-    if tr is not None:
-        t = tr.t + log_t0_ns * 1e-9
-        write_tum(out_dir / "corrected_poses.tum", t, tr.T_tool_fused, comments=(
-            "compensate fuse: the fused tool pose (model.yaml's tool frame) at every camera frame, in the boards' "
-            "frame of the log", "t: the frame's time on the encoder / IMU clock (camera stamp - the estimated time "
-            "offset), s since 1970", f"camera source: {tr.camera_source}; frames with a camera pose: "
-            f"{int(tr.has_camera.sum())} of {len(t)} (the others: the model alone)"))
-        write_tum(out_dir / "corrected_camera_poses.tum", t, tr.T_cam_fused, comments=(
-            "compensate fuse: the fused camera pose (the frame the VIO and the boards measure), same times",))
-        write_covariance(out_dir / "corrected_camera_poses_cov.csv", t, tr.cov_fused)
-        files += ["corrected_poses.tum", "corrected_camera_poses.tum", "corrected_camera_poses_cov.csv"]
-    return files
+from compensation.commands._parsing import split_list
+from compensation.io.results import write_fusion_outputs
 
 
 @click.command(name="fuse")
@@ -99,7 +73,7 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
 
     say = lambda text: click.echo(f"fuse: {text}")  # noqa: E731
     robot = load_robot(robot_name)
-    layers = _split(terms)
+    layers = split_list(terms)
     settings = FrontendSettings(frames_per_stop=frames_per_stop, motion_rate_hz=motion_rate_hz, workers=workers)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -115,7 +89,7 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
     options = FusionOptions(layers=layers, folds=folds, free_boards=free_boards,
                             estimate_time=False if no_time_offset else None, solver=solver, progress=say)
     result = fuse(robot, inputs, options, settings, vio=vio, camera=camera)
-    files = write_outputs(result, out, inputs.t0_ns)
+    files = write_fusion_outputs(result, out, inputs.t0_ns)
     s = result.summary
     n = s["nuisances"]
     say(f"kept layers: {', '.join(s['terms']['kept'])}; {s['identifiability']['n_parameters']} decision variables, "

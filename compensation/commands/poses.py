@@ -10,7 +10,7 @@ import pandas as pd
 from robots.description import load_robot
 from robots.io import atomic_write_csv
 
-from compensation.commands.calibrate import _split, _vector_mm
+from compensation.commands._parsing import split_list, vector_mm
 
 
 @click.command(name="poses")
@@ -59,9 +59,9 @@ def command(robot_name, n_poses, out_path, terms, tracker_mm, reflector_mm, acce
 
     robot = load_robot(robot_name)
     say = lambda text: click.echo(f"poses: {text}")  # noqa: E731
-    options = PosePlanOptions(n=n_poses, seed=seed, candidates=candidates, layers=_split(terms) or ("geometry",),
-                              tracker_position=_vector_mm(tracker_mm, "--tracker-mm"),
-                              reflector=_vector_mm(reflector_mm, "--reflector-mm"), acceptance_deg=acceptance_deg,
+    options = PosePlanOptions(n=n_poses, seed=seed, candidates=candidates, layers=split_list(terms) or ("geometry",),
+                              tracker_position=vector_mm(tracker_mm, "--tracker-mm"),
+                              reflector=vector_mm(reflector_mm, "--reflector-mm"), acceptance_deg=acceptance_deg,
                               collision=not no_collision, dwell_s=dwell_s, settle_s=settle_s, speed=speed,
                               progress=say)
     plan = plan_poses(robot, options)

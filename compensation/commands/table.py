@@ -55,7 +55,7 @@ def command(model_arg, nominal_arg, job_path, box_text, in_base, step, rpy_text,
       compensate table --model calib/model.yaml --job plate_drilling --joint-step 1 --out job_table.parquet
     """
     from compensation.correction.table import cartesian_table, joint_table, write_table  # noqa: PLC0415
-    from compensation.commands.correct import load_model_and_controller  # noqa: PLC0415
+    from compensation.commands._parsing import load_model_and_controller  # noqa: PLC0415
 
     if (job_path is None) == (box_text is None):
         raise click.UsageError("give exactly one of --job J.yaml and --box x0,x1,y0,y1,z0,z1")

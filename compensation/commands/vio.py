@@ -10,50 +10,6 @@ import click
 import numpy as np
 
 
-def _ground_truth_metrics(log, result) -> dict | None:
-    """ATE (SE(3)-aligned) and RPE of the supported IMU poses against the log's ground truth,
-    the truth interpolated at the estimate's state times (cubic spline on positions, slerp
-    on rotations: the truth is sampled at the IMU rate, the states are not on its stamps)."""
-    gt = log.groundtruth
-    if gt is None or len(gt.stamps_ns) < 4:
-        return None
-    try:
-        from analysis.trajectory import evaluate  # noqa: PLC0415
-    except ImportError:
-        return None
-    from scipy.interpolate import CubicSpline  # noqa: PLC0415
-    from scipy.spatial.transform import Rotation, Slerp  # noqa: PLC0415
-
-    from robots.transforms import make_transform  # noqa: PLC0415
-    t_gt = log.time_s(gt.stamps_ns)
-    ok = result.supported & (result.t_s >= t_gt[0]) & (result.t_s <= t_gt[-1])
-    if ok.sum() < 3:
-        return None
-    t = result.t_s[ok]
-    p = CubicSpline(t_gt, gt.T_world_imu[:, :3, 3], axis=0)(t)
-    R = Slerp(t_gt, Rotation.from_matrix(gt.T_world_imu[:, :3, :3]))(t).as_matrix()
-    T_ref = make_transform(R, p)
-    out = evaluate(t, T_ref, t, result.T_world_imu[ok], max_diff=1e-6, align_mode="se3")
-    raw = np.linalg.norm(result.T_world_imu[ok, :3, 3] - p, axis=1)
-    out["unaligned_position_error_m"] = {"rmse": float(np.sqrt(np.mean(raw ** 2))), "max": float(raw.max())}
-    out["reference"] = "state_groundtruth_estimate0 interpolated at the estimate's state times (IMU clock)"
-    return out
-
-
-def _json(x):
-    if isinstance(x, dict):
-        return {str(k): _json(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    return x
-
-
 @click.command(name="vio")
 @click.option("--log", "log_dir", required=True, type=click.Path(exists=True, file_okay=False), metavar="DIR",
               help="Camera + IMU log in the EuRoC layout (the mav0 directory or its parent).")
@@ -100,10 +56,10 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small dense solves: threads only cost here
     from compensation.cli import UserInputError  # noqa: PLC0415
     from compensation.io.euroc import read_euroc  # noqa: PLC0415
-    from compensation.vio.estimator import FLAG_BITS, VioOptions, run_vio  # noqa: PLC0415
+    from compensation.vio.estimator import FLAG_BITS, VioOptions, ground_truth_metrics, run_vio  # noqa: PLC0415
     from compensation.vision.frontend import CACHE_NAME, FrontendOptions, detect_log  # noqa: PLC0415
     from compensation.io.tum import write_covariance, write_tum  # noqa: PLC0415
-    from robots.io import atomic_write_csv, atomic_write_text  # noqa: PLC0415
+    from robots.io import atomic_write_csv, atomic_write_text, json_ready  # noqa: PLC0415
 
     start = time.perf_counter()
     out = Path(out_dir)
@@ -142,7 +98,7 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
     summary["log"] = str(log.root)
     summary["detection"] = {k: v for k, v in det.items() if k != "unreadable_frames"}
     summary["detection"]["unreadable_frames"] = len(det.get("unreadable_frames", []))
-    gtm = _ground_truth_metrics(log, res)
+    gtm = ground_truth_metrics(log, res)
     if gtm is not None:
         summary["ground_truth"] = gtm
     tt = log.cam_extras.get("time_offset_truth") if isinstance(log.cam_extras, dict) else None
@@ -151,7 +107,7 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
     summary["flag_bits"] = FLAG_BITS
     summary["files"] = ["poses.tum", "camera_poses.tum", "covariance.csv", "camera_covariance.csv", "flags.csv",
                         "summary.json", "detections.npz"]
-    atomic_write_text(out / "summary.json", json.dumps(_json(summary), indent=2) + "\n")
+    atomic_write_text(out / "summary.json", json.dumps(json_ready(summary), indent=2) + "\n")
 
     s = res.summary
     click.echo(f"vio: {s['frames_supported']}/{n} frames supported; {s['tags_per_frame']['mean']:.1f} tags a frame, "

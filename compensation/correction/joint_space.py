@@ -96,6 +96,27 @@ def controller_model(model: Robot, nominal: Robot) -> Robot:
     return out
 
 
+def nominal_and_controller(model: Robot, nominal: Robot | None = None, model_name: str | None = None
+                           ) -> tuple[Robot, Robot]:
+    """The nominal robot a calibrated model was calibrated from (``nominal`` when given, else
+    the description the model carries, else the bundled robot its calibration names), and
+    the controller's model (see controller_model)."""
+    from robots.description import DescriptionError, bundled_names, embedded_nominal, load_robot  # noqa: PLC0415
+
+    if nominal is None:
+        nominal = embedded_nominal(model)
+    if nominal is None:
+        cal = model.extras.get("calibration") if isinstance(model.extras.get("calibration"), dict) else {}
+        name = cal.get("nominal") if isinstance(cal.get("nominal"), str) else model.name
+        if name not in bundled_names():
+            raise DescriptionError(f"{model_name or model.name}: cannot tell which robot '{model.name}' was calibrated "
+                                   "from (the model carries no nominal description): pass --nominal R")
+        nominal = load_robot(name)
+    if nominal.n_joints != model.n_joints:
+        raise DescriptionError(f"--nominal {nominal.name} has {nominal.n_joints} joints, the model {model.n_joints}")
+    return nominal, controller_model(model, nominal)
+
+
 def backlash_widths(model: Robot) -> np.ndarray:
     """Dead-band widths (n,) rad of a calibrated model, zeros if none (robots.error_model)."""
     return error_terms_of(model).backlash

@@ -68,7 +68,7 @@ from typing import Callable
 import numpy as np
 import scipy.linalg
 
-from robots.description import Robot
+from robots.description import Robot, with_nominal
 from robots.error_model import ARCSEC, gravity_torques
 from robots.kinematics import geometric_jacobian, identification_jacobian, link_frames
 from robots.transforms import invert_transform, matrix_to_rotvec, rotvec_to_matrix
@@ -1755,6 +1755,7 @@ def fuse(robot: Robot, inputs: FusionInputs, options: FusionOptions | None = Non
         "stops": int(report.stops_used),
         "date": __import__("datetime").datetime.now().isoformat(timespec="seconds"),
     }
+    with_nominal(model, robot)
 
     # faults and notes
     faults = []

@@ -327,7 +327,7 @@ def _corner_accuracy(log_dir: Path, run, n_frames: int = 24) -> dict:
 
 def run_study(out_dir: Path, progress=print, folds: int = 5, with_vio: bool = False) -> dict:
     from compensation.calibration.identification import CalibrationOptions, calibrate  # noqa: PLC0415
-    from compensation.commands.fuse import write_outputs  # noqa: PLC0415
+    from compensation.io.results import write_fusion_outputs  # noqa: PLC0415
     from compensation.fusion.program import FrontendSettings, FusionOptions, fuse, inputs_from_log  # noqa: PLC0415
     from compensation.cell.scenario import camera_setup, load_scenario, nominal_robot, scenarios_dir  # noqa: PLC0415
     from robots.transforms import xyz_rpy_to_transform  # noqa: PLC0415
@@ -356,7 +356,7 @@ def run_study(out_dir: Path, progress=print, folds: int = 5, with_vio: bool = Fa
                              progress=lambda m: progress("  fuse: " + m))
     t_inputs = time.perf_counter() - t0
     result = fuse(nominal, inputs, FusionOptions(folds=folds, progress=lambda m: progress("  fuse: " + m)), settings)
-    write_outputs(result, fused_dir, inputs.t0_ns)
+    write_fusion_outputs(result, fused_dir, inputs.t0_ns)
     calib = result.calibration
     solve_s = result.summary["solver"]["solve_seconds"]
     progress(f"fusion: layers {calib.layers}, solve {solve_s:.1f} s, front end {t_inputs:.0f} s "

@@ -1852,3 +1852,19 @@ class _Run:
         if isinstance(tt, dict) and "timeshift_cam_imu_s" in tt:
             out["time_offset_truth_s"] = float(tt["timeshift_cam_imu_s"])
         return out
+
+
+def ground_truth_metrics(log, result: VioResult) -> dict | None:
+    """ATE (SE(3)-aligned) and RPE of a run's supported IMU poses against the log's ground
+    truth (``state_groundtruth_estimate0``), the truth interpolated at the state times (it is
+    sampled at the IMU rate, the states are not on its stamps); None without a ground truth."""
+    from analysis.trajectory import ground_truth_metrics as metrics  # noqa: PLC0415
+
+    gt = log.groundtruth
+    if gt is None:
+        return None
+    ok = result.supported
+    out = metrics(log.time_s(gt.stamps_ns), gt.T_world_imu, result.t_s[ok], result.T_world_imu[ok])
+    if out is not None:
+        out["reference"] = "state_groundtruth_estimate0 interpolated at the estimate's state times (IMU clock)"
+    return out

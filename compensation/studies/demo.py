@@ -117,8 +117,7 @@ def drilling_errors(model, nominal, true, job_name: str, progress) -> dict:
 
 def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str], None] = print) -> dict:
     from compensation.calibration.identification import CalibrationOptions, calibrate  # noqa: PLC0415
-    from compensation.commands.calibrate import write_outputs as write_calibration  # noqa: PLC0415
-    from compensation.commands.fuse import write_outputs as write_fusion  # noqa: PLC0415
+    from compensation.io.results import write_calibration_outputs, write_fusion_outputs  # noqa: PLC0415
     from compensation.fusion.program import FrontendSettings, FusionOptions, fuse, inputs_from_log  # noqa: PLC0415
     from compensation.report import build_report  # noqa: PLC0415
     from compensation.cell.scenario import load_scenario, nominal_robot  # noqa: PLC0415
@@ -147,14 +146,14 @@ def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str],
     inputs = inputs_from_log(out / "calibration_run", settings, cache_dir=out / "fusion",
                              progress=lambda m: progress("  fuse: " + m))
     fused = fuse(nominal, inputs, FusionOptions(folds=folds, progress=lambda m: progress("  fuse: " + m)), settings)
-    write_fusion(fused, out / "fusion", inputs.t0_ns)
+    write_fusion_outputs(fused, out / "fusion", inputs.t0_ns)
     timings["fusion_s"] = time.perf_counter() - t0
 
     progress("[3/6] tracker calibration of the same stops")
     t0 = time.perf_counter()
     cal_data, _ = _measurements(out / "calibration_run")
     tracker = calibrate(nominal, cal_data, CalibrationOptions(folds=folds))
-    write_calibration(tracker, out / "tracker_calibration")
+    write_calibration_outputs(tracker, out / "tracker_calibration")
     timings["tracker_calibration_s"] = time.perf_counter() - t0
 
     progress("[4/6] held-out validation poses, measured by the tracker")
@@ -174,14 +173,11 @@ def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str],
     timings["drilling_s"] = time.perf_counter() - t0
 
     progress("[6/6] attribution and report")
-    from compensation.cli import main as cli_main  # noqa: PLC0415
+    from compensation.attribution import attribute_errors, write_attribution  # noqa: PLC0415
+    from compensation.io.measurements import read_measurements  # noqa: PLC0415
     save_robot(nominal, out / "nominal.yaml")
-    try:
-        cli_main(["attribute", "--model", str(out / "nominal.yaml"), "--measurements",
-                  str(out / "validation_run" / "measurements.csv"), "--out", str(out / "attribute")])
-    except SystemExit as exc:
-        if exc.code not in (0, None):
-            progress(f"  attribution failed (exit {exc.code})")
+    validation = read_measurements(out / "validation_run" / "measurements.csv", nominal.n_joints)
+    write_attribution(attribute_errors(nominal, validation, model_name="nominal.yaml"), out / "attribute")
     summary = {
         "demo": "the whole chain in the reference cell (compensate demo" + (" --quick)" if quick else ")"),
         "robot": nominal.name,

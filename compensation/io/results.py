@@ -1,0 +1,47 @@
+"""The result folders of a calibration (``compensate calibrate``) and of a camera + IMU
+fusion (``compensate fuse``): the calibrated model, its summary and its residuals, as the
+commands, the demo and the studies write them."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+from robots.description import save_robot
+from robots.io import atomic_write_csv, atomic_write_json
+
+from compensation.io.tum import write_covariance, write_tum
+
+
+def write_calibration_outputs(result, out_dir: Path) -> list[str]:
+    """model.yaml, calibration.json and residuals.csv of a CalibrationResult in out_dir, each atomically."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_robot(result.robot, out_dir / "model.yaml")
+    atomic_write_json(out_dir / "calibration.json", result.summary)
+    atomic_write_csv(pd.DataFrame(result.residual_table()), out_dir / "residuals.csv", float_format="%.6f")
+    return ["model.yaml", "calibration.json", "residuals.csv"]
+
+
+def write_fusion_outputs(result, out_dir: Path, log_t0_ns: int = 0) -> list[str]:
+    """model.yaml, fusion.json, residuals.csv, corrected_poses.tum (+ covariance) of a
+    FusionResult in out_dir, each atomically."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_robot(result.robot, out_dir / "model.yaml")
+    atomic_write_json(out_dir / "fusion.json", result.summary)
+    atomic_write_csv(pd.DataFrame(result.residual_table()), out_dir / "residuals.csv", float_format="%.6f")
+    files = ["model.yaml", "fusion.json", "residuals.csv"]
+    tr = result.trajectory
+    if tr is not None:
+        t = tr.t + log_t0_ns * 1e-9
+        write_tum(out_dir / "corrected_poses.tum", t, tr.T_tool_fused, comments=(
+            "compensate fuse: the fused tool pose (model.yaml's tool frame) at every camera frame, in the boards' "
+            "frame of the log", "t: the frame's time on the encoder / IMU clock (camera stamp - the estimated time "
+            "offset), s since 1970", f"camera source: {tr.camera_source}; frames with a camera pose: "
+            f"{int(tr.has_camera.sum())} of {len(t)} (the others: the model alone)"))
+        write_tum(out_dir / "corrected_camera_poses.tum", t, tr.T_cam_fused, comments=(
+            "compensate fuse: the fused camera pose (the frame the VIO and the boards measure), same times",))
+        write_covariance(out_dir / "corrected_camera_poses_cov.csv", t, tr.cov_fused)
+        files += ["corrected_poses.tum", "corrected_camera_poses.tum", "corrected_camera_poses_cov.csv"]
+    return files
