@@ -17,6 +17,7 @@ import numpy as np
 import yaml
 
 from robots.transforms import xyz_rpy_to_transform, transform_to_xyz_rpy
+from robots.schema import Fields, load_document
 
 
 class DescriptionError(ValueError):
@@ -124,26 +125,12 @@ def bundled_path(name: str) -> Path:
 
 def load_robot(name_or_path: str | Path) -> Robot:
     """Load a bundled robot by name, or any description / calibrated model YAML by path."""
-    text = str(name_or_path)
-    path = Path(text)
-    if not path.exists():
-        if text in bundled_names():
-            path = bundled_path(text)
-        else:
-            raise DescriptionError(
-                f"{text}: no such file and no bundled robot of that name "
-                f"(bundled: {', '.join(bundled_names())})")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise DescriptionError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    return parse_robot(data, str(path))
+    data, origin = load_document(name_or_path, bundled_names, bundled_path, DescriptionError, "robot")
+    return parse_robot(data, origin)
 
 
 def parse_robot(data: Any, origin: str = "<memory>") -> Robot:
-    def fail(where: str, why: str):
-        raise DescriptionError(f"{origin}: {where}: {why}")
-
+    fail = Fields(origin, DescriptionError)
     if not isinstance(data, dict):
         fail("top level", "expected a mapping of keys (name, convention, units, joints, ...)")
     for key in REQUIRED_TOP:
@@ -183,18 +170,11 @@ def parse_robot(data: Any, origin: str = "<memory>") -> Robot:
                 fail(f"{where}.{k}", f"unknown field (allowed: {', '.join(JOINT_REQUIRED + JOINT_OPTIONAL)})")
         for k in JOINT_REQUIRED + ("beta", "max_velocity", "max_acceleration", "mass", "radius"):
             if k in row:
-                value = row[k]
-                if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-                    fail(f"{where}.{k}", f"expected a finite number, got {value!r}")
-                cols[k][i] = float(value)
+                cols[k][i] = fail.number(row[k], f"{where}.{k}", what="a finite number")
                 if k in has:
                     has[k] = True
         if "com" in row:
-            value = row["com"]
-            if not (isinstance(value, list) and len(value) == 3
-                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
-                fail(f"{where}.com", f"expected [x, y, z], got {value!r}")
-            com[i] = np.asarray(value, dtype=float) * L
+            com[i] = fail.vector(row["com"], 3, f"{where}.com", what="[x, y, z]") * L
             has["com"] = True
         if cols["min"][i] > cols["max"][i]:
             fail(f"{where}.min", f"min {cols['min'][i]:g} is greater than max {cols['max'][i]:g}")
@@ -213,15 +193,9 @@ def parse_robot(data: Any, origin: str = "<memory>") -> Robot:
         p = data["payload"]
         if not isinstance(p, dict) or set(p) - {"mass", "com"}:
             fail("payload", "expected {mass: kg, com: [x, y, z]}")
-        mass = p.get("mass", 0.0)
-        if isinstance(mass, bool) or not isinstance(mass, (int, float)) or not np.isfinite(mass) or mass < 0:
-            fail("payload.mass", f"expected a non-negative number of kg, got {mass!r}")
-        payload_mass = float(mass)
-        com_value = p.get("com", [0, 0, 0])
-        if not (isinstance(com_value, list) and len(com_value) == 3
-                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in com_value)):
-            fail("payload.com", f"expected [x, y, z], got {com_value!r}")
-        payload_com = np.asarray(com_value, dtype=float) * L
+        payload_mass = fail.number(p.get("mass", 0.0), "payload.mass", minimum=0.0,
+                                   what="a non-negative number of kg")
+        payload_com = fail.vector(p.get("com", [0, 0, 0]), 3, "payload.com", what="[x, y, z]") * L
 
     rep = data.get("repeatability_mm", 0.0)
     if not isinstance(rep, (int, float)) or rep < 0:

@@ -49,10 +49,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from robots.description import DescriptionError, Robot
 from robots.transforms import make_transform, rot_x, rot_y, rot_z, trans, transform_to_xyz_rpy, xyz_rpy_to_transform
+from robots.schema import Fields, load_document
 
 # --------------------------------------------------------------------------------------
 # Chain geometry from the DH table
@@ -372,29 +372,16 @@ def load_cell(cell: str | Path | dict | Cell | None = "reference_cell") -> Cell 
         return cell
     if isinstance(cell, dict):
         return parse_cell(cell)
-    text = str(cell)
-    path = Path(text)
-    if not path.exists():
-        if text not in bundled_cells():
-            raise CellError(f"{text}: no such file and no bundled cell of that name "
-                            f"(bundled: {', '.join(bundled_cells())})")
-        path = Path(str(resources.files("robots").joinpath("cells", f"{text}.yaml")))
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise CellError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    return parse_cell(data, str(path))
+    data, origin = load_document(cell, bundled_cells, lambda name: Path(str(resources.files("robots").joinpath(
+        "cells", f"{name}.yaml"))), CellError, "cell")
+    return parse_cell(data, origin)
 
 
 def parse_cell(data: Any, origin: str = "<memory>") -> Cell:
-    def fail(where, why):
-        raise CellError(f"{origin}: {where}: {why}")
+    fail = Fields(origin, CellError)
 
     def numbers(value, count, where):
-        if not (isinstance(value, list) and len(value) == count
-                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in value)):
-            fail(where, f"expected a list of {count} finite numbers, got {value!r}")
-        return np.asarray(value, dtype=float)
+        return fail.vector(value, count, where, what=f"a list of {count} finite numbers")
 
     def color(value, where, default):
         if value is None:

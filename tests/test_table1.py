@@ -3,7 +3,6 @@ windows from the encoders, the moves and the table, a quick end-to-end run, and 
 nine-repetition study (slow)."""
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import numpy as np
@@ -15,7 +14,6 @@ from compensation.studies.table1 import (TABLE_COLUMNS, Table1Options, average_s
                                          run_study, stop_windows, table1_scenario, table_frame)
 from robots.transforms import make_transform, rotvec_to_matrix
 
-HAS_VIO = importlib.util.find_spec("compensation.vio.estimator") is not None
 
 
 def _stream():
@@ -109,7 +107,6 @@ def test_quick_study_camera_only_baseline(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not HAS_VIO, reason="compensation.vio.estimator is not there yet")
 def test_quick_study_vio(tmp_path):
     """The quick run with the VIO: every frame rendered (about 1000) and detected, then the
     estimator: 2-4 minutes here, so with the slow studies."""
@@ -131,7 +128,7 @@ def test_bad_input(tmp_path):
 @pytest.mark.slow
 def test_full_table1_study(tmp_path):
     """The paper's experiment: 10 stops x 9 repetitions; target mean absolute error <= 0.10 mm."""
-    est = ("vio", "pnp") if HAS_VIO else ("pnp",)
+    est = ("vio", "pnp")
     report = run_study(tmp_path / "t1", Table1Options(estimators=est))
     table = pd.read_csv(tmp_path / "t1" / "table1.csv")
     assert len(table) == 10 and table.iloc[-1]["experiment"] == "Ave."

@@ -68,10 +68,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from robots.description import Robot
 from robots.transforms import make_transform, trans, xyz_rpy_to_transform
+from robots.schema import Fields, load_document
 
 KINDS = ("drilling", "milling", "line")
 TOP_KEYS = ("name", "kind", "description", "units", "workpiece", "tool", "seed_deg", "tool_x", "robots",
@@ -158,59 +158,15 @@ def bundled_job_path(name: str) -> Path:
 
 def load_job(name_or_path: str | Path) -> Job:
     """A job by path, or a bundled job by name (``compensate plan --job plate_drilling``)."""
-    text = str(name_or_path)
-    path = Path(text)
-    if not path.exists():
-        if text in bundled_jobs():
-            path = bundled_job_path(text)
-        else:
-            raise JobError(f"{text}: no such file and no bundled job of that name (bundled: {', '.join(bundled_jobs())})")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise JobError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    return parse_job(data, str(path))
+    data, origin = load_document(name_or_path, bundled_jobs, bundled_job_path, JobError, "job")
+    return parse_job(data, origin)
 
 
 def parse_job(data: Any, origin: str = "<memory>") -> Job:
     """Validate a job's YAML content; every error is one line naming origin and field."""
 
-    def fail(where, why):
-        raise JobError(f"{origin}: {where}: {why}")
-
-    def number(value, where, *, positive=False, minimum=None, integer=False):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-            fail(where, f"expected a number, got {value!r}")
-        if positive and value <= 0:
-            fail(where, f"must be positive, got {value!r}")
-        if minimum is not None and value < minimum:
-            fail(where, f"must be at least {minimum}, got {value!r}")
-        if integer and int(value) != value:
-            fail(where, f"expected a whole number, got {value!r}")
-        return float(value)
-
-    def vector(value, n, where):
-        if not (isinstance(value, (list, tuple)) and len(value) == n
-                and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in value)):
-            fail(where, f"expected a list of {n} numbers, got {value!r}")
-        return np.asarray(value, dtype=float)
-
-    def unit(value, where):
-        v = vector(value, 3, where)
-        norm = np.linalg.norm(v)
-        if norm < 1e-9:
-            fail(where, "must not be the zero vector")
-        return v / norm
-
-    def mapping(value, where, keys):
-        if value is None:
-            return {}
-        if not isinstance(value, dict):
-            fail(where, f"expected a mapping with keys {', '.join(keys)}")
-        for k in value:
-            if k not in keys:
-                fail(f"{where}.{k}", f"unknown key (allowed: {', '.join(keys)})")
-        return value
+    fail = Fields(origin, JobError)
+    number, vector, unit, mapping = fail.number, fail.vector, fail.unit_vector, fail.mapping
 
     def placement(value, where):
         p = mapping(value, where, WORKPIECE_KEYS)

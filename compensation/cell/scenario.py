@@ -73,6 +73,7 @@ import yaml
 
 from robots.description import DescriptionError, Robot, bundled_names, load_robot, robot_to_dict
 from robots.error_model import error_terms_of, with_error_terms
+from robots.schema import Fields, load_document
 from robots.io import TableError, atomic_write_csv, atomic_write_text, joint_angles, read_table
 from robots.kinematics import inverse_kinematics, tool_pose
 from robots.transforms import invert_transform, make_transform, xyz_rpy_to_transform
@@ -207,36 +208,6 @@ class Scenario:
 # loading and validation
 
 
-def _number(value, where: str, fail, *, minimum=None, positive=False, integer=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        fail(where, f"expected a number, got {value!r}")
-    if integer and int(value) != value:
-        fail(where, f"expected a whole number, got {value!r}")
-    if positive and value <= 0:
-        fail(where, f"must be positive, got {value!r}")
-    if minimum is not None and value < minimum:
-        fail(where, f"must be at least {minimum}, got {value!r}")
-    return int(value) if integer else float(value)
-
-
-def _vector(value, n, where, fail) -> list[float]:
-    if not isinstance(value, (list, tuple)) or len(value) != n or not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in value):
-        fail(where, f"expected a list of {n} numbers, got {value!r}")
-    return [float(v) for v in value]
-
-
-def _mapping(value, where, fail, keys) -> dict:
-    if value is None:
-        return {}
-    if not isinstance(value, dict):
-        fail(where, f"expected a mapping with keys among {', '.join(keys)}")
-    for k in value:
-        if k not in keys:
-            fail(f"{where}.{k}", f"unknown key (allowed: {', '.join(keys)})")
-    return value
-
-
 def _resolve_path(text: str, base_dir: Path | None) -> Path:
     p = Path(text)
     if not p.is_absolute() and base_dir is not None and (base_dir / p).exists():
@@ -257,21 +228,13 @@ def bundled_scenarios() -> list[str]:
 def load_scenario(path: str | Path) -> Scenario:
     """Load and validate a scenario YAML (a path, or a bundled scenario's name);
     errors name the file and the field."""
-    path = Path(path)
-    if not path.exists() and str(path) in bundled_scenarios():
-        path = scenarios_dir() / f"{path}.yaml"
-    if not path.exists():
-        raise ScenarioError(f"{path}: no such scenario file (bundled: {', '.join(bundled_scenarios())})")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ScenarioError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    return parse_scenario(data, str(path), base_dir=path.parent.resolve())
+    data, origin = load_document(path, bundled_scenarios, lambda name: scenarios_dir() / f"{name}.yaml",
+                                 ScenarioError, "scenario")
+    return parse_scenario(data, origin, base_dir=Path(origin).parent.resolve())
 
 
 def parse_scenario(data: Any, origin: str = "<memory>", base_dir: Path | None = None) -> Scenario:
-    def fail(where, why):
-        raise ScenarioError(f"{origin}: {where}: {why}")
+    fail = Fields(origin, ScenarioError)
 
     if not isinstance(data, dict):
         fail("top level", "expected a mapping (robot, seed, errors, poses, program, ...)")
@@ -294,27 +257,27 @@ def parse_scenario(data: Any, origin: str = "<memory>", base_dir: Path | None = 
     sc = Scenario(robot=robot, robot_path=robot_path, origin=origin)
     sc.name = str(data.get("name", Path(origin).stem if origin != "<memory>" else "run"))
     sc.description = str(data.get("description", "") or "")
-    sc.seed = _number(data.get("seed", 1), "seed", fail, minimum=0, integer=True)
+    sc.seed = fail.number(data.get("seed", 1), "seed", minimum=0, integer=True)
 
-    errors = _mapping(data.get("errors"), "errors", fail, ("seed", "sources"))
-    sc.errors_seed = _number(errors.get("seed", sc.seed), "errors.seed", fail, minimum=0, integer=True)
+    errors = fail.mapping(data.get("errors"), "errors", ("seed", "sources"))
+    sc.errors_seed = fail.number(errors.get("seed", sc.seed), "errors.seed", minimum=0, integer=True)
     try:
         sc.sources = ErrorSources.from_dict(errors.get("sources"), "errors.sources")
     except ErrorSourcesError as exc:
         raise ScenarioError(f"{origin}: {exc}") from None
 
-    tool = _mapping(data.get("tool"), "tool", fail, ("xyz_mm", "rpy_deg"))
+    tool = fail.mapping(data.get("tool"), "tool", ("xyz_mm", "rpy_deg"))
     if "xyz_mm" in tool:
-        sc.tool_xyz_mm = _vector(tool["xyz_mm"], 3, "tool.xyz_mm", fail)
+        sc.tool_xyz_mm = fail.vector(tool["xyz_mm"], 3, "tool.xyz_mm").tolist()
     if "rpy_deg" in tool:
-        sc.tool_rpy_deg = _vector(tool["rpy_deg"], 3, "tool.rpy_deg", fail)
+        sc.tool_rpy_deg = fail.vector(tool["rpy_deg"], 3, "tool.rpy_deg").tolist()
     targets = data.get("targets") or {}
     if not isinstance(targets, dict):
         fail("targets", "expected a mapping {name: [x, y, z] mm}")
     for name, xyz in targets.items():
         if str(name) == "tool":
             fail(f"targets.{name}", "the name 'tool' is the tool point itself; pick another")
-        sc.targets[str(name)] = _vector(xyz, 3, f"targets.{name}", fail)
+        sc.targets[str(name)] = fail.vector(xyz, 3, f"targets.{name}").tolist()
 
     try:
         sc.tracker = TrackerModel.from_dict(data.get("tracker"), "tracker")
@@ -322,15 +285,15 @@ def parse_scenario(data: Any, origin: str = "<memory>", base_dir: Path | None = 
     except ValueError as exc:
         raise ScenarioError(f"{origin}: {exc}") from None
 
-    clock = _mapping(data.get("clock"), "clock", fail, ("max_offset_ms",))
+    clock = fail.mapping(data.get("clock"), "clock", ("max_offset_ms",))
     if "max_offset_ms" in clock:
-        sc.max_clock_offset_s = _number(clock["max_offset_ms"], "clock.max_offset_ms", fail, minimum=0) * 1e-3
+        sc.max_clock_offset_s = fail.number(clock["max_offset_ms"], "clock.max_offset_ms", minimum=0) * 1e-3
 
     sc.program = _parse_program(data.get("program"), fail)
     sc.poses = _parse_poses(data.get("poses"), sc.seed, fail, base_dir)
     for key, keys in (("camera", CAMERA_KEYS), ("imu", IMU_KEYS)):
         if data.get(key) is not None:
-            _mapping(data[key], key, fail, keys)
+            fail.mapping(data[key], key, keys)
     if data.get("boards") is not None and data["boards"] != "default" and not isinstance(data["boards"], list):
         fail("boards", "expected 'default' or a list of boards (compensation.vision.boards dicts, base frame)")
     for key in ("camera", "imu", "boards"):
@@ -340,17 +303,17 @@ def parse_scenario(data: Any, origin: str = "<memory>", base_dir: Path | None = 
 
 
 def _parse_program(value, fail) -> ProgramSpec:
-    p = _mapping(value, "program", fail, PROGRAM_KEYS)
+    p = fail.mapping(value, "program", PROGRAM_KEYS)
     out = ProgramSpec()
     for key in ("dwell_s", "settle_s", "lead_in_s", "tail_s"):
         if key in p:
-            setattr(out, key, _number(p[key], f"program.{key}", fail, minimum=0))
+            setattr(out, key, fail.number(p[key], f"program.{key}", minimum=0))
     if "speed" in p:
-        out.speed = _number(p["speed"], "program.speed", fail, positive=True)
+        out.speed = fail.number(p["speed"], "program.speed", positive=True)
         if out.speed > 1:
             fail("program.speed", f"a fraction of the joints' limits in (0, 1], got {out.speed}")
     if "repetitions" in p:
-        out.repetitions = _number(p["repetitions"], "program.repetitions", fail, minimum=1, integer=True)
+        out.repetitions = fail.number(p["repetitions"], "program.repetitions", minimum=1, integer=True)
     if "start" in p:
         s = p["start"]
         if s != "first" and not (isinstance(s, list) and all(isinstance(v, (int, float)) for v in s)):
@@ -372,21 +335,21 @@ def _parse_poses(value, seed, fail, base_dir) -> PoseSpec:
             fail(f"poses.{k}", f"unknown key for kind {kind} (allowed: {', '.join(POSE_KEYS[kind])})")
     spec = PoseSpec(kind=kind, seed=seed)
     if "n" in value:
-        spec.n = _number(value["n"], "poses.n", fail, minimum=1, integer=True)
+        spec.n = fail.number(value["n"], "poses.n", minimum=1, integer=True)
     elif kind == "line":
         spec.n = 10
     elif kind == "file":
         spec.n = None  # every row of the file
     if "seed" in value:
-        spec.seed = _number(value["seed"], "poses.seed", fail, minimum=0, integer=True)
+        spec.seed = fail.number(value["seed"], "poses.seed", minimum=0, integer=True)
     if kind == "random":
         for key in ("joint_margin_deg", "exclude_min_deg", "joint_abs_max_deg"):
             if key in value:
-                setattr(spec, key, _number(value[key], f"poses.{key}", fail, minimum=0))
+                setattr(spec, key, fail.number(value[key], f"poses.{key}", minimum=0))
         if value.get("min_height_mm") is not None:
-            spec.min_height_mm = _number(value["min_height_mm"], "poses.min_height_mm", fail)
+            spec.min_height_mm = fail.number(value["min_height_mm"], "poses.min_height_mm")
         if value.get("max_attempts") is not None:
-            spec.max_attempts = _number(value["max_attempts"], "poses.max_attempts", fail, minimum=1, integer=True)
+            spec.max_attempts = fail.number(value["max_attempts"], "poses.max_attempts", minimum=1, integer=True)
         for key in ("facing_tracker", "collision"):
             if key in value:
                 if not isinstance(value[key], bool):
@@ -421,12 +384,12 @@ def _parse_poses(value, seed, fail, base_dir) -> PoseSpec:
             fail("poses.start_deg", f"expected a list of joint angles in deg, got {s!r}")
         spec.start_deg = [float(v) for v in s]
         if "direction" in value:
-            d = _vector(value["direction"], 3, "poses.direction", fail)
+            d = fail.vector(value["direction"], 3, "poses.direction").tolist()
             if np.linalg.norm(d) == 0:
                 fail("poses.direction", "must not be the zero vector")
             spec.direction = d
         if "spacing_mm" in value:
-            spec.spacing_mm = _number(value["spacing_mm"], "poses.spacing_mm", fail)
+            spec.spacing_mm = fail.number(value["spacing_mm"], "poses.spacing_mm")
     else:
         if "path" not in value:
             fail("poses.path", "kind file needs the path of a joints CSV (q1_deg ...)")
@@ -795,14 +758,8 @@ def simulate_tracker_run(scenario: Scenario, out_dir: str | Path, progress: Call
     return RunResult(out_dir=out, run=run, files=files, seconds=time.perf_counter() - start)
 
 
-def camera_modules_available() -> bool:
-    """True when the camera helper's simulator (camera, imu, euroc modules) is installed."""
-    import importlib.util  # noqa: PLC0415
-    return all(importlib.util.find_spec(f"compensation.sensors.{m}") is not None for m in ("camera", "imu", "euroc"))
-
-
 # ------------------------------------------------------------------------------------
-# camera + IMU log (compensation.vision.camera, imu, euroc)
+# camera + IMU log (cell.renderer, cell.imu, io.euroc)
 
 DEFAULT_CAMERA_MOUNT = {"xyz_mm": [0.0, 80.0, 50.0], "rpy_deg": [0.0, 0.0, 0.0]}  # optical axis along flange z
 DEFAULT_IMU_MOUNT = {"xyz_mm": [0.0, 60.0, 20.0], "rpy_deg": [0.0, 0.0, 0.0]}
@@ -979,18 +936,13 @@ def simulate_camera_log(run: CellRun, out_dir: str | Path, progress: Callable[[s
 def simulate_run(scenario: Scenario, out_dir: str | Path, camera: bool = True,
                  progress: Callable[[str], None] | None = None) -> RunResult:
     """The whole run: tracker + encoders (+ the camera and IMU EuRoC log when the scenario
-    has a camera section, camera is True and the camera simulator is installed)."""
-    say = progress or (lambda _msg: None)
+    has a camera section and camera is True)."""
     result = simulate_tracker_run(scenario, out_dir, progress)
     if not camera:
         result.camera = "skipped (--no-camera)"
         return result
     if scenario.camera is None:
         result.camera = "skipped: the scenario has no camera section"
-        return result
-    if not camera_modules_available():
-        result.camera = "skipped: the camera/IMU simulator (compensation.vision.camera, imu, euroc) is not installed"
-        say(f"camera: {result.camera}")
         return result
     start = time.perf_counter()
     result.files += simulate_camera_log(result.run, out_dir, progress)

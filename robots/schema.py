@@ -1,0 +1,94 @@
+"""Checks of the YAML documents users write (robot descriptions, cells, jobs, scenarios,
+boards): one home for "a finite number here, three numbers there, only these keys", each
+failure one line naming the file and the field, raised as the document's own error type.
+
+    f = Fields("cell.yaml", CellError)
+    rows = f.number(value, "grid.rows", positive=True, integer=True)
+    f.fail("frame", "'x' is not one of shoulder, base")    # CellError("cell.yaml: frame: ...")
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+import yaml
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and bool(np.isfinite(value))
+
+
+class Fields:
+    """Field checks of one document (``origin``: its file name); failures raise ``error``."""
+
+    def __init__(self, origin: str, error: type[Exception] = ValueError):
+        self.origin = origin
+        self.error = error
+
+    def fail(self, where: str, why: str) -> NoReturn:
+        raise self.error(f"{self.origin}: {where}: {why}")
+
+    __call__ = fail  # a Fields is also the document's fail(where, why)
+
+    def number(self, value, where: str, *, positive: bool = False, minimum: float | None = None,
+               integer: bool = False, what: str = "a number"):
+        """A finite number (an int with ``integer``), optionally positive or >= minimum."""
+        if not _is_number(value):
+            self.fail(where, f"expected {what}, got {value!r}")
+        if integer and int(value) != value:
+            self.fail(where, f"expected a whole number, got {value!r}")
+        if positive and value <= 0:
+            self.fail(where, f"must be positive, got {value!r}")
+        if minimum is not None and value < minimum:
+            self.fail(where, f"must be at least {minimum}, got {value!r}")
+        return int(value) if integer else float(value)
+
+    def vector(self, value, n: int, where: str, what: str | None = None) -> np.ndarray:
+        """A list of n finite numbers, as a float array."""
+        if not (isinstance(value, (list, tuple)) and len(value) == n and all(_is_number(v) for v in value)):
+            self.fail(where, f"expected {what or f'a list of {n} numbers'}, got {value!r}")
+        return np.asarray(value, dtype=float)
+
+    def unit_vector(self, value, where: str) -> np.ndarray:
+        """Three numbers, not all zero, normalised."""
+        v = self.vector(value, 3, where)
+        norm = np.linalg.norm(v)
+        if norm < 1e-9:
+            self.fail(where, "must not be the zero vector")
+        return v / norm
+
+    def mapping(self, value, where: str, keys: Iterable[str], required: Iterable[str] = ()) -> dict:
+        """A mapping with keys among ``keys`` (None: an empty one), the ``required`` ones present."""
+        keys = tuple(keys)
+        if value is None:
+            value = {}
+        if not isinstance(value, dict):
+            self.fail(where, f"expected a mapping with keys among {', '.join(keys)}")
+        for k in value:
+            if k not in keys:
+                self.fail(f"{where}.{k}" if where else str(k), f"unknown key (allowed: {', '.join(keys)})")
+        for k in required:
+            if k not in value:
+                self.fail(f"{where}.{k}" if where else str(k), "missing required key")
+        return value
+
+
+def load_document(name_or_path: str | Path, bundled_names: Callable[[], list[str]],
+                  bundled_path: Callable[[str], Path], error: type[Exception], what: str) -> tuple[Any, str]:
+    """(parsed YAML, its origin) of a file, or of a bundled document of that name. Safe
+    loading only (no Python objects); a missing file or bad YAML raises ``error`` in one line."""
+    text = str(name_or_path)
+    path = Path(text)
+    if not path.exists():
+        names = bundled_names()
+        if text not in names:
+            raise error(f"{text}: no such file and no bundled {what} of that name (bundled: {', '.join(names)})")
+        path = bundled_path(text)
+    try:
+        return yaml.safe_load(path.read_text()), str(path)
+    except yaml.YAMLError as exc:
+        raise error(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot be read ({exc})") from None
