@@ -14,7 +14,7 @@ per parameter):
 - backlash of controller axis i: ``Jc_i(q) s_i`` with ``Jc_i`` the controller-space
   Jacobian column and ``s_i`` = +1 / -1 the direction the axis last moved (the axis sits
   ``h_i`` off when it arrived moving up and ``-h_i`` moving down; a dead band of width w
-  whose joint lags behind its motion, as in robots/true_robot.py, has h_i = -w / 2).
+  whose joint lags behind its motion, as in the play operator of robots/error_model.py, has h_i = -w / 2).
 
 ``attribute(model, reference, q)`` multiplies the columns by the parameter deviation
 between two models (calibrated minus nominal, truth minus nominal) and gives each
