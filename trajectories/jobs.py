@@ -162,94 +162,100 @@ def load_job(name_or_path: str | Path) -> Job:
     return parse_job(data, origin)
 
 
-def parse_job(data: Any, origin: str = "<memory>") -> Job:
-    """Validate a job's YAML content; every error is one line naming origin and field."""
+def _placement(f: Fields, value, where: str) -> Placement:
+    p = f.mapping(value, where, WORKPIECE_KEYS)
+    out = Placement()
+    if "relative_to" in p:
+        if not isinstance(p["relative_to"], str) or not p["relative_to"]:
+            f.fail(f"{where}.relative_to", f"expected the name of a cell object or 'cell', got {p['relative_to']!r}")
+        out.relative_to = p["relative_to"]
+    if "xyz" in p:
+        out.xyz = f.vector(p["xyz"], 3, f"{where}.xyz") * MM
+    if "rpy" in p:
+        out.rpy = np.deg2rad(f.vector(p["rpy"], 3, f"{where}.rpy"))
+    return out
 
-    fail = Fields(origin, JobError)
-    number, vector, unit, mapping = fail.number, fail.vector, fail.unit_vector, fail.mapping
 
-    def placement(value, where):
-        p = mapping(value, where, WORKPIECE_KEYS)
-        out = Placement()
-        if "relative_to" in p:
-            if not isinstance(p["relative_to"], str) or not p["relative_to"]:
-                fail(f"{where}.relative_to", f"expected the name of a cell object or 'cell', got {p['relative_to']!r}")
-            out.relative_to = p["relative_to"]
-        if "xyz" in p:
-            out.xyz = vector(p["xyz"], 3, f"{where}.xyz") * MM
-        if "rpy" in p:
-            out.rpy = np.deg2rad(vector(p["rpy"], 3, f"{where}.rpy"))
-        return out
+def _tool(f: Fields, value, where: str) -> np.ndarray:
+    t = f.mapping(value, where, ("xyz", "rpy"))
+    return xyz_rpy_to_transform(f.vector(t.get("xyz", [0, 0, 0]), 3, f"{where}.xyz") * MM,
+                                np.deg2rad(f.vector(t.get("rpy", [0, 0, 0]), 3, f"{where}.rpy")))
 
-    def tool(value, where):
-        t = mapping(value, where, ("xyz", "rpy"))
-        return xyz_rpy_to_transform(vector(t.get("xyz", [0, 0, 0]), 3, f"{where}.xyz") * MM,
-                                    np.deg2rad(vector(t.get("rpy", [0, 0, 0]), 3, f"{where}.rpy")))
 
-    def seed(value, where):
-        if not (isinstance(value, list) and value and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                          for v in value)):
-            fail(where, f"expected a list of joint angles in deg, got {value!r}")
-        return np.deg2rad(np.asarray(value, dtype=float))
+def _seed(f: Fields, value, where: str) -> np.ndarray:
+    if not (isinstance(value, list) and value and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                      for v in value)):
+        f.fail(where, f"expected a list of joint angles in deg, got {value!r}")
+    return np.deg2rad(np.asarray(value, dtype=float))
 
-    if not isinstance(data, dict):
-        fail("top level", f"expected a mapping (name, kind, workpiece, {' | '.join(KINDS)} ...)")
-    for key in data:
-        if key not in TOP_KEYS:
-            fail(key, f"unknown key (allowed: {', '.join(TOP_KEYS)})")
-    for key in ("name", "kind"):
-        if key not in data:
-            fail(key, "missing required key")
-    kind = data["kind"]
-    if kind not in KINDS:
-        fail("kind", f"'{kind}' is not one of {', '.join(KINDS)}")
-    if kind not in data:
-        fail(kind, f"missing: a {kind} job needs its '{kind}:' block")
-    for other in KINDS:
-        if other != kind and other in data:
-            fail(other, f"a {kind} job has no '{other}:' block")
-    units = mapping(data.get("units"), "units", ("length", "angle"))
-    if units and (units.get("length", "mm") != "mm" or units.get("angle", "deg") != "deg"):
-        fail("units", "jobs are written in mm and deg: expected {length: mm, angle: deg}")
 
-    job = Job(name=str(data["name"]), kind=kind, description=str(data.get("description", "") or ""), path=origin)
-    job.placement = placement(data.get("workpiece"), "workpiece")
-    if data.get("tool") is not None:
-        job.tool = tool(data["tool"], "tool")
-    if data.get("seed_deg") is not None:
-        job.seed = seed(data["seed_deg"], "seed_deg")
-    if data.get("tool_x") is not None:
-        job.tool_x = unit(data["tool_x"], "tool_x")
-    if "approach_speed" in data:
-        job.approach_speed = number(data["approach_speed"], "approach_speed", positive=True) * MM
-    if "tool_allowance" in data:
-        job.tool_allowance = number(data["tool_allowance"], "tool_allowance", minimum=0) * MM
-    robots = mapping(data.get("robots"), "robots", list((data.get("robots") or {}).keys()))
-    for name, spec in robots.items():
+def _robot_overrides(f: Fields, value) -> dict[str, dict]:
+    """The per-robot ``robots:`` block: workpiece, tool, seed and tool_x of each robot."""
+    out = {}
+    for name, spec in f.mapping(value, "robots", list((value or {}).keys())).items():
         where = f"robots.{name}"
-        spec = mapping(spec, where, ROBOT_KEYS)
+        spec = f.mapping(spec, where, ROBOT_KEYS)
         parsed = {}
         if "workpiece" in spec:
-            parsed["workpiece"] = placement(spec["workpiece"], f"{where}.workpiece")
+            parsed["workpiece"] = _placement(f, spec["workpiece"], f"{where}.workpiece")
         if "tool" in spec:
-            parsed["tool"] = tool(spec["tool"], f"{where}.tool")
+            parsed["tool"] = _tool(f, spec["tool"], f"{where}.tool")
         if "seed_deg" in spec:
-            parsed["seed_deg"] = seed(spec["seed_deg"], f"{where}.seed_deg")
+            parsed["seed_deg"] = _seed(f, spec["seed_deg"], f"{where}.seed_deg")
         if "tool_x" in spec:
-            parsed["tool_x"] = unit(spec["tool_x"], f"{where}.tool_x")
-        job.robots[str(name)] = parsed
+            parsed["tool_x"] = f.unit_vector(spec["tool_x"], f"{where}.tool_x")
+        out[str(name)] = parsed
+    return out
 
-    block = mapping(data[kind], kind, BLOCK_KEYS[kind])
-    helpers = dict(fail=fail, number=number, vector=vector, unit=unit, mapping=mapping)
-    if kind == "drilling":
-        job.segments, job.params = _drilling(block, job, **helpers)
-    elif kind == "milling":
-        job.segments, job.params = _milling(block, job, **helpers)
-    else:
-        job.segments, job.params = _line(block, job, **helpers)
+
+def _job_kind(f: Fields, data) -> str:
+    """The job's kind, checked against its blocks (exactly the one block of its kind)."""
+    if not isinstance(data, dict):
+        f.fail("top level", f"expected a mapping (name, kind, workpiece, {' | '.join(KINDS)} ...)")
+    for key in data:
+        if key not in TOP_KEYS:
+            f.fail(key, f"unknown key (allowed: {', '.join(TOP_KEYS)})")
+    for key in ("name", "kind"):
+        if key not in data:
+            f.fail(key, "missing required key")
+    kind = data["kind"]
+    if kind not in KINDS:
+        f.fail("kind", f"'{kind}' is not one of {', '.join(KINDS)}")
+    if kind not in data:
+        f.fail(kind, f"missing: a {kind} job needs its '{kind}:' block")
+    for other in KINDS:
+        if other != kind and other in data:
+            f.fail(other, f"a {kind} job has no '{other}:' block")
+    units = f.mapping(data.get("units"), "units", ("length", "angle"))
+    if units and (units.get("length", "mm") != "mm" or units.get("angle", "deg") != "deg"):
+        f.fail("units", "jobs are written in mm and deg: expected {length: mm, angle: deg}")
+    return kind
+
+
+def parse_job(data: Any, origin: str = "<memory>") -> Job:
+    """Validate a job's YAML content; every error is one line naming origin and field."""
+    f = Fields(origin, JobError)
+    kind = _job_kind(f, data)
+    job = Job(name=str(data["name"]), kind=kind, description=str(data.get("description", "") or ""), path=origin)
+    job.placement = _placement(f, data.get("workpiece"), "workpiece")
+    if data.get("tool") is not None:
+        job.tool = _tool(f, data["tool"], "tool")
+    if data.get("seed_deg") is not None:
+        job.seed = _seed(f, data["seed_deg"], "seed_deg")
+    if data.get("tool_x") is not None:
+        job.tool_x = f.unit_vector(data["tool_x"], "tool_x")
+    if "approach_speed" in data:
+        job.approach_speed = f.number(data["approach_speed"], "approach_speed", positive=True) * MM
+    if "tool_allowance" in data:
+        job.tool_allowance = f.number(data["tool_allowance"], "tool_allowance", minimum=0) * MM
+    job.robots = _robot_overrides(f, data.get("robots"))
+
+    block = f.mapping(data[kind], kind, BLOCK_KEYS[kind])
+    helpers = dict(fail=f, number=f.number, vector=f.vector, unit=f.unit_vector, mapping=f.mapping)
+    job.segments, job.params = {"drilling": _drilling, "milling": _milling, "line": _line}[kind](block, job, **helpers)
     for seg in job.segments:
         if not np.all(np.isfinite(seg.points)):
-            fail(kind, f"segment {seg.name}: a point is not finite")
+            f.fail(kind, f"segment {seg.name}: a point is not finite")
     return job
 
 

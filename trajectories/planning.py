@@ -502,9 +502,6 @@ def plan_job(robot: Robot, job: Job, options: PlanOptions | None = None, *, appl
     say = progress or (lambda _m: None)
     r = job_robot(job, robot) if apply_job_tool else robot
     targets = job_targets(job, r, options.cell)
-    spec = job.for_robot(r.name)
-    step_m, step_rad = options.path_step_mm * 1e-3, np.deg2rad(options.path_step_deg)
-    max_jump = np.deg2rad(options.max_joint_step_deg)
     frozen = frozen_cell(r, options.cell)
     transit_model = cutting_model = None
     if options.collision:
@@ -512,8 +509,35 @@ def plan_job(robot: Robot, job: Job, options: PlanOptions | None = None, *, appl
                                        edge_step=np.deg2rad(options.edge_step_deg))
         cutting_model = CollisionModel(r, frozen=frozen, allowance=cutting_allowance(job),
                                        edge_step=np.deg2rad(options.edge_step_deg))
+    config, q_targets, dense_segments = _joint_path(r, job, targets, options, cutting_model, say)
+    start = None if options.start_deg is None else np.deg2rad(np.asarray(options.start_deg, dtype=float))
+    transits = _transits(targets, q_targets, start, transit_model, options)
+    if transits:
+        say(f"transits: {len(transits)} ({sum(t.planner != 'direct' for t in transits)} planned with OMPL RRTConnect)")
+    runs, knots = _runs_and_knots(targets, q_targets, dense_segments, transits, start)
 
-    # 1. the configuration, chosen once at the first point
+    from robots.plant import build_plant  # noqa: PLC0415
+    rp = build_plant(r, frozen)
+    times = _time_law(runs, knots, targets, r, rp, options)
+    say(f"time law: {len(runs)} runs, {times[-1]:.1f} s")
+    return Plan(
+        robot=r, job=job, targets=targets, q_targets=q_targets,
+        q=np.array([k[2] for k in knots]), t=times, segment=np.array([k[3] for k in knots], dtype=object),
+        kind=np.array([k[4] for k in knots], dtype=object), label=np.array([k[5] for k in knots], dtype=object),
+        target_row=np.array([k[6] for k in knots], dtype=int), speed=np.array([k[7] for k in knots], dtype=float),
+        runs=runs, transits=transits, configuration=config.describe(0),
+        dense_q=np.vstack([run.q for run in runs]) if runs else q_targets,
+        dense_kind=np.concatenate([[run.kind] * len(run.q) for run in runs]) if runs else None)
+
+
+def _joint_path(r: Robot, job: Job, targets, options: PlanOptions, cutting_model, say):
+    """(arm configuration, q at every job row (M, n), per segment its LIN moves as (row a,
+    row b, dense q)): the configuration chosen once at the first point and kept; every
+    problem of the job (unreachable, another configuration, a cut into the cell) raised at
+    once with its rows."""
+    spec = job.for_robot(r.name)
+    step_m, step_rad = options.path_step_mm * 1e-3, np.deg2rad(options.path_step_deg)
+    max_jump = np.deg2rad(options.max_joint_step_deg)
     q_first = choose_configuration(r, targets.poses[0], spec.seed)
     config = arm_configuration(r, q_first[None])
     wanted = config.key(0)
@@ -522,7 +546,7 @@ def plan_job(robot: Robot, job: Job, options: PlanOptions | None = None, *, appl
     M = len(targets)
     q_targets = np.empty((M, r.n_joints))
     problems: list[str] = []
-    dense_segments = []  # per segment: list of (dense q (k, n), row fractions, LIN move index)
+    dense_segments = []  # per segment: list of (row a, row b, dense q (k, n))
     prev = q_first
     for rows in targets.segments():
         first = rows[0]
@@ -562,11 +586,13 @@ def plan_job(robot: Robot, job: Job, options: PlanOptions | None = None, *, appl
         raise PlanningError(f"{job.path}: {len(problems)} problem(s): " + "; ".join(problems[:6])
                             + (" ..." if len(problems) > 6 else ""))
     say(f"joint path: {M} job rows solved, configuration kept")
+    return config, q_targets, dense_segments
 
-    # 2. transits
-    transits = []
+
+def _transits(targets, q_targets: np.ndarray, start, transit_model, options: PlanOptions) -> list[Transit]:
+    """The moves between segments (and from / back to the start configuration): OMPL
+    RRTConnect with Drake's collision checks, or direct without a collision model."""
     seg_rows = targets.segments()
-    start = None if options.start_deg is None else np.deg2rad(np.asarray(options.start_deg, dtype=float))
     legs = []  # (from q, to q, name)
     if start is not None:
         legs.append((start, q_targets[seg_rows[0][0]], f"transit to {targets.segment[seg_rows[0][0]]}"))
@@ -574,19 +600,16 @@ def plan_job(robot: Robot, job: Job, options: PlanOptions | None = None, *, appl
         legs.append((q_targets[seg_rows[i - 1][-1]], q_targets[seg_rows[i][0]], f"transit to {targets.segment[seg_rows[i][0]]}"))
     if start is not None:
         legs.append((q_targets[seg_rows[-1][-1]], start, "transit to the start configuration"))
-    for qa, qb, name in legs:
-        if transit_model is None:
-            transits.append(Transit(path=np.vstack([qa, qb]), planner="direct"))
-        else:
-            transits.append(plan_transit(transit_model, qa, qb, options, where=name))
-    if transits:
-        say(f"transits: {len(transits)} ({sum(t.planner != 'direct' for t in transits)} planned with OMPL RRTConnect)")
+    return [Transit(path=np.vstack([qa, qb]), planner="direct") if transit_model is None
+            else plan_transit(transit_model, qa, qb, options, where=name) for qa, qb, name in legs]
 
-    # 3. runs and time law
-    from robots.plant import build_plant  # noqa: PLC0415
-    rp = build_plant(r, frozen)
+
+def _runs_and_knots(targets, q_targets: np.ndarray, dense_segments, transits: list[Transit], start):
+    """(runs, knots): the path cut into runs that are timed each on their own (transit
+    legs; LIN moves grouped until a speed change, a corner or a dwell), and the knots
+    (run index, s, q, segment, kind, label, target row, speed) the plan reports."""
     runs: list[Run] = []
-    knots = []  # (run index, s, q, segment, kind, label, target row, speed)
+    knots = []
 
     def add_transit(tr: Transit, seg: str):
         for k in range(len(tr.path) - 1):
@@ -596,6 +619,7 @@ def plan_job(robot: Robot, job: Job, options: PlanOptions | None = None, *, appl
             runs.append(run)
             knots.append((len(runs) - 1, run.s[-1], qb, seg, "transit", "via" if k < len(tr.path) - 2 else "", -1, np.nan))
 
+    seg_rows = targets.segments()
     ti = 0
     if start is not None:
         knots.append((-1, 0.0, start, targets.segment[seg_rows[0][0]], "transit", "start", -1, np.nan))
@@ -608,7 +632,6 @@ def plan_job(robot: Robot, job: Job, options: PlanOptions | None = None, *, appl
             knots[-1] = knots[-1][:5] + (str(targets.label[rows[0]]), int(rows[0]), np.nan)
         else:
             knots.append((-1, 0.0, q_targets[rows[0]], seg, "transit", str(targets.label[rows[0]]), int(rows[0]), np.nan))
-        # LIN moves grouped into runs: break at speed changes, corners and dwells
         current = None
         for a, b, qd in dense_segments[si]:
             Ta, Tb = targets.poses[a], targets.poses[b]
@@ -634,8 +657,12 @@ def plan_job(robot: Robot, job: Job, options: PlanOptions | None = None, *, appl
             knots.append((len(runs) - 1, runs[-1].s[-1], q_targets[b], seg, kind, str(targets.label[b]), int(b), speed))
     if start is not None:
         add_transit(transits[ti], "return")
+    return runs, knots
 
-    # time every run; a row's dwell follows the run that arrives at it
+
+def _time_law(runs: list[Run], knots, targets, r: Robot, rp, options: PlanOptions) -> np.ndarray:
+    """Times every run (Toppra, within the joint and tool limits) and returns the time of
+    every knot; a row's dwell follows the run that arrives at it."""
     for i, run in enumerate(runs):
         run.knot_s = np.array([k[1] for k in knots if k[0] == i])
     for run in runs:
@@ -652,16 +679,7 @@ def plan_job(robot: Robot, job: Job, options: PlanOptions | None = None, *, appl
         cursor += run.duration
         if members and knots[members[-1]][6] >= 0:
             cursor += float(targets.dwell[knots[members[-1]][6]])
-    say(f"time law: {len(runs)} runs, {times[-1]:.1f} s")
-    plan = Plan(
-        robot=r, job=job, targets=targets, q_targets=q_targets,
-        q=np.array([k[2] for k in knots]), t=times, segment=np.array([k[3] for k in knots], dtype=object),
-        kind=np.array([k[4] for k in knots], dtype=object), label=np.array([k[5] for k in knots], dtype=object),
-        target_row=np.array([k[6] for k in knots], dtype=int), speed=np.array([k[7] for k in knots], dtype=float),
-        runs=runs, transits=transits, configuration=config.describe(0),
-        dense_q=np.vstack([run.q for run in runs]) if runs else q_targets,
-        dense_kind=np.concatenate([[run.kind] * len(run.q) for run in runs]) if runs else None)
-    return plan
+    return times
 
 
 def check_limits(plan: Plan, dt: float = 0.002) -> dict:
