@@ -193,3 +193,173 @@ def poses_frame(T: np.ndarray) -> pd.DataFrame:
         "x_mm": T[:, 0, 3] * 1e3, "y_mm": T[:, 1, 3] * 1e3, "z_mm": T[:, 2, 3] * 1e3,
         "qw": quat[:, 0], "qx": quat[:, 1], "qy": quat[:, 2], "qz": quat[:, 3],
     })
+
+
+# ------------------------------------------------------------------------------------
+# outputs: writable before the work, several files published together
+
+
+class OutputError(ValueError):
+    """An output path that cannot be written; the message names the path."""
+
+
+MANIFEST = "manifest.json"
+
+
+def check_writable(path: str | Path, directory: bool = False) -> None:
+    """Refuse, before any computation, an output that could not be written: an existing
+    path of the wrong kind, a parent that is a file, or a folder where files cannot be
+    created (checked by creating and removing a temporary file, which also holds for root)."""
+    path = Path(path)
+    if path.exists() and path.is_dir() != directory:
+        raise OutputError(f"{path}: exists and is {'not ' if directory else ''}a directory")
+    folder = path if directory else path.parent
+    probe = folder
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OutputError(f"{path}: cannot be written: {probe} is a file, not a directory")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=probe, prefix=".write-check-")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot be written: {probe}: {exc.strerror or exc}") from None
+
+
+def _file_entry(path: Path) -> dict:
+    if path.is_dir():
+        return {"kind": "directory", "entries": sum(1 for _ in path.rglob("*"))}
+    return {"kind": "file", "bytes": path.stat().st_size}
+
+
+class atomic_directory:  # noqa: N801 (used as a context manager, like open)
+    """Several output files published together: the command writes them into a staging
+    folder, DIR/.stage-* (``with atomic_directory(DIR) as stage: ... write into stage``); at
+    the end they move into DIR and DIR/manifest.json (names and sizes) is written last.
+
+    An interrupted or failed run leaves DIR as it was (the staging folder is removed; after
+    a kill it stays as a hidden folder, ignored). Publishing first marks
+    the old manifest incomplete, so that a run killed while moving files (a few renames)
+    leaves a set that ``check_complete`` refuses. Files of the previous manifest that the new
+    run does not write are removed, so no old file stands beside new ones.
+
+    replace=True swaps the whole of DIR for the staging folder (for a run directory that
+    must not mix with anything else); manifest=None writes no manifest (two program files
+    published side by side in a user's folder).
+    """
+
+    def __init__(self, out: str | Path, *, manifest: str | None = MANIFEST, replace: bool = False,
+                 command: str = ""):
+        self.out = Path(out)
+        self.manifest = manifest
+        self.replace = replace
+        self.command = command
+        self.stage: Path | None = None
+
+    def __enter__(self) -> Path:
+        check_writable(self.out, directory=True)
+        self.created = not self.out.exists()
+        if self.replace:  # staged beside DIR, renamed onto it
+            self.out.absolute().parent.mkdir(parents=True, exist_ok=True)
+            self.stage = Path(tempfile.mkdtemp(dir=self.out.absolute().parent, prefix=f".{self.out.name}.stage-"))
+        else:  # staged inside DIR (the user's folder may be the only writable one), moved up file by file
+            self.out.mkdir(parents=True, exist_ok=True)
+            self.stage = Path(tempfile.mkdtemp(dir=self.out, prefix=".stage-"))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(self.stage, 0o777 & ~umask)  # mkdtemp makes it private; the result is an ordinary folder
+        return self.stage
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        import shutil  # noqa: PLC0415
+        try:
+            if exc_type is None:
+                self._publish()
+        finally:
+            if self.stage is not None and self.stage.exists():
+                shutil.rmtree(self.stage, ignore_errors=True)
+            if exc_type is not None and self.created and self.out.is_dir() and not any(self.out.iterdir()):
+                self.out.rmdir()  # a failed first run leaves nothing
+        return False
+
+    def _entries(self) -> dict:
+        return {p.name: _file_entry(p) for p in sorted(self.stage.iterdir()) if not p.name.startswith(".")}
+
+    def _write_manifest(self, folder: Path, entries: dict, complete: bool) -> None:
+        import json  # noqa: PLC0415
+        data = {"complete": complete, "command": self.command, "files": entries}
+        atomic_write_text(folder / self.manifest, json.dumps(data, indent=1) + "\n")
+
+    def _publish(self) -> None:
+        import shutil  # noqa: PLC0415
+        entries = self._entries()
+        if self.replace:
+            if self.manifest:
+                self._write_manifest(self.stage, entries, True)
+            if self.out.exists():
+                old = Path(tempfile.mkdtemp(dir=self.out.absolute().parent, prefix=f".{self.out.name}.old-"))
+                os.replace(self.out, old / "d")
+                os.replace(self.stage, self.out)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(self.stage, self.out)
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        stale = []
+        if self.manifest:
+            previous = read_manifest(self.out, self.manifest)
+            if previous is not None:
+                stale = [n for n in previous.get("files", {}) if n not in entries]
+            self._write_manifest(self.out, entries, False)  # from here until the end: incomplete
+        for name in entries:
+            src, dst = self.stage / name, self.out / name
+            if src.is_dir() and dst.exists():
+                trash = Path(tempfile.mkdtemp(dir=self.out, prefix=".old-"))
+                os.replace(dst, trash / name)
+                os.replace(src, dst)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                os.replace(src, dst)
+        for name in stale:
+            p = self.out / name
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            elif p.exists():
+                p.unlink()
+        if self.manifest:
+            self._write_manifest(self.out, entries, True)
+
+
+def read_manifest(folder: str | Path, name: str = MANIFEST) -> dict | None:
+    """The manifest an atomic_directory wrote into folder, or None if there is none."""
+    import json  # noqa: PLC0415
+    path = Path(folder) / name
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise OutputError(f"{path}: not a readable manifest (an interrupted run? re-run the command)") from None
+    if not isinstance(data, dict) or not isinstance(data.get("files"), dict):
+        raise OutputError(f"{path}: not a manifest of compensate (no files listed)")
+    return data
+
+
+def check_complete(folder: str | Path, needed: tuple[str, ...] = ()) -> None:
+    """Refuse an output folder whose manifest says it is incomplete (a run interrupted while
+    publishing) or lists a file that is missing. Files edited by hand are the user's to
+    edit; a folder without a manifest (written before manifests, or by hand) is taken as is."""
+    folder = Path(folder)
+    data = read_manifest(folder)
+    if data is None:
+        return
+    who = f" ({data['command']})" if data.get("command") else ""
+    if not data.get("complete"):
+        raise OutputError(f"{folder}: incomplete result: the run that wrote it{who} was interrupted; re-run it")
+    for name in data["files"]:
+        if not (folder / name).exists():
+            raise OutputError(f"{folder}: {name} is missing although {MANIFEST} lists it; re-run the command{who}")
+    for name in needed:
+        if name not in data["files"]:
+            raise OutputError(f"{folder}: {name} is not part of the result{who} ({MANIFEST} does not list it)")

@@ -16,7 +16,7 @@ from analysis.residuals import binned_by_joint, binned_joint_errors, fit_error_s
 from analysis.text import summary_text
 from robots.description import DescriptionError, Robot, load_robot
 from robots.error_model import error_terms_of, last_move_directions, predict_poses
-from robots.io import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from robots.io import atomic_directory, atomic_write_bytes, atomic_write_csv, atomic_write_text, check_writable
 from robots.transforms import fit_rigid_transform
 
 from ..cli import UserInputError
@@ -133,6 +133,7 @@ def command(model_path, measurements_path, out_dir, nominal_path, orders, backla
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UserInputError(f"--out {out}: exists and is not a directory")
+    check_writable(out, directory=True)
     N = len(data)
     notes = []
 
@@ -225,8 +226,6 @@ def command(model_path, measurements_path, out_dir, nominal_path, orders, backla
         tables["attribution_parameters.csv"] = attribution.parameters.drop(columns=["deviation"])
     if not iso.empty:
         tables["iso9283_poses.csv"] = iso
-    for name, df in tables.items():
-        atomic_write_csv(df, out / name)
 
     # ---- figures
     figures = {
@@ -241,12 +240,15 @@ def command(model_path, measurements_path, out_dir, nominal_path, orders, backla
     if attribution is not None:
         figures["attribution.png"] = plots.contributions_figure(
             attribution.groups, label="group", title=f"{robot.name} against {reference_name}: share per group")
-    for name, fig in figures.items():
-        atomic_write_figure(fig, out / name)
 
     text = summary_text(fit, attribution, model_name=f"{Path(str(model_path)).name}",
                         reference_name=reference_name or "the nominal robot", notes=notes, hotspots=hot, iso=iso)
-    atomic_write_text(out / "summary.txt", text)
+    with atomic_directory(out, command="compensate attribute") as stage:  # the whole set, or the old one
+        for name, df in tables.items():
+            atomic_write_csv(df, stage / name)
+        for name, fig in figures.items():
+            atomic_write_figure(fig, stage / name)
+        atomic_write_text(stage / "summary.txt", text)
     click.echo(text, nl=False)
     click.echo(f"wrote {len(tables)} tables, {len(figures)} plots and summary.txt to {out}")
 

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from robots.description import load_robot, save_robot
-from robots.io import atomic_write_csv, atomic_write_text
+from robots.io import atomic_directory, atomic_write_csv, atomic_write_text, check_writable
 
 LAYER_HELP = "geometry,compliance,gear,backlash"
 
@@ -44,12 +44,13 @@ def read_calibration_measurements(path: str, n_joints: int):
 
 
 def write_outputs(result, out_dir: Path) -> list[str]:
-    """model.yaml, calibration.json and residuals.csv in out_dir, each written atomically."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    save_robot(result.robot, out_dir / "model.yaml")
-    atomic_write_text(out_dir / "calibration.json",
-                      json.dumps(_finite(result.summary), indent=2, default=_json_default) + "\n")
-    atomic_write_csv(pd.DataFrame(result.residual_table()), out_dir / "residuals.csv", float_format="%.6f")
+    """model.yaml, calibration.json and residuals.csv in out_dir, published together
+    (robots.io.atomic_directory: an interrupted run leaves the previous set)."""
+    with atomic_directory(out_dir, command="compensate calibrate") as stage:
+        save_robot(result.robot, stage / "model.yaml")
+        atomic_write_text(stage / "calibration.json",
+                          json.dumps(_finite(result.summary), indent=2, default=_json_default) + "\n")
+        atomic_write_csv(pd.DataFrame(result.residual_table()), stage / "residuals.csv", float_format="%.6f")
     return ["model.yaml", "calibration.json", "residuals.csv"]
 
 
@@ -133,6 +134,7 @@ def command(robot_name, model_path, measurements_path, out_dir, terms, only, fol
         raise click.UsageError("give exactly one of --robot (a fresh calibration) or --model (refit a model)")
     if only is not None and model_path is None:
         raise click.UsageError("--only refits part of a calibrated model: give it with --model")
+    check_writable(out_dir, directory=True)
     robot = load_robot(robot_name or model_path)
     data = read_calibration_measurements(measurements_path, robot.n_joints)
     say = lambda text: click.echo(f"calibrate: {text}")  # noqa: E731

@@ -104,6 +104,8 @@ def command(model_arg, nominal_arg, targets_path, job_path, out_path, tolerance,
     """
     if (targets_path is None) == (job_path is None):
         raise click.UsageError("give exactly one of --targets T.csv and --job J.yaml")
+    from robots.io import check_writable  # noqa: PLC0415
+    check_writable(out_path, directory=job_path is not None)
     model, nominal, controller = load_model_and_controller(model_arg, nominal_arg)
     if targets_path:
         _correct_targets(model, controller, targets_path, Path(out_path), force, no_collision, backlash, position_only)
@@ -159,7 +161,7 @@ def _correct_job(model, controller, job_path, out: Path, tolerance_m, force, no_
     import yaml  # noqa: PLC0415
 
     from robots.description import save_robot  # noqa: PLC0415
-    from robots.io import atomic_write_csv, atomic_write_text, poses_frame  # noqa: PLC0415
+    from robots.io import atomic_directory, atomic_write_csv, atomic_write_text, poses_frame  # noqa: PLC0415
     from trajectories.jobs import load_job  # noqa: PLC0415
 
     from ..correction import correct_job  # noqa: PLC0415
@@ -176,10 +178,6 @@ def _correct_job(model, controller, job_path, out: Path, tolerance_m, force, no_
     table["inserted"] = jc.path.inserted.astype(int)
     table["lin_error_mm"] = jc.path.lin_error_m * 1e3
     table = pd.concat([table, correction_frame(corr, controller.n_joints)], axis=1)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_csv(jc.trajectory, out / "trajectory.csv", float_format="%.9f")
-    atomic_write_csv(table, out / "corrected.csv", float_format="%.9f")
-    save_robot(controller, out / "robot.yaml")
     ok = corr.ok
     summary = {
         "job": job.name, "job_file": job.path, "model": model.path, "controller_robot": controller.name,
@@ -194,7 +192,11 @@ def _correct_job(model, controller, job_path, out: Path, tolerance_m, force, no_
                   "corrected.csv": "every point: desired pose, corrected and nominal joints, virtual target, checks",
                   "robot.yaml": "the controller's model (nominal geometry, the model's base and tool)"},
     }
-    atomic_write_text(out / "plan.yaml", yaml.safe_dump(summary, sort_keys=False))
+    with atomic_directory(out, command="compensate correct --job") as stage:  # the whole set, or the old one
+        atomic_write_csv(jc.trajectory, stage / "trajectory.csv", float_format="%.9f")
+        atomic_write_csv(table, stage / "corrected.csv", float_format="%.9f")
+        save_robot(controller, stage / "robot.yaml")
+        atomic_write_text(stage / "plan.yaml", yaml.safe_dump(summary, sort_keys=False))
     click.echo(f"corrected {job.name}: {len(jc.path.poses)} points ({int(jc.path.inserted.sum())} inserted), "
                f"LIN error {summary['lin_error_mm']['after']:.4f} mm; wrote trajectory.csv, corrected.csv, "
                f"robot.yaml, plan.yaml to {out}")

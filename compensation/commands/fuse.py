@@ -8,20 +8,27 @@ import click
 import pandas as pd
 
 from robots.description import load_robot, save_robot
-from robots.io import atomic_write_csv, atomic_write_text
+from robots.io import atomic_directory, atomic_write_csv, atomic_write_text, check_writable
 
 from .calibrate import _finite, _json_default, _split
 
 
 def write_outputs(result, out_dir: Path, log_t0_ns: int = 0) -> list[str]:
-    """model.yaml, fusion.json, residuals.csv, corrected_poses.tum (+ covariance) in out_dir, atomically."""
+    """model.yaml, fusion.json, residuals.csv, corrected_poses.tum (+ covariance) in out_dir, published
+    together (robots.io.atomic_directory: an interrupted run leaves the previous set)."""
+    files: list[str] = []
+    with atomic_directory(out_dir, command="compensate fuse") as stage:
+        _write_files(result, stage, log_t0_ns, files)
+    return files
+
+
+def _write_files(result, out_dir: Path, log_t0_ns: int, files: list) -> None:
     from compensation.vio.tum import write_covariance, write_tum  # noqa: PLC0415
-    out_dir.mkdir(parents=True, exist_ok=True)
     save_robot(result.robot, out_dir / "model.yaml")
     atomic_write_text(out_dir / "fusion.json",
                       json.dumps(_finite(result.summary), indent=2, default=_json_default) + "\n")
     atomic_write_csv(pd.DataFrame(result.residual_table()), out_dir / "residuals.csv", float_format="%.6f")
-    files = ["model.yaml", "fusion.json", "residuals.csv"]
+    files += ["model.yaml", "fusion.json", "residuals.csv"]
     tr = result.trajectory
     if tr is not None:
         t = tr.t + log_t0_ns * 1e-9
@@ -34,7 +41,6 @@ def write_outputs(result, out_dir: Path, log_t0_ns: int = 0) -> list[str]:
             "compensate fuse: the fused camera pose (the frame the VIO and the boards measure), same times",))
         write_covariance(out_dir / "corrected_camera_poses_cov.csv", t, tr.cov_fused)
         files += ["corrected_poses.tum", "corrected_camera_poses.tum", "corrected_camera_poses_cov.csv"]
-    return files
 
 
 @click.command(name="fuse")
@@ -102,7 +108,8 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
     layers = _split(terms)
     settings = FrontendSettings(frames_per_stop=frames_per_stop, motion_rate_hz=motion_rate_hz, workers=workers)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_writable(out, directory=True)
+    out.mkdir(parents=True, exist_ok=True)  # the detection cache lives here
     inputs = inputs_from_log(log_dir, settings, cache_dir=out, progress=say, detect=camera == "boards")
     if inputs.q_joints.shape[1] != robot.n_joints:
         raise click.UsageError(f"the log's joints stream has {inputs.q_joints.shape[1]} joints, {robot.name} has "

@@ -7,14 +7,20 @@ import click
 
 
 def write_plan(plan, out: Path, *, picture: bool = True, extra: dict | None = None) -> list[str]:
-    """Write trajectory.csv, targets.csv, robot.yaml, plan.yaml (and plan.png) into out."""
+    """Write trajectory.csv, targets.csv, robot.yaml, plan.yaml (and plan.png) into out, published together."""
+    from robots.io import atomic_directory  # noqa: PLC0415
+
+    with atomic_directory(out, command="compensate plan") as stage:  # the whole set, or the old one
+        return _write_plan_files(plan, stage, picture, extra)
+
+
+def _write_plan_files(plan, out: Path, picture: bool, extra: dict | None) -> list[str]:
     import yaml  # noqa: PLC0415
 
     from robots.description import save_robot  # noqa: PLC0415
     from robots.io import atomic_write_csv, atomic_write_text  # noqa: PLC0415
     from trajectories.planning import check_limits, targets_frame, write_plan_picture  # noqa: PLC0415
 
-    out.mkdir(parents=True, exist_ok=True)
     atomic_write_csv(plan.frame(), out / "trajectory.csv", float_format="%.9f")
     atomic_write_csv(targets_frame(plan.targets), out / "targets.csv", float_format="%.9f")
     save_robot(plan.robot, out / "robot.yaml")
@@ -84,8 +90,10 @@ def command(robot_name, job_path, out_dir, speed, start_text, seed, clearance, n
     """
     from robots.description import load_robot  # noqa: PLC0415
     from trajectories.jobs import load_job  # noqa: PLC0415
+    from robots.io import check_writable  # noqa: PLC0415
     from trajectories.planning import PlanOptions, plan_job  # noqa: PLC0415
 
+    check_writable(out_dir, directory=True)
     robot = load_robot(robot_name)
     job = load_job(job_path)
     options = PlanOptions(speed=speed, seed=seed, clearance_mm=clearance,

@@ -1,30 +1,10 @@
 """`compensate simulate`: run the reference cell and write its measurements and logs."""
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
 import click
-
-
-def _publish(tmp: Path, out: Path, force: bool) -> None:
-    """Move the finished temp directory to out (atomic rename; an old out only with --force)."""
-    if out.exists():
-        if not out.is_dir():
-            raise click.UsageError(f"--out {out}: exists and is not a directory")
-        if any(out.iterdir()):
-            if not force:
-                raise click.UsageError(f"--out {out}: directory exists and is not empty (use --force to replace it)")
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-            return
-        out.rmdir()
-    os.replace(tmp, out)
 
 
 @click.command(name="simulate")
@@ -62,6 +42,7 @@ def command(scenario_path, robot_name, n_poses, seed, out_dir, no_camera, force)
       compensate simulate --scenario my_cell.yaml --seed 2 --out run2
     """
     from compensation.scenario import default_scenario, load_scenario, simulate_run  # noqa: PLC0415
+    from robots.io import atomic_directory  # noqa: PLC0415
 
     start = time.perf_counter()
     if scenario_path and (robot_name or n_poses is not None):
@@ -87,17 +68,8 @@ def command(scenario_path, robot_name, n_poses, seed, out_dir, no_camera, force)
         raise click.UsageError(f"--out {out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise click.UsageError(f"--out {out}: directory exists and is not empty (use --force to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the result is an ordinary directory
     click.echo(f"simulate: scenario {scenario.name} (robot {scenario.robot}, seed {scenario.seed})")
-    try:
+    with atomic_directory(out, replace=True, command="compensate simulate") as tmp:  # all of the run, or nothing
         result = simulate_run(scenario, tmp, camera=not no_camera, progress=click.echo)
-        _publish(tmp, out, force)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     click.echo(f"camera/IMU: {result.camera}")
     click.echo(f"wrote {len(result.files)} files to {out} in {time.perf_counter() - start:.1f} s")

@@ -103,12 +103,13 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
     from compensation.vio.estimator import FLAG_BITS, VioOptions, run_vio  # noqa: PLC0415
     from compensation.vio.frontend import CACHE_NAME, FrontendOptions, detect_log  # noqa: PLC0415
     from compensation.vio.tum import write_covariance, write_tum  # noqa: PLC0415
-    from robots.io import atomic_write_csv, atomic_write_text  # noqa: PLC0415
+    from robots.io import atomic_directory, atomic_write_csv, atomic_write_text, check_writable  # noqa: PLC0415
 
     start = time.perf_counter()
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise click.UsageError(f"--out {out}: exists and is not a directory")
+    check_writable(out, directory=True)
     out.mkdir(parents=True, exist_ok=True)
     log = read_euroc(log_dir)
     n = len(log.cam_stamps_ns)
@@ -128,16 +129,11 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
     t = res.stamps_imu_s
     comment = (f"compensate vio of {log.root}; world = the boards' frame; t: s since 1970, IMU clock; "
                f"{int(ok.sum())} of {n} frames (the rest: flags.csv)")
-    write_tum(out / "poses.tum", t[ok], res.T_world_imu[ok], comments=["IMU (body) poses: " + comment])
-    write_tum(out / "camera_poses.tum", t[ok], res.T_world_cam[ok], comments=["camera poses: " + comment])
-    write_covariance(out / "covariance.csv", t[ok], res.cov_pose[ok])
-    write_covariance(out / "camera_covariance.csv", t[ok], res.cov_cam[ok])
     import pandas as pd  # noqa: PLC0415
     std = np.sqrt(np.clip(np.einsum("nii->n", res.cov_pose[:, :3, :3]), 0, None))
     flags = pd.DataFrame({"frame": np.arange(n), "stamp_ns": res.stamps_ns, "t_s": res.t_s,
                           "flags": res.flags, "flag_bits": res.flag_bits, "in_poses_tum": ok,
                           "position_std_mm": std * 1e3})
-    atomic_write_csv(flags, out / "flags.csv", float_format="%.9g")
     summary = dict(res.summary)
     summary["log"] = str(log.root)
     summary["detection"] = {k: v for k, v in det.items() if k != "unreadable_frames"}
@@ -151,7 +147,13 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
     summary["flag_bits"] = FLAG_BITS
     summary["files"] = ["poses.tum", "camera_poses.tum", "covariance.csv", "camera_covariance.csv", "flags.csv",
                         "summary.json", "detections.npz"]
-    atomic_write_text(out / "summary.json", json.dumps(_json(summary), indent=2) + "\n")
+    with atomic_directory(out, command="compensate vio") as stage:  # the whole set, or the old one
+        write_tum(stage / "poses.tum", t[ok], res.T_world_imu[ok], comments=["IMU (body) poses: " + comment])
+        write_tum(stage / "camera_poses.tum", t[ok], res.T_world_cam[ok], comments=["camera poses: " + comment])
+        write_covariance(stage / "covariance.csv", t[ok], res.cov_pose[ok])
+        write_covariance(stage / "camera_covariance.csv", t[ok], res.cov_cam[ok])
+        atomic_write_csv(flags, stage / "flags.csv", float_format="%.9g")
+        atomic_write_text(stage / "summary.json", json.dumps(_json(summary), indent=2) + "\n")
 
     s = res.summary
     click.echo(f"vio: {s['frames_supported']}/{n} frames supported; {s['tags_per_frame']['mean']:.1f} tags a frame, "
