@@ -39,9 +39,11 @@ TARGETS = ("joint", "cartesian")
 
 def read_trajectory(directory: str | Path) -> tuple[Robot, pd.DataFrame, np.ndarray]:
     """robot.yaml, trajectory.csv and its controller angles (rad) of a trajectory directory."""
+    from robots.io import check_complete  # noqa: PLC0415
     d = Path(directory)
     if not d.is_dir():
         raise TableError(f"{d}: not a trajectory directory (expected trajectory.csv and robot.yaml in it)")
+    check_complete(d, ("trajectory.csv", "robot.yaml"))
     for name in ("trajectory.csv", "robot.yaml"):
         if not (d / name).exists():
             raise TableError(f"{d}: {name} is missing (write the directory with compensate plan or correct --job)")
@@ -110,15 +112,28 @@ def _speed(df: pd.DataFrame) -> np.ndarray:
     return df["speed_mm_s"].to_numpy(dtype=float) if "speed_mm_s" in df.columns else np.zeros(len(df))
 
 
+NAME_LIMITS = {"krl": 24, "rapid": 32}  # longest program / module name the controller takes
+
+
+def program_name(name: str, fmt: str = "csv") -> str:
+    """The program's name as the controller takes it: an ASCII identifier (accents dropped,
+    other characters as _, a leading letter), at most NAME_LIMITS[fmt] characters."""
+    import unicodedata  # noqa: PLC0415
+    ascii_name = unicodedata.normalize("NFKD", name).encode("ascii", "ignore").decode("ascii")
+    out = "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in ascii_name)
+    out = out if out and out[0].isalpha() else f"p_{out}"
+    limit = NAME_LIMITS.get(fmt)
+    return out[:limit] if limit else out
+
+
 def _name(name: str) -> str:
-    out = "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in name)
-    return out if out and not out[0].isdigit() else f"p_{out}"
+    return program_name(name)
 
 
 def krl_program(robot: Robot, df: pd.DataFrame, q: np.ndarray, name: str, targets: str = "joint",
                 ptp_velocity_percent: int = 30, source: str = "") -> dict[str, str]:
     """KUKA KRL: name.src (the motions) and name.dat (the points)."""
-    name = _name(name)
+    name = program_name(name, "krl")
     kind = df["kind"].astype(str).to_numpy()
     speed = _speed(df)
     n = robot.n_joints
@@ -166,7 +181,7 @@ def krl_program(robot: Robot, df: pd.DataFrame, q: np.ndarray, name: str, target
 def rapid_program(robot: Robot, df: pd.DataFrame, q: np.ndarray, name: str, targets: str = "cartesian",
                   source: str = "") -> dict[str, str]:
     """ABB RAPID: name.mod with jointtargets (MoveAbsJ) or robtargets with confdata (MoveJ / MoveL)."""
-    name = _name(name)
+    name = program_name(name, "rapid")
     kind = df["kind"].astype(str).to_numpy()
     speed = _speed(df)
     n = robot.n_joints
@@ -238,11 +253,32 @@ def csv_program(robot: Robot, df: pd.DataFrame, q: np.ndarray, name: str, target
     return {f"{_name(name)}.csv": out.to_csv(index=False, float_format="%.6f")}
 
 
-def export_program(directory: str | Path, fmt: str, name: str | None = None, targets: str | None = None) -> dict[str, str]:
-    """The program files (name -> text) of a trajectory directory in a format."""
+def program_problems(robot: Robot, df: pd.DataFrame, q: np.ndarray) -> list[str]:
+    """'row R: reason' (R as in trajectory.csv, header = row 1) for every row a controller
+    must not be given: trajectories.planning.trajectory_problems against the robot.yaml of
+    the trajectory (limits, joint velocity between rows, configuration within LIN moves)."""
+    from robots.io import times  # noqa: PLC0415
+    from trajectories.planning import trajectory_problems  # noqa: PLC0415
+    t = times(df)
+    kind = df["kind"].astype(str).to_numpy()
+    lin = (kind != "transit") & (np.arange(len(kind)) > 0)
+    return [f"row {k + 2}: {why}" for k, why in trajectory_problems(robot, q, t, lin)]
+
+
+def export_program(directory: str | Path, fmt: str, name: str | None = None, targets: str | None = None,
+                   problems: list | None = None) -> dict[str, str]:
+    """The program files (name -> text) of a trajectory directory in a format. problems:
+    a list that receives program_problems (the caller refuses or, forced, warns); without
+    it, a trajectory with problems raises TableError naming the first row."""
     if fmt not in FORMATS:
         raise ValueError(f"format '{fmt}' is not one of {', '.join(FORMATS)}")
     robot, df, q = read_trajectory(directory)
+    found = program_problems(robot, df, q)
+    if problems is None and found:
+        raise TableError(f"{Path(directory) / 'trajectory.csv'}: {len(found)} rows a controller must not run "
+                         f"(first: {found[0]})")
+    if problems is not None:
+        problems.extend(found)
     name = name or Path(directory).name
     if fmt == "krl":
         return krl_program(robot, df, q, name, targets or "joint", source=Path(directory).name)

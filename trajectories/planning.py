@@ -682,6 +682,46 @@ def check_limits(plan: Plan, dt: float = 0.002) -> dict:
     return {"velocity": v_max, "acceleration": a_max}
 
 
+def trajectory_problems(robot: Robot, q: np.ndarray, t: np.ndarray | None = None,
+                        lin: np.ndarray | None = None, tolerance: float = 1e-3) -> list[tuple[int, str]]:
+    """What a controller must not be given, row by row of joint commands (N, n) in rad:
+    angles outside the robot's limits; with times t (N,), a joint faster than its
+    max_velocity on average between consecutive rows (a timed move is at least that fast
+    somewhere); with lin (N,) True where the row is reached by a LIN move, a change of arm
+    configuration (front/back, elbow, wrist flip: the KUKA Status, the ABB cfx) within the
+    LIN move, which the controller cannot interpolate. Returns (row index, reason) pairs."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    out: list[tuple[int, str]] = []
+    low = q < robot.q_min - 1e-9
+    high = q > robot.q_max + 1e-9
+    for k in np.nonzero(np.any(low | high, axis=1))[0]:
+        j = int(np.nonzero(low[k] | high[k])[0][0])
+        bound = robot.q_min[j] if low[k, j] else robot.q_max[j]
+        out.append((int(k), f"A{j + 1} = {np.rad2deg(q[k, j]):.4f} deg is outside its limits "
+                            f"{np.rad2deg(robot.q_min[j]):g}..{np.rad2deg(robot.q_max[j]):g} deg "
+                            f"(by {abs(np.rad2deg(q[k, j] - bound)):.4f} deg)"))
+    if t is not None and len(q) > 1:
+        dt = np.diff(np.asarray(t, dtype=float))
+        rate = np.abs(np.diff(q, axis=0)) / np.where(dt > 0, dt, np.nan)[:, None]
+        ratio = rate / robot.max_velocity
+        for k in np.nonzero(~(dt > 0))[0]:
+            out.append((int(k + 1), f"time t_s does not increase from the previous row ({t[k]:g} -> {t[k + 1]:g} s)"))
+        for k in np.nonzero(np.nan_to_num(ratio, nan=0.0).max(axis=1) > 1.0 + tolerance)[0]:
+            j = int(np.argmax(ratio[k]))
+            out.append((int(k + 1), f"A{j + 1} moves {np.rad2deg(rate[k, j]):.2f} deg/s from the previous row, above "
+                                    f"its max_velocity {np.rad2deg(robot.max_velocity[j]):g} deg/s"))
+    if lin is not None and len(q) > 1 and robot.n_joints >= 5:
+        c = arm_configuration(robot, q)
+        names = (("front", "the wrist point changes side of axis 1"), ("elbow_up", "the elbow flips"),
+                 ("wrist_positive", "the wrist flips (A5 changes sign: through the wrist singularity)"))
+        for k in np.nonzero(np.asarray(lin, dtype=bool)[1:])[0] + 1:
+            for attr, why in names:
+                if getattr(c, attr)[k] != getattr(c, attr)[k - 1]:
+                    out.append((int(k), f"LIN move changes the arm configuration from the previous row: {why}"))
+                    break
+    return sorted(out, key=lambda r: r[0])
+
+
 def tool_path(plan: Plan) -> np.ndarray:
     """World tool positions (D, 3) along the dense joint path (for pictures)."""
     return tool_pose(plan.robot, plan.dense_q)[:, :3, 3]

@@ -1,0 +1,201 @@
+"""Fault injection (issue 15): bad input and interrupted runs against every command.
+
+One test per finding of the issue: each injects the fault into real inputs (bundled
+robots, the Drake-based kinematics, rendered logs with real tag detection) and asserts
+that the command either keeps its result within target or refuses with a one-line reason
+naming the file, row or field, and that nothing unsafe or partial is written.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from click.testing import CliRunner
+
+from compensation.cli import cli, main
+from robots.description import load_robot, save_robot
+from robots.transforms import make_transform
+from test_export import KUKA_Q, trajectory_dir
+
+
+def run_main(args, capsys):
+    """The CLI as a user runs it (main: one-line errors); returns (exit code, stdout, stderr)."""
+    with pytest.raises(SystemExit) as exc:
+        main(list(args))
+        raise SystemExit(0)
+    out = capsys.readouterr()
+    return exc.value.code, out.out, out.err
+
+
+def error_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.startswith("compensate: error:")]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def edit_trajectory(d: Path, row: int, **values):
+    """Edit row `row` (file row number, header = 1) of trajectory.csv, as a user would by hand."""
+    df = pd.read_csv(d / "trajectory.csv")
+    for col, v in values.items():
+        df.loc[row - 2, col] = v
+    df.to_csv(d / "trajectory.csv", index=False)
+
+
+# ------------------------------------------------------------------------------ 1. export checks
+
+
+def test_export_refuses_rows_outside_limits_too_fast_or_flipping_in_a_lin(tmp_path, capsys):
+    d = trajectory_dir(tmp_path, "kuka_kr6_r900", KUKA_Q)
+    edit_trajectory(d, 3, q1_deg=250.0, q2_deg=10.0)  # as in the issue: A1 = 250 deg
+    out = tmp_path / "prog.src"
+    code, _, err = run_main(["export", "--trajectory", str(d), "--format", "krl", "--out", str(out)], capsys)
+    assert code == 2
+    line = error_line(err)
+    assert "row 3" in line and "A1 = 250.0000 deg is outside its limits" in line and "nothing written" in line
+    assert not out.exists() and not out.with_suffix(".dat").exists()
+    assert not list(tmp_path.glob(".stage-*"))
+
+    # the same row forced: written, listed, and the program says it was forced
+    code, _, err = run_main(["export", "--trajectory", str(d), "--format", "krl", "--out", str(out), "--force"],
+                            capsys)
+    assert code == 0, err
+    assert "refused: row 3" in err
+    assert "WARNING: written with --force" in out.read_text()
+    assert "A1 250.0000" in out.with_suffix(".dat").read_text()
+
+    # a joint faster than its max_velocity between two rows (t_s edited)
+    (tmp_path / "v").mkdir()
+    d2 = trajectory_dir(tmp_path / "v", "kuka_kr6_r900", KUKA_Q)
+    edit_trajectory(d2, 5, t_s=2.61)  # row 5 arrives 10 ms after row 4: A5 would turn at 7550 deg/s
+    code, _, err = run_main(["export", "--trajectory", str(d2), "--format", "rapid", "--targets", "joint",
+                             "--out", str(tmp_path / "v.mod")], capsys)
+    assert code == 2 and "row 5: A5 moves" in error_line(err) and "max_velocity" in error_line(err)
+    assert not (tmp_path / "v.mod").exists()
+
+    # a LIN move through the wrist singularity (A5 changes sign between LIN rows)
+    (tmp_path / "w").mkdir()
+    d3 = trajectory_dir(tmp_path / "w", "kuka_kr6_r900", KUKA_Q)
+    edit_trajectory(d3, 4, q5_deg=-0.5)
+    code, _, err = run_main(["export", "--trajectory", str(d3), "--format", "krl", "--targets", "cartesian",
+                             "--out", str(tmp_path / "w.src")], capsys)
+    assert code == 2 and "row 4: LIN move changes the arm configuration" in error_line(err)
+    assert "wrist flips" in error_line(err)
+
+
+def test_export_of_a_clean_plan_passes_its_checks(tmp_path, capsys):
+    d = trajectory_dir(tmp_path, "kuka_kr6_r900", KUKA_Q)
+    code, _, err = run_main(["export", "--trajectory", str(d), "--format", "krl", "--out", str(tmp_path / "a.src")],
+                            capsys)
+    assert code == 0, err
+    assert "WARNING" not in (tmp_path / "a.src").read_text()
+
+
+# ------------------------------------------------------------------------------ 8. export names
+
+
+def test_export_names_are_ascii_identifiers_within_the_controller_limit(tmp_path, capsys):
+    d = trajectory_dir(tmp_path, "kuka_kr6_r900", KUKA_Q)
+    out = tmp_path / "Bohrung_Grundplatte_Übergang_links_2.src"  # 40 characters, one of them not ASCII
+    code, _, err = run_main(["export", "--trajectory", str(d), "--format", "krl", "--out", str(out)], capsys)
+    assert code == 0, err
+    name = "Bohrung_Grundplatte_Uber"  # accents dropped, cut at KRL's 24 characters
+    assert f"the program is named {name}" in err and "KRL name" in err
+    src = (tmp_path / f"{name}.src").read_text()
+    assert f"DEF {name}( )" in src and src.isascii()
+    assert (tmp_path / f"{name}.dat").read_text().startswith(f"DEFDAT {name}")
+    code, _, err = run_main(["export", "--trajectory", str(d), "--format", "rapid",
+                             "--out", str(tmp_path / "3_Ébauche_de_la_poche_rectangulaire_A.mod")], capsys)
+    assert code == 0, err
+    name = "p_3_Ebauche_de_la_poche_rectangu"  # a leading letter, 32 characters
+    assert len(name) == 32 and f"the program is named {name}" in err
+    assert (tmp_path / f"{name}.mod").read_text().startswith(f"MODULE {name}")
+
+
+# ------------------------------------------------------------------------------ 3. interrupted runs
+
+
+def cell_measurements(path: Path, n: int = 60, seed: int = 4, robot_name: str = "kuka_kr210_r2700",
+                      sources=("base", "dh_lengths", "compliance", "repeatability")):
+    """Tracker measurements of a true robot of the reference cell, rows in visiting order;
+    returns (nominal, true robot, q, measured positions)."""
+    from compensation.sensors.tracker import Measurements, TrackerModel, write_measurements
+    from robots.error_model import last_move_directions
+    from robots.true_robot import ErrorSources, draw_true_robot, with_tool
+    from robots.transforms import xyz_rpy_to_transform
+    nominal = with_tool(load_robot(robot_name), xyz_rpy_to_transform(np.array([0.06, 0.04, 0.10]), np.zeros(3)))
+    true = draw_true_robot(nominal, 11, ErrorSources().only(*sources))
+    rng = np.random.default_rng(seed)
+    m = np.deg2rad(5.0)
+    q = rng.uniform(np.maximum(nominal.q_min + m, -np.pi), np.minimum(nominal.q_max - m, np.pi),
+                    size=(n, nominal.n_joints))
+    p = TrackerModel().measure(true.tool_position(q, last_move_directions(q, initial=1), rng), rng)
+    write_measurements(path, Measurements(q=q, positions=p))
+    return nominal, true, q, p
+
+
+class Interrupt(KeyboardInterrupt):
+    pass
+
+
+def test_interrupted_attribute_leaves_the_previous_result_intact(tmp_path, monkeypatch, capsys):
+    from matplotlib.figure import Figure
+    cell_measurements(tmp_path / "m.csv")
+    out = tmp_path / "attr"
+    args = ["attribute", "--model", "kuka_kr210_r2700", "--measurements", str(tmp_path / "m.csv"), "--out", str(out)]
+    code, _, err = run_main(args, capsys)
+    assert code == 0, err
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] and "summary.txt" in manifest["files"] and "residuals.csv" in manifest["files"]
+
+    # a second run on other measurements, interrupted (Ctrl-C) while it draws its second figure
+    cell_measurements(tmp_path / "m.csv", seed=5)
+    calls = {"n": 0}
+    savefig = Figure.savefig
+
+    def interrupted(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise Interrupt()
+        return savefig(self, *a, **k)
+
+    monkeypatch.setattr(Figure, "savefig", interrupted)
+    code, _, err = run_main(args, capsys)
+    assert code == 130  # compensate: aborted
+    after = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert after == before  # new residuals do not stand beside the old summary
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no staging left behind
+
+
+def test_run_killed_while_publishing_is_refused_by_readers(tmp_path, monkeypatch, capsys):
+    import os
+    from robots.io import atomic_directory, check_complete
+    d = trajectory_dir(tmp_path, "kuka_kr6_r900", KUKA_Q)
+    with atomic_directory(d, command="compensate plan") as stage:  # a complete set first
+        for name in ("trajectory.csv", "robot.yaml"):
+            (stage / name).write_bytes((d / name).read_bytes())
+    check_complete(d)
+    replace = os.replace
+    calls = {"n": 0}
+
+    def killed(src, dst):
+        calls["n"] += 1
+        if calls["n"] == 3:  # after the incomplete manifest and one file: the power goes
+            raise Interrupt()
+        return replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", killed)
+    with pytest.raises(Interrupt):
+        with atomic_directory(d, command="compensate plan") as stage:
+            for name in ("trajectory.csv", "robot.yaml"):
+                (stage / name).write_bytes((d / name).read_bytes())
+    monkeypatch.setattr(os, "replace", replace)
+    code, _, err = run_main(["export", "--trajectory", str(d), "--format", "krl", "--out", str(tmp_path / "a.src")],
+                            capsys)
+    assert code == 2 and "incomplete result" in error_line(err) and "compensate plan" in error_line(err)
+    assert not (tmp_path / "a.src").exists()
+
