@@ -984,6 +984,8 @@ class FusionInputs:
     stops: np.ndarray | None = None  # (S, 2) still intervals of the encoders, s
     stop_frames: dict | None = None  # stop index -> frame indices detected for it
     moving_frames: np.ndarray | None = None  # frame indices detected while moving
+    unreadable: list = dataclasses.field(default_factory=list)  # [{frame, file, reason}] frames skipped (missing, corrupt...)
+    converted: list = dataclasses.field(default_factory=list)  # [{frame, file, kind}] colour / 16-bit frames made grey
 
     def selection(self, settings: "FrontendSettings"):
         """(stops, stop frames, moving frames): the selection made when the frames were detected,
@@ -1037,44 +1039,17 @@ def select_frames(t_frames: np.ndarray, stops: np.ndarray, settings: FrontendSet
     return per_stop, moving
 
 
-def _detect(log, frames: np.ndarray, settings: FrontendSettings, cache_dir=None, progress=None) -> tuple[dict, float]:
-    """Detections {frame: {tag: corners}} of the chosen frames (the VIO front end's cache of
-    the whole log is used when it is there)."""
-    from .sensors.camera import detect_tags  # noqa: PLC0415
-    from .vio.frontend import CACHE_NAME, FrontendOptions, _cache_key, load_detections, save_detections  # noqa: PLC0415
+def _detect(log, frames: np.ndarray, settings: FrontendSettings, cache_dir=None, progress=None) -> tuple[dict, float, dict]:
+    """Detections {frame: {tag: corners}} of the chosen frames, by the VIO's front end
+    (compensation.vio.frontend.detect_log: one detection pipeline, its cache of the whole
+    log used when it is there), the frames it could not read left out; and its statistics."""
+    from .vio.frontend import FrontendOptions, detect_log  # noqa: PLC0415
     started = time.perf_counter()
-    import hashlib  # noqa: PLC0415
-    key = hashlib.sha1(f"{len(log.image_paths)}/{settings.refine}/".encode() + np.asarray(frames, np.int64).tobytes()
-                       + np.asarray(log.cam_stamps_ns, np.int64).tobytes()).hexdigest()
-    if cache_dir is not None:
-        full = load_detections(f"{cache_dir}/{CACHE_NAME}", _cache_key(log, FrontendOptions(refine=settings.refine)))
-        if full is not None and len(full) == len(log.image_paths):
-            return {int(k): full[int(k)] for k in frames}, 0.0
-        mine = load_detections(f"{cache_dir}/fusion_detections.npz", key)
-        if mine is not None and len(mine) == len(frames):
-            return {int(k): d for k, d in zip(frames, mine)}, 0.0
-    paths = [str(log.image_paths[int(k)]) for k in frames]
-
-    def chunk(ps):
-        import cv2  # noqa: PLC0415
-        cv2.setNumThreads(1)
-        return [detect_tags(log.camera, cv2.imread(p, cv2.IMREAD_UNCHANGED), refine=settings.refine) for p in ps]
-
-    chunks = [paths[i:i + 32] for i in range(0, len(paths), 32)]
-    results = []
-    if settings.workers > 1 and len(chunks) > 1:
-        from joblib import Parallel, delayed  # noqa: PLC0415
-        for k, part in enumerate(Parallel(n_jobs=settings.workers, backend="loky", return_as="generator")(
-                delayed(chunk)(c) for c in chunks)):
-            results.extend(part)
-            if progress and (k + 1) % max(1, len(chunks) // 10) == 0:
-                progress(f"  detection: {len(results)}/{len(paths)} frames")
-    else:
-        for c in chunks:
-            results.extend(chunk(c))
-    if cache_dir is not None:
-        save_detections(f"{cache_dir}/fusion_detections.npz", results, key)
-    return {int(k): d for k, d in zip(frames, results)}, time.perf_counter() - started
+    det, stats = detect_log(log, FrontendOptions(refine=settings.refine, workers=settings.workers), cache_dir,
+                            progress, frames=frames, cache_name="fusion_detections.npz")
+    skipped = set(stats.get("unreadable_frames", []))
+    return ({int(k): det[int(k)] for k in frames if int(k) not in skipped},
+            0.0 if stats.get("cached") else time.perf_counter() - started, stats)
 
 
 def inputs_from_log(log_dir, settings: FrontendSettings | None = None, cache_dir=None,
@@ -1098,10 +1073,16 @@ def inputs_from_log(log_dir, settings: FrontendSettings | None = None, cache_dir
     if progress:
         progress(f"log: {len(t_f)} frames, {len(stops)} stops in the encoder stream; detecting {len(frames)} frames "
                  f"({sum(len(v) for v in per_stop.values())} at the stops, {len(moving)} while moving)")
-    det, seconds = _detect(log, frames, settings, cache_dir, progress) if detect else ({}, 0.0)
+    det, seconds, stats = _detect(log, frames, settings, cache_dir, progress) if detect else ({}, 0.0, {})
+    skipped = stats.get("unreadable", [])
+    if skipped:  # skipped frames leave the selection: a stop averages the frames it has
+        bad = {u["frame"] for u in skipped}
+        per_stop = {s: v[~np.isin(v, list(bad))] for s, v in per_stop.items()}
+        per_stop = {s: v for s, v in per_stop.items() if len(v)}
+        moving = moving[~np.isin(moving, list(bad))]
     return FusionInputs(log.camera, boards, log.T_imu_cam, t_j, log.joints.q, t_f, det,
                         log.imu.t, log.imu.accel, log.imu.gyro, log.t0_ns, str(log.root), seconds,
-                        stops, per_stop, moving)
+                        stops, per_stop, moving, skipped, stats.get("converted", []))
 
 
 def _board_at_origin(board):
@@ -1756,6 +1737,15 @@ def fuse(robot: Robot, inputs: FusionInputs, options: FusionOptions | None = Non
 
     # faults and notes
     faults = []
+    if inputs.unreadable:
+        u = inputs.unreadable
+        faults.append({"kind": "unreadable frames skipped (missing, empty, truncated or corrupt images)",
+                       "count": len(u), "first": f"{u[0]['file']}: {u[0]['reason']}",
+                       "frames": [int(x["frame"]) for x in u[:50]]})
+    if inputs.converted:
+        c = inputs.converted
+        faults.append({"kind": f"{c[0]['kind']} frames converted to 8-bit grey", "count": len(c),
+                       "first": c[0]["file"]})
     for s in report.stops_without_boards:
         a, b = stop_ranges[s]
         faults.append({"kind": "stop without a board in view", "stop": int(s), "from_s": float(a), "to_s": float(b)})

@@ -199,3 +199,96 @@ def test_run_killed_while_publishing_is_refused_by_readers(tmp_path, monkeypatch
     assert code == 2 and "incomplete result" in error_line(err) and "compensate plan" in error_line(err)
     assert not (tmp_path / "a.src").exists()
 
+
+
+# ------------------------------------------------------------------------------ 4, 5. fuse on damaged images
+
+
+@pytest.fixture(scope="module")
+def fusion_log(tmp_path_factory):
+    """A short rendered camera + IMU + encoder log of the reference cell (16 stops, frames at the
+    dwells only): real rendering, real AprilTag detection downstream."""
+    from compensation.scenario import load_scenario, scenarios_dir, simulate_run
+    sc = load_scenario(scenarios_dir() / "fusion_calibration_kr210.yaml")
+    sc.poses.n = 16
+    sc.camera = dict(sc.camera, capture="dwell")
+    sc.program.dwell_s = 0.12
+    out = tmp_path_factory.mktemp("fusion_log")
+    simulate_run(sc, out)
+    return out
+
+
+def copy_log(src: Path, dst: Path) -> Path:
+    import shutil
+    shutil.copytree(src, dst)
+    return dst
+
+
+def stop_frames(log_dir: Path) -> list[Path]:
+    """The images of the frames fuse uses at its stops (its own frame selection)."""
+    from compensation.fusion import FrontendSettings, find_stops, select_frames
+    from compensation.sensors.euroc import read_euroc
+    log = read_euroc(log_dir, check_images=False)
+    settings = FrontendSettings(frames_per_stop=6)
+    stops = find_stops(log.time_s(log.joints.stamp_ns), log.joints.q, settings.min_stop_s)
+    per_stop, _ = select_frames(log.cam_times_s, stops, settings)
+    return [Path(log.image_paths[int(k)]) for s in sorted(per_stop) for k in per_stop[s]]
+
+
+FUSE = ["--folds", "0", "--frames-per-stop", "6", "--workers", "1"]
+
+
+def test_fuse_skips_and_names_damaged_frames_and_converts_colour(fusion_log, tmp_path, capsys):
+    import cv2
+    from robots.error_model import predict_poses
+    clean_out = tmp_path / "clean"
+    code, _, err = run_main(["fuse", "--robot", str(fusion_log / "nominal.yaml"), "--log", str(fusion_log),
+                             "--out", str(clean_out), *FUSE], capsys)
+    assert code == 0, err
+    log = copy_log(fusion_log, tmp_path / "log")
+    frames = stop_frames(log)
+    truncated, missing, corrupt, empty, colour = frames[3], frames[10], frames[20], frames[30], frames[40]
+    data = truncated.read_bytes()
+    truncated.write_bytes(data[: len(data) // 2])          # a frame cut short (disk full, copy aborted)
+    missing.unlink()                                        # a frame lost
+    corrupt.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 40)  # garbage after a PNG signature
+    empty.write_bytes(b"")
+    grey = cv2.imread(str(colour), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(colour), cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR))   # a colour camera's frame
+    out = tmp_path / "fused"
+    code, stdout, err = run_main(["fuse", "--robot", str(log / "nominal.yaml"), "--log", str(log), "--out", str(out),
+                                  *FUSE], capsys)
+    assert code == 0, err
+    assert f"skipped 4 unreadable frames (first: {truncated}: truncated or corrupt" in stdout
+    assert f"converted 1 colour frames to 8-bit grey (first: {colour})" in stdout
+    faults = json.loads((out / "fusion.json").read_text())["faults"]
+    skipped = next(f for f in faults if f["kind"].startswith("unreadable frames skipped"))
+    assert skipped["count"] == 4 and str(truncated) in skipped["first"]
+    assert any(f["kind"] == "colour frames converted to 8-bit grey" for f in faults)
+    # the result holds: the model moves far less than the 0.1 mm target on the run's stops
+    m = pd.read_csv(log / "measurements.csv")
+    q = np.deg2rad(m[[f"q{i}_deg" for i in range(1, 7)]].to_numpy())
+    a = predict_poses(load_robot(clean_out / "model.yaml"), q)[:, :3, 3]
+    b = predict_poses(load_robot(out / "model.yaml"), q)[:, :3, 3]
+    assert np.linalg.norm(a - b, axis=1).max() * 1e3 < 0.02
+
+
+def test_fuse_detects_again_when_the_images_changed(fusion_log, tmp_path):
+    import cv2
+    from compensation.fusion import FrontendSettings, inputs_from_log
+    from compensation.sensors.euroc import read_euroc
+    log = copy_log(fusion_log, tmp_path / "log")
+    out = tmp_path / "fused"
+    settings = FrontendSettings(frames_per_stop=6, workers=1)
+    first = inputs_from_log(log, settings, cache_dir=out)
+    frame = stop_frames(log)[5]
+    k = [Path(p) for p in read_euroc(log, check_images=False).image_paths].index(frame)
+    assert len(first.detections[k]) >= 20
+    # a new run into the same folder, whose frame shows nothing (lens cap on): same name, new content
+    img = cv2.imread(str(frame), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(frame), np.zeros_like(img))
+    again = inputs_from_log(log, settings, cache_dir=out)
+    assert again.detections[k] == {}
+    assert again.detection_seconds > 0  # detected afresh, not from the cache
+    third = inputs_from_log(log, settings, cache_dir=out)  # unchanged images: the cache serves
+    assert third.detection_seconds == 0.0 and third.detections[k] == {}

@@ -20,6 +20,7 @@ cached in a file (``detections.npz``) so re-runs skip it.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -31,7 +32,7 @@ import numpy as np
 from compensation.sensors.camera import CameraModel, detect_tags, undistort_pixels
 
 CACHE_NAME = "detections.npz"
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2  # 2: keyed by the images' sizes and times, skipped frames kept
 
 
 @dataclass(frozen=True)
@@ -132,32 +133,71 @@ def observations(camera: CameraModel, detections: dict[int, np.ndarray], known: 
 # detection over a log
 
 
+def read_grey(path: str | Path, camera: CameraModel | None = None) -> tuple[np.ndarray | None, str]:
+    """A frame as the detector takes it: 8-bit single channel. Colour (BGR, BGRA) is
+    converted to grey and 16-bit scaled to 8 bits; returns (image, note) with note ""
+    or "colour" / "16-bit" for a converted frame, or (None, reason) for a frame that cannot
+    be used: missing, empty, truncated or corrupt (no decoder reads it), or of another size
+    than the camera's."""
+    import cv2  # noqa: PLC0415
+    p = Path(path)
+    if not p.is_file():
+        return None, "missing"
+    if p.stat().st_size == 0:
+        return None, "empty file"
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        return None, "truncated or corrupt (not a readable image)"
+    note = ""
+    if img.dtype == np.uint16:
+        img, note = (img >> 8).astype(np.uint8), "16-bit"
+    elif img.dtype != np.uint8:
+        return None, f"unsupported pixel type {img.dtype}"
+    if img.ndim == 3:
+        code = {3: cv2.COLOR_BGR2GRAY, 4: cv2.COLOR_BGRA2GRAY}.get(img.shape[2])
+        if code is None:
+            return None, f"{img.shape[2]} channels"
+        img, note = cv2.cvtColor(img, code), "colour"
+    if camera is not None and img.shape[:2] != (camera.height, camera.width):
+        return None, f"{img.shape[1]} x {img.shape[0]} pixels, the camera's are {camera.width} x {camera.height}"
+    return img, note
+
+
 def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, correct_bias: bool):
     import cv2  # noqa: PLC0415
     cv2.setNumThreads(1)
     out = []
     for p in paths:
-        img = cv2.imread(p, cv2.IMREAD_UNCHANGED)
+        img, note = read_grey(p, camera)
         if img is None:
-            out.append(None)
+            out.append((None, note))
             continue
-        if img.ndim == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        out.append(detect_tags(camera, img, refine=refine, correct_bias=correct_bias))
+        out.append((detect_tags(camera, img, refine=refine, correct_bias=correct_bias), note))
     return out
 
 
-def _cache_key(log, options: FrontendOptions) -> str:
+def _cache_key(log, options: FrontendOptions, frames: np.ndarray | None = None) -> str:
+    """The detections' identity: the log's stamps and camera, the detector, the frames
+    detected, and every image's name, size and modification time (a re-rendered or
+    replaced image is detected afresh)."""
     h = hashlib.sha1()
     h.update(np.asarray(log.cam_stamps_ns, dtype=np.int64).tobytes())
     h.update(repr(log.camera).encode())
     h.update(f"{options.refine}/{options.correct_bias}/{_CACHE_VERSION}".encode())
-    for p in log.image_paths:
-        h.update(str(Path(p).name).encode())
+    paths = log.image_paths if frames is None else [log.image_paths[int(k)] for k in frames]
+    if frames is not None:
+        h.update(b"frames" + np.asarray(frames, dtype=np.int64).tobytes())
+    for p in paths:
+        try:
+            st = os.stat(p)
+            stamp = f"{st.st_size}/{st.st_mtime_ns}"
+        except OSError:
+            stamp = "missing"
+        h.update(f"{Path(p).name}/{stamp};".encode())
     return h.hexdigest()
 
 
-def save_detections(path: str | Path, detections: list[dict], key: str = "") -> None:
+def save_detections(path: str | Path, detections: list[dict], key: str = "", stats: dict | None = None) -> None:
     """Detections of a log, one dict per frame, to an .npz file (written atomically)."""
     frame, tag, corners = [], [], []
     for k, d in enumerate(detections):
@@ -170,13 +210,15 @@ def save_detections(path: str | Path, detections: list[dict], key: str = "") -> 
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
     np.savez_compressed(tmp, frame=np.array(frame, dtype=np.int64), tag=np.array(tag, dtype=np.int64),
                         corners=np.array(corners, dtype=float).reshape(-1, 4, 2),
-                        n_frames=np.int64(len(detections)), key=np.array(key))
+                        n_frames=np.int64(len(detections)), key=np.array(key),
+                        stats=np.array(json.dumps(stats or {})))
     os.replace(tmp, path)
 
 
-def load_detections(path: str | Path, key: str | None = None) -> list[dict] | None:
+def load_detections(path: str | Path, key: str | None = None, with_stats: bool = False):
     """Detections saved by ``save_detections``; None if the file is missing, unreadable or
-    was made for another log or detector (key mismatch)."""
+    was made for another log, other images or another detector (key mismatch). with_stats:
+    (detections, the skipped and converted frames saved with them)."""
     path = Path(path)
     if not path.exists():
         return None
@@ -188,26 +230,39 @@ def load_detections(path: str | Path, key: str | None = None) -> list[dict] | No
             out: list[dict] = [{} for _ in range(n)]
             for k, i, c in zip(f["frame"], f["tag"], f["corners"]):
                 out[int(k)][int(i)] = c
+            stats = json.loads(str(f["stats"])) if "stats" in f.files else {}
     except (OSError, KeyError, ValueError):
         return None
-    return out
+    return (out, stats) if with_stats else out
 
 
 def detect_log(log, options: FrontendOptions | None = None, cache_dir: str | Path | None = None,
-               progress: Callable[[str], None] | None = None) -> tuple[list[dict], dict]:
-    """Detect the tags of every frame of a EuRoC log: (one {tag id: (4, 2) px} per frame,
-    statistics {seconds, seconds_per_frame (wall), workers, cached}). With ``cache_dir``, the
-    detections are read from / written to cache_dir/detections.npz."""
+               progress: Callable[[str], None] | None = None, frames: np.ndarray | None = None,
+               cache_name: str = CACHE_NAME) -> tuple[list[dict], dict]:
+    """Detect the tags of every frame of a EuRoC log (or of the given frame indices only):
+    one {tag id: (4, 2) px} per frame of the log ({} for frames not detected), and
+    statistics {seconds, seconds_per_frame (wall), workers, cached, unreadable_frames (frame
+    indices), unreadable ([{frame, file, reason}]), converted ([{frame, file, kind}])}.
+
+    A frame that cannot be read (missing, empty, truncated, corrupt, of another size) is
+    skipped, listed and named in the progress; colour and 16-bit frames are converted. With
+    ``cache_dir``, detections are read from / written to cache_dir/cache_name, keyed by the
+    images' names, sizes and modification times; a whole-log cache serves any frame subset."""
     options = options or FrontendOptions()
     say = progress or (lambda _m: None)
-    key = _cache_key(log, options)
-    cache = Path(cache_dir) / CACHE_NAME if cache_dir is not None else None
+    n_all = len(log.image_paths)
+    index = np.arange(n_all) if frames is None else np.asarray(frames, dtype=int)
+    cache = Path(cache_dir) / cache_name if cache_dir is not None else None
+    full_cache = Path(cache_dir) / CACHE_NAME if cache_dir is not None else None
+    key = _cache_key(log, options, None if frames is None else index)
     if cache is not None:
-        hit = load_detections(cache, key)
-        if hit is not None and len(hit) == len(log.image_paths):
-            say(f"detection: {len(hit)} frames from the cache {cache}")
-            return hit, {"seconds": 0.0, "seconds_per_frame": float("nan"), "workers": 0, "cached": True}
-    paths = [str(p) for p in log.image_paths]
+        for path, k in ((full_cache, _cache_key(log, options)), (cache, key)):
+            hit = load_detections(path, k, with_stats=True)
+            if hit is not None and len(hit[0]) == n_all:
+                say(f"detection: {len(index)} frames from the cache {path}")
+                return hit[0], {"seconds": 0.0, "seconds_per_frame": float("nan"), "workers": 0, "cached": True,
+                                **hit[1]}
+    paths = [str(log.image_paths[int(k)]) for k in index]
     n = len(paths)
     start = time.perf_counter()
     chunks = [paths[i:i + options.chunk] for i in range(0, n, options.chunk)]
@@ -225,13 +280,27 @@ def detect_log(log, options: FrontendOptions | None = None, cache_dir: str | Pat
     else:
         for c in chunks:
             results.extend(_detect_chunk(log.camera, c, options.refine, options.correct_bias))
-    bad = [i for i, r in enumerate(results) if r is None]
-    results = [r if r is not None else {} for r in results]
+    out: list[dict] = [{} for _ in range(n_all)]
+    unreadable, converted = [], []
+    for k, p, (det, note) in zip(index.tolist(), paths, results):
+        if det is None:
+            unreadable.append({"frame": int(k), "file": p, "reason": note})
+            continue
+        out[k] = det
+        if note:
+            converted.append({"frame": int(k), "file": p, "kind": note})
     seconds = time.perf_counter() - start
-    stats = {"seconds": seconds, "seconds_per_frame": seconds / max(n, 1), "workers": workers,
-             "cached": False, "unreadable_frames": bad}
+    stats = {"unreadable_frames": [u["frame"] for u in unreadable], "unreadable": unreadable,
+             "converted": converted}
     say(f"detection: {n} frames in {seconds:.1f} s ({seconds / max(n, 1) * 1e3:.1f} ms a frame wall, "
         f"{workers} workers, image reading included)")
+    if unreadable:
+        say(f"detection: skipped {len(unreadable)} unreadable frames (first: {unreadable[0]['file']}: "
+            f"{unreadable[0]['reason']})")
+    if converted:
+        say(f"detection: converted {len(converted)} {converted[0]['kind']} frames to 8-bit grey "
+            f"(first: {converted[0]['file']})")
     if cache is not None:
-        save_detections(cache, results, key)
-    return results, stats
+        save_detections(cache, out, key, stats)
+    return out, {"seconds": seconds, "seconds_per_frame": seconds / max(n, 1), "workers": workers,
+                 "cached": False, **stats}
