@@ -79,6 +79,23 @@ def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | No
     return out, f"joblib x {jobs}"
 
 
+BYTES_PER_NODE = 1200  # an estimate of the working arrays (targets, seeds, solutions) and columns per node
+
+
+def check_grid_size(counts, max_nodes: int, kind: str, hint: str) -> int:
+    """The number of nodes of a grid with these counts per axis; refuses (before anything is
+    allocated) a grid above max_nodes, with its size in memory."""
+    nodes = int(np.prod([float(c) for c in counts]))
+    if nodes > max_nodes:
+        size = nodes * BYTES_PER_NODE
+        unit = next((u, f) for u, f in (("TiB", 2 ** 40), ("GiB", 2 ** 30), ("MiB", 2 ** 20), ("kiB", 1))
+                    if size >= f)
+        raise TableFileError(f"a {kind} grid of {nodes:.4g} nodes ({' x '.join(str(int(c)) for c in counts)}, about "
+                             f"{size / unit[1]:.3g} {unit[0]}) is above the limit of {max_nodes} nodes: {hint} "
+                             "(or raise --max-nodes)")
+    return nodes
+
+
 def _grid_axis(lo: float, hi: float, step: float) -> np.ndarray:
     if hi < lo:
         lo, hi = hi, lo
@@ -89,13 +106,15 @@ def _grid_axis(lo: float, hi: float, step: float) -> np.ndarray:
 def cartesian_table(model: Robot, controller: Robot, box: tuple, step: float, rpy: np.ndarray, *,
                     seed_q: np.ndarray | None = None, chunk: int = 20000, jobs: int = 1,
                     scheduler: str | None = None, holdout: int = 200, seed: int = 0, frame: np.ndarray | None = None,
-                    progress=None) -> TableResult:
+                    max_nodes: int = 2_000_000, progress=None) -> TableResult:
     """Corrections on a Cartesian box (x0, x1, y0, y1, z0, z1) m with a step (m) and one
     tool orientation (rpy, rad), both in the world frame or, given ``frame`` (4x4 world
     pose of the box's frame, e.g. the robot base), in that frame; the table's columns are
     world coordinates when frame is None, box-frame coordinates otherwise."""
     from trajectories.planning import PlanningError, choose_configuration  # noqa: PLC0415
     say = progress or (lambda _m: None)
+    counts = [max(1, int(np.ceil(abs(box[2 * i + 1] - box[2 * i]) / step - 1e-9))) + 1 for i in range(3)]
+    check_grid_size(counts, max_nodes, "box", "raise --step or shrink --box")
     axes = [_grid_axis(box[0], box[1], step), _grid_axis(box[2], box[3], step), _grid_axis(box[4], box[5], step)]
     X, Y, Z = np.meshgrid(*axes, indexing="ij")
     p = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
@@ -142,10 +161,7 @@ def joint_table(model: Robot, controller: Robot, q_job: np.ndarray, step: float,
     lo = np.maximum(q_job.min(axis=0) - margin, controller.q_min)
     hi = np.minimum(q_job.max(axis=0) + margin, controller.q_max)
     axes = [_grid_axis(a, b, step) for a, b in zip(lo, hi)]
-    nodes = int(np.prod([len(a) for a in axes]))
-    if nodes > max_nodes:
-        raise TableFileError(f"a joint grid of {nodes} nodes ({' x '.join(str(len(a)) for a in axes)}): "
-                             "raise --joint-step or lower --joint-margin")
+    nodes = check_grid_size([len(a) for a in axes], max_nodes, "joint", "raise --joint-step or lower --joint-margin")
     mesh = np.meshgrid(*axes, indexing="ij")
     q = np.stack([m.ravel() for m in mesh], axis=1)
     say(f"joint grid {' x '.join(str(len(a)) for a in axes)} = {nodes} nodes, chunks of {chunk}")

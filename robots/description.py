@@ -227,6 +227,7 @@ def parse_robot(data: Any, origin: str = "<memory>") -> Robot:
     if not isinstance(rep, (int, float)) or rep < 0:
         fail("repeatability_mm", f"expected a non-negative number, got {rep!r}")
 
+    _check_consistency(data, cols, units, tool, fail)
     extras = {k: copy.deepcopy(data[k]) for k in EXTRA_KEYS if k in data}
     return Robot(
         name=str(data["name"]), convention=convention,
@@ -243,6 +244,37 @@ def parse_robot(data: Any, origin: str = "<memory>") -> Robot:
         repeatability_mm=float(rep), source=str(data.get("source", "")),
         extras=extras, path=origin,
     )
+
+
+# an industrial arm's links sum to 0.1 m ... 10 m (a sum outside is a unit written wrongly)
+REACH_PLAUSIBLE_M = (0.1, 10.0)
+
+
+def _check_consistency(data: dict, cols: dict, units: dict, tool: np.ndarray, fail) -> None:
+    """A description whose numbers contradict its units: lengths in mm under `length: m`
+    (or the reverse), angles in deg under `angle: rad`, or links that cannot give the
+    data sheet's max_reach_mm."""
+    L = LENGTH_UNITS[units["length"]]
+    links = float(np.sum(np.abs(cols["a"])) + np.sum(np.abs(cols["d"][1:]))) * L + float(np.linalg.norm(tool[:3, 3]))
+    other = "mm" if units["length"] == "m" else "m"
+    reach = data.get("max_reach_mm")
+    if reach is not None:
+        if isinstance(reach, bool) or not isinstance(reach, (int, float)) or not reach > 0:
+            fail("max_reach_mm", f"expected a positive number of mm, got {reach!r}")
+        # the links' sum bounds the reach from above; a wrist offset or a tool may add some
+        if links * 1e3 < 0.5 * reach or links * 1e3 > 3.0 * reach + 500.0:
+            fail("units.length", f"the links sum to {links * 1e3:.6g} mm in '{units['length']}' but max_reach_mm "
+                                 f"is {reach:g}: are the lengths in {other}?")
+    elif links > 0 and not (REACH_PLAUSIBLE_M[0] <= links <= REACH_PLAUSIBLE_M[1]):
+        fail("units.length", f"the links sum to {links:.6g} m with 'length: {units['length']}', implausible for "
+                             f"an industrial arm: are the lengths in {other}?")
+    span = np.abs(cols["max"] - cols["min"])
+    if units["angle"] == "rad" and np.any(span > 4 * np.pi):
+        j = int(np.argmax(span))
+        fail(f"joints[{j}] (joint {j + 1}).max", f"a range of {span[j]:g} rad under 'angle: rad': are the angles "
+                                                 "in deg?")
+    if units["angle"] == "deg" and len(span) and np.all(span <= 2 * np.pi + 1e-9) and np.any(span > 0):
+        fail("units.angle", f"every joint range is under {2 * np.pi:.3f} deg: are the angles in rad?")
 
 
 def _parse_joint_map(value, n, fail) -> np.ndarray:

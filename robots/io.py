@@ -120,6 +120,35 @@ def joint_angles(df: pd.DataFrame, path: str | Path = "<table>", n_joints: int |
     return np.stack([found[i] for i in range(1, n + 1)], axis=1)
 
 
+def check_angle_units(df: pd.DataFrame, q: np.ndarray, q_min: np.ndarray, q_max: np.ndarray,
+                      path: str | Path = "<table>") -> None:
+    """Refuse a `_rad` joint column holding degrees: most of its values outside the joint's
+    limits read as radians, all of them inside read as degrees (q from joint_angles, rad)."""
+    for col in df.columns:
+        m = _JOINT.match(col)
+        if not m or m.group(2) != "rad" or int(m.group(1)) > q.shape[1]:
+            continue
+        j = int(m.group(1)) - 1
+        v = q[:, j]
+        outside = (v < q_min[j] - 1e-9) | (v > q_max[j] + 1e-9)
+        as_deg = v * ANGLE["deg"]
+        if outside.mean() > 0.5 and np.all((as_deg >= q_min[j]) & (as_deg <= q_max[j])):
+            raise TableError(f"{path}: column {col}: values up to {np.max(np.abs(v)):g} lie outside joint {j + 1}'s "
+                             f"limits in rad ({q_min[j]:.3f}..{q_max[j]:.3f}) but inside them in degrees: name the "
+                             f"column q{j + 1}_deg")
+
+
+def limit_problems(q: np.ndarray, q_min: np.ndarray, q_max: np.ndarray) -> list[str]:
+    """One text per row (table row numbers, header = 1) with a joint outside its limits."""
+    out = []
+    bad = (q < q_min - 1e-9) | (q > q_max + 1e-9)
+    for k in np.nonzero(bad.any(axis=1))[0]:
+        j = int(np.nonzero(bad[k])[0][0])
+        out.append(f"row {k + 2}: q{j + 1} = {np.rad2deg(q[k, j]):.4f} deg outside its limits "
+                   f"{np.rad2deg(q_min[j]):g}..{np.rad2deg(q_max[j]):g} deg")
+    return out
+
+
 def has_columns(df: pd.DataFrame, quantities: tuple[str, ...]) -> bool:
     bases = {_split_unit(c)[0] for c in df.columns} | set(df.columns)
     return all(q in bases for q in quantities)

@@ -292,3 +292,92 @@ def test_fuse_detects_again_when_the_images_changed(fusion_log, tmp_path):
     assert again.detection_seconds > 0  # detected afresh, not from the cache
     third = inputs_from_log(log, settings, cache_dir=out)  # unchanged images: the cache serves
     assert third.detection_seconds == 0.0 and third.detections[k] == {}
+
+
+# ------------------------------------------------------------------------------ 6. predict: limits and units
+
+
+def joints_csv(path: Path, q_deg, unit="deg"):
+    q = np.asarray(q_deg, dtype=float)
+    f = 1.0 if unit == "deg" else np.pi / 180.0
+    pd.DataFrame({f"q{i + 1}_{unit}": q[:, i] * f for i in range(q.shape[1])}).to_csv(path, index=False)
+
+
+def test_predict_flags_rows_outside_the_limits(tmp_path, capsys):
+    q = [[0, -90, 90, 0, 30, 0], [10, -80, 80, 5, 40, 10], [250, -80, 80, 5, 40, 10], [0, -90, 90, 0, 30, 0]]
+    joints_csv(tmp_path / "j.csv", q)
+    code, _, err = run_main(["predict", "--model", "kuka_kr210_r2700", "--joints", str(tmp_path / "j.csv"),
+                             "--out", str(tmp_path / "p.csv")], capsys)
+    assert code == 0, err
+    assert "1 of 4 rows outside kuka_kr210_r2700's joint limits" in err
+    assert "row 4: q1 = 250.0000 deg outside its limits -185..185 deg" in err
+    p = pd.read_csv(tmp_path / "p.csv")
+    assert p["within_limits"].tolist() == [1, 1, 0, 1]
+
+
+def test_predict_refuses_degrees_in_rad_columns(tmp_path, capsys):
+    q = [[0, -90, 90, 0, 30, 0], [10, -80, 80, 5, 40, 10], [20, -70, 100, 5, 40, 10]]
+    df = pd.DataFrame({f"q{i + 1}_rad": np.asarray(q, float)[:, i] for i in range(6)})  # degrees, labelled rad
+    df.to_csv(tmp_path / "j.csv", index=False)
+    code, _, err = run_main(["predict", "--model", "kuka_kr210_r2700", "--joints", str(tmp_path / "j.csv"),
+                             "--out", str(tmp_path / "p.csv")], capsys)
+    assert code == 2
+    line = error_line(err)
+    assert f"{tmp_path / 'j.csv'}: column q1_rad: values up to 20" in line and "name the column q1_deg" in line
+    assert not (tmp_path / "p.csv").exists()
+
+
+def test_description_with_lengths_in_the_wrong_unit_is_refused(tmp_path, capsys):
+    desc = yaml.safe_load(Path(load_robot("kuka_kr210_r2700").path).read_text())
+    desc["units"]["length"] = "m"  # the values stay in mm: positions 2,176 m away
+    (tmp_path / "r.yaml").write_text(yaml.safe_dump(desc))
+    joints_csv(tmp_path / "j.csv", [[0, -90, 90, 0, 30, 0]])
+    code, _, err = run_main(["predict", "--model", str(tmp_path / "r.yaml"), "--joints", str(tmp_path / "j.csv"),
+                             "--out", str(tmp_path / "p.csv")], capsys)
+    assert code == 2
+    line = error_line(err)
+    assert f"{tmp_path / 'r.yaml'}: units.length:" in line and "max_reach_mm is 2701" in line and "in mm?" in line
+    # without max_reach_mm: the links' sum alone is implausible
+    desc.pop("max_reach_mm")
+    (tmp_path / "r.yaml").write_text(yaml.safe_dump(desc))
+    code, _, err = run_main(["predict", "--model", str(tmp_path / "r.yaml"), "--joints", str(tmp_path / "j.csv"),
+                             "--out", str(tmp_path / "p.csv")], capsys)
+    assert code == 2 and "implausible for an industrial arm: are the lengths in mm?" in error_line(err)
+    # angles in degrees under angle: rad
+    desc = yaml.safe_load(Path(load_robot("kuka_kr6_r900").path).read_text())
+    desc["units"]["angle"] = "rad"
+    (tmp_path / "r.yaml").write_text(yaml.safe_dump(desc))
+    code, _, err = run_main(["predict", "--model", str(tmp_path / "r.yaml"), "--joints", str(tmp_path / "j.csv"),
+                             "--out", str(tmp_path / "p.csv")], capsys)
+    assert code == 2 and "are the angles in deg?" in error_line(err)
+    assert not (tmp_path / "p.csv").exists()
+
+
+# ------------------------------------------------------------------------------ 7. outputs checked first, table size
+
+
+def test_unwritable_outputs_are_refused_before_computing(tmp_path, capsys):
+    (tmp_path / "afile").write_text("not a folder\n")
+    joints_csv(tmp_path / "j.csv", [[0, -90, 90, 0, 30, 0]])
+    cell_measurements(tmp_path / "m.csv", n=30)
+    blocked = tmp_path / "afile" / "out"
+    for args in (["predict", "--model", "kuka_kr210_r2700", "--joints", str(tmp_path / "j.csv"),
+                  "--out", str(blocked / "p.csv")],
+                 ["calibrate", "--robot", "kuka_kr210_r2700", "--measurements", str(tmp_path / "m.csv"),
+                  "--out", str(blocked)],
+                 ["attribute", "--model", "kuka_kr210_r2700", "--measurements", str(tmp_path / "m.csv"),
+                  "--out", str(blocked)]):
+        code, stdout, err = run_main(args, capsys)
+        assert code == 2, (args[0], err)
+        line = error_line(err)
+        assert f"{blocked}" in line and f"cannot be written: {tmp_path / 'afile'} is a file" in line
+        assert "calibrate:" not in stdout  # refused before the work started
+
+
+def test_table_too_large_is_refused_with_its_size(tmp_path, capsys):
+    code, _, err = run_main(["table", "--model", "kuka_kr210_r2700", "--box", "0,3000,-1500,1500,0,3000",
+                             "--step", "0.5", "--out", str(tmp_path / "t.csv")], capsys)
+    assert code == 2
+    line = error_line(err)
+    assert "a box grid of 2.161e+11 nodes (6001 x 6001 x 6001" in line and "TiB" in line and "--step" in line
+    assert not (tmp_path / "t.csv").exists()

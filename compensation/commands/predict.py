@@ -8,7 +8,8 @@ import numpy as np
 
 from robots.description import load_robot
 from robots.error_model import error_terms_of, last_move_directions, predict_poses
-from robots.io import atomic_write_csv, joint_angles, poses_frame, read_table
+from robots.io import atomic_write_csv, check_angle_units, check_writable, joint_angles, limit_problems, poses_frame, \
+    read_table
 
 
 @click.command(name="predict")
@@ -36,15 +37,22 @@ def command(model_path, joints_path, out_path, target, backlash_mode):
       compensate predict --model calib/model.yaml --joints joints.csv --out poses.csv
       compensate predict --model calib/model.yaml --joints joints.csv --out poses.csv --backlash none
     """
+    check_writable(out_path)
     robot = load_robot(model_path)
     df = read_table(joints_path)
     q = joint_angles(df, joints_path, robot.n_joints)
+    check_angle_units(df, q, robot.q_min, robot.q_max, joints_path)
+    outside = limit_problems(q, robot.q_min, robot.q_max)
     has_backlash = bool(np.any(error_terms_of(robot).backlash))
     direction = last_move_directions(q) if has_backlash and backlash_mode == "order" else None
     poses = poses_frame(predict_poses(robot, q, target, direction))
     for keep in ("t_s", "id"):
         if keep in df.columns:
             poses.insert(0, keep, df[keep].to_numpy())
+    if outside:  # predicted all the same (a model extrapolates), but flagged in the file and here
+        poses["within_limits"] = robot.within_limits(q).astype(int)
+        click.echo(f"predict: {len(outside)} of {len(q)} rows outside {robot.name}'s joint limits, flagged "
+                   f"within_limits=0 (first: {outside[0]})", err=True)
     atomic_write_csv(poses, Path(out_path), float_format="%.9f")
     if not has_backlash:
         used = "the model has no backlash"

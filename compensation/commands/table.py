@@ -41,8 +41,10 @@ def _numbers(text: str, count: int, hint: str) -> list[float]:
               help="Run the chunks on this Dask cluster (tcp://host:8786); needs dask[distributed].")
 @click.option("--holdout", type=click.IntRange(min=0), default=200, show_default=True,
               help="Random points inside the grid to measure the table's interpolation error.")
+@click.option("--max-nodes", type=click.IntRange(min=1), default=2_000_000, show_default=True,
+              help="Refuse a grid with more nodes (its size is estimated before anything is computed).")
 def command(model_arg, nominal_arg, job_path, box_text, in_base, step, rpy_text, joint_step, joint_margin, out_path, n_jobs,
-            chunk, scheduler, holdout):
+            chunk, scheduler, holdout, max_nodes):
     """Write a compensation table: a grid of joint and Cartesian corrections (CSV or
     Parquet) on a Cartesian box with one tool orientation, or on a joint-space grid
     around a job, and report the table's own interpolation error on held-out points
@@ -61,20 +63,23 @@ def command(model_arg, nominal_arg, job_path, box_text, in_base, step, rpy_text,
         raise click.UsageError("give exactly one of --job J.yaml and --box x0,x1,y0,y1,z0,z1")
     if not (out_path.endswith(".csv") or out_path.endswith(".parquet")):
         raise click.BadParameter("the table is written as .csv or .parquet", param_hint="--out")
+    from robots.io import check_writable  # noqa: PLC0415
+    check_writable(out_path)
     model, nominal, controller = load_model_and_controller(model_arg, nominal_arg)
     say = lambda m: click.echo(f"  {m}", err=True)  # noqa: E731
     if box_text:
         box = np.array(_numbers(box_text, 6, "--box")) * 1e-3
         rpy = np.deg2rad(_numbers(rpy_text, 3, "--rpy"))
         res = cartesian_table(model, controller, tuple(box), step * 1e-3, rpy, chunk=chunk, jobs=n_jobs,
-                              scheduler=scheduler, holdout=holdout, progress=say,
+                              scheduler=scheduler, holdout=holdout, progress=say, max_nodes=max_nodes,
                               frame=controller.base if in_base else None)
     else:
         from trajectories.jobs import load_job  # noqa: PLC0415
         from trajectories.planning import PlanOptions, plan_job  # noqa: PLC0415
         plan = plan_job(controller, load_job(job_path), PlanOptions(collision=False), apply_job_tool=False)
         res = joint_table(model, controller, plan.q_targets, np.deg2rad(joint_step), np.deg2rad(joint_margin),
-                          chunk=chunk, jobs=n_jobs, scheduler=scheduler, holdout=holdout, progress=say)
+                          chunk=chunk, jobs=n_jobs, scheduler=scheduler, holdout=holdout, progress=say,
+                          max_nodes=max_nodes)
     write_table(res.frame, Path(out_path))
     ok = (res.frame["status"] == "ok").mean() * 100
     click.echo(f"wrote {len(res.frame)} {res.kind} grid nodes ({ok:.1f} % ok) to {out_path} in {res.seconds:.2f} s "
