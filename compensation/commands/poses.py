@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 
 from robots.description import load_robot
-from robots.io import atomic_write_csv
+from robots.io import atomic_write_csv, check_writable
 
 from .calibrate import _split, _vector_mm
 
@@ -55,6 +55,7 @@ def command(robot_name, n_poses, out_path, terms, tracker_mm, reflector_mm, acce
       compensate poses --robot kuka_kr210_r2700 --n 60 --out poses.csv
       compensate poses --robot kuka_kr210_r2700 --n 120 --reflector-mm 60,40,100 --tracker-mm 3000,0,800 --out poses.csv
     """
+    check_writable(out_path)
     from compensation.pose_planning import PosePlanOptions, plan_poses  # noqa: PLC0415
 
     robot = load_robot(robot_name)

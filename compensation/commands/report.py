@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from compensation.report import build_report
-from robots.io import atomic_write_text
+from robots.io import atomic_write_text, check_complete, check_writable
 
 
 @click.command(name="report")
@@ -25,6 +25,8 @@ def command(run_dir, out_path, title):
       compensate report --run demo_out
     """
     out = Path(out_path) if out_path else Path(run_dir) / "report.html"
+    check_complete(run_dir)  # a run interrupted while publishing is not reported as if complete
+    check_writable(out)
     page = build_report(run_dir, title)
     atomic_write_text(out, page)
     click.echo(f"wrote {out} ({len(page) / 1e6:.1f} MB)")
