@@ -924,6 +924,15 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     _say(options, f"{len(data)} measurements, {n_poses} distinct poses, {len(data.target_names)} target(s); "
                   f"closed-form frames: RMS {rms0 * 1e3:.3f} mm with the starting model")
     if rms0 > 0.05 * max(robot.reach(), 0.1):
+        off = np.linalg.norm(data.p - predict(start, data), axis=1)
+        worst = np.argsort(off)[::-1][:max(1, len(data) // 10)]
+        worst = worst[off[worst] > 5 * np.median(off) + 1e-3]  # a few rows far off the rest: name them
+        if worst.size:
+            raise CalibrationError(
+                f"{'row' if worst.size == 1 else 'rows'} {_row_list(data.rows[np.sort(worst)])} "
+                f"{'is' if worst.size == 1 else 'are'} "
+                f"{off[worst].max() * 1e3:.1f} mm off the best rigid placement, the median row "
+                f"{np.median(off) * 1e3:.1f} mm: a mistyped or mis-associated measurement? (remove the row)")
         raise CalibrationError(
             f"the measured positions do not fit {robot.name}'s kinematics: RMS {rms0 * 1e3:.1f} mm after the best "
             "rigid placement (wrong robot, joint order, joint_map or units?)")

@@ -63,6 +63,7 @@ def read_table(path: str | Path) -> pd.DataFrame:
     path = Path(path)
     if not path.exists():
         raise TableError(f"{path}: no such file")
+    _check_delimiter(path)
     try:
         df = pd.read_csv(path, skipinitialspace=True)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
@@ -85,6 +86,33 @@ def read_table(path: str | Path) -> pd.DataFrame:
         cols = [c for c in numeric if pd.isna(df[c].iloc[row])]
         raise TableError(f"{path}: row {row + 2}: empty or NaN value in {', '.join(cols)}")
     return df
+
+
+def _check_delimiter(path: Path, lines: int = 20) -> None:
+    """Refuse, with a hint, a table written with ';' or tabs between values, or with decimal
+    commas (a spreadsheet in a European locale): pandas would read one column, or shift
+    values into the wrong columns."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            head = [line.rstrip("\r\n") for _, line in zip(range(lines), fh)]
+    except OSError:
+        return
+    rows = [(k + 1, line) for k, line in enumerate(head) if line.strip() and not line.lstrip().startswith("#")]
+    if not rows:
+        return
+    _, header = rows[0]
+    hint = "write the table with ',' between values and '.' as the decimal point"
+    for sep, name in ((";", "';'"), ("\t", "tabs")):
+        if header.count(sep) >= 1 and header.count(",") == 0:
+            decimal = any(re.search(r"\d,\d", line) for _, line in rows[1:])
+            raise TableError(f"{path}: row 1: the columns are separated by {name}"
+                             f"{' and the numbers have decimal commas' if decimal else ''}: {hint}")
+    n = header.count(",") + 1
+    for k, line in rows[1:]:
+        line = re.sub(r'"[^"]*"', '""', line)  # commas inside quoted text are not separators
+        fields = line.count(",") + 1
+        if fields > n and re.search(r"\d,\d", line):
+            raise TableError(f"{path}: row {k}: {fields} values for {n} columns: decimal commas? {hint}")
 
 
 def _split_unit(name: str) -> tuple[str, str | None]:

@@ -381,3 +381,36 @@ def test_table_too_large_is_refused_with_its_size(tmp_path, capsys):
     line = error_line(err)
     assert "a box grid of 2.161e+11 nodes (6001 x 6001 x 6001" in line and "TiB" in line and "--step" in line
     assert not (tmp_path / "t.csv").exists()
+
+
+# ------------------------------------------------------------------------------ 8. messages that point at the cause
+
+
+def test_one_row_two_metres_off_is_named(tmp_path, capsys):
+    cell_measurements(tmp_path / "m.csv", n=30)
+    df = pd.read_csv(tmp_path / "m.csv")
+    df.loc[16, "x_mm"] += 2000.0  # row 18 of the file: a mis-typed value
+    df.to_csv(tmp_path / "m.csv", index=False)
+    code, _, err = run_main(["calibrate", "--robot", "kuka_kr210_r2700", "--measurements", str(tmp_path / "m.csv"),
+                             "--out", str(tmp_path / "c")], capsys)
+    assert code == 2
+    line = error_line(err)
+    assert "row 18 is" in line and "mm off the best rigid placement" in line and "wrong robot" not in line
+    assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.parametrize("text, expect", [
+    ("q1_deg;q2_deg;q3_deg;q4_deg;q5_deg;q6_deg\n0;-90;90;0;30,5;0\n",
+     "row 1: the columns are separated by ';' and the numbers have decimal commas"),
+    ("q1_deg\tq2_deg\tq3_deg\tq4_deg\tq5_deg\tq6_deg\n0\t-90\t90\t0\t30\t0\n", "row 1: the columns are separated by tabs"),
+    ("q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg\n0,-90,90,0,30,0\n0,-90,90,0,30,5,0\n",
+     "row 3: 7 values for 6 columns: decimal commas?"),
+])
+def test_delimiter_and_decimal_comma_get_a_hint(tmp_path, capsys, text, expect):
+    (tmp_path / "j.csv").write_text(text)
+    code, _, err = run_main(["predict", "--model", "kuka_kr210_r2700", "--joints", str(tmp_path / "j.csv"),
+                             "--out", str(tmp_path / "p.csv")], capsys)
+    assert code == 2
+    line = error_line(err)
+    assert f"{tmp_path / 'j.csv'}: {expect}" in line and "'.' as the decimal point" in line
+    assert not (tmp_path / "p.csv").exists()
