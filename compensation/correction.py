@@ -410,6 +410,21 @@ def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.nda
     return q, pos, rot, conv
 
 
+def _reachable_elsewhere(nominal: Robot, targets: np.ndarray, rows: np.ndarray) -> set:
+    """The rows (of those given) whose target the nominal model reaches from the standard
+    candidate seeds (trajectories.planning.choose_configuration): a bad seed, not a target
+    outside the workspace."""
+    from trajectories.planning import PlanningError, choose_configuration  # noqa: PLC0415
+    found = set()
+    for k in rows[:200].tolist():  # a whole table far off is outside the workspace; 200 tell
+        try:
+            choose_configuration(nominal, targets[k])
+        except PlanningError:
+            continue
+        found.add(k)
+    return found
+
+
 def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np.ndarray, *,
                     limits: CorrectionLimits | None = None, collision_check=None,
                     orientation: bool = True, tolerance_m: float = 1e-7,
@@ -485,6 +500,8 @@ def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np
     joint_corr = np.abs(q_cor - q_nom).max(axis=1)
     collides = np.zeros(N, dtype=bool) if collision_check is None else np.asarray(collision_check(q_cor), dtype=bool)
     unreachable = ~nom_ok & (nom_pos > 1e-4)
+    seed_only = _reachable_elsewhere(nominal, targets, np.nonzero(unreachable)[0])  # the seed, not the target
+    unreachable[list(seed_only)] = False
     problems: list[list[str]] = [[] for _ in range(N)]
     flagged = (~nom_ok | ~cor_ok | (margin < limits.joint_margin_rad) | (sv < limits.min_singular_value)
                | (pos_corr > limits.max_position_correction_m) | (joint_corr > limits.max_joint_correction_rad)
@@ -506,6 +523,9 @@ def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np
                     why.append("outside the joint limits for the nominal model")
                 elif unr:
                     why.append(f"unreachable: outside the workspace (nominal model misses it by {n_pos * 1e3:.1f} mm)")
+                elif k in seed_only:
+                    why.append(f"not reached from its seed (IK from it stops {n_pos * 1e3:.1f} mm short) although "
+                               "the target is reachable in another configuration: check the row's q*_deg seed")
                 else:
                     why.append("nominal IK did not converge (near a singularity or the edge of the workspace)")
             elif not c_ok:

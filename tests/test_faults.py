@@ -414,3 +414,26 @@ def test_delimiter_and_decimal_comma_get_a_hint(tmp_path, capsys, text, expect):
     line = error_line(err)
     assert f"{tmp_path / 'j.csv'}: {expect}" in line and "'.' as the decimal point" in line
     assert not (tmp_path / "p.csv").exists()
+
+
+def test_bad_seed_is_not_reported_as_an_unreachable_target(tmp_path, capsys):
+    from robots.io import poses_frame
+    from robots.kinematics import tool_pose
+    r = load_robot("kuka_kr6_r900")
+    q = np.deg2rad([[0, -60, 100, 0, 40, 0], [20, -50, 90, 10, 45, 5], [0, -60, 100, 0, 40, 0]])
+    T = tool_pose(r, q)
+    T[1, :3, 3] += [3.0, 0, 0]  # row 3: 3 m further, outside the workspace
+    df = poses_frame(T)
+    seeds = np.array([[0, -60, 100, 0, 40, 0], [20, -50, 90, 10, 45, 5], [0, 30, -100, 0, 40, 0]], dtype=float)
+    for i in range(6):  # row 4: a seed of the other elbow, from which IK stalls 130 mm short
+        df[f"q{i + 1}_deg"] = seeds[:, i]
+    df.to_csv(tmp_path / "t.csv", index=False)
+    save_robot(r, tmp_path / "n.yaml")
+    code, _, err = run_main(["correct", "--model", str(tmp_path / "n.yaml"), "--nominal", str(tmp_path / "n.yaml"),
+                             "--targets", str(tmp_path / "t.csv"), "--out", str(tmp_path / "c.csv"), "--no-collision"],
+                            capsys)
+    assert code == 2
+    assert "refused: row 3: unreachable: outside the workspace" in err
+    assert "refused: row 4: not reached from its seed" in err and "check the row's q*_deg seed" in err
+    assert "row 4: unreachable" not in err
+    assert not (tmp_path / "c.csv").exists()
