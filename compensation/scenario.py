@@ -748,7 +748,7 @@ def simulate_tracker_run(scenario: Scenario, out_dir: str | Path, progress: Call
     names = [None] + list(true.target_names) if sc.targets else [None]
     rng = stream_rng(sc.seed, "run/tracker")
     t_meas = 0.5 * (motion.dwell_start + motion.dwell_end)
-    rows_q, rows_p, rows_true, rows_id, rows_t, rows_target = [], [], [], [], [], []
+    rows_q, rows_p, rows_true, rows_id, rows_t, rows_target, rows_dir = [], [], [], [], [], [], []
     for name in names:
         p_true = run.visit_positions(name)
         rows_true.append(p_true)
@@ -757,11 +757,12 @@ def simulate_tracker_run(scenario: Scenario, out_dir: str | Path, progress: Call
         rows_id.append(run.pose_id)
         rows_t.append(t_meas)
         rows_target.append(np.full(len(p_true), name or "tool", dtype=object))
+        rows_dir.append(np.where(motion.last_direction < 0, -1.0, 1.0))  # the commanded approach: dir1..dirN
     order = np.lexsort((np.concatenate([np.full(len(run.q_visits), i) for i in range(len(names))]),
                         np.concatenate(rows_t)))
     cat = lambda rows: np.concatenate(rows)[order]  # noqa: E731
     m = Measurements(q=cat(rows_q), positions=cat(rows_p), id=cat(rows_id), t=cat(rows_t),
-                     target=cat(rows_target) if sc.targets else None)
+                     target=cat(rows_target) if sc.targets else None, direction=cat(rows_dir))
     write_measurements(out / "measurements.csv", m)
     truth_positions = Measurements(q=m.q, positions=cat(rows_true), id=m.id, t=m.t, target=m.target)
     write_measurements(out / "truth_positions.csv", truth_positions)

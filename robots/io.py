@@ -177,6 +177,33 @@ def limit_problems(q: np.ndarray, q_min: np.ndarray, q_max: np.ndarray) -> list[
     return out
 
 
+_DIRECTION = re.compile(r"^dir(\d+)$")
+
+
+def approach_directions(df: pd.DataFrame, path: str | Path = "<table>", n_joints: int | None = None
+                        ) -> np.ndarray | None:
+    """The approach direction per row and joint from columns dir1 ... dirN (+1: the joint
+    last moved in +, -1: in -), for backlash; None when the table has no such columns (the
+    readers then take the directions from the row order). All N columns, values +1 or -1."""
+    found = {int(m.group(1)): c for c in df.columns if (m := _DIRECTION.match(str(c)))}
+    if not found:
+        return None
+    n = n_joints or max(found)
+    missing = [i for i in range(1, n + 1) if i not in found]
+    if missing:
+        raise TableError(f"{path}: column dir{missing[0]} is missing (give dir1 ... dir{n}, one per joint, or none)")
+    extra = [i for i in found if i > n]
+    if extra:
+        raise TableError(f"{path}: column dir{extra[0]}: the robot has {n} joints")
+    d = np.stack([df[found[i]].to_numpy(dtype=float) for i in range(1, n + 1)], axis=1)
+    bad = np.nonzero(~np.isin(d, (-1.0, 1.0)))
+    if bad[0].size:
+        k, j = int(bad[0][0]), int(bad[1][0])
+        raise TableError(f"{path}: row {k + 2}, column dir{j + 1}: '{d[k, j]:g}' is not +1 or -1 "
+                         "(the direction the joint last moved before the row)")
+    return d
+
+
 def has_columns(df: pd.DataFrame, quantities: tuple[str, ...]) -> bool:
     bases = {_split_unit(c)[0] for c in df.columns} | set(df.columns)
     return all(q in bases for q in quantities)

@@ -437,3 +437,49 @@ def test_bad_seed_is_not_reported_as_an_unreachable_target(tmp_path, capsys):
     assert "refused: row 4: not reached from its seed" in err and "check the row's q*_deg seed" in err
     assert "row 4: unreachable" not in err
     assert not (tmp_path / "c.csv").exists()
+
+
+# ------------------------------------------------------------------------------ 9. approach directions per row
+
+
+def test_subset_of_a_run_keeps_its_backlash_directions(tmp_path, capsys):
+    run = tmp_path / "run"
+    code, _, err = run_main(["simulate", "--robot", "kuka_kr210_r2700", "--poses", "48", "--seed", "3",
+                             "--no-camera", "--out", str(run)], capsys)
+    assert code == 0, err
+    m = pd.read_csv(run / "measurements.csv")
+    assert {f"dir{i}" for i in range(1, 7)} <= set(m.columns)  # the cell writes the commanded approach
+    m.iloc[::4].to_csv(tmp_path / "every4.csv", index=False)   # every 4th row: not consecutive visits
+    # re-register the true robot (its backlash included) on the subset, then predict the whole run
+    code, _, err = run_main(["calibrate", "--model", str(run / "truth.yaml"), "--measurements",
+                             str(tmp_path / "every4.csv"), "--only", "base,tool", "--out", str(tmp_path / "reg")],
+                            capsys)
+    assert code == 0, err
+    m.drop(columns=["x_mm", "y_mm", "z_mm"]).to_csv(tmp_path / "joints.csv", index=False)
+    code, stdout, err = run_main(["predict", "--model", str(tmp_path / "reg" / "model.yaml"), "--joints",
+                                  str(tmp_path / "joints.csv"), "--out", str(tmp_path / "p.csv")], capsys)
+    assert code == 0, err
+    assert "backlash from the dir1..dirN columns" in stdout
+    p = pd.read_csv(tmp_path / "p.csv")[["x_mm", "y_mm", "z_mm"]].to_numpy()
+    truth = pd.read_csv(run / "truth_positions.csv")[["x_mm", "y_mm", "z_mm"]].to_numpy()
+    err_mm = np.linalg.norm(p - truth, axis=1)
+    # what is left is the tracker's noise in the 12 registration rows and the repeatability
+    assert err_mm.mean() < 0.05, err_mm.mean()
+    # the same rows without the columns get the row order's directions, and say so
+    m.iloc[::4].drop(columns=[f"dir{i}" for i in range(1, 7)]).to_csv(tmp_path / "nodir.csv", index=False)
+    code, stdout, err = run_main(["predict", "--model", str(tmp_path / "reg" / "model.yaml"), "--joints",
+                                  str(tmp_path / "nodir.csv"), "--out", str(tmp_path / "p2.csv")], capsys)
+    assert code == 0 and "backlash from the row order" in stdout
+
+
+def test_bad_direction_columns_are_named(tmp_path, capsys):
+    q = [[0, -90, 90, 0, 30, 0], [10, -80, 80, 5, 40, 10]]
+    joints_csv(tmp_path / "j.csv", q)
+    df = pd.read_csv(tmp_path / "j.csv")
+    for i in range(1, 7):
+        df[f"dir{i}"] = 1.0
+    df.loc[1, "dir3"] = 0.5
+    df.to_csv(tmp_path / "j.csv", index=False)
+    code, _, err = run_main(["predict", "--model", "kuka_kr210_r2700", "--joints", str(tmp_path / "j.csv"),
+                             "--out", str(tmp_path / "p.csv")], capsys)
+    assert code == 2 and "row 3, column dir3: '0.5' is not +1 or -1" in error_line(err)

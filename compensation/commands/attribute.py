@@ -137,7 +137,9 @@ def command(model_path, measurements_path, out_dir, nominal_path, orders, backla
     N = len(data)
     notes = []
 
-    directions = last_move_directions(data.q) if backlash else None
+    directions = None
+    if backlash:  # the file's dir1..dirN columns, else the row order
+        directions = data.direction if data.direction is not None else last_move_directions(data.q)
     if np.any(error_terms_of(robot).backlash) and directions is None:
         notes.append("The model's backlash is not applied (--no-backlash: no directions).")
     predicted, tools = measured_points(robot, data, directions)

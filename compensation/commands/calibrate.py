@@ -36,11 +36,15 @@ def _vector_mm(text: str | None, name: str) -> np.ndarray | None:
 
 
 def read_calibration_measurements(path: str, n_joints: int):
-    """The measurements CSV (compensation.sensors.tracker's reader) as calibration Measurements."""
+    """The measurements CSV (compensation.sensors.tracker's reader) as calibration Measurements;
+    backlash directions from its dir1..dirN columns if it has them, else from the row order."""
     from compensation.calibration import Measurements  # noqa: PLC0415
     from compensation.sensors.tracker import read_measurements  # noqa: PLC0415
     m = read_measurements(path, n_joints)
-    return Measurements.from_columns(m.q, m.positions, m.target)
+    data = Measurements.from_columns(m.q, m.positions, m.target)
+    if m.direction is not None:  # dir1..dirN columns: the approach directions, not the row order
+        data.direction = np.asarray(m.direction, dtype=float)
+    return data
 
 
 def write_outputs(result, out_dir: Path) -> list[str]:

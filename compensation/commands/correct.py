@@ -83,7 +83,8 @@ def refuse(lines: list[str], total: int, what: str, force: bool) -> None:
 @click.option("--force", is_flag=True, help="Write refused rows too (flagged status=refused).")
 @click.option("--no-collision", is_flag=True, help="Skip the collision checks (no cell).")
 @click.option("--backlash/--no-backlash", default=True, show_default=True,
-              help="Compensate the model's backlash for the direction each joint moves, rows run in order.")
+              help="Compensate the model's backlash for the direction each joint moves: from the targets' "
+                   "dir1..dirN columns (+1/-1) if they have them, else the rows run in order.")
 @click.option("--position-only", is_flag=True, help="Correct positions only (keep the nominal tool orientation).")
 def command(model_arg, nominal_arg, targets_path, job_path, out_path, tolerance, force, no_collision, backlash,
             position_only):
@@ -114,7 +115,8 @@ def command(model_arg, nominal_arg, targets_path, job_path, out_path, tolerance,
 
 
 def _correct_targets(model, controller, targets_path, out: Path, force, no_collision, backlash, position_only):
-    from robots.io import TableError, atomic_write_csv, joint_angles, lengths, quaternions, read_table  # noqa: PLC0415
+    from robots.io import TableError, approach_directions, atomic_write_csv, joint_angles, lengths, quaternions, \
+        read_table  # noqa: PLC0415
     from robots.kinematics import tool_pose  # noqa: PLC0415
     from robots.transforms import make_transform, quaternion_wxyz_to_matrix  # noqa: PLC0415
     from trajectories.planning import CollisionModel, PlanningError, choose_configuration  # noqa: PLC0415
@@ -140,11 +142,13 @@ def _correct_targets(model, controller, targets_path, out: Path, force, no_colli
             seeds = choose_configuration(controller, targets[0])
         except PlanningError:
             seeds = np.deg2rad([0, -60, 90, 0, 45, 0] + [0] * (controller.n_joints - 6))[:controller.n_joints]
+    approach = approach_directions(df, targets_path, controller.n_joints)  # dir1..dirN columns, if any
+    approach = "sequence" if approach is None else approach
     collide = None
     if not no_collision:
         collide = CollisionModel(controller, allowance=0.010).collides
     corr = correct_targets(model, controller, targets, seeds, collision_check=collide,
-                           orientation=not position_only, approach_direction="sequence" if backlash else None)
+                           orientation=not position_only, approach_direction=approach if backlash else None)
     lines = [f"row {k + 2}: {'; '.join(corr.problems[k])}" for k in range(len(corr)) if corr.problems[k]]
     refuse(lines, len(corr), "rows", force)
     out_df = correction_frame(corr, controller.n_joints)

@@ -8,8 +8,8 @@ import numpy as np
 
 from robots.description import load_robot
 from robots.error_model import error_terms_of, last_move_directions, predict_poses
-from robots.io import atomic_write_csv, check_angle_units, check_writable, joint_angles, limit_problems, poses_frame, \
-    read_table
+from robots.io import approach_directions, atomic_write_csv, check_angle_units, check_writable, joint_angles, \
+    limit_problems, poses_frame, read_table
 
 
 @click.command(name="predict")
@@ -25,7 +25,9 @@ from robots.io import atomic_write_csv, check_angle_units, check_writable, joint
               show_default=True,
               help="For a model with backlash: 'order' takes the direction each joint last moved from the "
                    "row order of the joints file (the rows are the poses in the order the robot visits them; "
-                   "before the first row every joint moved in +); 'none' ignores the backlash.")
+                   "before the first row every joint moved in +), or from columns dir1..dirN (+1/-1, the "
+                   "direction each joint last moved before the row) when the file has them; 'none' ignores "
+                   "the backlash.")
 def command(model_path, joints_path, out_path, target, backlash_mode):
     """Predict tool poses for each row of joint angles, with every term the model has
     (DH geometry, base and tool, calibrated compliance and gear terms, and backlash from
@@ -44,7 +46,10 @@ def command(model_path, joints_path, out_path, target, backlash_mode):
     check_angle_units(df, q, robot.q_min, robot.q_max, joints_path)
     outside = limit_problems(q, robot.q_min, robot.q_max)
     has_backlash = bool(np.any(error_terms_of(robot).backlash))
-    direction = last_move_directions(q) if has_backlash and backlash_mode == "order" else None
+    columns = approach_directions(df, joints_path, robot.n_joints)
+    direction = None
+    if has_backlash and backlash_mode == "order":
+        direction = columns if columns is not None else last_move_directions(q)
     poses = poses_frame(predict_poses(robot, q, target, direction))
     for keep in ("t_s", "id"):
         if keep in df.columns:
@@ -58,6 +63,8 @@ def command(model_path, joints_path, out_path, target, backlash_mode):
         used = "the model has no backlash"
     elif direction is None:
         used = "backlash ignored (--backlash none)"
+    elif columns is not None:
+        used = "backlash from the dir1..dirN columns"
     else:
         used = "backlash from the row order"
     click.echo(f"wrote {len(poses)} poses to {out_path} ({used})")

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from robots.io import TIME, TableError, atomic_write_csv, joint_angles, lengths, read_table
+from robots.io import TIME, TableError, approach_directions, atomic_write_csv, joint_angles, lengths, read_table
 
 
 @dataclass
@@ -94,6 +94,7 @@ class Measurements:
     target: np.ndarray | None = None  # (N,) names, when several reflectors were measured
     id: np.ndarray | None = None  # (N,) pose ids
     t: np.ndarray | None = None  # (N,) s, measurement times
+    direction: np.ndarray | None = None  # (N, n) +1/-1 each joint's approach direction (dir1..dirN columns)
 
     def __len__(self) -> int:
         return self.q.shape[0]
@@ -111,6 +112,9 @@ def measurements_frame(m: Measurements) -> pd.DataFrame:
         data[f"{axis}_mm"] = m.positions[:, k] * 1e3
     if m.target is not None:
         data["target"] = np.asarray(m.target, dtype=str)
+    if m.direction is not None:
+        for i in range(m.q.shape[1]):
+            data[f"dir{i + 1}"] = np.asarray(m.direction)[:, i].astype(int)
     return pd.DataFrame(data)
 
 
@@ -135,7 +139,8 @@ def read_measurements(path: str | Path, n_joints: int | None = None) -> Measurem
         target = col.astype(str).str.strip().to_numpy()
     ids = df["id"].to_numpy() if "id" in df.columns else None
     t = _measurement_times(df, path)
-    return Measurements(q=q, positions=p, target=target, id=ids, t=t)
+    direction = approach_directions(df, path, q.shape[1])
+    return Measurements(q=q, positions=p, target=target, id=ids, t=t, direction=direction)
 
 
 def _measurement_times(df: pd.DataFrame, path: Path) -> np.ndarray | None:
