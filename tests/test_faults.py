@@ -483,3 +483,96 @@ def test_bad_direction_columns_are_named(tmp_path, capsys):
     code, _, err = run_main(["predict", "--model", "kuka_kr210_r2700", "--joints", str(tmp_path / "j.csv"),
                              "--out", str(tmp_path / "p.csv")], capsys)
     assert code == 2 and "row 3, column dir3: '0.5' is not +1 or -1" in error_line(err)
+
+
+# ------------------------------------------------------------------------------ also: gross tracker outliers
+
+
+@pytest.mark.parametrize("fraction", [0.05, 0.15])
+def test_gross_tracker_outliers_keep_the_calibration_within_target(tmp_path, capsys, fraction):
+    """5 mm gross errors on 5 % and 15 % of 60 rows: the model stays within 0.1 mm of the true
+    robot on 100 held-out poses (30 % is left to the robust start of issue 15, item 2)."""
+    from robots.error_model import predict_poses
+    nominal, true, q, p = cell_measurements(tmp_path / "m.csv", n=60,
+                                            sources=("base", "dh_lengths", "dh_angles", "compliance", "repeatability"))
+    rng = np.random.default_rng(7)
+    df = pd.read_csv(tmp_path / "m.csv")
+    rows = rng.choice(len(df), size=int(round(fraction * len(df))), replace=False)
+    u = rng.normal(size=(len(rows), 3))
+    df.loc[rows, ["x_mm", "y_mm", "z_mm"]] += 5.0 * u / np.linalg.norm(u, axis=1)[:, None]
+    df.to_csv(tmp_path / "m.csv", index=False)
+    code, _, err = run_main(["calibrate", "--robot", "kuka_kr210_r2700", "--measurements", str(tmp_path / "m.csv"),
+                             "--out", str(tmp_path / "c")], capsys)
+    assert code == 0, err
+    qh = rng.uniform(np.maximum(nominal.q_min + 0.1, -np.pi), np.minimum(nominal.q_max - 0.1, np.pi), size=(100, 6))
+    truth = true.tool_position(qh, np.ones_like(qh))
+    model = load_robot(tmp_path / "c" / "model.yaml")
+    err_mm = np.linalg.norm(predict_poses(model, qh)[:, :3, 3] - truth, axis=1) * 1e3
+    nominal_mm = np.linalg.norm(predict_poses(nominal, qh)[:, :3, 3] - truth, axis=1) * 1e3
+    assert err_mm.mean() < 0.1 and err_mm.mean() < 0.1 * nominal_mm.mean(), (err_mm.mean(), nominal_mm.mean())
+
+
+# ------------------------------------------------------------------------------ also: camera and IMU faults in the files
+
+
+@pytest.fixture(scope="module")
+def vio_log(tmp_path_factory):
+    """test_vio's 3.2 s rendered log of the KR 6 (camera at 100 Hz, IMU at 200 Hz), detected once."""
+    from compensation.scenario import load_scenario, simulate_run
+    from compensation.sensors.euroc import read_euroc
+    from compensation.vio.frontend import FrontendOptions, detect_log
+    from test_vio import POSES, SCENARIO
+    d = tmp_path_factory.mktemp("vio")
+    (d / "poses.csv").write_text(POSES)
+    (d / "scenario.yaml").write_text(yaml.safe_dump(SCENARIO))
+    simulate_run(load_scenario(d / "scenario.yaml"), d / "log")
+    detect_log(read_euroc(d / "log"), FrontendOptions(workers=2), cache_dir=d / "log")
+    return d / "log"
+
+
+def test_vio_with_dropped_frames_and_a_one_second_imu_gap(vio_log, tmp_path, capsys):
+    log = copy_log(vio_log, tmp_path / "log")
+    cam = pd.read_csv(log / "cam0" / "data.csv")
+    cam.drop(index=range(150, 160)).to_csv(log / "cam0" / "data.csv", index=False)   # 10 frames (0.1 s) dropped
+    imu = pd.read_csv(log / "imu0" / "data.csv")
+    t = (imu.iloc[:, 0] - imu.iloc[0, 0]) * 1e-9
+    imu[~((t > 1.8) & (t < 2.8))].to_csv(log / "imu0" / "data.csv", index=False)  # 1 s without IMU samples
+    out = tmp_path / "vio"
+    code, stdout, err = run_main(["vio", "--log", str(log), "--out", str(out)], capsys)
+    assert code == 0, err
+    flags = pd.read_csv(out / "flags.csv")
+    assert flags["flags"].astype(str).str.contains("dropped_frame").any()
+    assert flags["flags"].astype(str).str.contains("imu_gap").any()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ground_truth"]["ate"]["rmse"] < 0.3e-3  # within test_vio's target for the clean log
+    assert json.loads((out / "manifest.json").read_text())["complete"]
+
+
+def test_fuse_with_an_accelerometer_bias_jump_in_the_file(fusion_log, tmp_path, capsys):
+    from robots.error_model import predict_poses
+    clean = tmp_path / "clean"
+    code, _, err = run_main(["fuse", "--robot", str(fusion_log / "nominal.yaml"), "--log", str(fusion_log),
+                             "--out", str(clean), *FUSE], capsys)
+    assert code == 0, err
+    log = copy_log(fusion_log, tmp_path / "log")
+    imu = pd.read_csv(log / "imu0" / "data.csv")
+    half = imu.index >= len(imu) // 2
+    cols = [c for c in imu.columns if c.startswith("a_RS_S")]
+    assert len(cols) == 3
+    imu.loc[half, cols] += [0.3, -0.2, 0.1]  # m/s^2, half way through the run
+    imu.to_csv(log / "imu0" / "data.csv", index=False, float_format="%.12g")
+    out = tmp_path / "fused"
+    code, _, err = run_main(["fuse", "--robot", str(log / "nominal.yaml"), "--log", str(log), "--out", str(out),
+                             *FUSE], capsys)
+    assert code == 0, err
+    faults = json.loads((out / "fusion.json").read_text())["faults"]
+    assert any("accelerometer" in f["kind"] for f in faults), faults
+    m = pd.read_csv(log / "measurements.csv")
+    q = np.deg2rad(m[[f"q{i}_deg" for i in range(1, 7)]].to_numpy())
+    a = predict_poses(load_robot(clean / "model.yaml"), q)[:, :3, 3]
+    b = predict_poses(load_robot(out / "model.yaml"), q)[:, :3, 3]
+    # each model is in the boards' frame levelled by its own IMU estimate: compare them registered
+    from robots.transforms import fit_rigid_transform
+    T, _ = fit_rigid_transform(b, a)
+    moved = b @ T[:3, :3].T + T[:3, 3]
+    assert np.linalg.norm(a - moved, axis=1).max() * 1e3 < 0.03
