@@ -238,13 +238,24 @@ def stop_frames(log_dir: Path) -> list[Path]:
 FUSE = ["--folds", "0", "--frames-per-stop", "6", "--workers", "1"]
 
 
-def test_fuse_skips_and_names_damaged_frames_and_converts_colour(fusion_log, tmp_path, capsys):
-    import cv2
+def fuse_run(log: Path, out: Path) -> np.ndarray:
+    """compensate fuse on a log; the model's tool positions (N, 3) m at the run's stops."""
     from robots.error_model import predict_poses
-    clean_out = tmp_path / "clean"
-    code, _, err = run_main(["fuse", "--robot", str(fusion_log / "nominal.yaml"), "--log", str(fusion_log),
-                             "--out", str(clean_out), *FUSE], capsys)
-    assert code == 0, err
+    code = main(["fuse", "--robot", str(log / "nominal.yaml"), "--log", str(log), "--out", str(out), *FUSE])
+    assert code == 0
+    m = pd.read_csv(log / "measurements.csv")
+    q = np.deg2rad(m[[f"q{i}_deg" for i in range(1, 7)]].to_numpy())
+    return predict_poses(load_robot(out / "model.yaml"), q)[:, :3, 3]
+
+
+@pytest.fixture(scope="module")
+def clean_fusion(fusion_log, tmp_path_factory):
+    """The fusion of the undamaged log: its model's positions at the stops."""
+    return fuse_run(fusion_log, tmp_path_factory.mktemp("clean_fusion"))
+
+
+def test_fuse_skips_and_names_damaged_frames_and_converts_colour(fusion_log, clean_fusion, tmp_path, capsys):
+    import cv2
     log = copy_log(fusion_log, tmp_path / "log")
     frames = stop_frames(log)
     truncated, missing, corrupt, empty, colour = frames[3], frames[10], frames[20], frames[30], frames[40]
@@ -256,9 +267,8 @@ def test_fuse_skips_and_names_damaged_frames_and_converts_colour(fusion_log, tmp
     grey = cv2.imread(str(colour), cv2.IMREAD_UNCHANGED)
     cv2.imwrite(str(colour), cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR))   # a colour camera's frame
     out = tmp_path / "fused"
-    code, stdout, err = run_main(["fuse", "--robot", str(log / "nominal.yaml"), "--log", str(log), "--out", str(out),
-                                  *FUSE], capsys)
-    assert code == 0, err
+    damaged = fuse_run(log, out)
+    stdout = capsys.readouterr().out
     assert f"skipped 4 unreadable frames (first: {truncated}: truncated or corrupt" in stdout
     assert f"converted 1 colour frames to 8-bit grey (first: {colour})" in stdout
     faults = json.loads((out / "fusion.json").read_text())["faults"]
@@ -266,11 +276,7 @@ def test_fuse_skips_and_names_damaged_frames_and_converts_colour(fusion_log, tmp
     assert skipped["count"] == 4 and str(truncated) in skipped["first"]
     assert any(f["kind"] == "colour frames converted to 8-bit grey" for f in faults)
     # the result holds: the model moves far less than the 0.1 mm target on the run's stops
-    m = pd.read_csv(log / "measurements.csv")
-    q = np.deg2rad(m[[f"q{i}_deg" for i in range(1, 7)]].to_numpy())
-    a = predict_poses(load_robot(clean_out / "model.yaml"), q)[:, :3, 3]
-    b = predict_poses(load_robot(out / "model.yaml"), q)[:, :3, 3]
-    assert np.linalg.norm(a - b, axis=1).max() * 1e3 < 0.02
+    assert np.linalg.norm(clean_fusion - damaged, axis=1).max() * 1e3 < 0.02
 
 
 def test_fuse_detects_again_when_the_images_changed(fusion_log, tmp_path):
@@ -303,6 +309,15 @@ def joints_csv(path: Path, q_deg, unit="deg"):
     pd.DataFrame({f"q{i + 1}_{unit}": q[:, i] * f for i in range(q.shape[1])}).to_csv(path, index=False)
 
 
+def predict_refused(tmp_path: Path, capsys, joints: Path, model: str = "kuka_kr210_r2700") -> str:
+    """Run predict on a joints file that must be refused: exit 2, nothing written; the error line."""
+    code, _, err = run_main(["predict", "--model", model, "--joints", str(joints), "--out", str(tmp_path / "p.csv")],
+                            capsys)
+    assert code == 2, err
+    assert not (tmp_path / "p.csv").exists()
+    return error_line(err)
+
+
 def test_predict_flags_rows_outside_the_limits(tmp_path, capsys):
     q = [[0, -90, 90, 0, 30, 0], [10, -80, 80, 5, 40, 10], [250, -80, 80, 5, 40, 10], [0, -90, 90, 0, 30, 0]]
     joints_csv(tmp_path / "j.csv", q)
@@ -319,38 +334,28 @@ def test_predict_refuses_degrees_in_rad_columns(tmp_path, capsys):
     q = [[0, -90, 90, 0, 30, 0], [10, -80, 80, 5, 40, 10], [20, -70, 100, 5, 40, 10]]
     df = pd.DataFrame({f"q{i + 1}_rad": np.asarray(q, float)[:, i] for i in range(6)})  # degrees, labelled rad
     df.to_csv(tmp_path / "j.csv", index=False)
-    code, _, err = run_main(["predict", "--model", "kuka_kr210_r2700", "--joints", str(tmp_path / "j.csv"),
-                             "--out", str(tmp_path / "p.csv")], capsys)
-    assert code == 2
-    line = error_line(err)
+    line = predict_refused(tmp_path, capsys, tmp_path / "j.csv")
     assert f"{tmp_path / 'j.csv'}: column q1_rad: values up to 20" in line and "name the column q1_deg" in line
-    assert not (tmp_path / "p.csv").exists()
 
 
 def test_description_with_lengths_in_the_wrong_unit_is_refused(tmp_path, capsys):
     desc = yaml.safe_load(Path(load_robot("kuka_kr210_r2700").path).read_text())
     desc["units"]["length"] = "m"  # the values stay in mm: positions 2,176 m away
     (tmp_path / "r.yaml").write_text(yaml.safe_dump(desc))
-    joints_csv(tmp_path / "j.csv", [[0, -90, 90, 0, 30, 0]])
-    code, _, err = run_main(["predict", "--model", str(tmp_path / "r.yaml"), "--joints", str(tmp_path / "j.csv"),
-                             "--out", str(tmp_path / "p.csv")], capsys)
-    assert code == 2
-    line = error_line(err)
+    joints = tmp_path / "j.csv"
+    joints_csv(joints, [[0, -90, 90, 0, 30, 0]])
+    line = predict_refused(tmp_path, capsys, joints, str(tmp_path / "r.yaml"))
     assert f"{tmp_path / 'r.yaml'}: units.length:" in line and "max_reach_mm is 2701" in line and "in mm?" in line
     # without max_reach_mm: the links' sum alone is implausible
     desc.pop("max_reach_mm")
     (tmp_path / "r.yaml").write_text(yaml.safe_dump(desc))
-    code, _, err = run_main(["predict", "--model", str(tmp_path / "r.yaml"), "--joints", str(tmp_path / "j.csv"),
-                             "--out", str(tmp_path / "p.csv")], capsys)
-    assert code == 2 and "implausible for an industrial arm: are the lengths in mm?" in error_line(err)
+    line = predict_refused(tmp_path, capsys, joints, str(tmp_path / "r.yaml"))
+    assert "implausible for an industrial arm: are the lengths in mm?" in line
     # angles in degrees under angle: rad
     desc = yaml.safe_load(Path(load_robot("kuka_kr6_r900").path).read_text())
     desc["units"]["angle"] = "rad"
     (tmp_path / "r.yaml").write_text(yaml.safe_dump(desc))
-    code, _, err = run_main(["predict", "--model", str(tmp_path / "r.yaml"), "--joints", str(tmp_path / "j.csv"),
-                             "--out", str(tmp_path / "p.csv")], capsys)
-    assert code == 2 and "are the angles in deg?" in error_line(err)
-    assert not (tmp_path / "p.csv").exists()
+    assert "are the angles in deg?" in predict_refused(tmp_path, capsys, joints, str(tmp_path / "r.yaml"))
 
 
 # ------------------------------------------------------------------------------ 7. outputs checked first, table size
@@ -408,12 +413,8 @@ def test_one_row_two_metres_off_is_named(tmp_path, capsys):
 ])
 def test_delimiter_and_decimal_comma_get_a_hint(tmp_path, capsys, text, expect):
     (tmp_path / "j.csv").write_text(text)
-    code, _, err = run_main(["predict", "--model", "kuka_kr210_r2700", "--joints", str(tmp_path / "j.csv"),
-                             "--out", str(tmp_path / "p.csv")], capsys)
-    assert code == 2
-    line = error_line(err)
+    line = predict_refused(tmp_path, capsys, tmp_path / "j.csv")
     assert f"{tmp_path / 'j.csv'}: {expect}" in line and "'.' as the decimal point" in line
-    assert not (tmp_path / "p.csv").exists()
 
 
 def test_bad_seed_is_not_reported_as_an_unreachable_target(tmp_path, capsys):
@@ -480,9 +481,7 @@ def test_bad_direction_columns_are_named(tmp_path, capsys):
         df[f"dir{i}"] = 1.0
     df.loc[1, "dir3"] = 0.5
     df.to_csv(tmp_path / "j.csv", index=False)
-    code, _, err = run_main(["predict", "--model", "kuka_kr210_r2700", "--joints", str(tmp_path / "j.csv"),
-                             "--out", str(tmp_path / "p.csv")], capsys)
-    assert code == 2 and "row 3, column dir3: '0.5' is not +1 or -1" in error_line(err)
+    assert "row 3, column dir3: '0.5' is not +1 or -1" in predict_refused(tmp_path, capsys, tmp_path / "j.csv")
 
 
 # ------------------------------------------------------------------------------ also: gross tracker outliers
@@ -548,12 +547,7 @@ def test_vio_with_dropped_frames_and_a_one_second_imu_gap(vio_log, tmp_path, cap
     assert json.loads((out / "manifest.json").read_text())["complete"]
 
 
-def test_fuse_with_an_accelerometer_bias_jump_in_the_file(fusion_log, tmp_path, capsys):
-    from robots.error_model import predict_poses
-    clean = tmp_path / "clean"
-    code, _, err = run_main(["fuse", "--robot", str(fusion_log / "nominal.yaml"), "--log", str(fusion_log),
-                             "--out", str(clean), *FUSE], capsys)
-    assert code == 0, err
+def test_fuse_with_an_accelerometer_bias_jump_in_the_file(fusion_log, clean_fusion, tmp_path):
     log = copy_log(fusion_log, tmp_path / "log")
     imu = pd.read_csv(log / "imu0" / "data.csv")
     half = imu.index >= len(imu) // 2
@@ -562,15 +556,10 @@ def test_fuse_with_an_accelerometer_bias_jump_in_the_file(fusion_log, tmp_path, 
     imu.loc[half, cols] += [0.3, -0.2, 0.1]  # m/s^2, half way through the run
     imu.to_csv(log / "imu0" / "data.csv", index=False, float_format="%.12g")
     out = tmp_path / "fused"
-    code, _, err = run_main(["fuse", "--robot", str(log / "nominal.yaml"), "--log", str(log), "--out", str(out),
-                             *FUSE], capsys)
-    assert code == 0, err
+    b = fuse_run(log, out)
     faults = json.loads((out / "fusion.json").read_text())["faults"]
     assert any("accelerometer" in f["kind"] for f in faults), faults
-    m = pd.read_csv(log / "measurements.csv")
-    q = np.deg2rad(m[[f"q{i}_deg" for i in range(1, 7)]].to_numpy())
-    a = predict_poses(load_robot(clean / "model.yaml"), q)[:, :3, 3]
-    b = predict_poses(load_robot(out / "model.yaml"), q)[:, :3, 3]
+    a = clean_fusion
     # each model is in the boards' frame levelled by its own IMU estimate: compare them registered
     from robots.transforms import fit_rigid_transform
     T, _ = fit_rigid_transform(b, a)
