@@ -20,7 +20,7 @@ from analysis.residuals import binned_by_joint, binned_joint_errors, fit_error_s
 from analysis.text import summary_text
 from robots.description import Robot
 from robots.error_model import error_terms_of, last_move_directions, predict_poses
-from robots.io import atomic_write_bytes, atomic_write_csv, atomic_write_text
+from robots.io import atomic_directory, atomic_write_bytes, atomic_write_csv, atomic_write_text
 from robots.transforms import fit_rigid_transform
 
 from compensation.io.measurements import Measurements
@@ -181,7 +181,9 @@ def attribute_errors(robot: Robot, data: Measurements, nominal: Robot | None = N
     difference from it split over the parameter groups."""
     o = options or AttributionOptions()
     notes = list(notes or [])
-    directions = last_move_directions(data.q) if o.backlash else None
+    directions = None
+    if o.backlash:  # the file's dir1..dirN columns, else the row order
+        directions = data.direction if data.direction is not None else last_move_directions(data.q)
     if np.any(error_terms_of(robot).backlash) and directions is None:
         notes.append("The model's backlash is not applied (--no-backlash: no directions).")
     robot, predicted, tools, residual = _residuals(robot, data, directions, o.register, notes)
@@ -235,11 +237,12 @@ def attribute_errors(robot: Robot, data: Measurements, nominal: Robot | None = N
 
 
 def write_attribution(result: Attribution, out_dir: str | Path) -> list[str]:
-    """The tables (CSV), figures (PNG) and summary.txt of an attribution in out_dir."""
-    out = Path(out_dir)
-    for name, df in result.tables.items():
-        atomic_write_csv(df, out / name)
-    for name, fig in result.figures.items():
-        atomic_write_figure(fig, out / name)
-    atomic_write_text(out / "summary.txt", result.text)
+    """The tables (CSV), figures (PNG) and summary.txt of an attribution in out_dir, published
+    together (robots.io.atomic_directory: an interrupted run leaves the previous set)."""
+    with atomic_directory(Path(out_dir), command="compensate attribute") as stage:
+        for name, df in result.tables.items():
+            atomic_write_csv(df, stage / name)
+        for name, fig in result.figures.items():
+            atomic_write_figure(fig, stage / name)
+        atomic_write_text(stage / "summary.txt", result.text)
     return [*result.tables, *result.figures, "summary.txt"]

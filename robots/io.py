@@ -88,6 +88,7 @@ def read_table(path: str | Path) -> pd.DataFrame:
     path = Path(path)
     if not path.exists():
         raise TableError(f"{path}: no such file")
+    _check_delimiter(path)
     try:
         df = pd.read_csv(path, skipinitialspace=True)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
@@ -110,6 +111,33 @@ def read_table(path: str | Path) -> pd.DataFrame:
         cols = [c for c in numeric if pd.isna(df[c].iloc[row])]
         raise TableError(f"{path}: row {row + 2}: empty or NaN value in {', '.join(cols)}")
     return df
+
+
+def _check_delimiter(path: Path, lines: int = 20) -> None:
+    """Refuse, with a hint, a table written with ';' or tabs between values, or with decimal
+    commas (a spreadsheet in a European locale): pandas would read one column, or shift
+    values into the wrong columns."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            head = [line.rstrip("\r\n") for _, line in zip(range(lines), fh)]
+    except OSError:
+        return
+    rows = [(k + 1, line) for k, line in enumerate(head) if line.strip() and not line.lstrip().startswith("#")]
+    if not rows:
+        return
+    _, header = rows[0]
+    hint = "write the table with ',' between values and '.' as the decimal point"
+    for sep, name in ((";", "';'"), ("\t", "tabs")):
+        if header.count(sep) >= 1 and header.count(",") == 0:
+            decimal = any(re.search(r"\d,\d", line) for _, line in rows[1:])
+            raise TableError(f"{path}: row 1: the columns are separated by {name}"
+                             f"{' and the numbers have decimal commas' if decimal else ''}: {hint}")
+    n = header.count(",") + 1
+    for k, line in rows[1:]:
+        line = re.sub(r'"[^"]*"', '""', line)  # commas inside quoted text are not separators
+        fields = line.count(",") + 1
+        if fields > n and re.search(r"\d,\d", line):
+            raise TableError(f"{path}: row {k}: {fields} values for {n} columns: decimal commas? {hint}")
 
 
 def _split_unit(name: str) -> tuple[str, str | None]:
@@ -143,6 +171,62 @@ def joint_angles(df: pd.DataFrame, path: str | Path = "<table>", n_joints: int |
     if n_joints is not None and n != n_joints:
         raise TableError(f"{path}: {n} joint columns but the robot has {n_joints} joints")
     return np.stack([found[i] for i in range(1, n + 1)], axis=1)
+
+
+def check_angle_units(df: pd.DataFrame, q: np.ndarray, q_min: np.ndarray, q_max: np.ndarray,
+                      path: str | Path = "<table>") -> None:
+    """Refuse a `_rad` joint column holding degrees: most of its values outside the joint's
+    limits read as radians, all of them inside read as degrees (q from joint_angles, rad)."""
+    for col in df.columns:
+        m = _JOINT.match(col)
+        if not m or m.group(2) != "rad" or int(m.group(1)) > q.shape[1]:
+            continue
+        j = int(m.group(1)) - 1
+        v = q[:, j]
+        outside = (v < q_min[j] - 1e-9) | (v > q_max[j] + 1e-9)
+        as_deg = v * ANGLE["deg"]
+        if outside.mean() > 0.5 and np.all((as_deg >= q_min[j]) & (as_deg <= q_max[j])):
+            raise TableError(f"{path}: column {col}: values up to {np.max(np.abs(v)):g} lie outside joint {j + 1}'s "
+                             f"limits in rad ({q_min[j]:.3f}..{q_max[j]:.3f}) but inside them in degrees: name the "
+                             f"column q{j + 1}_deg")
+
+
+def limit_problems(q: np.ndarray, q_min: np.ndarray, q_max: np.ndarray) -> list[str]:
+    """One text per row (table row numbers, header = 1) with a joint outside its limits."""
+    out = []
+    bad = (q < q_min - 1e-9) | (q > q_max + 1e-9)
+    for k in np.nonzero(bad.any(axis=1))[0]:
+        j = int(np.nonzero(bad[k])[0][0])
+        out.append(f"row {k + 2}: q{j + 1} = {np.rad2deg(q[k, j]):.4f} deg outside its limits "
+                   f"{np.rad2deg(q_min[j]):g}..{np.rad2deg(q_max[j]):g} deg")
+    return out
+
+
+_DIRECTION = re.compile(r"^dir(\d+)$")
+
+
+def approach_directions(df: pd.DataFrame, path: str | Path = "<table>", n_joints: int | None = None
+                        ) -> np.ndarray | None:
+    """The approach direction per row and joint from columns dir1 ... dirN (+1: the joint
+    last moved in +, -1: in -), for backlash; None when the table has no such columns (the
+    readers then take the directions from the row order). All N columns, values +1 or -1."""
+    found = {int(m.group(1)): c for c in df.columns if (m := _DIRECTION.match(str(c)))}
+    if not found:
+        return None
+    n = n_joints or max(found)
+    missing = [i for i in range(1, n + 1) if i not in found]
+    if missing:
+        raise TableError(f"{path}: column dir{missing[0]} is missing (give dir1 ... dir{n}, one per joint, or none)")
+    extra = [i for i in found if i > n]
+    if extra:
+        raise TableError(f"{path}: column dir{extra[0]}: the robot has {n} joints")
+    d = np.stack([df[found[i]].to_numpy(dtype=float) for i in range(1, n + 1)], axis=1)
+    bad = np.nonzero(~np.isin(d, (-1.0, 1.0)))
+    if bad[0].size:
+        k, j = int(bad[0][0]), int(bad[1][0])
+        raise TableError(f"{path}: row {k + 2}, column dir{j + 1}: '{d[k, j]:g}' is not +1 or -1 "
+                         "(the direction the joint last moved before the row)")
+    return d
 
 
 def has_columns(df: pd.DataFrame, quantities: tuple[str, ...]) -> bool:
@@ -218,3 +302,173 @@ def poses_frame(T: np.ndarray) -> pd.DataFrame:
         "x_mm": T[:, 0, 3] * 1e3, "y_mm": T[:, 1, 3] * 1e3, "z_mm": T[:, 2, 3] * 1e3,
         "qw": quat[:, 0], "qx": quat[:, 1], "qy": quat[:, 2], "qz": quat[:, 3],
     })
+
+
+# ------------------------------------------------------------------------------------
+# outputs: writable before the work, several files published together
+
+
+class OutputError(ValueError):
+    """An output path that cannot be written; the message names the path."""
+
+
+MANIFEST = "manifest.json"
+
+
+def check_writable(path: str | Path, directory: bool = False) -> None:
+    """Refuse, before any computation, an output that could not be written: an existing
+    path of the wrong kind, a parent that is a file, or a folder where files cannot be
+    created (checked by creating and removing a temporary file, which also holds for root)."""
+    path = Path(path)
+    if path.exists() and path.is_dir() != directory:
+        raise OutputError(f"{path}: exists and is {'not ' if directory else ''}a directory")
+    folder = path if directory else path.parent
+    probe = folder
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OutputError(f"{path}: cannot be written: {probe} is a file, not a directory")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=probe, prefix=".write-check-")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot be written: {probe}: {exc.strerror or exc}") from None
+
+
+def _file_entry(path: Path) -> dict:
+    if path.is_dir():
+        return {"kind": "directory", "entries": sum(1 for _ in path.rglob("*"))}
+    return {"kind": "file", "bytes": path.stat().st_size}
+
+
+class atomic_directory:  # noqa: N801 (used as a context manager, like open)
+    """Several output files published together: the command writes them into a staging
+    folder, DIR/.stage-* (``with atomic_directory(DIR) as stage: ... write into stage``); at
+    the end they move into DIR and DIR/manifest.json (names and sizes) is written last.
+
+    An interrupted or failed run leaves DIR as it was (the staging folder is removed; after
+    a kill it stays as a hidden folder, ignored). Publishing first marks
+    the old manifest incomplete, so that a run killed while moving files (a few renames)
+    leaves a set that ``check_complete`` refuses. Files of the previous manifest that the new
+    run does not write are removed, so no old file stands beside new ones.
+
+    replace=True swaps the whole of DIR for the staging folder (for a run directory that
+    must not mix with anything else); manifest=None writes no manifest (two program files
+    published side by side in a user's folder).
+    """
+
+    def __init__(self, out: str | Path, *, manifest: str | None = MANIFEST, replace: bool = False,
+                 command: str = ""):
+        self.out = Path(out)
+        self.manifest = manifest
+        self.replace = replace
+        self.command = command
+        self.stage: Path | None = None
+
+    def __enter__(self) -> Path:
+        check_writable(self.out, directory=True)
+        self.created = not self.out.exists()
+        if self.replace:  # staged beside DIR, renamed onto it
+            self.out.absolute().parent.mkdir(parents=True, exist_ok=True)
+            self.stage = Path(tempfile.mkdtemp(dir=self.out.absolute().parent, prefix=f".{self.out.name}.stage-"))
+        else:  # staged inside DIR (the user's folder may be the only writable one), moved up file by file
+            self.out.mkdir(parents=True, exist_ok=True)
+            self.stage = Path(tempfile.mkdtemp(dir=self.out, prefix=".stage-"))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(self.stage, 0o777 & ~umask)  # mkdtemp makes it private; the result is an ordinary folder
+        return self.stage
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        import shutil  # noqa: PLC0415
+        try:
+            if exc_type is None:
+                self._publish()
+        finally:
+            if self.stage is not None and self.stage.exists():
+                shutil.rmtree(self.stage, ignore_errors=True)
+            if exc_type is not None and self.created and self.out.is_dir() and not any(self.out.iterdir()):
+                self.out.rmdir()  # a failed first run leaves nothing
+        return False
+
+    def _entries(self) -> dict:
+        return {p.name: _file_entry(p) for p in sorted(self.stage.iterdir()) if not p.name.startswith(".")}
+
+    def _write_manifest(self, folder: Path, entries: dict, complete: bool) -> None:
+        import json  # noqa: PLC0415
+        data = {"complete": complete, "command": self.command, "files": entries}
+        atomic_write_text(folder / self.manifest, json.dumps(data, indent=1) + "\n")
+
+    def _publish(self) -> None:
+        import shutil  # noqa: PLC0415
+        entries = self._entries()
+        if self.replace:
+            if self.manifest:
+                self._write_manifest(self.stage, entries, True)
+            if self.out.exists():
+                old = Path(tempfile.mkdtemp(dir=self.out.absolute().parent, prefix=f".{self.out.name}.old-"))
+                os.replace(self.out, old / "d")
+                os.replace(self.stage, self.out)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(self.stage, self.out)
+            return
+        self.out.mkdir(parents=True, exist_ok=True)
+        stale = []
+        if self.manifest:
+            previous = read_manifest(self.out, self.manifest)
+            if previous is not None:
+                stale = [n for n in previous.get("files", {}) if n not in entries]
+            self._write_manifest(self.out, entries, False)  # from here until the end: incomplete
+        for name in entries:
+            src, dst = self.stage / name, self.out / name
+            if src.is_dir() and dst.exists():
+                trash = Path(tempfile.mkdtemp(dir=self.out, prefix=".old-"))
+                os.replace(dst, trash / name)
+                os.replace(src, dst)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                os.replace(src, dst)
+        for name in stale:
+            p = self.out / name
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            elif p.exists():
+                p.unlink()
+        if self.manifest:
+            self._write_manifest(self.out, entries, True)
+
+
+def read_manifest(folder: str | Path, name: str = MANIFEST) -> dict | None:
+    """The manifest an atomic_directory wrote into folder, or None if there is none."""
+    import json  # noqa: PLC0415
+    path = Path(folder) / name
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise OutputError(f"{path}: not a readable manifest (an interrupted run? re-run the command)") from None
+    if not isinstance(data, dict) or not isinstance(data.get("files"), dict):
+        raise OutputError(f"{path}: not a manifest of compensate (no files listed)")
+    return data
+
+
+def check_complete(folder: str | Path, needed: tuple[str, ...] = ()) -> None:
+    """Refuse an output folder whose manifest says it is incomplete (a run interrupted while
+    publishing) or lists a file that is missing. Files edited by hand are the user's to
+    edit; a folder without a manifest (written before manifests, or by hand) is taken as is."""
+    folder = Path(folder)
+    data = read_manifest(folder)
+    if data is None:
+        return
+    who = f" ({data['command']})" if data.get("command") else ""
+    if not data.get("complete"):
+        raise OutputError(f"{folder}: incomplete result: the run that wrote it{who} was interrupted; re-run it")
+    for name in data["files"]:
+        if not (folder / name).exists():
+            raise OutputError(f"{folder}: {name} is missing although {MANIFEST} lists it; re-run the command{who}")
+    for name in needed:
+        if name not in data["files"]:
+            raise OutputError(f"{folder}: {name} is not part of the result{who} ({MANIFEST} does not list it)")

@@ -37,3 +37,18 @@ def load_model_and_controller(model_arg: str, nominal_arg: str | None):
     model = load_robot(model_arg)
     nominal, controller = nominal_and_controller(model, load_robot(nominal_arg) if nominal_arg else None, model_arg)
     return model, nominal, controller
+
+
+def refuse(lines: list[str], total: int, what: str, force: bool) -> None:
+    """Report the offending rows; without --force, stop with a one-line reason."""
+    if not lines:
+        return
+    for line in lines[:50]:
+        click.echo(f"  refused: {line}", err=True)
+    if len(lines) > 50:
+        click.echo(f"  ... and {len(lines) - 50} more", err=True)
+    if not force:
+        from compensation.cli import UserInputError  # noqa: PLC0415
+        raise UserInputError(f"{len(lines)} of {total} {what} refused (first: {lines[0]}); nothing written "
+                             "(--force writes them with status=refused)")
+    click.echo(f"  --force: writing {len(lines)} refused {what} with status=refused", err=True)

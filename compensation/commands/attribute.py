@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 
 from robots.description import DescriptionError, embedded_nominal, load_robot
+from robots.io import check_writable
 
 from compensation.attribution import REGISTER_ABOVE_MM, AttributionError, AttributionOptions, attribute_errors, \
     nominal_of, write_attribution
@@ -55,6 +56,7 @@ def command(model_path, measurements_path, out_dir, nominal_path, orders, backla
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UserInputError(f"--out {out}: exists and is not a directory")
+    check_writable(out, directory=True)
     notes: list[str] = []
     nominal = None if nominal_path else embedded_nominal(robot)
     nominal_ref = nominal_path or (None if nominal is not None else nominal_of(robot))

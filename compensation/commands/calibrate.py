@@ -4,8 +4,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+import numpy as np
 
 from robots.description import load_robot
+from robots.io import check_writable
 
 from compensation.commands._parsing import split_list, vector_mm
 from compensation.io.results import write_calibration_outputs
@@ -14,11 +16,15 @@ LAYER_HELP = "geometry,compliance,gear,backlash"
 
 
 def read_calibration_measurements(path: str, n_joints: int):
-    """The measurements CSV (compensation.cell.tracker's reader) as calibration Measurements."""
+    """The measurements CSV (compensation.cell.tracker's reader) as calibration Measurements;
+    backlash directions from its dir1..dirN columns if it has them, else from the row order."""
     from compensation.calibration.identification import Measurements  # noqa: PLC0415
     from compensation.io.measurements import read_measurements  # noqa: PLC0415
     m = read_measurements(path, n_joints)
-    return Measurements.from_columns(m.q, m.positions, m.target)
+    data = Measurements.from_columns(m.q, m.positions, m.target)
+    if m.direction is not None:  # dir1..dirN columns: the approach directions, not the row order
+        data.direction = np.asarray(m.direction, dtype=float)
+    return data
 
 
 @click.command(name="calibrate")
@@ -80,6 +86,7 @@ def command(robot_name, model_path, measurements_path, out_dir, terms, only, fol
         raise click.UsageError("give exactly one of --robot (a fresh calibration) or --model (refit a model)")
     if only is not None and model_path is None:
         raise click.UsageError("--only refits part of a calibrated model: give it with --model")
+    check_writable(out_dir, directory=True)
     robot = load_robot(robot_name or model_path)
     data = read_calibration_measurements(measurements_path, robot.n_joints)
     say = lambda text: click.echo(f"calibrate: {text}")  # noqa: E731

@@ -7,7 +7,7 @@ import click
 import numpy as np
 import pandas as pd
 
-from compensation.commands._parsing import load_model_and_controller
+from compensation.commands._parsing import load_model_and_controller, refuse
 
 
 def correction_frame(corr, n: int) -> pd.DataFrame:
@@ -33,21 +33,6 @@ def correction_frame(corr, n: int) -> pd.DataFrame:
     return df
 
 
-def refuse(lines: list[str], total: int, what: str, force: bool) -> None:
-    """Report the offending rows; without --force, stop with a one-line reason."""
-    if not lines:
-        return
-    for line in lines[:50]:
-        click.echo(f"  refused: {line}", err=True)
-    if len(lines) > 50:
-        click.echo(f"  ... and {len(lines) - 50} more", err=True)
-    if not force:
-        from compensation.cli import UserInputError  # noqa: PLC0415
-        raise UserInputError(f"{len(lines)} of {total} {what} refused (first: {lines[0]}); nothing written "
-                             "(--force writes them with status=refused)")
-    click.echo(f"  --force: writing {len(lines)} refused {what} with status=refused", err=True)
-
-
 @click.command(name="correct")
 @click.option("--model", "model_arg", required=True, metavar="M",
               help="Calibrated model.yaml (or a bundled robot name: no correction).")
@@ -63,7 +48,8 @@ def refuse(lines: list[str], total: int, what: str, force: bool) -> None:
 @click.option("--force", is_flag=True, help="Write refused rows too (flagged status=refused).")
 @click.option("--no-collision", is_flag=True, help="Skip the collision checks (no cell).")
 @click.option("--backlash/--no-backlash", default=True, show_default=True,
-              help="Compensate the model's backlash for the direction each joint moves, rows run in order.")
+              help="Compensate the model's backlash for the direction each joint moves: from the targets' "
+                   "dir1..dirN columns (+1/-1) if they have them, else the rows run in order.")
 @click.option("--position-only", is_flag=True, help="Correct positions only (keep the nominal tool orientation).")
 def command(model_arg, nominal_arg, targets_path, job_path, out_path, tolerance, force, no_collision, backlash,
             position_only):
@@ -84,6 +70,8 @@ def command(model_arg, nominal_arg, targets_path, job_path, out_path, tolerance,
     """
     if (targets_path is None) == (job_path is None):
         raise click.UsageError("give exactly one of --targets T.csv and --job J.yaml")
+    from robots.io import check_writable  # noqa: PLC0415
+    check_writable(out_path, directory=job_path is not None)
     model, nominal, controller = load_model_and_controller(model_arg, nominal_arg)
     if targets_path:
         _correct_targets(model, controller, targets_path, Path(out_path), force, no_collision, backlash, position_only)
@@ -92,7 +80,8 @@ def command(model_arg, nominal_arg, targets_path, job_path, out_path, tolerance,
 
 
 def _correct_targets(model, controller, targets_path, out: Path, force, no_collision, backlash, position_only):
-    from robots.io import TableError, atomic_write_csv, joint_angles, lengths, quaternions, read_table  # noqa: PLC0415
+    from robots.io import TableError, approach_directions, atomic_write_csv, joint_angles, lengths, quaternions, \
+        read_table  # noqa: PLC0415
     from robots.kinematics import tool_pose  # noqa: PLC0415
     from robots.transforms import make_transform, quaternion_wxyz_to_matrix  # noqa: PLC0415
     from trajectories.planning import CollisionModel, PlanningError, choose_configuration  # noqa: PLC0415
@@ -118,11 +107,13 @@ def _correct_targets(model, controller, targets_path, out: Path, force, no_colli
             seeds = choose_configuration(controller, targets[0])
         except PlanningError:
             seeds = np.deg2rad([0, -60, 90, 0, 45, 0] + [0] * (controller.n_joints - 6))[:controller.n_joints]
+    approach = approach_directions(df, targets_path, controller.n_joints)  # dir1..dirN columns, if any
+    approach = "sequence" if approach is None else approach
     collide = None
     if not no_collision:
         collide = CollisionModel(controller, allowance=0.010).collides
     corr = correct_targets(model, controller, targets, seeds, collision_check=collide,
-                           orientation=not position_only, approach_direction="sequence" if backlash else None)
+                           orientation=not position_only, approach_direction=approach if backlash else None)
     lines = [f"row {k + 2}: {'; '.join(corr.problems[k])}" for k in range(len(corr)) if corr.problems[k]]
     refuse(lines, len(corr), "rows", force)
     out_df = correction_frame(corr, controller.n_joints)
@@ -139,7 +130,7 @@ def _correct_job(model, controller, job_path, out: Path, tolerance_m, force, no_
     import yaml  # noqa: PLC0415
 
     from robots.description import save_robot  # noqa: PLC0415
-    from robots.io import atomic_write_csv, atomic_write_text, poses_frame  # noqa: PLC0415
+    from robots.io import atomic_directory, atomic_write_csv, atomic_write_text, poses_frame  # noqa: PLC0415
     from trajectories.jobs import load_job  # noqa: PLC0415
 
     from compensation.correction.joint_space import correct_job  # noqa: PLC0415
@@ -156,10 +147,6 @@ def _correct_job(model, controller, job_path, out: Path, tolerance_m, force, no_
     table["inserted"] = jc.path.inserted.astype(int)
     table["lin_error_mm"] = jc.path.lin_error_m * 1e3
     table = pd.concat([table, correction_frame(corr, controller.n_joints)], axis=1)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_csv(jc.trajectory, out / "trajectory.csv", float_format="%.9f")
-    atomic_write_csv(table, out / "corrected.csv", float_format="%.9f")
-    save_robot(controller, out / "robot.yaml")
     ok = corr.ok
     summary = {
         "job": job.name, "job_file": job.path, "model": model.path, "controller_robot": controller.name,
@@ -174,7 +161,11 @@ def _correct_job(model, controller, job_path, out: Path, tolerance_m, force, no_
                   "corrected.csv": "every point: desired pose, corrected and nominal joints, virtual target, checks",
                   "robot.yaml": "the controller's model (nominal geometry, the model's base and tool)"},
     }
-    atomic_write_text(out / "plan.yaml", yaml.safe_dump(summary, sort_keys=False))
+    with atomic_directory(out, command="compensate correct --job") as stage:  # the whole set, or the old one
+        atomic_write_csv(jc.trajectory, stage / "trajectory.csv", float_format="%.9f")
+        atomic_write_csv(table, stage / "corrected.csv", float_format="%.9f")
+        save_robot(controller, stage / "robot.yaml")
+        atomic_write_text(stage / "plan.yaml", yaml.safe_dump(summary, sort_keys=False))
     click.echo(f"corrected {job.name}: {len(jc.path.poses)} points ({int(jc.path.inserted.sum())} inserted), "
                f"LIN error {summary['lin_error_mm']['after']:.4f} mm; wrote trajectory.csv, corrected.csv, "
                f"robot.yaml, plan.yaml to {out}")

@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 
 from robots.description import load_robot
+from robots.io import check_writable
 
 from compensation.commands._parsing import split_list
 from compensation.io.results import write_fusion_outputs
@@ -76,7 +77,8 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
     layers = split_list(terms)
     settings = FrontendSettings(frames_per_stop=frames_per_stop, motion_rate_hz=motion_rate_hz, workers=workers)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_writable(out, directory=True)
+    out.mkdir(parents=True, exist_ok=True)  # the detection cache lives here
     inputs = inputs_from_log(log_dir, settings, cache_dir=out, progress=say, detect=camera == "boards")
     if inputs.q_joints.shape[1] != robot.n_joints:
         raise click.UsageError(f"the log's joints stream has {inputs.q_joints.shape[1]} joints, {robot.name} has "

@@ -1,6 +1,7 @@
 """The result folders of a calibration (``compensate calibrate``) and of a camera + IMU
 fusion (``compensate fuse``): the calibrated model, its summary and its residuals, as the
-commands, the demo and the studies write them."""
+commands, the demo and the studies write them; each folder is published as a whole
+(robots.io.atomic_directory: an interrupted run leaves the previous set)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,30 +9,34 @@ from pathlib import Path
 import pandas as pd
 
 from robots.description import save_robot
-from robots.io import atomic_write_csv, atomic_write_json
+from robots.io import atomic_directory, atomic_write_csv, atomic_write_json
 
 from compensation.io.tum import write_covariance, write_tum
 
 
 def write_calibration_outputs(result, out_dir: Path) -> list[str]:
     """model.yaml, calibration.json and residuals.csv of a CalibrationResult in out_dir, each atomically."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    save_robot(result.robot, out_dir / "model.yaml")
-    atomic_write_json(out_dir / "calibration.json", result.summary)
-    atomic_write_csv(pd.DataFrame(result.residual_table()), out_dir / "residuals.csv", float_format="%.6f")
+    with atomic_directory(Path(out_dir), command="compensate calibrate") as stage:
+        save_robot(result.robot, stage / "model.yaml")
+        atomic_write_json(stage / "calibration.json", result.summary)
+        atomic_write_csv(pd.DataFrame(result.residual_table()), stage / "residuals.csv", float_format="%.6f")
     return ["model.yaml", "calibration.json", "residuals.csv"]
 
 
 def write_fusion_outputs(result, out_dir: Path, log_t0_ns: int = 0) -> list[str]:
     """model.yaml, fusion.json, residuals.csv, corrected_poses.tum (+ covariance) of a
-    FusionResult in out_dir, each atomically."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    FusionResult in out_dir, published together."""
+    files: list[str] = []
+    with atomic_directory(Path(out_dir), command="compensate fuse") as stage:
+        _write_fusion_files(result, stage, log_t0_ns, files)
+    return files
+
+
+def _write_fusion_files(result, out_dir: Path, log_t0_ns: int, files: list[str]) -> None:
     save_robot(result.robot, out_dir / "model.yaml")
     atomic_write_json(out_dir / "fusion.json", result.summary)
     atomic_write_csv(pd.DataFrame(result.residual_table()), out_dir / "residuals.csv", float_format="%.6f")
-    files = ["model.yaml", "fusion.json", "residuals.csv"]
+    files += ["model.yaml", "fusion.json", "residuals.csv"]
     tr = result.trajectory
     if tr is not None:
         t = tr.t + log_t0_ns * 1e-9
@@ -44,4 +49,3 @@ def write_fusion_outputs(result, out_dir: Path, log_t0_ns: int = 0) -> list[str]
             "compensate fuse: the fused camera pose (the frame the VIO and the boards measure), same times",))
         write_covariance(out_dir / "corrected_camera_poses_cov.csv", t, tr.cov_fused)
         files += ["corrected_poses.tum", "corrected_camera_poses.tum", "corrected_camera_poses_cov.csv"]
-    return files
