@@ -58,22 +58,33 @@ def atomic_write_csv(df: pd.DataFrame, path: Path, float_format: str = "%.9g") -
     atomic_write_text(Path(path), df.to_csv(index=False, float_format=float_format))
 
 
-def read_table(path: str | Path) -> pd.DataFrame:
-    """Read a CSV, refusing a missing file, an empty table and rows with empty or NaN cells."""
+TEXT_COLUMNS = ("target", "id", "name", "label", "segment", "kind", "station")
+
+
+def read_table(path: str | Path, sep: str = ",", decimal: str = ".",
+               text_columns: tuple[str, ...] = TEXT_COLUMNS) -> pd.DataFrame:
+    """Read a CSV, refusing a missing file, an empty table and rows with empty or NaN cells.
+
+    sep, decimal: the field separator and decimal mark (a European export: ';' and ',').
+    text_columns: columns kept as text; every other column must hold numbers."""
     path = Path(path)
     if not path.exists():
         raise TableError(f"{path}: no such file")
     try:
-        df = pd.read_csv(path, skipinitialspace=True)
+        df = pd.read_csv(path, skipinitialspace=True, sep=sep, decimal=decimal)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise TableError(f"{path}: not a readable CSV table ({str(exc).splitlines()[0]})") from None
     df.columns = [str(c).strip().lstrip("#").strip() for c in df.columns]
     if df.empty:
         raise TableError(f"{path}: the table has no rows")
-    numeric = [c for c in df.columns if c not in ("target", "id", "name", "label", "segment", "kind")]
+    if len(df.columns) == 1 and sep == "," and ";" in str(df.columns[0]):
+        raise TableError(f"{path}: one column '{str(df.columns[0])[:40]}...': the file looks ';'-separated "
+                         "(a European export, decimal commas?); map it with `compensate import --mapping M.yaml`")
+    numeric = [c for c in df.columns if c not in text_columns]
     for col in numeric:
         if not pd.api.types.is_numeric_dtype(df[col]):
-            converted = pd.to_numeric(df[col], errors="coerce")
+            text = df[col].astype(str).str.replace(decimal, ".", regex=False) if decimal != "." else df[col]
+            converted = pd.to_numeric(text, errors="coerce")
             bad = converted.isna() & df[col].notna()
             if bad.any():
                 row = int(np.nonzero(bad.to_numpy())[0][0])
@@ -139,6 +150,20 @@ def lengths(df: pd.DataFrame, quantities=("x", "y", "z"), path: str | Path = "<t
             raise TableError(f"{path}: column {q}_mm is missing")
         unit = _split_unit(cols[0])[1]
         out.append(df[cols[0]].to_numpy(dtype=float) * LENGTH[unit])
+    return np.stack(out, axis=1)
+
+
+def angles(df: pd.DataFrame, quantities: tuple[str, ...], path: str | Path = "<table>") -> np.ndarray:
+    """Angle columns (rx_std_deg or rx_std_rad, ...) in rad, (rows, len(quantities))."""
+    out = []
+    for q in quantities:
+        cols = [c for c in df.columns if _split_unit(c)[0] == q and _split_unit(c)[1] in ANGLE]
+        if not cols:
+            others = [c for c in df.columns if _split_unit(c)[0] == q]
+            if others or q in df.columns:
+                raise TableError(f"{path}: column {(others or [q])[0]}: unknown angle unit (use _deg or _rad)")
+            raise TableError(f"{path}: column {q}_deg is missing")
+        out.append(df[cols[0]].to_numpy(dtype=float) * ANGLE[_split_unit(cols[0])[1]])
     return np.stack(out, axis=1)
 
 

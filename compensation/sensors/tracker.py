@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from robots.io import TIME, TableError, atomic_write_csv, joint_angles, lengths, read_table
+from robots.io import TIME, TableError, angles, atomic_write_csv, has_columns, joint_angles, lengths, quaternions, \
+    read_table
 
 
 @dataclass
@@ -94,6 +95,12 @@ class Measurements:
     target: np.ndarray | None = None  # (N,) names, when several reflectors were measured
     id: np.ndarray | None = None  # (N,) pose ids
     t: np.ndarray | None = None  # (N,) s, measurement times
+    # optional columns of real exports (compensation/io/real_exports.py maps them)
+    orientation: np.ndarray | None = None  # (N, 4) measured qw, qx, qy, qz (6-DoF probe), tracker frame
+    position_std: np.ndarray | None = None  # (N, 3) m, x_std_mm ...
+    orientation_std: np.ndarray | None = None  # (N, 3) rad, rx_std_deg ...
+    temperature: np.ndarray | None = None  # (N,) deg C
+    station: np.ndarray | None = None  # (N,) tracker placement names (one base frame each)
 
     def __len__(self) -> int:
         return self.q.shape[0]
@@ -135,7 +142,33 @@ def read_measurements(path: str | Path, n_joints: int | None = None) -> Measurem
         target = col.astype(str).str.strip().to_numpy()
     ids = df["id"].to_numpy() if "id" in df.columns else None
     t = _measurement_times(df, path)
-    return Measurements(q=q, positions=p, target=target, id=ids, t=t)
+    out = Measurements(q=q, positions=p, target=target, id=ids, t=t)
+    out.orientation = quaternions(df, path)
+    if has_columns(df, ("x_std",)) or has_columns(df, ("y_std",)) or has_columns(df, ("z_std",)):
+        out.position_std = _positive(lengths(df, ("x_std", "y_std", "z_std"), path), path, "x_std_mm")
+    if any(c.startswith(("rx_std_", "ry_std_", "rz_std_")) for c in df.columns):
+        if out.orientation is None:
+            raise TableError(f"{path}: rx_std_deg ... given without an orientation (qw, qx, qy, qz)")
+        out.orientation_std = _positive(angles(df, ("rx_std", "ry_std", "rz_std"), path), path, "rx_std_deg")
+    if "temperature_c" in df.columns:
+        out.temperature = df["temperature_c"].to_numpy(dtype=float)
+    elif "temperature" in df.columns:
+        raise TableError(f"{path}: column temperature: no unit (name it temperature_c)")
+    if "station" in df.columns:
+        col = df["station"]
+        empty = col.isna().to_numpy() | (col.astype(str).str.strip() == "").to_numpy()
+        if empty.any():
+            raise TableError(f"{path}: row {int(np.nonzero(empty)[0][0]) + 2}: empty station name")
+        out.station = col.astype(str).str.strip().to_numpy()
+    return out
+
+
+def _positive(values: np.ndarray, path: Path, what: str) -> np.ndarray:
+    bad = np.argwhere(~(values > 0))
+    if bad.size:
+        raise TableError(f"{path}: row {bad[0][0] + 2}: standard deviation {values[bad[0][0], bad[0][1]]:g} "
+                         f"({what} ...) is not positive")
+    return values
 
 
 def _measurement_times(df: pd.DataFrame, path: Path) -> np.ndarray | None:
