@@ -92,6 +92,15 @@ class Measurements:
     named_targets: bool = False
     direction: np.ndarray | None = None  # (N, n) +1/-1: the sign each joint last moved (backlash);
     # None: from the row order (robots.error_model.last_move_directions)
+    # optional, from real exports (attach): measured orientation (N, 3, 3) in the tracker frame,
+    # per-row standard deviations of position (N, 3) m and orientation (N, 3) rad, temperature
+    # (N,) deg C, station (N,) index into station_names (one tracker placement, one base frame, each)
+    orientation: np.ndarray | None = None
+    position_std: np.ndarray | None = None
+    orientation_std: np.ndarray | None = None
+    temperature: np.ndarray | None = None
+    station: np.ndarray | None = None
+    station_names: tuple[str, ...] = ("",)
 
     def __post_init__(self):
         self.q = np.atleast_2d(np.asarray(self.q, dtype=float))
@@ -103,6 +112,34 @@ class Measurements:
         if self.direction is None:
             self.direction = last_move_directions(self.q)
         self.direction = np.asarray(self.direction, dtype=float)
+        self.station = np.zeros(N, dtype=int) if self.station is None else np.asarray(self.station, dtype=int)
+        self.station_names = tuple(self.station_names)
+
+    def attach(self, orientation=None, position_std=None, orientation_std=None, temperature=None,
+               station=None) -> "Measurements":
+        """Add the optional columns of a measurements table: orientation as (N, 4) qw, qx, qy, qz or
+        (N, 3, 3); station as (N,) names (numbered in order of first appearance)."""
+        from robots.transforms import quaternion_wxyz_to_matrix  # noqa: PLC0415
+        if orientation is not None:
+            o = np.asarray(orientation, dtype=float)
+            self.orientation = quaternion_wxyz_to_matrix(o) if o.shape[-1] == 4 else o
+        if position_std is not None:
+            self.position_std = np.asarray(position_std, dtype=float).reshape(len(self), 3)
+        if orientation_std is not None:
+            self.orientation_std = np.asarray(orientation_std, dtype=float).reshape(len(self), 3)
+        if temperature is not None:
+            self.temperature = np.asarray(temperature, dtype=float).reshape(len(self))
+        if station is not None:
+            names = [str(t) for t in np.asarray(station)]
+            order = list(dict.fromkeys(names))
+            index = {t: k for k, t in enumerate(order)}
+            self.station = np.array([index[t] for t in names], dtype=int)
+            self.station_names = tuple(order)
+        return self
+
+    @property
+    def n_stations(self) -> int:
+        return len(self.station_names)
 
     def __len__(self) -> int:
         return self.q.shape[0]
@@ -120,8 +157,11 @@ class Measurements:
         return cls(q, p, np.array([index[t] for t in names], dtype=int), tuple(order), rows, named_targets=True)
 
     def subset(self, index) -> "Measurements":
+        pick = lambda a: None if a is None else a[index]  # noqa: E731
         return Measurements(self.q[index], self.p[index], self.target[index], self.target_names,
-                            self.rows[index], self.named_targets, self.direction[index])
+                            self.rows[index], self.named_targets, self.direction[index],
+                            pick(self.orientation), pick(self.position_std), pick(self.orientation_std),
+                            pick(self.temperature), self.station[index], self.station_names)
 
     def pose_ids(self, tolerance: float = 1e-6) -> np.ndarray:
         """Index of the distinct joint configuration of each row (revisits share one)."""

@@ -35,12 +35,25 @@ def _vector_mm(text: str | None, name: str) -> np.ndarray | None:
     return v * 1e-3
 
 
-def read_calibration_measurements(path: str, n_joints: int):
-    """The measurements CSV (compensation.sensors.tracker's reader) as calibration Measurements."""
+def read_calibration_measurements(path: str, n_joints: int, mapping: str | None = None):
+    """The measurements CSV (compensation.sensors.tracker's reader) as calibration Measurements.
+
+    mapping: a mapping YAML (compensation.io.real_exports) when the file is a real export."""
     from compensation.calibration import Measurements  # noqa: PLC0415
     from compensation.sensors.tracker import read_measurements  # noqa: PLC0415
+    if mapping is not None:
+        import tempfile  # noqa: PLC0415
+
+        from compensation.io.real_exports import import_export, load_mapping, write_imported  # noqa: PLC0415
+        df = import_export(path, load_mapping(mapping))
+        with tempfile.TemporaryDirectory() as tmp:
+            write_imported(df, Path(tmp) / "measurements.csv")
+            return read_calibration_measurements(str(Path(tmp) / "measurements.csv"), n_joints)
     m = read_measurements(path, n_joints)
-    return Measurements.from_columns(m.q, m.positions, m.target)
+    out = Measurements.from_columns(m.q, m.positions, m.target)
+    out.attach(orientation=m.orientation, position_std=m.position_std, orientation_std=m.orientation_std,
+               temperature=m.temperature, station=m.station)
+    return out
 
 
 def write_outputs(result, out_dir: Path) -> list[str]:
@@ -98,10 +111,12 @@ def _json_default(value):
               help="Robust loss of the normalised point residuals.")
 @click.option("--outlier-sigma", default=5.0, show_default=True, type=click.FloatRange(min=1.0),
               help="Rows above this many robust sigmas are rejected and listed.")
+@click.option("--mapping", "mapping_path", default=None, type=click.Path(dir_okay=False), metavar="MAP.yaml",
+              help="Read --measurements as a real export through this mapping (see `compensate import --help`).")
 @click.option("--tracker-mm", default=None, metavar="X,Y,Z",
               help="Tracker head position in the measurement frame, mm (default: its origin, 0,0,0).")
 def command(robot_name, model_path, measurements_path, out_dir, terms, only, folds, seed, loss, outlier_sigma,
-            tracker_mm):
+            mapping_path, tracker_mm):
     """Calibrate a robot model from laser-tracker measurements of a point on the tool.
 
     Finds the base frame and the reflector offset(s) in closed form (the tracker can stand
@@ -134,7 +149,7 @@ def command(robot_name, model_path, measurements_path, out_dir, terms, only, fol
     if only is not None and model_path is None:
         raise click.UsageError("--only refits part of a calibrated model: give it with --model")
     robot = load_robot(robot_name or model_path)
-    data = read_calibration_measurements(measurements_path, robot.n_joints)
+    data = read_calibration_measurements(measurements_path, robot.n_joints, mapping_path)
     say = lambda text: click.echo(f"calibrate: {text}")  # noqa: E731
     options = CalibrationOptions(terms=_split(terms), only=_split(only), folds=folds, seed=seed, loss=loss,
                                  outlier_threshold=outlier_sigma, progress=say)
