@@ -232,8 +232,14 @@ def target_parameter_names(target_names: tuple[str, ...]) -> list[str]:
 
 
 def candidate_parameters(robot: Robot, target_names: tuple[str, ...], layers: tuple[str, ...],
-                         frames: tuple[str, ...] = ("base", "tool")) -> list[Param]:
-    """Every parameter the requested layers could identify, before the identifiability analysis."""
+                         frames: tuple[str, ...] = ("base", "tool"), orientation: bool = False,
+                         n_stations: int = 1) -> list[Param]:
+    """Every parameter the requested layers could identify, before the identifiability analysis.
+
+    orientation: the rows measure the tool's orientation too (6-DoF), so the tool frame's
+    rotation is identified (tool_rx, tool_ry, tool_rz, about the tool axes). n_stations: one
+    base frame per tracker placement; the base_* parameters are the first station's, the
+    others' are station_<k>_*."""
     n = robot.n_joints
     parallel = parallel_joints(robot)
     params: list[Param] = []
@@ -241,9 +247,16 @@ def candidate_parameters(robot: Robot, target_names: tuple[str, ...], layers: tu
         for k, p in enumerate(("tx", "ty", "tz", "rx", "ry", "rz")):
             params.append(Param(f"base_{p}", "base", "frames", 5 * n + k, "length" if k < 3 else "angle",
                                 _PRIORITY["frame"]))
+        for st in range(1, n_stations):
+            for k, p in enumerate(("tx", "ty", "tz", "rx", "ry", "rz")):
+                params.append(Param(f"station{st + 1}_{p}", "station", "frames", 6 * st + k,
+                                    "length" if k < 3 else "angle", _PRIORITY["frame"]))
     if "tool" in frames:
         for j, name in enumerate(target_parameter_names(target_names)):
             params.append(Param(name, "target", "frames", j, "length", _PRIORITY["frame"]))
+        if orientation:
+            for k, p in enumerate(("rx", "ry", "rz")):
+                params.append(Param(f"tool_{p}", "tool_rot", "frames", 5 * n + 9 + k, "angle", _PRIORITY["frame"]))
     if "geometry" in layers:
         for i in range(n):
             for j, p in enumerate(JOINT_PARAMETERS):
@@ -278,9 +291,17 @@ class ModelState:
     offsets: np.ndarray  # (K, 3) target points in the flange frame, m; offsets[0] is robot.tool's translation
     terms: ErrorTerms
     target_names: tuple[str, ...] | None = None  # names of the offsets' rows
+    stations: np.ndarray | None = None  # (S, 4, 4) station k's frame <- station 0's (robot.base's world); [0] = I
 
     def copy(self) -> "ModelState":
-        return ModelState(self.robot, self.offsets.copy(), self.terms.copy(), self.target_names)
+        return ModelState(self.robot, self.offsets.copy(), self.terms.copy(), self.target_names,
+                          None if self.stations is None else self.stations.copy())
+
+    def station_frames(self, data: "Measurements") -> np.ndarray | None:
+        """(N, 4, 4) per row: its station's frame from station 0's, or None when all rows are station 0."""
+        if self.stations is None or not np.any(data.station):
+            return None
+        return self.stations[data.station]
 
     def target_index(self, data: "Measurements") -> np.ndarray:
         """Row of offsets for each measurement: by name when the data names its targets differently."""
@@ -328,20 +349,61 @@ def _torques(state: ModelState, q: np.ndarray, needed: bool) -> np.ndarray | Non
 
 def predict(state: ModelState, data: Measurements, tau: np.ndarray | None = None) -> np.ndarray:
     """Predicted positions of every row's target, (N, 3) m. tau: gravity torques if known."""
+    return predict_pose(state, data, tau)[0]
+
+
+def predict_pose(state: ModelState, data: Measurements, tau: np.ndarray | None = None):
+    """Predicted positions (N, 3) m of every row's target, in its station's frame, and the tool
+    frame's orientation (N, 3, 3)."""
     robot = state.robot
     if tau is None:
         tau = _torques(state, data.q, bool(np.any(state.terms.compliance)))
     q_eff, _ = state.effective_angles(data, tau)
     F = link_frames(robot, q_eff)[:, -1]
-    return np.einsum("nij,nj->ni", F[:, :3, :3], state.offsets[state.target_index(data)]) + F[:, :3, 3]
+    p = np.einsum("nij,nj->ni", F[:, :3, :3], state.offsets[state.target_index(data)]) + F[:, :3, 3]
+    R = F[:, :3, :3] @ robot.tool[:3, :3]
+    S = state.station_frames(data)
+    if S is not None:
+        p = np.einsum("nij,nj->ni", S[:, :3, :3], p) + S[:, :3, 3]
+        R = S[:, :3, :3] @ R
+    return p, R
+
+
+def _rotation_residual(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
+    """(N, 3) world rotation vectors log(R_meas R_pred^T), rad."""
+    return matrix_to_rotvec(R_meas @ np.swapaxes(R_pred, 1, 2))
+
+
+def uses_orientation(data: Measurements) -> bool:
+    """Orientation rows enter the fit when measured for a single target (the tool frame's)."""
+    return data.orientation is not None and len(data.target_names) == 1
+
+
+def pose_rows(state: ModelState, data: Measurements, params: list[Param], tau: np.ndarray | None = None,
+              jacobian: bool = True):
+    """Residuals measured - predicted (N, m) and their Jacobian d predicted / d params (N, m, P):
+    m = 3 (positions, m) or 6 (positions, then the orientation's world rotation vector, rad)
+    when the rows measure orientation (uses_orientation)."""
+    six = uses_orientation(data)
+    if not jacobian:
+        p, R = predict_pose(state, data, tau)
+        e = data.p - p
+        return (np.concatenate([e, _rotation_residual(data.orientation, R)], axis=1) if six else e), None
+    if not six:
+        p, J = predict_and_jacobian(state, data, params, tau)
+        return data.p - p, J
+    p, J, R = predict_and_jacobian(state, data, params, tau, orientation=True)
+    return np.concatenate([data.p - p, _rotation_residual(data.orientation, R)], axis=1), J
 
 
 def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Param],
-                         tau: np.ndarray | None = None):
+                         tau: np.ndarray | None = None, orientation: bool = False):
     """Predicted positions (N, 3) and their derivatives w.r.t. params (N, 3, P).
 
     The compliance columns are J_theta,i * tau_i (the torques' own, second-order dependence
-    on the geometry is left out); tau: gravity torques at data.q if already computed."""
+    on the geometry is left out); tau: gravity torques at data.q if already computed.
+    orientation: also the tool frame's orientation, and 6 Jacobian rows (positions, then the
+    world rotation vector): returns (positions, J (N, 6, P), rotations (N, 3, 3))."""
     robot = state.robot
     n = robot.n_joints
     if tau is None:
@@ -349,23 +411,24 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
         tau = _torques(state, data.q, need_tau)
     q_eff, basis = state.effective_angles(data, tau)
     N = len(data)
-    J_chart = np.empty((N, 3, 5 * n + 12))
+    m = 6 if orientation else 3
+    J_chart = np.empty((N, m, 5 * n + 12))
     positions = np.empty((N, 3))
     F = link_frames(robot, q_eff)[:, -1]
     target = state.target_index(data)
     positions[:] = np.einsum("nij,nj->ni", F[:, :3, :3], state.offsets[target]) + F[:, :3, 3]
     for k in np.unique(target):
         rows = target == k
-        J_chart[rows] = identification_jacobian(_with_tool(robot, state.offsets[k]), q_eff[rows])[:, :3]
-    J = np.zeros((N, 3, len(params)))
+        J_chart[rows] = identification_jacobian(_with_tool(robot, state.offsets[k]), q_eff[rows])[:, :m]
+    J = np.zeros((N, m, len(params)))
     J_ctrl = None
     for c, p in enumerate(params):
-        if p.group in ("joint", "base"):
+        if p.group in ("joint", "base", "tool_rot"):
             J[:, :, c] = J_chart[:, :, p.index]
         elif p.group == "target":
             k, axis = divmod(p.index, 3)
             rows = target == k
-            J[rows, :, c] = F[rows, :3, axis]
+            J[rows, :3, c] = F[rows, :3, axis]
         elif p.group == "compliance":
             J[:, :, c] = J_chart[:, :, 5 * p.index + 3] * (tau[:, p.index, None] if tau is not None else 0.0)
         elif p.group == "gear":
@@ -375,6 +438,29 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
             if J_ctrl is None:
                 J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map  # d p / d controller angle
             J[:, :, c] = -0.5 * J_ctrl[:, :, p.index] * data.direction[:, p.index, None]
+    R = F[:, :3, :3] @ robot.tool[:3, :3]
+    S = state.station_frames(data)
+    if S is not None:  # rows of other stations: everything seen through that station's frame
+        Rs = S[:, :3, :3]
+        positions = np.einsum("nij,nj->ni", Rs, positions) + S[:, :3, 3]
+        R = Rs @ R
+        J[:, :3] = np.einsum("nij,njp->nip", Rs, J[:, :3])
+        if orientation:
+            J[:, 3:] = np.einsum("nij,njp->nip", Rs, J[:, 3:])
+    for c, p in enumerate(params):
+        if p.group == "station":
+            st, k = divmod(p.index, 6)
+            rows = data.station == st
+            axis = np.zeros(3)
+            axis[k % 3] = 1.0
+            if k < 3:
+                J[rows, :3, c] = axis
+            else:
+                J[rows, :3, c] = np.cross(axis, positions[rows])
+                if orientation:
+                    J[rows, 3:, c] = axis
+    if orientation:
+        return positions, J, R
     return positions, J
 
 
@@ -386,9 +472,13 @@ def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> Mode
     n = robot.n_joints
     chart = np.zeros(5 * n + 12)
     out = state.copy()
+    station_step = {}
     for p, d in zip(params, step):
-        if p.group in ("joint", "base"):
+        if p.group in ("joint", "base", "tool_rot"):
             chart[p.index] += d
+        elif p.group == "station":
+            st, k = divmod(p.index, 6)
+            station_step.setdefault(st, np.zeros(6))[k] += d
         elif p.group == "target":
             k, axis = divmod(p.index, 3)
             out.offsets[k, axis] += d
@@ -401,6 +491,10 @@ def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> Mode
     if np.any(chart):
         robot = apply_parameter_update(robot, chart)
     out.robot = _with_tool(robot, out.offsets[0])
+    for st, d in station_step.items():
+        T = out.stations[st]
+        Rd = rotvec_to_matrix(d[3:])
+        out.stations[st] = np.block([[Rd @ T[:3, :3], (Rd @ T[:3, 3] + d[:3])[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
     return out
 
 
@@ -429,31 +523,46 @@ def initial_frames(state: ModelState, data: Measurements, sigma: np.ndarray | No
     q_eff, _ = state.effective_angles(data, tau)
     F = link_frames(dataclasses.replace(robot, base=np.eye(4)), q_eff)[:, -1]  # flange in the base frame
     Rf, tf = F[:, :3, :3], F[:, :3, 3]
-    base = robot.base.copy()
+    S = data.n_stations
+    # station k's robot base: the given one where known (state.stations), else fitted
+    bases = np.empty((S, 4, 4))
+    for st in range(S):
+        known = state.stations[st] if state.stations is not None and st < len(state.stations) else np.eye(4)
+        bases[st] = known @ robot.base
     offsets = state.offsets.copy()
+    present = [st for st in range(S) if np.any(data.station == st)]
     for _ in range(iterations):
-        previous = (base.copy(), offsets.copy())
+        previous = (bases.copy(), offsets.copy())
         if fit_base:
             x = np.einsum("nij,nj->ni", Rf, offsets[data.target]) + tf
-            base, _ = fit_rigid_transform(x, data.p, w)
+            for st in present:
+                rows = data.station == st
+                bases[st], _ = fit_rigid_transform(x[rows], data.p[rows], w[rows])
         if fit_targets:
-            Rb, tb = base[:3, :3], base[:3, 3]
+            Rb, tb = bases[data.station, :3, :3], bases[data.station, :3, 3]
             for k in range(len(data.target_names)):
                 rows = data.target == k
                 if not np.any(rows):
                     continue
-                A = np.einsum("ij,njk->nik", Rb, Rf[rows])  # (m, 3, 3)
-                b = data.p[rows] - tb - tf[rows] @ Rb.T
+                A = Rb[rows] @ Rf[rows]  # (m, 3, 3)
+                b = data.p[rows] - tb[rows] - np.einsum("nij,nj->ni", Rb[rows], tf[rows])
                 sw = np.sqrt(w[rows])[:, None]
                 offsets[k] = np.linalg.lstsq((A * sw[:, :, None]).reshape(-1, 3), (b * sw).reshape(-1), rcond=None)[0]
         if not (fit_base and fit_targets):
             break
-        change = np.abs(base[:3, 3] - previous[0][:3, 3]).max() + np.abs(offsets - previous[1]).max()
+        change = np.abs(bases[:, :3, 3] - previous[0][:, :3, 3]).max() + np.abs(offsets - previous[1]).max()
         if change < 1e-10:
             break
     out = state.copy()
-    out.robot = _with_tool(dataclasses.replace(robot, base=base), offsets[0])
+    tool = robot.tool.copy()
+    if fit_targets and uses_orientation(data):  # the tool frame's rotation: chordal mean of R_flange^T R_measured
+        M = np.einsum("nji,njk->ik", bases[data.station, :3, :3] @ Rf, data.orientation)
+        U, _, Vt = np.linalg.svd(M)
+        tool[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    out.robot = _with_tool(dataclasses.replace(robot, base=bases[0], tool=tool), offsets[0])
     out.offsets = offsets
+    if S > 1:
+        out.stations = np.stack([bases[st] @ np.linalg.inv(bases[0]) for st in range(S)])
     return out
 
 
@@ -597,7 +706,8 @@ def analyse_identifiability(A: np.ndarray, params: list[Param], tolerance: float
 
 
 def structural_identifiability(state: ModelState, params: list[Param], n_targets: int, tolerance: float,
-                               n_samples: int | None = None, seed: int = 7) -> Identifiability:
+                               n_samples: int | None = None, seed: int = 7, orientation: bool = False,
+                               n_stations: int = 1) -> Identifiability:
     """Identifiability of the model itself: the same analysis on random poses within the joint limits."""
     robot = state.robot
     rng = np.random.default_rng(seed)
@@ -605,9 +715,28 @@ def structural_identifiability(state: ModelState, params: list[Param], n_targets
     q = rng.uniform(robot.q_min, robot.q_max, size=(n_samples, robot.n_joints))
     target = np.arange(n_samples) % max(1, n_targets)
     fake = Measurements(q, np.zeros((n_samples, 3)), target, tuple(f"t{k}" for k in range(max(1, n_targets))))
-    _, J = predict_and_jacobian(state, fake, params)
-    w = np.full(n_samples, 1.0 / TYPICAL_SIGMA ** 2)
-    return analyse_identifiability(_weighted_matrix(J, w), params, tolerance, n_samples, robot)
+    if orientation:
+        fake.orientation = np.broadcast_to(np.eye(3), (n_samples, 3, 3)).copy()
+    if n_stations > 1:
+        fake.attach(station=[f"s{k % n_stations}" for k in range(n_samples)])
+        if state.stations is None or len(state.stations) < n_stations:
+            state = state.copy()
+            state.stations = np.broadcast_to(np.eye(4), (n_stations, 4, 4)).copy()
+    _, J = pose_rows(state, fake, params)
+    A = _whitened_matrix(J, np.full(n_samples, TYPICAL_SIGMA),
+                         np.full(n_samples, TYPICAL_SIGMA / TYPICAL_LEVER) if orientation else None)
+    return analyse_identifiability(A, params, tolerance, n_samples, robot)
+
+
+TYPICAL_LEVER = 0.1  # m: orientation rows of the structural analysis weigh as a position 0.1 m out
+
+
+def _whitened_matrix(J: np.ndarray, sigma: np.ndarray, sigma_r: np.ndarray | None) -> np.ndarray:
+    """The Jacobian (N, m, P) with each row divided by its sigma, as a (N m, P) matrix."""
+    if J.shape[1] == 3 or sigma_r is None:
+        return (J[:, :3] / sigma[:, None, None]).reshape(-1, J.shape[-1])
+    return np.concatenate([J[:, :3] / sigma[:, None, None], J[:, 3:] / sigma_r[:, None, None]],
+                          axis=1).reshape(-1, J.shape[-1])
 
 
 # --------------------------------------------------------------------------- solver
@@ -626,13 +755,17 @@ class Fit:
     iterations: int
     jacobian_evaluations: int
     identifiability: Identifiability | None = None
+    orientation_residuals: np.ndarray | None = None  # (N, 3) rad, world rotation vectors, for 6-DoF rows
+    orientation_scale: float = 1.0  # the orientation sigma's multiplier found by variance-component estimation
 
     @property
     def std(self) -> np.ndarray:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
 
 
-CHI3_MEDIAN = 1.5382  # median of the chi distribution with 3 degrees of freedom
+CHI_MEDIAN = {3: 1.5382, 6: 2.3660}  # medians of the chi distributions with 3 and 6 degrees of freedom
+CHI3_MEDIAN = CHI_MEDIAN[3]
+ORIENTATION_SIGMA = 1.7e-4  # rad: a 6-DoF probe's orientation sigma (data-sheet class 0.01 deg) when the file has none
 
 
 def _robust_weights(z: np.ndarray, loss: str, k: float) -> np.ndarray:
@@ -643,51 +776,94 @@ def _robust_weights(z: np.ndarray, loss: str, k: float) -> np.ndarray:
     return np.where(z <= k, 1.0, k / np.maximum(z, 1e-300))
 
 
-def _robust_scale(u: np.ndarray, mask: np.ndarray) -> float:
-    """Per-axis robust sigma multiplier from the normalised residual norms (chi_3 under the model)."""
+def _robust_scale(u: np.ndarray, mask: np.ndarray, dof: int = 3) -> float:
+    """Per-axis robust sigma multiplier from the normalised residual norms (chi_dof under the model)."""
     values = u[mask] if np.any(mask) else u
-    return max(float(np.median(values)) / CHI3_MEDIAN, 1e-9)
+    return max(float(np.median(values)) / CHI_MEDIAN[dof], 1e-9)
+
+
+def orientation_sigma(data: Measurements) -> np.ndarray | None:
+    """(N,) 1-sigma per axis of the measured orientation, rad (the file's std, or the data-sheet default)."""
+    if not uses_orientation(data):
+        return None
+    if data.orientation_std is not None:
+        return np.sqrt(np.mean(data.orientation_std ** 2, axis=1))
+    return np.full(len(data), ORIENTATION_SIGMA)
 
 
 def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray, *,
         loss: str = "huber", loss_scale: float = 3.0, outlier_threshold: float = 5.0,
-        max_iterations: int = 60, exclude: np.ndarray | None = None, robust: bool = True) -> Fit:
+        max_iterations: int = 60, exclude: np.ndarray | None = None, robust: bool = True,
+        prior: np.ndarray | None = None, high_breakdown: bool = False) -> Fit:
     """Robust weighted Levenberg-Marquardt with analytic Jacobians, then an inlier fit with covariance.
 
+    Rows are positions (sigma per axis) and, where measured, orientations (their own sigma,
+    orientation_sigma); the two blocks are balanced by variance-component estimation (each
+    block's robust scale of its normalised residuals), so neither dominates by a wrong sigma.
+    high_breakdown: first a least-trimmed-squares start (C-steps: fit the half of the rows
+    that fits best, re-pick that half, until it is stable) from which rows far out (above
+    outlier_threshold robust sigmas of the trimmed fit) are set aside before the robust stage.
     Stage 1 (robust): IRLS, each iteration re-weights every point by the loss of its
     normalised residual norm |e_i| / (sigma_i s), s the robust (median) scale, and takes one
     damped Gauss-Newton step on the column-scaled weighted normal equations. Stage 2: rows
     above outlier_threshold robust sigmas are rejected, the rest refitted with weights
-    1/sigma^2 until the rejected set is stable; the covariance is s^2 (J^T W J)^-1 of that fit.
-    exclude: rows known to be bad (not used, still reported).
+    1/sigma^2 until the rejected set is stable; the covariance is s^2 (J^T W J + prior)^-1 of that fit.
+    exclude: rows known to be bad (not used; reported as outliers). prior: (P,) 1-sigma of each
+    parameter's deviation from its starting value (np.inf: none); poorly identified parameters
+    stay near their start instead of wandering.
     """
     N = len(data)
     P = len(params)
     exclude = np.zeros(N, dtype=bool) if exclude is None else exclude.copy()
     counters = {"iterations": 0, "jacobians": 0}
-    base_w = 1.0 / sigma ** 2
     need_tau = any(p.group == "compliance" for p in params) or bool(np.any(state.terms.compliance))
+    sig_r = orientation_sigma(data)
+    dof = 6 if sig_r is not None else 3
+    D = np.zeros(P) if prior is None else np.where(np.isfinite(prior), 1.0 / np.maximum(prior, 1e-300) ** 2, 0.0)
+    blocks = {"k": 1.0}  # orientation block's sigma multiplier (variance components)
+    deviation = np.zeros(P)  # parameters minus their starting values, in the step chart
 
-    def solve(state, active, robust_on, iterations):
+    def whiten(e):
+        if sig_r is None:
+            return e / sigma[:, None]
+        return np.concatenate([e[:, :3] / sigma[:, None], e[:, 3:] / (sig_r[:, None] * blocks["k"])], axis=1)
+
+    def whiten_jacobian(J):
+        if sig_r is None:
+            return J / sigma[:, None, None]
+        return np.concatenate([J[:, :3] / sigma[:, None, None], J[:, 3:] / (sig_r[:, None, None] * blocks["k"])],
+                              axis=1)
+
+    def balance(e, mask):
+        """Re-estimate the orientation block's scale from the current residuals of the rows in mask."""
+        if sig_r is None or not np.any(mask):
+            return
+        sp = np.median(np.linalg.norm(e[mask, :3], axis=1) / sigma[mask])
+        sr = np.median(np.linalg.norm(e[mask, 3:], axis=1) / sig_r[mask])
+        if sp > 0 and sr > 0:
+            blocks["k"] = float(sr / sp)
+
+    def solve(state, active, robust_on, iterations, deviation):
         tau = _torques(state, data.q, need_tau)
         lam = 1e-6
-        pred, J = predict_and_jacobian(state, data, params, tau)
+        e, J = pose_rows(state, data, params, tau)
         counters["jacobians"] += 1
-        e = data.p - pred
+        balance(e, active)
+        r, Jw = whiten(e), whiten_jacobian(J)
         previous_cost = np.inf
         for _ in range(iterations):
             counters["iterations"] += 1
-            u = np.linalg.norm(e, axis=1) / sigma
-            w = base_w * _robust_weights(u / _robust_scale(u, active), loss, loss_scale) if robust_on else base_w.copy()
+            u = np.linalg.norm(r, axis=1)
+            w = _robust_weights(u / _robust_scale(u, active, dof), loss, loss_scale) if robust_on else np.ones(N)
             w[~active] = 0.0
-            A = _weighted_matrix(J, w)
-            b = (np.sqrt(w)[:, None] * e).reshape(-1)
+            A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
+            b = (np.sqrt(w)[:, None] * r).reshape(-1)
             cn = np.linalg.norm(A, axis=0)
             cn[cn == 0] = 1.0
             As = A / cn
-            H = As.T @ As
-            g = As.T @ b
-            cost = float(b @ b)
+            H = As.T @ As + np.diag(D / cn ** 2)
+            g = As.T @ b - D * deviation / cn
+            cost = float(b @ b) + float(np.sum(D * deviation ** 2))
             accepted = False
             for _ in range(12):
                 try:
@@ -696,60 +872,116 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
                     lam = max(lam * 10, 1e-6)
                     continue
                 trial = apply_step(state, params, step_s / cn)
-                e_trial = data.p - predict(trial, data, tau)
-                cost_trial = float(np.sum(w * np.sum(e_trial ** 2, axis=1)))
+                e_trial = pose_rows(trial, data, params, tau, jacobian=False)[0]
+                dev_trial = deviation + step_s / cn
+                cost_trial = float(np.sum(w * np.sum(whiten(e_trial) ** 2, axis=1))) + float(np.sum(D * dev_trial ** 2))
                 if cost_trial <= cost * (1 + 1e-12):
                     accepted = True
                     break
                 lam = max(lam * 10, 1e-6)
             if not accepted:
                 break
-            state = trial
+            state, deviation = trial, dev_trial
             lam = max(lam / 10, 1e-9)
             if tau is not None:  # the torques follow the geometry and base (gravity direction)
                 tau = _torques(state, data.q, True)
-            pred, J = predict_and_jacobian(state, data, params, tau)
+            e, J = pose_rows(state, data, params, tau)
             counters["jacobians"] += 1
-            e = data.p - pred
+            r, Jw = whiten(e), whiten_jacobian(J)
             converged = np.max(np.abs(step_s)) < 1e-4 or \
                 (not robust_on and cost - cost_trial < 1e-9 * cost) or \
                 (robust_on and abs(previous_cost - cost_trial) < 1e-6 * cost_trial)
             previous_cost = cost_trial
             if converged:
                 break
-        return state, e, J
+        return state, e, J, deviation
 
     active = ~exclude
+    if robust and loss != "linear" and high_breakdown:
+        state, deviation, far = _trimmed_start(state, data, active, solve, deviation, whiten, dof, P,
+                                               outlier_threshold, max_iterations)
+        active = active & ~far
     if robust and loss != "linear":
-        state, e, J = solve(state, active, True, max_iterations)
+        state, e, J, deviation = solve(state, active, True, max_iterations, deviation)
     outliers = np.zeros(N, dtype=bool)
-    for _ in range(4):
-        mask = active & ~outliers
-        state, e, J = solve(state, mask, False, max_iterations)
+    base_active = ~exclude
+    for it in range(4):
+        mask = (active if it == 0 else base_active) & ~outliers
+        state, e, J, deviation = solve(state, mask, False, max_iterations, deviation)
         if not robust:
             break
-        u = np.linalg.norm(e, axis=1) / sigma
-        new = (u / _robust_scale(u, mask) > outlier_threshold) & active
-        if np.array_equal(new, outliers):
+        u = np.linalg.norm(whiten(e), axis=1)
+        # every row not excluded by the caller is judged against the refined model (rows set aside by
+        # the trimmed start come back when they fit it)
+        new = (u / _robust_scale(u, mask, dof) > outlier_threshold) & base_active
+        if np.array_equal(new, outliers) and it > 0:
             break
         outliers = new
-    inlier = active & ~outliers
-    w = np.where(inlier, base_w, 0.0)
-    A = _weighted_matrix(J, w)
-    b = (np.sqrt(w)[:, None] * e).reshape(-1)
-    dof = max(3 * int(inlier.sum()) - P, 1)
-    variance_factor = float(b @ b) / dof
+    inlier = base_active & ~outliers
+    w = np.where(inlier, 1.0, 0.0)
+    Jw = whiten_jacobian(J)
+    r = whiten(e)
+    A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
+    b = (np.sqrt(w)[:, None] * r).reshape(-1)
+    dof_fit = max(r.shape[1] * int(inlier.sum()) - P, 1)
+    variance_factor = float(b @ b) / dof_fit
     cn = np.linalg.norm(A, axis=0)
     cn[cn == 0] = 1.0
     As = A / cn
     try:
-        cov_s = np.linalg.inv(As.T @ As)
+        cov_s = np.linalg.inv(As.T @ As + np.diag(D / cn ** 2))
     except np.linalg.LinAlgError:
-        cov_s = np.linalg.pinv(As.T @ As)
+        cov_s = np.linalg.pinv(As.T @ As + np.diag(D / cn ** 2))
     cov = variance_factor * cov_s / np.outer(cn, cn)
-    u = np.linalg.norm(e, axis=1) / sigma
-    z = u / _robust_scale(u, inlier)
-    return Fit(state, params, e, w, outliers, z, cov, variance_factor, counters["iterations"], counters["jacobians"])
+    u = np.linalg.norm(r, axis=1)
+    z = u / _robust_scale(u, inlier, dof)
+    out = Fit(state, params, e[:, :3], w / sigma ** 2, outliers | exclude, z, cov, variance_factor,
+              counters["iterations"], counters["jacobians"])
+    if sig_r is not None:
+        out.orientation_residuals = e[:, 3:]
+        out.orientation_scale = blocks["k"]
+    return out
+
+
+def _trimmed_start(state, data, active, solve, deviation, whiten, dof, P, threshold, max_iterations):
+    """Least-trimmed-squares start (Rousseeuw's C-steps) over the active rows.
+
+    From the starting model, the h = (N + P + 1) / 2 rows that fit it best are fitted, the h
+    best rows of that fit re-picked, until the set stops changing (at most 6 steps); the
+    trimmed set's robust scale then marks rows far out. With up to half the rows bad, the
+    half that fits is the good one as long as the start puts the bad rows further out than
+    the good ones, which the closed-form frames of a nominal model do for gross errors.
+    Returns the refined state, its parameter deviation and the rows set aside."""
+    idx = np.nonzero(active)[0]
+    n_act = len(idx)
+    h = min(n_act, max((n_act + P + 1) // 2, P + 1))
+    e = pose_rows(state, data, [], None, jacobian=False)[0]
+    u = np.linalg.norm(whiten(e), axis=1)
+    chosen = idx[np.argsort(u[idx])[:h]]
+    for _ in range(6):
+        mask = np.zeros(len(data), dtype=bool)
+        mask[chosen] = True
+        state, e, _, deviation = solve(state, mask, False, max_iterations, deviation)
+        u = np.linalg.norm(whiten(e), axis=1)
+        new = idx[np.argsort(u[idx])[:h]]
+        if set(new.tolist()) == set(chosen.tolist()):
+            break
+        chosen = new
+    mask = np.zeros(len(data), dtype=bool)
+    mask[chosen] = True
+    # the trimmed set holds the smallest fraction h / N of the norms: its median estimates the
+    # (h / 2N)-quantile of the chi distribution, which makes the scale consistent for all rows
+    scale = _consistent_scale(u[chosen], h / max(n_act, 1), dof)
+    far = (u / scale > threshold) & active
+    return state, deviation, far
+
+
+def _consistent_scale(u_trimmed: np.ndarray, fraction: float, dof: int) -> float:
+    """Robust sigma multiplier from the smallest `fraction` of chi_dof-distributed norms: their median
+    estimates the fraction/2-quantile of chi_dof."""
+    from scipy.stats import chi  # noqa: PLC0415
+    q = float(chi.ppf(min(max(fraction, 0.05), 1.0) / 2.0, dof))
+    return max(float(np.median(u_trimmed)) / q, 1e-9)
 
 
 # --------------------------------------------------------------------------- statistics and reports
@@ -778,6 +1010,18 @@ def _readable(p: Param, state: ModelState, nominal: ModelState):
         if attr in ("a", "d"):
             return v * 1e3, v0 * 1e3, "mm", 1.0, "mm", 1e3
         return v / DEG, v0 / DEG, "deg", 3600.0, "arcsec", 1 / ARCSEC
+    if p.group == "tool_rot":
+        k = p.index - 5 * n - 9
+        rv = matrix_to_rotvec(r0.tool[:3, :3].T @ r.tool[:3, :3])
+        return rv[k] / DEG, 0.0, "deg", 3600.0, "arcsec", 1 / ARCSEC
+    if p.group == "station":
+        st, k = divmod(p.index, 6)
+        T = state.stations[st]
+        T0 = nominal.stations[st] if nominal.stations is not None and len(nominal.stations) > st else np.eye(4)
+        if k < 3:
+            return T[k, 3] * 1e3, T0[k, 3] * 1e3, "mm", 1.0, "mm", 1e3
+        rv = matrix_to_rotvec(T[:3, :3] @ T0[:3, :3].T)
+        return rv[k - 3] / DEG, 0.0, "deg", 3600.0, "arcsec", 1 / ARCSEC
     if p.group == "base":
         k = p.index - 5 * n
         if k < 3:
@@ -810,11 +1054,19 @@ def parameter_table(fit_: Fit, nominal: ModelState) -> list[dict]:
     return out
 
 
-def frames_report(state: ModelState, target_names: tuple[str, ...]) -> dict:
+def frames_report(state: ModelState, target_names: tuple[str, ...], station_names: tuple[str, ...] = ("",)) -> dict:
     xyz, rpy = transform_to_xyz_rpy(state.robot.base)
-    return {"base": {"xyz_mm": [float(v) for v in xyz * 1e3], "rpy_deg": [float(v) for v in rpy / DEG]},
-            "targets": {name: {"xyz_mm": [float(v) for v in state.offsets[k] * 1e3]}
-                        for k, name in enumerate(target_names)}}
+    out = {"base": {"xyz_mm": [float(v) for v in xyz * 1e3], "rpy_deg": [float(v) for v in rpy / DEG]},
+           "targets": {name: {"xyz_mm": [float(v) for v in state.offsets[k] * 1e3]}
+                       for k, name in enumerate(target_names)},
+           "tool_rpy_deg": [float(v) for v in transform_to_xyz_rpy(state.robot.tool)[1] / DEG]}
+    if state.stations is not None and len(station_names) > 1:
+        out["stations"] = {}
+        for k, name in enumerate(station_names):
+            xyz, rpy = transform_to_xyz_rpy(state.stations[k] @ state.robot.base)
+            out["stations"][name] = {"base_xyz_mm": [float(v) for v in xyz * 1e3],
+                                     "base_rpy_deg": [float(v) for v in rpy / DEG]}
+    return out
 
 
 # --------------------------------------------------------------------------- the whole calibration
@@ -859,8 +1111,8 @@ def combo_name(layers) -> str:
 def _data_check(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray,
                 tolerance: float, robot: Robot) -> tuple[Identifiability, list[int]]:
     """Identifiability of the (structurally identifiable) params with this data, and the ones it loses."""
-    _, J = predict_and_jacobian(state, data, params)
-    A = _weighted_matrix(J, 1.0 / sigma ** 2)
+    _, J = pose_rows(state, data, params)
+    A = _whitened_matrix(J, sigma, orientation_sigma(data))
     ident = analyse_identifiability(A, params, tolerance, len(np.unique(data.pose_ids())), robot)
     lost = [j for j in range(len(params)) if j not in ident.kept]
     return ident, lost
@@ -969,13 +1221,16 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             "rigid placement (wrong robot, joint order, joint_map or units?)")
 
     # the model's own identifiability (random poses) fixes the parameterisation
-    candidates = candidate_parameters(start.robot, data.target_names, requested, frames)
-    structural = structural_identifiability(start, candidates, len(data.target_names), options.rank_tolerance)
+    six = uses_orientation(data)
+    candidates = candidate_parameters(start.robot, data.target_names, requested, frames, six, data.n_stations)
+    structural = structural_identifiability(start, candidates, len(data.target_names), options.rank_tolerance,
+                                            orientation=six, n_stations=data.n_stations)
     keep = {candidates[j].name for j in structural.kept}
     _say(options, f"model: {len(candidates)} candidate parameters, structural rank {structural.rank} from positions")
 
     def params_for(layers) -> list[Param]:
-        return [p for p in candidate_parameters(start.robot, data.target_names, tuple(layers), frames) if p.name in keep]
+        return [p for p in candidate_parameters(start.robot, data.target_names, tuple(layers), frames, six,
+                                                data.n_stations) if p.name in keep]
 
     support_cache: dict[tuple, str | None] = {}
 
@@ -1014,7 +1269,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
 
     # the richest supported model on all data finds the outliers most reliably
     _say(options, f"fitting {combo_name(full)} ({len(params_for(full))} parameters)")
-    fit_full = fit(start, data, params_for(full), sigma, **fit_kw)
+    fit_full = fit(start, data, params_for(full), sigma, high_breakdown=True, **fit_kw)
     reject = fit_full.outliers.copy()
     if reject.any():
         _say(options, f"{reject.sum()} measurements rejected as outliers (rows {_row_list(data.rows[reject])})")
@@ -1152,7 +1407,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         "layers": layer_report,
         "statistics": {"training": training, "heldout": heldout},
         "parameters": parameters,
-        "frames": frames_report(final.state, data.target_names),
+        "frames": frames_report(final.state, data.target_names, data.station_names),
         "dropped": dropped,
         "identifiability": {
             "candidate_parameters": len(candidates), "structural_rank": structural.rank,
