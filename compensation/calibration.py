@@ -183,6 +183,7 @@ class CalibrationOptions:
     include_repeatability: bool = True  # add the robot's repeatability (3 sigma) to the tracker's sigma
     rank_tolerance: float = 1e-6
     max_iterations: int = 60
+    blocked_folds: bool = True  # judge layers on spatially blocked folds too (extrapolation), beside random ones
     progress: Callable[[str], None] | None = None
 
 
@@ -1123,41 +1124,79 @@ def _pose_summary(data: Measurements) -> str:
     return "joint ranges covered: " + ", ".join(f"q{i + 1} {s:.0f} deg" for i, s in enumerate(span))
 
 
+def spatial_blocks(robot: Robot, q: np.ndarray, k: int, seed: int = 0) -> np.ndarray:
+    """(N,) block of each row: k regions of the joint space (k-means, seeded), each joint's angle
+    weighted by how far it moves the tool (the RMS norm of its position Jacobian column over the
+    rows), so a block is a region of the workspace that a fit without it must extrapolate into."""
+    from scipy.cluster.vq import kmeans2  # noqa: PLC0415
+    from robots.kinematics import geometric_jacobian  # noqa: PLC0415
+    J = geometric_jacobian(robot, q)[:, :3]
+    lever = np.sqrt(np.mean(np.sum(J ** 2, axis=1), axis=0))  # m per rad, per joint
+    x = (q - q.mean(axis=0)) * lever
+    best = None
+    for attempt in range(4):
+        _, label = kmeans2(x, k, seed=seed + attempt, minit="++")
+        sizes = np.bincount(label, minlength=k)
+        if sizes.min() > 0 and (best is None or sizes.min() > np.bincount(best, minlength=k).min()):
+            best = label
+    if best is None:  # degenerate data: fall back to blocks along the principal direction
+        u = np.linalg.svd(x - x.mean(axis=0), full_matrices=False)[2][0]
+        best = np.minimum((np.argsort(np.argsort(x @ u)) * k) // len(x), k - 1)
+    return best
+
+
 class _CrossValidator:
-    """k-fold held-out errors of layer combinations; folds are whole poses, seeded, computed on demand."""
+    """Held-out errors of layer combinations; folds are whole poses, seeded, computed on demand.
+
+    Two kinds of folds: random (k-fold) and spatially blocked (k regions of the joint space,
+    spatial_blocks), so a layer is judged on interpolation and on extrapolation to a region its
+    fit did not see."""
 
     def __init__(self, start: ModelState, data: Measurements, sigma: np.ndarray, options: CalibrationOptions,
                  reject: np.ndarray, frames: tuple[str, ...]):
         self.data, self.sigma, self.options, self.reject = data, sigma, options, reject
         ids = data.pose_ids()
-        unique = np.unique(ids)
+        unique, first = np.unique(ids, return_index=True)
         rng = np.random.default_rng(options.seed)
         fold_of_pose = np.empty(unique.size, dtype=int)
         fold_of_pose[rng.permutation(unique.size)] = np.arange(unique.size) % options.folds
-        self.fold = fold_of_pose[ids]
-        self.starts = []
-        for k in range(options.folds):
-            train = self.fold != k
-            self.starts.append(initial_frames(start, data.subset(train), sigma[train],
-                                              fit_base="base" in frames, fit_targets="tool" in frames))
-        self.cache: dict[tuple, np.ndarray] = {}
+        block_of_pose = spatial_blocks(start.robot, data.q[first], options.folds, options.seed)
+        self.splits = {"random": fold_of_pose[ids]}
+        if options.blocked_folds:
+            self.splits["blocked"] = block_of_pose[ids]
+        self.starts = {}
+        for kind, fold in self.splits.items():
+            for k in range(options.folds):
+                train = fold != k
+                self.starts[kind, k] = initial_frames(start, data.subset(train), sigma[train],
+                                                      fit_base="base" in frames, fit_targets="tool" in frames)
+        self.cache: dict[tuple, dict] = {}
 
-    def heldout(self, combo: tuple, params: list[Param]) -> np.ndarray:
-        """Held-out position error (N,) m of every row, each predicted by the fit without its fold."""
-        if combo in self.cache:
-            return self.cache[combo]
+    def heldout(self, combo: tuple, params: list[Param], prior: np.ndarray | None = None) -> dict:
+        """Held-out position error (N,) m of every row per kind of fold, each predicted by the fit without its fold."""
+        key = (combo, None if prior is None else tuple(np.round(prior, 12)))
+        if key in self.cache:
+            return self.cache[key]
         o, data = self.options, self.data
-        out = np.full(len(data), np.nan)
-        for k, s0 in enumerate(self.starts):
-            test, train = self.fold == k, self.fold != k
-            s0 = s0.copy()
-            _zero_layers(s0, [layer for layer in LAYERS if layer not in combo])
-            f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
-                    outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
-                    exclude=self.reject[train])
-            out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
-        self.cache[combo] = out
-        return out
+        result = {}
+        for kind, fold in self.splits.items():
+            out = np.full(len(data), np.nan)
+            for k in range(o.folds):
+                test, train = fold == k, fold != k
+                s0 = self.starts[kind, k].copy()
+                _zero_layers(s0, [layer for layer in LAYERS if layer not in combo])
+                f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
+                        outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
+                        exclude=self.reject[train], prior=prior)
+                out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
+            result[kind] = out
+        self.cache[key] = result
+        return result
+
+
+def heldout_score(held: dict, reject: np.ndarray) -> float:
+    """The selection criterion: the mean over the kinds of folds of the held-out RMS (m)."""
+    return float(np.mean([np.sqrt(np.mean(v[~reject] ** 2)) for v in held.values()]))
 
 
 def _zero_layers(state: ModelState, layers):
@@ -1286,10 +1325,12 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
 
         def evaluate(combo):
             if combo in layer_rows:
-                return layer_rows[combo]["heldout"]["rms_mm"]
+                return layer_rows[combo]["score_mm"]
             ps = params_for(combo)
-            _say(options, f"cross-validating {combo_name(combo)} ({len(ps)} parameters, {options.folds} folds)")
-            held = cv.heldout(combo, ps)
+            _say(options, f"cross-validating {combo_name(combo)} ({len(ps)} parameters, {options.folds} folds"
+                          + (", random and spatially blocked)" if options.blocked_folds else ")"))
+            helds = cv.heldout(combo, ps)
+            held = helds["random"]
             if combo not in fits:
                 s0 = start.copy()
                 _zero_layers(s0, [x for x in LAYERS if x not in combo])
@@ -1300,8 +1341,11 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                 "layers": list(combo), "name": combo_name(combo), "n_parameters": len(ps),
                 "training": error_statistics(np.linalg.norm(f.residuals[inl], axis=1)),
                 "heldout": error_statistics(held[~reject]), "variance_factor": f.variance_factor,
+                "score_mm": heldout_score(helds, reject) * 1e3,
             }
-            return layer_rows[combo]["heldout"]["rms_mm"]
+            if "blocked" in helds:
+                layer_rows[combo]["heldout_blocked"] = error_statistics(helds["blocked"][~reject])
+            return layer_rows[combo]["score_mm"]
 
         # backward elimination: drop the layer whose removal lowers the held-out error most, until none does
         current = full
@@ -1323,8 +1367,11 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         for baseline in ((), ("geometry",)):  # what the user has today, and plain DH calibration
             if baseline not in layer_rows and (not baseline or "geometry" in requested) and refusal(baseline) is None:
                 evaluate(baseline)
-        summary_line = ", ".join(f"{r['name']} {r['heldout']['rms_mm']:.4f}" for r in layer_rows.values())
-        _say(options, f"held-out RMS (mm): {summary_line}; kept: {combo_name(chosen)}")
+        summary_line = ", ".join(f"{r['name']} {r['heldout']['rms_mm']:.4f}"
+                                 + (f"/{r['heldout_blocked']['rms_mm']:.4f}" if "heldout_blocked" in r else "")
+                                 for r in layer_rows.values())
+        _say(options, f"held-out RMS (mm{', random/blocked folds' if options.blocked_folds else ''}): "
+                      f"{summary_line}; kept: {combo_name(chosen)}")
 
     final_params = params_for(chosen)
     if chosen == full:
@@ -1360,8 +1407,11 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             with_ = [r for c, r in layer_rows.items() if layer in c]
             text = f"layer {layer} not kept: it did not lower the held-out error"
             if with_ and layer_rows.get(chosen):
-                best_with = min(with_, key=lambda r: r["heldout"]["rms_mm"])
-                text += (f" (held-out RMS {best_with['heldout']['rms_mm']:.4f} mm with it as {best_with['name']}, "
+                best_with = min(with_, key=lambda r: r["score_mm"])
+                text += (f" (held-out RMS {best_with['score_mm']:.4f} mm with it as {best_with['name']}, "
+                         f"{layer_rows[chosen]['score_mm']:.4f} mm without; mean of random and blocked folds)"
+                         if options.blocked_folds else
+                         f" (held-out RMS {best_with['heldout']['rms_mm']:.4f} mm with it as {best_with['name']}, "
                          f"{layer_rows[chosen]['heldout']['rms_mm']:.4f} mm without)")
             dropped.append({"name": layer, "absorbed_by": [], "coefficients": [], "reason": text, "kind": "layer"})
     parameters = parameter_table(final, nominal)
