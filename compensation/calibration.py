@@ -899,8 +899,8 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
 
     active = ~exclude
     if robust and loss != "linear" and high_breakdown:
-        state, deviation, far = _trimmed_start(state, data, active, solve, deviation, whiten, dof, P,
-                                               outlier_threshold, max_iterations)
+        state, far = _trimmed_start(state, data, params, sigma, active, whiten, dof, outlier_threshold,
+                                    max_iterations)
         active = active & ~far
     if robust and loss != "linear":
         state, e, J, deviation = solve(state, active, True, max_iterations, deviation)
@@ -944,37 +944,43 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     return out
 
 
-def _trimmed_start(state, data, active, solve, deviation, whiten, dof, P, threshold, max_iterations):
-    """Least-trimmed-squares start (Rousseeuw's C-steps) over the active rows.
+def _trimmed_start(state, data, params, sigma, active, whiten, dof, threshold, max_iterations):
+    """High-breakdown start: least trimmed squares (Rousseeuw's C-steps) of the frames alone.
 
-    From the starting model, the h = (N + P + 1) / 2 rows that fit it best are fitted, the h
-    best rows of that fit re-picked, until the set stops changing (at most 6 steps); the
-    trimmed set's robust scale then marks rows far out. With up to half the rows bad, the
-    half that fits is the good one as long as the start puts the bad rows further out than
-    the good ones, which the closed-form frames of a nominal model do for gross errors.
-    Returns the refined state, its parameter deviation and the rows set aside."""
+    The base and tool frames (params of layer "frames") are fitted to the h = (N + p + 1) / 2
+    active rows that fit the current (nominal) model best, p the rows that many frame
+    parameters need; the h best rows of that fit are re-picked until the set stops changing.
+    The trimmed set's robust scale then marks rows far out (above threshold sigmas), which the
+    robust refinement leaves aside; the final outlier test judges every row again against the
+    refined model, so a good row set aside here comes back. With up to half the rows bad, the
+    half that fits is the good one as long as the model's own error is smaller than the gross
+    errors, which is the case for a nominal model against shifted or mis-measured rows.
+    Returns the state with its frames fitted, and the rows set aside."""
+    frames = [p for p in params if p.layer == "frames"]
     idx = np.nonzero(active)[0]
     n_act = len(idx)
-    h = min(n_act, max((n_act + P + 1) // 2, P + 1))
+    p_rows = -(-len(frames) // 3)
+    h = min(n_act, max((n_act + p_rows + 1) // 2, p_rows + 1))
     e = pose_rows(state, data, [], None, jacobian=False)[0]
-    u = np.linalg.norm(whiten(e), axis=1)
+    u = np.linalg.norm(e[:, :3], axis=1) / sigma  # positions: their sigma is known
     chosen = idx[np.argsort(u[idx])[:h]]
-    for _ in range(6):
-        mask = np.zeros(len(data), dtype=bool)
-        mask[chosen] = True
-        state, e, _, deviation = solve(state, mask, False, max_iterations, deviation)
-        u = np.linalg.norm(whiten(e), axis=1)
+    for _ in range(8):
+        if frames:
+            keep = np.zeros(len(data), dtype=bool)
+            keep[chosen] = True
+            state = fit(state, data, frames, sigma, loss="linear", robust=False, exclude=~keep,
+                        max_iterations=max_iterations).state
+        e = pose_rows(state, data, [], None, jacobian=False)[0]
+        u = np.linalg.norm(e[:, :3], axis=1) / sigma  # positions: their sigma is known
         new = idx[np.argsort(u[idx])[:h]]
-        if set(new.tolist()) == set(chosen.tolist()):
+        if set(new.tolist()) == set(chosen.tolist()) or not frames:
             break
         chosen = new
-    mask = np.zeros(len(data), dtype=bool)
-    mask[chosen] = True
     # the trimmed set holds the smallest fraction h / N of the norms: its median estimates the
     # (h / 2N)-quantile of the chi distribution, which makes the scale consistent for all rows
-    scale = _consistent_scale(u[chosen], h / max(n_act, 1), dof)
+    scale = _consistent_scale(u[chosen], h / max(n_act, 1), 3)
     far = (u / scale > threshold) & active
-    return state, deviation, far
+    return state, far
 
 
 def _consistent_scale(u_trimmed: np.ndarray, fraction: float, dof: int) -> float:
@@ -1210,6 +1216,44 @@ def _zero_layers(state: ModelState, layers):
             state.terms.backlash[:] = 0.0
 
 
+def _unseparated_frames(state: ModelState, data: Measurements, frames: tuple[str, ...], six: bool,
+                        sigma: np.ndarray, options: CalibrationOptions, robot: Robot) -> list[dict]:
+    """The frame parameters (base, tool) that these poses cannot separate, each with what absorbs it.
+
+    A target's translation is fixed as a whole when any of its axes is lost (a tool offset
+    measured at one tool orientation only moves with the base translation). Raises
+    CalibrationError when no frame parameter at all is identifiable."""
+    params = candidate_parameters(state.robot, data.target_names, (), frames, six, data.n_stations)
+    if not params:
+        return []
+    # where the base and a tool offset cannot be told apart, the base is kept (it is what the rows place)
+    params = [dataclasses.replace(p, priority=p.priority * 1e-2) if p.group in ("target", "tool_rot") else p
+              for p in params]
+    ident, lost = _data_check(state, data, params, sigma, options.rank_tolerance, robot)
+    if not lost:
+        return []
+    if len(lost) == len(params):
+        raise CalibrationError(f"the {len(data)} rows identify none of the {len(params)} frame parameters: nothing "
+                               f"useful can be calibrated ({_pose_summary(data)})")
+    why = {d["name"]: d for d in ident.dropped}
+    names = {params[j].name for j in lost}
+    for k, t in enumerate(data.target_names):
+        axes = target_parameter_names(data.target_names)[3 * k:3 * k + 3]
+        if names & set(axes):
+            names |= set(axes)
+    out = []
+    for p in params:
+        if p.name not in names:
+            continue
+        d = why.get(p.name, {})
+        absorbed = d.get("absorbed_by", [])
+        reason = f"{p.name} (absorbed by {' + '.join(absorbed)})" if absorbed else \
+            f"{p.name} (fixed with the other axes of its target)"
+        out.append({"name": p.name, "absorbed_by": absorbed, "coefficients": d.get("coefficients", []),
+                    "reason": reason, "kind": "data"})
+    return out
+
+
 def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | None = None) -> CalibrationResult:
     """Calibrate robot (a description, or a calibrated model to refit) from tool-point measurements.
 
@@ -1250,7 +1294,15 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     nominal = start.copy()
     if not options.only:
         _zero_layers(start, requested)  # a calibration identifies its layers afresh
-    start = initial_frames(start, data, sigma, fit_base="base" in frames, fit_targets="tool" in frames)
+    six = uses_orientation(data)
+    # frame parameters these poses cannot separate (one tool orientation: the tool offset goes with the
+    # base translation) are fixed at their nominal values and reported; refused only if none is left
+    fixed_frames = _unseparated_frames(start, data, frames, six, sigma, options, robot)
+    if fixed_frames:
+        notes.append("fixed at their nominal values (the poses cannot separate them): " +
+                     "; ".join(d["reason"] for d in fixed_frames))
+    fit_targets = "tool" in frames and not any(d["name"].startswith(("tool_t", "target_")) for d in fixed_frames)
+    start = initial_frames(start, data, sigma, fit_base="base" in frames, fit_targets=fit_targets)
     rms0 = float(np.sqrt(np.mean(np.sum((data.p - predict(start, data)) ** 2, axis=1))))
     _say(options, f"{len(data)} measurements, {n_poses} distinct poses, {len(data.target_names)} target(s); "
                   f"closed-form frames: RMS {rms0 * 1e3:.3f} mm with the starting model")
@@ -1260,11 +1312,10 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             "rigid placement (wrong robot, joint order, joint_map or units?)")
 
     # the model's own identifiability (random poses) fixes the parameterisation
-    six = uses_orientation(data)
     candidates = candidate_parameters(start.robot, data.target_names, requested, frames, six, data.n_stations)
     structural = structural_identifiability(start, candidates, len(data.target_names), options.rank_tolerance,
                                             orientation=six, n_stations=data.n_stations)
-    keep = {candidates[j].name for j in structural.kept}
+    keep = {candidates[j].name for j in structural.kept} - {d["name"] for d in fixed_frames}
     _say(options, f"model: {len(candidates)} candidate parameters, structural rank {structural.rank} from positions")
 
     def params_for(layers) -> list[Param]:
@@ -1272,6 +1323,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                                                 data.n_stations) if p.name in keep]
 
     support_cache: dict[tuple, str | None] = {}
+    check = {"data": data, "sigma": sigma, "n_poses": n_poses}  # the rows the support is judged on
 
     def refusal(layers) -> str | None:
         """None if the data identifies this combination, else why not."""
@@ -1279,17 +1331,18 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             return support_cache[layers]
         ps = params_for(layers)
         why = None
-        if n_poses < len(ps):
-            why = (f"{n_poses} distinct poses for the {len(ps)} parameters of {combo_name(layers)}: need at least "
+        cd, npo = check["data"], check["n_poses"]
+        if npo < len(ps):
+            why = (f"{npo} distinct poses for the {len(ps)} parameters of {combo_name(layers)}: need at least "
                    f"{len(ps)} poses" + (f" ({repeats} of the {len(data)} rows repeat a pose)" if repeats else ""))
         else:
-            ident, lost = _data_check(start, data, ps, sigma, options.rank_tolerance, robot)
+            ident, lost = _data_check(start, cd, ps, check["sigma"], options.rank_tolerance, robot)
             if lost:
                 reasons = "; ".join(d["reason"] for d in ident.dropped[:3])
-                why = (f"the {n_poses} poses identify only {ident.rank} of the {len(ps)} parameters of "
+                why = (f"the {npo} poses identify only {ident.rank} of the {len(ps)} parameters of "
                        f"{combo_name(layers)} (the model's structural rank); they cannot separate "
                        f"{', '.join(ps[j].name for j in lost[:6])} ({reasons}): too few or too similar poses, "
-                       f"{_pose_summary(data)}")
+                       f"{_pose_summary(cd)}")
         support_cache[layers] = why
         return why
 
@@ -1312,13 +1365,35 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     reject = fit_full.outliers.copy()
     if reject.any():
         _say(options, f"{reject.sum()} measurements rejected as outliers (rows {_row_list(data.rows[reject])})")
+        # the "enough poses" rule again, on the rows that are left
+        check["data"] = data.subset(~reject)
+        check["sigma"] = sigma[~reject]
+        check["n_poses"] = int(len(np.unique(check["data"].pose_ids())))
+        support_cache.clear()
+        why = refusal(full)
+        if why:
+            if explicit:
+                raise CalibrationError(f"after rejecting {reject.sum()} outlier rows: {why}")
+            reduced = full
+            for layer in ("backlash", "gear", "compliance", "geometry"):
+                if layer in reduced and refusal(reduced):
+                    notes.append(f"layer {layer} not considered after rejecting {reject.sum()} outlier rows: "
+                                 f"{refusal(reduced)}")
+                    reduced = tuple(x for x in reduced if x != layer)
+            if refusal(reduced):
+                raise CalibrationError(f"after rejecting {reject.sum()} outlier rows: {refusal(reduced)}")
+            full = reduced
+            _say(options, f"refitting {combo_name(full)} ({len(params_for(full))} parameters) without the outliers")
+            fit_full = fit(start, data, params_for(full), sigma, exclude=reject, **fit_kw)
+            reject = fit_full.outliers.copy()
+    n_poses_used = check["n_poses"]
 
     layer_rows: dict[tuple, dict] = {}
     chosen = full
     select = options.folds >= 2 and not options.only and len(full) > 0
     if select:
-        if n_poses < 2 * options.folds:
-            raise CalibrationError(f"{n_poses} distinct poses are too few for {options.folds}-fold cross-validation "
+        if n_poses_used < 2 * options.folds:
+            raise CalibrationError(f"{n_poses_used} distinct poses are too few for {options.folds}-fold cross-validation "
                                    "(use --folds 0 to keep every requested layer)")
         cv = _CrossValidator(start, data, sigma, options, reject, frames)
         fits = {full: fit_full}
@@ -1367,6 +1442,14 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         for baseline in ((), ("geometry",)):  # what the user has today, and plain DH calibration
             if baseline not in layer_rows and (not baseline or "geometry" in requested) and refusal(baseline) is None:
                 evaluate(baseline)
+        # never worse than nominal on its own cross-validation: the frames-only model is the floor
+        if () in layer_rows and chosen != () and layer_rows[()]["score_mm"] < layer_rows[chosen]["score_mm"]:
+            warning = (f"the calibrated layers ({combo_name(chosen)}) predict held-out poses worse than the nominal "
+                       f"model (held-out RMS {layer_rows[chosen]['score_mm']:.4f} mm against "
+                       f"{layer_rows[()]['score_mm']:.4f} mm): kept the nominal model with its frames fitted")
+            notes.append("warning: " + warning)
+            _say(options, "warning: " + warning)
+            chosen = ()
         summary_line = ", ".join(f"{r['name']} {r['heldout']['rms_mm']:.4f}"
                                  + (f"/{r['heldout_blocked']['rms_mm']:.4f}" if "heldout_blocked" in r else "")
                                  for r in layer_rows.values())
@@ -1402,6 +1485,8 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         p = next(c for c in candidates if c.name == d["name"])
         if p.layer == "frames" or p.layer in chosen:
             dropped.append({**d, "kind": "structural"})
+    dropped += [{**d, "reason": f"{d['reason']}: fixed at its nominal value, the poses cannot separate it"}
+                for d in fixed_frames]
     for layer in requested:
         if layer not in chosen:
             with_ = [r for c, r in layer_rows.items() if layer in c]
