@@ -46,7 +46,7 @@ from robots.error_model import ARCSEC, GEAR_TERMS, ErrorTerms, backlash_offset, 
 from robots.error_model import last_move_directions
 from robots.error_model import last_move_directions as directions_from_sequence  # noqa: F401  (the old name)
 from robots.kinematics import JOINT_PARAMETERS, identification_jacobian, link_frames
-from robots.transforms import fit_rigid_transform, matrix_to_rotvec, transform_to_xyz_rpy
+from robots.transforms import fit_rigid_transform, matrix_to_rotvec, rotvec_to_matrix, transform_to_xyz_rpy
 
 LAYERS = ("geometry", "compliance", "gear", "backlash")
 GROUPS = ("base", "tool") + LAYERS  # what --only may name
@@ -91,6 +91,15 @@ class Measurements:
     named_targets: bool = False
     direction: np.ndarray | None = None  # (N, n) +1/-1: the sign each joint last moved (backlash);
     # None: from the row order (robots.error_model.last_move_directions)
+    # optional, from real exports (attach): measured orientation (N, 3, 3) in the tracker frame,
+    # per-row standard deviations of position (N, 3) m and orientation (N, 3) rad, temperature
+    # (N,) deg C, station (N,) index into station_names (one tracker placement, one base frame, each)
+    orientation: np.ndarray | None = None
+    position_std: np.ndarray | None = None
+    orientation_std: np.ndarray | None = None
+    temperature: np.ndarray | None = None
+    station: np.ndarray | None = None
+    station_names: tuple[str, ...] = ("",)
 
     def __post_init__(self):
         self.q = np.atleast_2d(np.asarray(self.q, dtype=float))
@@ -102,6 +111,34 @@ class Measurements:
         if self.direction is None:
             self.direction = last_move_directions(self.q)
         self.direction = np.asarray(self.direction, dtype=float)
+        self.station = np.zeros(N, dtype=int) if self.station is None else np.asarray(self.station, dtype=int)
+        self.station_names = tuple(self.station_names)
+
+    def attach(self, orientation=None, position_std=None, orientation_std=None, temperature=None,
+               station=None) -> "Measurements":
+        """Add the optional columns of a measurements table: orientation as (N, 4) qw, qx, qy, qz or
+        (N, 3, 3); station as (N,) names (numbered in order of first appearance)."""
+        from robots.transforms import quaternion_wxyz_to_matrix  # noqa: PLC0415
+        if orientation is not None:
+            o = np.asarray(orientation, dtype=float)
+            self.orientation = quaternion_wxyz_to_matrix(o) if o.shape[-1] == 4 else o
+        if position_std is not None:
+            self.position_std = np.asarray(position_std, dtype=float).reshape(len(self), 3)
+        if orientation_std is not None:
+            self.orientation_std = np.asarray(orientation_std, dtype=float).reshape(len(self), 3)
+        if temperature is not None:
+            self.temperature = np.asarray(temperature, dtype=float).reshape(len(self))
+        if station is not None:
+            names = [str(t) for t in np.asarray(station)]
+            order = list(dict.fromkeys(names))
+            index = {t: k for k, t in enumerate(order)}
+            self.station = np.array([index[t] for t in names], dtype=int)
+            self.station_names = tuple(order)
+        return self
+
+    @property
+    def n_stations(self) -> int:
+        return len(self.station_names)
 
     def __len__(self) -> int:
         return self.q.shape[0]
@@ -119,8 +156,11 @@ class Measurements:
         return cls(q, p, np.array([index[t] for t in names], dtype=int), tuple(order), rows, named_targets=True)
 
     def subset(self, index) -> "Measurements":
+        pick = lambda a: None if a is None else a[index]  # noqa: E731
         return Measurements(self.q[index], self.p[index], self.target[index], self.target_names,
-                            self.rows[index], self.named_targets, self.direction[index])
+                            self.rows[index], self.named_targets, self.direction[index],
+                            pick(self.orientation), pick(self.position_std), pick(self.orientation_std),
+                            pick(self.temperature), self.station[index], self.station_names)
 
     def pose_ids(self, tolerance: float = 1e-6) -> np.ndarray:
         """Index of the distinct joint configuration of each row (revisits share one)."""
@@ -142,6 +182,7 @@ class CalibrationOptions:
     include_repeatability: bool = True  # add the robot's repeatability (3 sigma) to the tracker's sigma
     rank_tolerance: float = 1e-6
     max_iterations: int = 60
+    blocked_folds: bool = True  # judge layers on spatially blocked folds too (extrapolation), beside random ones
     progress: Callable[[str], None] | None = None
 
 
@@ -191,8 +232,14 @@ def target_parameter_names(target_names: tuple[str, ...]) -> list[str]:
 
 
 def candidate_parameters(robot: Robot, target_names: tuple[str, ...], layers: tuple[str, ...],
-                         frames: tuple[str, ...] = ("base", "tool")) -> list[Param]:
-    """Every parameter the requested layers could identify, before the identifiability analysis."""
+                         frames: tuple[str, ...] = ("base", "tool"), orientation: bool = False,
+                         n_stations: int = 1) -> list[Param]:
+    """Every parameter the requested layers could identify, before the identifiability analysis.
+
+    orientation: the rows measure the tool's orientation too (6-DoF), so the tool frame's
+    rotation is identified (tool_rx, tool_ry, tool_rz, about the tool axes). n_stations: one
+    base frame per tracker placement; the base_* parameters are the first station's, the
+    others' are station_<k>_*."""
     n = robot.n_joints
     parallel = parallel_joints(robot)
     params: list[Param] = []
@@ -200,9 +247,16 @@ def candidate_parameters(robot: Robot, target_names: tuple[str, ...], layers: tu
         for k, p in enumerate(("tx", "ty", "tz", "rx", "ry", "rz")):
             params.append(Param(f"base_{p}", "base", "frames", 5 * n + k, "length" if k < 3 else "angle",
                                 _PRIORITY["frame"]))
+        for st in range(1, n_stations):
+            for k, p in enumerate(("tx", "ty", "tz", "rx", "ry", "rz")):
+                params.append(Param(f"station{st + 1}_{p}", "station", "frames", 6 * st + k,
+                                    "length" if k < 3 else "angle", _PRIORITY["frame"]))
     if "tool" in frames:
         for j, name in enumerate(target_parameter_names(target_names)):
             params.append(Param(name, "target", "frames", j, "length", _PRIORITY["frame"]))
+        if orientation:
+            for k, p in enumerate(("rx", "ry", "rz")):
+                params.append(Param(f"tool_{p}", "tool_rot", "frames", 5 * n + 9 + k, "angle", _PRIORITY["frame"]))
     if "geometry" in layers:
         for i in range(n):
             for j, p in enumerate(JOINT_PARAMETERS):
@@ -237,9 +291,17 @@ class ModelState:
     offsets: np.ndarray  # (K, 3) target points in the flange frame, m; offsets[0] is robot.tool's translation
     terms: ErrorTerms
     target_names: tuple[str, ...] | None = None  # names of the offsets' rows
+    stations: np.ndarray | None = None  # (S, 4, 4) station k's frame <- station 0's (robot.base's world); [0] = I
 
     def copy(self) -> "ModelState":
-        return ModelState(self.robot, self.offsets.copy(), self.terms.copy(), self.target_names)
+        return ModelState(self.robot, self.offsets.copy(), self.terms.copy(), self.target_names,
+                          None if self.stations is None else self.stations.copy())
+
+    def station_frames(self, data: "Measurements") -> np.ndarray | None:
+        """(N, 4, 4) per row: its station's frame from station 0's, or None when all rows are station 0."""
+        if self.stations is None or not np.any(data.station):
+            return None
+        return self.stations[data.station]
 
     def target_index(self, data: "Measurements") -> np.ndarray:
         """Row of offsets for each measurement: by name when the data names its targets differently."""
@@ -287,20 +349,61 @@ def _torques(state: ModelState, q: np.ndarray, needed: bool) -> np.ndarray | Non
 
 def predict(state: ModelState, data: Measurements, tau: np.ndarray | None = None) -> np.ndarray:
     """Predicted positions of every row's target, (N, 3) m. tau: gravity torques if known."""
+    return predict_pose(state, data, tau)[0]
+
+
+def predict_pose(state: ModelState, data: Measurements, tau: np.ndarray | None = None):
+    """Predicted positions (N, 3) m of every row's target, in its station's frame, and the tool
+    frame's orientation (N, 3, 3)."""
     robot = state.robot
     if tau is None:
         tau = _torques(state, data.q, bool(np.any(state.terms.compliance)))
     q_eff, _ = state.effective_angles(data, tau)
     F = link_frames(robot, q_eff)[:, -1]
-    return np.einsum("nij,nj->ni", F[:, :3, :3], state.offsets[state.target_index(data)]) + F[:, :3, 3]
+    p = np.einsum("nij,nj->ni", F[:, :3, :3], state.offsets[state.target_index(data)]) + F[:, :3, 3]
+    R = F[:, :3, :3] @ robot.tool[:3, :3]
+    S = state.station_frames(data)
+    if S is not None:
+        p = np.einsum("nij,nj->ni", S[:, :3, :3], p) + S[:, :3, 3]
+        R = S[:, :3, :3] @ R
+    return p, R
+
+
+def _rotation_residual(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
+    """(N, 3) world rotation vectors log(R_meas R_pred^T), rad."""
+    return matrix_to_rotvec(R_meas @ np.swapaxes(R_pred, 1, 2))
+
+
+def uses_orientation(data: Measurements) -> bool:
+    """Orientation rows enter the fit when measured for a single target (the tool frame's)."""
+    return data.orientation is not None and len(data.target_names) == 1
+
+
+def pose_rows(state: ModelState, data: Measurements, params: list[Param], tau: np.ndarray | None = None,
+              jacobian: bool = True):
+    """Residuals measured - predicted (N, m) and their Jacobian d predicted / d params (N, m, P):
+    m = 3 (positions, m) or 6 (positions, then the orientation's world rotation vector, rad)
+    when the rows measure orientation (uses_orientation)."""
+    six = uses_orientation(data)
+    if not jacobian:
+        p, R = predict_pose(state, data, tau)
+        e = data.p - p
+        return (np.concatenate([e, _rotation_residual(data.orientation, R)], axis=1) if six else e), None
+    if not six:
+        p, J = predict_and_jacobian(state, data, params, tau)
+        return data.p - p, J
+    p, J, R = predict_and_jacobian(state, data, params, tau, orientation=True)
+    return np.concatenate([data.p - p, _rotation_residual(data.orientation, R)], axis=1), J
 
 
 def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Param],
-                         tau: np.ndarray | None = None):
+                         tau: np.ndarray | None = None, orientation: bool = False):
     """Predicted positions (N, 3) and their derivatives w.r.t. params (N, 3, P).
 
     The compliance columns are J_theta,i * tau_i (the torques' own, second-order dependence
-    on the geometry is left out); tau: gravity torques at data.q if already computed."""
+    on the geometry is left out); tau: gravity torques at data.q if already computed.
+    orientation: also the tool frame's orientation, and 6 Jacobian rows (positions, then the
+    world rotation vector): returns (positions, J (N, 6, P), rotations (N, 3, 3))."""
     robot = state.robot
     n = robot.n_joints
     if tau is None:
@@ -308,23 +411,24 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
         tau = _torques(state, data.q, need_tau)
     q_eff, basis = state.effective_angles(data, tau)
     N = len(data)
-    J_chart = np.empty((N, 3, 5 * n + 12))
+    m = 6 if orientation else 3
+    J_chart = np.empty((N, m, 5 * n + 12))
     positions = np.empty((N, 3))
     F = link_frames(robot, q_eff)[:, -1]
     target = state.target_index(data)
     positions[:] = np.einsum("nij,nj->ni", F[:, :3, :3], state.offsets[target]) + F[:, :3, 3]
     for k in np.unique(target):
         rows = target == k
-        J_chart[rows] = identification_jacobian(_with_tool(robot, state.offsets[k]), q_eff[rows])[:, :3]
-    J = np.zeros((N, 3, len(params)))
+        J_chart[rows] = identification_jacobian(_with_tool(robot, state.offsets[k]), q_eff[rows])[:, :m]
+    J = np.zeros((N, m, len(params)))
     J_ctrl = None
     for c, p in enumerate(params):
-        if p.group in ("joint", "base"):
+        if p.group in ("joint", "base", "tool_rot"):
             J[:, :, c] = J_chart[:, :, p.index]
         elif p.group == "target":
             k, axis = divmod(p.index, 3)
             rows = target == k
-            J[rows, :, c] = F[rows, :3, axis]
+            J[rows, :3, c] = F[rows, :3, axis]
         elif p.group == "compliance":
             J[:, :, c] = J_chart[:, :, 5 * p.index + 3] * (tau[:, p.index, None] if tau is not None else 0.0)
         elif p.group == "gear":
@@ -334,6 +438,29 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
             if J_ctrl is None:
                 J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map  # d p / d controller angle
             J[:, :, c] = -0.5 * J_ctrl[:, :, p.index] * data.direction[:, p.index, None]
+    R = F[:, :3, :3] @ robot.tool[:3, :3]
+    S = state.station_frames(data)
+    if S is not None:  # rows of other stations: everything seen through that station's frame
+        Rs = S[:, :3, :3]
+        positions = np.einsum("nij,nj->ni", Rs, positions) + S[:, :3, 3]
+        R = Rs @ R
+        J[:, :3] = np.einsum("nij,njp->nip", Rs, J[:, :3])
+        if orientation:
+            J[:, 3:] = np.einsum("nij,njp->nip", Rs, J[:, 3:])
+    for c, p in enumerate(params):
+        if p.group == "station":
+            st, k = divmod(p.index, 6)
+            rows = data.station == st
+            axis = np.zeros(3)
+            axis[k % 3] = 1.0
+            if k < 3:
+                J[rows, :3, c] = axis
+            else:
+                J[rows, :3, c] = np.cross(axis, positions[rows])
+                if orientation:
+                    J[rows, 3:, c] = axis
+    if orientation:
+        return positions, J, R
     return positions, J
 
 
@@ -345,9 +472,13 @@ def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> Mode
     n = robot.n_joints
     chart = np.zeros(5 * n + 12)
     out = state.copy()
+    station_step = {}
     for p, d in zip(params, step):
-        if p.group in ("joint", "base"):
+        if p.group in ("joint", "base", "tool_rot"):
             chart[p.index] += d
+        elif p.group == "station":
+            st, k = divmod(p.index, 6)
+            station_step.setdefault(st, np.zeros(6))[k] += d
         elif p.group == "target":
             k, axis = divmod(p.index, 3)
             out.offsets[k, axis] += d
@@ -360,6 +491,10 @@ def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> Mode
     if np.any(chart):
         robot = apply_parameter_update(robot, chart)
     out.robot = _with_tool(robot, out.offsets[0])
+    for st, d in station_step.items():
+        T = out.stations[st]
+        Rd = rotvec_to_matrix(d[3:])
+        out.stations[st] = np.block([[Rd @ T[:3, :3], (Rd @ T[:3, 3] + d[:3])[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
     return out
 
 
@@ -388,31 +523,46 @@ def initial_frames(state: ModelState, data: Measurements, sigma: np.ndarray | No
     q_eff, _ = state.effective_angles(data, tau)
     F = link_frames(dataclasses.replace(robot, base=np.eye(4)), q_eff)[:, -1]  # flange in the base frame
     Rf, tf = F[:, :3, :3], F[:, :3, 3]
-    base = robot.base.copy()
+    S = data.n_stations
+    # station k's robot base: the given one where known (state.stations), else fitted
+    bases = np.empty((S, 4, 4))
+    for st in range(S):
+        known = state.stations[st] if state.stations is not None and st < len(state.stations) else np.eye(4)
+        bases[st] = known @ robot.base
     offsets = state.offsets.copy()
+    present = [st for st in range(S) if np.any(data.station == st)]
     for _ in range(iterations):
-        previous = (base.copy(), offsets.copy())
+        previous = (bases.copy(), offsets.copy())
         if fit_base:
             x = np.einsum("nij,nj->ni", Rf, offsets[data.target]) + tf
-            base, _ = fit_rigid_transform(x, data.p, w)
+            for st in present:
+                rows = data.station == st
+                bases[st], _ = fit_rigid_transform(x[rows], data.p[rows], w[rows])
         if fit_targets:
-            Rb, tb = base[:3, :3], base[:3, 3]
+            Rb, tb = bases[data.station, :3, :3], bases[data.station, :3, 3]
             for k in range(len(data.target_names)):
                 rows = data.target == k
                 if not np.any(rows):
                     continue
-                A = np.einsum("ij,njk->nik", Rb, Rf[rows])  # (m, 3, 3)
-                b = data.p[rows] - tb - tf[rows] @ Rb.T
+                A = Rb[rows] @ Rf[rows]  # (m, 3, 3)
+                b = data.p[rows] - tb[rows] - np.einsum("nij,nj->ni", Rb[rows], tf[rows])
                 sw = np.sqrt(w[rows])[:, None]
                 offsets[k] = np.linalg.lstsq((A * sw[:, :, None]).reshape(-1, 3), (b * sw).reshape(-1), rcond=None)[0]
         if not (fit_base and fit_targets):
             break
-        change = np.abs(base[:3, 3] - previous[0][:3, 3]).max() + np.abs(offsets - previous[1]).max()
+        change = np.abs(bases[:, :3, 3] - previous[0][:, :3, 3]).max() + np.abs(offsets - previous[1]).max()
         if change < 1e-10:
             break
     out = state.copy()
-    out.robot = _with_tool(dataclasses.replace(robot, base=base), offsets[0])
+    tool = robot.tool.copy()
+    if fit_targets and uses_orientation(data):  # the tool frame's rotation: chordal mean of R_flange^T R_measured
+        M = np.einsum("nji,njk->ik", bases[data.station, :3, :3] @ Rf, data.orientation)
+        U, _, Vt = np.linalg.svd(M)
+        tool[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    out.robot = _with_tool(dataclasses.replace(robot, base=bases[0], tool=tool), offsets[0])
     out.offsets = offsets
+    if S > 1:
+        out.stations = np.stack([bases[st] @ np.linalg.inv(bases[0]) for st in range(S)])
     return out
 
 
@@ -556,7 +706,8 @@ def analyse_identifiability(A: np.ndarray, params: list[Param], tolerance: float
 
 
 def structural_identifiability(state: ModelState, params: list[Param], n_targets: int, tolerance: float,
-                               n_samples: int | None = None, seed: int = 7) -> Identifiability:
+                               n_samples: int | None = None, seed: int = 7, orientation: bool = False,
+                               n_stations: int = 1) -> Identifiability:
     """Identifiability of the model itself: the same analysis on random poses within the joint limits."""
     robot = state.robot
     rng = np.random.default_rng(seed)
@@ -564,9 +715,28 @@ def structural_identifiability(state: ModelState, params: list[Param], n_targets
     q = rng.uniform(robot.q_min, robot.q_max, size=(n_samples, robot.n_joints))
     target = np.arange(n_samples) % max(1, n_targets)
     fake = Measurements(q, np.zeros((n_samples, 3)), target, tuple(f"t{k}" for k in range(max(1, n_targets))))
-    _, J = predict_and_jacobian(state, fake, params)
-    w = np.full(n_samples, 1.0 / TYPICAL_SIGMA ** 2)
-    return analyse_identifiability(_weighted_matrix(J, w), params, tolerance, n_samples, robot)
+    if orientation:
+        fake.orientation = np.broadcast_to(np.eye(3), (n_samples, 3, 3)).copy()
+    if n_stations > 1:
+        fake.attach(station=[f"s{k % n_stations}" for k in range(n_samples)])
+        if state.stations is None or len(state.stations) < n_stations:
+            state = state.copy()
+            state.stations = np.broadcast_to(np.eye(4), (n_stations, 4, 4)).copy()
+    _, J = pose_rows(state, fake, params)
+    A = _whitened_matrix(J, np.full(n_samples, TYPICAL_SIGMA),
+                         np.full(n_samples, TYPICAL_SIGMA / TYPICAL_LEVER) if orientation else None)
+    return analyse_identifiability(A, params, tolerance, n_samples, robot)
+
+
+TYPICAL_LEVER = 0.1  # m: orientation rows of the structural analysis weigh as a position 0.1 m out
+
+
+def _whitened_matrix(J: np.ndarray, sigma: np.ndarray, sigma_r: np.ndarray | None) -> np.ndarray:
+    """The Jacobian (N, m, P) with each row divided by its sigma, as a (N m, P) matrix."""
+    if J.shape[1] == 3 or sigma_r is None:
+        return (J[:, :3] / sigma[:, None, None]).reshape(-1, J.shape[-1])
+    return np.concatenate([J[:, :3] / sigma[:, None, None], J[:, 3:] / sigma_r[:, None, None]],
+                          axis=1).reshape(-1, J.shape[-1])
 
 
 # --------------------------------------------------------------------------- solver
@@ -585,13 +755,17 @@ class Fit:
     iterations: int
     jacobian_evaluations: int
     identifiability: Identifiability | None = None
+    orientation_residuals: np.ndarray | None = None  # (N, 3) rad, world rotation vectors, for 6-DoF rows
+    orientation_scale: float = 1.0  # the orientation sigma's multiplier found by variance-component estimation
 
     @property
     def std(self) -> np.ndarray:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
 
 
-CHI3_MEDIAN = 1.5382  # median of the chi distribution with 3 degrees of freedom
+CHI_MEDIAN = {3: 1.5382, 6: 2.3660}  # medians of the chi distributions with 3 and 6 degrees of freedom
+CHI3_MEDIAN = CHI_MEDIAN[3]
+ORIENTATION_SIGMA = 1.7e-4  # rad: a 6-DoF probe's orientation sigma (data-sheet class 0.01 deg) when the file has none
 
 
 def _robust_weights(z: np.ndarray, loss: str, k: float) -> np.ndarray:
@@ -602,51 +776,94 @@ def _robust_weights(z: np.ndarray, loss: str, k: float) -> np.ndarray:
     return np.where(z <= k, 1.0, k / np.maximum(z, 1e-300))
 
 
-def _robust_scale(u: np.ndarray, mask: np.ndarray) -> float:
-    """Per-axis robust sigma multiplier from the normalised residual norms (chi_3 under the model)."""
+def _robust_scale(u: np.ndarray, mask: np.ndarray, dof: int = 3) -> float:
+    """Per-axis robust sigma multiplier from the normalised residual norms (chi_dof under the model)."""
     values = u[mask] if np.any(mask) else u
-    return max(float(np.median(values)) / CHI3_MEDIAN, 1e-9)
+    return max(float(np.median(values)) / CHI_MEDIAN[dof], 1e-9)
+
+
+def orientation_sigma(data: Measurements) -> np.ndarray | None:
+    """(N,) 1-sigma per axis of the measured orientation, rad (the file's std, or the data-sheet default)."""
+    if not uses_orientation(data):
+        return None
+    if data.orientation_std is not None:
+        return np.sqrt(np.mean(data.orientation_std ** 2, axis=1))
+    return np.full(len(data), ORIENTATION_SIGMA)
 
 
 def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray, *,
         loss: str = "huber", loss_scale: float = 3.0, outlier_threshold: float = 5.0,
-        max_iterations: int = 60, exclude: np.ndarray | None = None, robust: bool = True) -> Fit:
+        max_iterations: int = 60, exclude: np.ndarray | None = None, robust: bool = True,
+        prior: np.ndarray | None = None, high_breakdown: bool = False) -> Fit:
     """Robust weighted Levenberg-Marquardt with analytic Jacobians, then an inlier fit with covariance.
 
+    Rows are positions (sigma per axis) and, where measured, orientations (their own sigma,
+    orientation_sigma); the two blocks are balanced by variance-component estimation (each
+    block's robust scale of its normalised residuals), so neither dominates by a wrong sigma.
+    high_breakdown: first a least-trimmed-squares start (C-steps: fit the half of the rows
+    that fits best, re-pick that half, until it is stable) from which rows far out (above
+    outlier_threshold robust sigmas of the trimmed fit) are set aside before the robust stage.
     Stage 1 (robust): IRLS, each iteration re-weights every point by the loss of its
     normalised residual norm |e_i| / (sigma_i s), s the robust (median) scale, and takes one
     damped Gauss-Newton step on the column-scaled weighted normal equations. Stage 2: rows
     above outlier_threshold robust sigmas are rejected, the rest refitted with weights
-    1/sigma^2 until the rejected set is stable; the covariance is s^2 (J^T W J)^-1 of that fit.
-    exclude: rows known to be bad (not used, still reported).
+    1/sigma^2 until the rejected set is stable; the covariance is s^2 (J^T W J + prior)^-1 of that fit.
+    exclude: rows known to be bad (not used; reported as outliers). prior: (P,) 1-sigma of each
+    parameter's deviation from its starting value (np.inf: none); poorly identified parameters
+    stay near their start instead of wandering.
     """
     N = len(data)
     P = len(params)
     exclude = np.zeros(N, dtype=bool) if exclude is None else exclude.copy()
     counters = {"iterations": 0, "jacobians": 0}
-    base_w = 1.0 / sigma ** 2
     need_tau = any(p.group == "compliance" for p in params) or bool(np.any(state.terms.compliance))
+    sig_r = orientation_sigma(data)
+    dof = 6 if sig_r is not None else 3
+    D = np.zeros(P) if prior is None else np.where(np.isfinite(prior), 1.0 / np.maximum(prior, 1e-300) ** 2, 0.0)
+    blocks = {"k": 1.0}  # orientation block's sigma multiplier (variance components)
+    deviation = np.zeros(P)  # parameters minus their starting values, in the step chart
 
-    def solve(state, active, robust_on, iterations):
+    def whiten(e):
+        if sig_r is None:
+            return e / sigma[:, None]
+        return np.concatenate([e[:, :3] / sigma[:, None], e[:, 3:] / (sig_r[:, None] * blocks["k"])], axis=1)
+
+    def whiten_jacobian(J):
+        if sig_r is None:
+            return J / sigma[:, None, None]
+        return np.concatenate([J[:, :3] / sigma[:, None, None], J[:, 3:] / (sig_r[:, None, None] * blocks["k"])],
+                              axis=1)
+
+    def balance(e, mask):
+        """Re-estimate the orientation block's scale from the current residuals of the rows in mask."""
+        if sig_r is None or not np.any(mask):
+            return
+        sp = np.median(np.linalg.norm(e[mask, :3], axis=1) / sigma[mask])
+        sr = np.median(np.linalg.norm(e[mask, 3:], axis=1) / sig_r[mask])
+        if sp > 0 and sr > 0:
+            blocks["k"] = float(sr / sp)
+
+    def solve(state, active, robust_on, iterations, deviation):
         tau = _torques(state, data.q, need_tau)
         lam = 1e-6
-        pred, J = predict_and_jacobian(state, data, params, tau)
+        e, J = pose_rows(state, data, params, tau)
         counters["jacobians"] += 1
-        e = data.p - pred
+        balance(e, active)
+        r, Jw = whiten(e), whiten_jacobian(J)
         previous_cost = np.inf
         for _ in range(iterations):
             counters["iterations"] += 1
-            u = np.linalg.norm(e, axis=1) / sigma
-            w = base_w * _robust_weights(u / _robust_scale(u, active), loss, loss_scale) if robust_on else base_w.copy()
+            u = np.linalg.norm(r, axis=1)
+            w = _robust_weights(u / _robust_scale(u, active, dof), loss, loss_scale) if robust_on else np.ones(N)
             w[~active] = 0.0
-            A = _weighted_matrix(J, w)
-            b = (np.sqrt(w)[:, None] * e).reshape(-1)
+            A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
+            b = (np.sqrt(w)[:, None] * r).reshape(-1)
             cn = np.linalg.norm(A, axis=0)
             cn[cn == 0] = 1.0
             As = A / cn
-            H = As.T @ As
-            g = As.T @ b
-            cost = float(b @ b)
+            H = As.T @ As + np.diag(D / cn ** 2)
+            g = As.T @ b - D * deviation / cn
+            cost = float(b @ b) + float(np.sum(D * deviation ** 2))
             accepted = False
             for _ in range(12):
                 try:
@@ -655,60 +872,122 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
                     lam = max(lam * 10, 1e-6)
                     continue
                 trial = apply_step(state, params, step_s / cn)
-                e_trial = data.p - predict(trial, data, tau)
-                cost_trial = float(np.sum(w * np.sum(e_trial ** 2, axis=1)))
+                e_trial = pose_rows(trial, data, params, tau, jacobian=False)[0]
+                dev_trial = deviation + step_s / cn
+                cost_trial = float(np.sum(w * np.sum(whiten(e_trial) ** 2, axis=1))) + float(np.sum(D * dev_trial ** 2))
                 if cost_trial <= cost * (1 + 1e-12):
                     accepted = True
                     break
                 lam = max(lam * 10, 1e-6)
             if not accepted:
                 break
-            state = trial
+            state, deviation = trial, dev_trial
             lam = max(lam / 10, 1e-9)
             if tau is not None:  # the torques follow the geometry and base (gravity direction)
                 tau = _torques(state, data.q, True)
-            pred, J = predict_and_jacobian(state, data, params, tau)
+            e, J = pose_rows(state, data, params, tau)
             counters["jacobians"] += 1
-            e = data.p - pred
+            r, Jw = whiten(e), whiten_jacobian(J)
             converged = np.max(np.abs(step_s)) < 1e-4 or \
                 (not robust_on and cost - cost_trial < 1e-9 * cost) or \
                 (robust_on and abs(previous_cost - cost_trial) < 1e-6 * cost_trial)
             previous_cost = cost_trial
             if converged:
                 break
-        return state, e, J
+        return state, e, J, deviation
 
     active = ~exclude
+    if robust and loss != "linear" and high_breakdown:
+        state, far = _trimmed_start(state, data, params, sigma, active, whiten, dof, outlier_threshold,
+                                    max_iterations)
+        active = active & ~far
     if robust and loss != "linear":
-        state, e, J = solve(state, active, True, max_iterations)
+        state, e, J, deviation = solve(state, active, True, max_iterations, deviation)
     outliers = np.zeros(N, dtype=bool)
-    for _ in range(4):
-        mask = active & ~outliers
-        state, e, J = solve(state, mask, False, max_iterations)
+    base_active = ~exclude
+    for it in range(4):
+        mask = (active if it == 0 else base_active) & ~outliers
+        state, e, J, deviation = solve(state, mask, False, max_iterations, deviation)
         if not robust:
             break
-        u = np.linalg.norm(e, axis=1) / sigma
-        new = (u / _robust_scale(u, mask) > outlier_threshold) & active
-        if np.array_equal(new, outliers):
+        u = np.linalg.norm(whiten(e), axis=1)
+        # every row not excluded by the caller is judged against the refined model (rows set aside by
+        # the trimmed start come back when they fit it)
+        new = (u / _robust_scale(u, mask, dof) > outlier_threshold) & base_active
+        if np.array_equal(new, outliers) and it > 0:
             break
         outliers = new
-    inlier = active & ~outliers
-    w = np.where(inlier, base_w, 0.0)
-    A = _weighted_matrix(J, w)
-    b = (np.sqrt(w)[:, None] * e).reshape(-1)
-    dof = max(3 * int(inlier.sum()) - P, 1)
-    variance_factor = float(b @ b) / dof
+    inlier = base_active & ~outliers
+    w = np.where(inlier, 1.0, 0.0)
+    Jw = whiten_jacobian(J)
+    r = whiten(e)
+    A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
+    b = (np.sqrt(w)[:, None] * r).reshape(-1)
+    dof_fit = max(r.shape[1] * int(inlier.sum()) - P, 1)
+    variance_factor = float(b @ b) / dof_fit
     cn = np.linalg.norm(A, axis=0)
     cn[cn == 0] = 1.0
     As = A / cn
     try:
-        cov_s = np.linalg.inv(As.T @ As)
+        cov_s = np.linalg.inv(As.T @ As + np.diag(D / cn ** 2))
     except np.linalg.LinAlgError:
-        cov_s = np.linalg.pinv(As.T @ As)
+        cov_s = np.linalg.pinv(As.T @ As + np.diag(D / cn ** 2))
     cov = variance_factor * cov_s / np.outer(cn, cn)
-    u = np.linalg.norm(e, axis=1) / sigma
-    z = u / _robust_scale(u, inlier)
-    return Fit(state, params, e, w, outliers, z, cov, variance_factor, counters["iterations"], counters["jacobians"])
+    u = np.linalg.norm(r, axis=1)
+    z = u / _robust_scale(u, inlier, dof)
+    out = Fit(state, params, e[:, :3], w / sigma ** 2, outliers | exclude, z, cov, variance_factor,
+              counters["iterations"], counters["jacobians"])
+    if sig_r is not None:
+        out.orientation_residuals = e[:, 3:]
+        out.orientation_scale = blocks["k"]
+    return out
+
+
+def _trimmed_start(state, data, params, sigma, active, whiten, dof, threshold, max_iterations):
+    """High-breakdown start: least trimmed squares (Rousseeuw's C-steps) of the frames alone.
+
+    The base and tool frames (params of layer "frames") are fitted to the h = (N + p + 1) / 2
+    active rows that fit the current (nominal) model best, p the rows that many frame
+    parameters need; the h best rows of that fit are re-picked until the set stops changing.
+    The trimmed set's robust scale then marks rows far out (above threshold sigmas), which the
+    robust refinement leaves aside; the final outlier test judges every row again against the
+    refined model, so a good row set aside here comes back. With up to half the rows bad, the
+    half that fits is the good one as long as the model's own error is smaller than the gross
+    errors, which is the case for a nominal model against shifted or mis-measured rows.
+    Returns the state with its frames fitted, and the rows set aside."""
+    frames = [p for p in params if p.layer == "frames"]
+    idx = np.nonzero(active)[0]
+    n_act = len(idx)
+    p_rows = -(-len(frames) // 3)
+    h = min(n_act, max((n_act + p_rows + 1) // 2, p_rows + 1))
+    e = pose_rows(state, data, [], None, jacobian=False)[0]
+    u = np.linalg.norm(e[:, :3], axis=1) / sigma  # positions: their sigma is known
+    chosen = idx[np.argsort(u[idx])[:h]]
+    for _ in range(8):
+        if frames:
+            keep = np.zeros(len(data), dtype=bool)
+            keep[chosen] = True
+            state = fit(state, data, frames, sigma, loss="linear", robust=False, exclude=~keep,
+                        max_iterations=max_iterations).state
+        e = pose_rows(state, data, [], None, jacobian=False)[0]
+        u = np.linalg.norm(e[:, :3], axis=1) / sigma  # positions: their sigma is known
+        new = idx[np.argsort(u[idx])[:h]]
+        if set(new.tolist()) == set(chosen.tolist()) or not frames:
+            break
+        chosen = new
+    # the trimmed set holds the smallest fraction h / N of the norms: its median estimates the
+    # (h / 2N)-quantile of the chi distribution, which makes the scale consistent for all rows
+    scale = _consistent_scale(u[chosen], h / max(n_act, 1), 3)
+    far = (u / scale > threshold) & active
+    return state, far
+
+
+def _consistent_scale(u_trimmed: np.ndarray, fraction: float, dof: int) -> float:
+    """Robust sigma multiplier from the smallest `fraction` of chi_dof-distributed norms: their median
+    estimates the fraction/2-quantile of chi_dof."""
+    from scipy.stats import chi  # noqa: PLC0415
+    q = float(chi.ppf(min(max(fraction, 0.05), 1.0) / 2.0, dof))
+    return max(float(np.median(u_trimmed)) / q, 1e-9)
 
 
 # --------------------------------------------------------------------------- statistics and reports
@@ -737,6 +1016,18 @@ def _readable(p: Param, state: ModelState, nominal: ModelState):
         if attr in ("a", "d"):
             return v * 1e3, v0 * 1e3, "mm", 1.0, "mm", 1e3
         return v / DEG, v0 / DEG, "deg", 3600.0, "arcsec", 1 / ARCSEC
+    if p.group == "tool_rot":
+        k = p.index - 5 * n - 9
+        rv = matrix_to_rotvec(r0.tool[:3, :3].T @ r.tool[:3, :3])
+        return rv[k] / DEG, 0.0, "deg", 3600.0, "arcsec", 1 / ARCSEC
+    if p.group == "station":
+        st, k = divmod(p.index, 6)
+        T = state.stations[st]
+        T0 = nominal.stations[st] if nominal.stations is not None and len(nominal.stations) > st else np.eye(4)
+        if k < 3:
+            return T[k, 3] * 1e3, T0[k, 3] * 1e3, "mm", 1.0, "mm", 1e3
+        rv = matrix_to_rotvec(T[:3, :3] @ T0[:3, :3].T)
+        return rv[k - 3] / DEG, 0.0, "deg", 3600.0, "arcsec", 1 / ARCSEC
     if p.group == "base":
         k = p.index - 5 * n
         if k < 3:
@@ -769,11 +1060,19 @@ def parameter_table(fit_: Fit, nominal: ModelState) -> list[dict]:
     return out
 
 
-def frames_report(state: ModelState, target_names: tuple[str, ...]) -> dict:
+def frames_report(state: ModelState, target_names: tuple[str, ...], station_names: tuple[str, ...] = ("",)) -> dict:
     xyz, rpy = transform_to_xyz_rpy(state.robot.base)
-    return {"base": {"xyz_mm": [float(v) for v in xyz * 1e3], "rpy_deg": [float(v) for v in rpy / DEG]},
-            "targets": {name: {"xyz_mm": [float(v) for v in state.offsets[k] * 1e3]}
-                        for k, name in enumerate(target_names)}}
+    out = {"base": {"xyz_mm": [float(v) for v in xyz * 1e3], "rpy_deg": [float(v) for v in rpy / DEG]},
+           "targets": {name: {"xyz_mm": [float(v) for v in state.offsets[k] * 1e3]}
+                       for k, name in enumerate(target_names)},
+           "tool_rpy_deg": [float(v) for v in transform_to_xyz_rpy(state.robot.tool)[1] / DEG]}
+    if state.stations is not None and len(station_names) > 1:
+        out["stations"] = {}
+        for k, name in enumerate(station_names):
+            xyz, rpy = transform_to_xyz_rpy(state.stations[k] @ state.robot.base)
+            out["stations"][name] = {"base_xyz_mm": [float(v) for v in xyz * 1e3],
+                                     "base_rpy_deg": [float(v) for v in rpy / DEG]}
+    return out
 
 
 # --------------------------------------------------------------------------- the whole calibration
@@ -818,8 +1117,8 @@ def combo_name(layers) -> str:
 def _data_check(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray,
                 tolerance: float, robot: Robot) -> tuple[Identifiability, list[int]]:
     """Identifiability of the (structurally identifiable) params with this data, and the ones it loses."""
-    _, J = predict_and_jacobian(state, data, params)
-    A = _weighted_matrix(J, 1.0 / sigma ** 2)
+    _, J = pose_rows(state, data, params)
+    A = _whitened_matrix(J, sigma, orientation_sigma(data))
     ident = analyse_identifiability(A, params, tolerance, len(np.unique(data.pose_ids())), robot)
     lost = [j for j in range(len(params)) if j not in ident.kept]
     return ident, lost
@@ -830,41 +1129,79 @@ def _pose_summary(data: Measurements) -> str:
     return "joint ranges covered: " + ", ".join(f"q{i + 1} {s:.0f} deg" for i, s in enumerate(span))
 
 
+def spatial_blocks(robot: Robot, q: np.ndarray, k: int, seed: int = 0) -> np.ndarray:
+    """(N,) block of each row: k regions of the joint space (k-means, seeded), each joint's angle
+    weighted by how far it moves the tool (the RMS norm of its position Jacobian column over the
+    rows), so a block is a region of the workspace that a fit without it must extrapolate into."""
+    from scipy.cluster.vq import kmeans2  # noqa: PLC0415
+    from robots.kinematics import geometric_jacobian  # noqa: PLC0415
+    J = geometric_jacobian(robot, q)[:, :3]
+    lever = np.sqrt(np.mean(np.sum(J ** 2, axis=1), axis=0))  # m per rad, per joint
+    x = (q - q.mean(axis=0)) * lever
+    best = None
+    for attempt in range(4):
+        _, label = kmeans2(x, k, seed=seed + attempt, minit="++")
+        sizes = np.bincount(label, minlength=k)
+        if sizes.min() > 0 and (best is None or sizes.min() > np.bincount(best, minlength=k).min()):
+            best = label
+    if best is None:  # degenerate data: fall back to blocks along the principal direction
+        u = np.linalg.svd(x - x.mean(axis=0), full_matrices=False)[2][0]
+        best = np.minimum((np.argsort(np.argsort(x @ u)) * k) // len(x), k - 1)
+    return best
+
+
 class _CrossValidator:
-    """k-fold held-out errors of layer combinations; folds are whole poses, seeded, computed on demand."""
+    """Held-out errors of layer combinations; folds are whole poses, seeded, computed on demand.
+
+    Two kinds of folds: random (k-fold) and spatially blocked (k regions of the joint space,
+    spatial_blocks), so a layer is judged on interpolation and on extrapolation to a region its
+    fit did not see."""
 
     def __init__(self, start: ModelState, data: Measurements, sigma: np.ndarray, options: CalibrationOptions,
                  reject: np.ndarray, frames: tuple[str, ...]):
         self.data, self.sigma, self.options, self.reject = data, sigma, options, reject
         ids = data.pose_ids()
-        unique = np.unique(ids)
+        unique, first = np.unique(ids, return_index=True)
         rng = np.random.default_rng(options.seed)
         fold_of_pose = np.empty(unique.size, dtype=int)
         fold_of_pose[rng.permutation(unique.size)] = np.arange(unique.size) % options.folds
-        self.fold = fold_of_pose[ids]
-        self.starts = []
-        for k in range(options.folds):
-            train = self.fold != k
-            self.starts.append(initial_frames(start, data.subset(train), sigma[train],
-                                              fit_base="base" in frames, fit_targets="tool" in frames))
-        self.cache: dict[tuple, np.ndarray] = {}
+        block_of_pose = spatial_blocks(start.robot, data.q[first], options.folds, options.seed)
+        self.splits = {"random": fold_of_pose[ids]}
+        if options.blocked_folds:
+            self.splits["blocked"] = block_of_pose[ids]
+        self.starts = {}
+        for kind, fold in self.splits.items():
+            for k in range(options.folds):
+                train = fold != k
+                self.starts[kind, k] = initial_frames(start, data.subset(train), sigma[train],
+                                                      fit_base="base" in frames, fit_targets="tool" in frames)
+        self.cache: dict[tuple, dict] = {}
 
-    def heldout(self, combo: tuple, params: list[Param]) -> np.ndarray:
-        """Held-out position error (N,) m of every row, each predicted by the fit without its fold."""
-        if combo in self.cache:
-            return self.cache[combo]
+    def heldout(self, combo: tuple, params: list[Param], prior: np.ndarray | None = None) -> dict:
+        """Held-out position error (N,) m of every row per kind of fold, each predicted by the fit without its fold."""
+        key = (combo, None if prior is None else tuple(np.round(prior, 12)))
+        if key in self.cache:
+            return self.cache[key]
         o, data = self.options, self.data
-        out = np.full(len(data), np.nan)
-        for k, s0 in enumerate(self.starts):
-            test, train = self.fold == k, self.fold != k
-            s0 = s0.copy()
-            _zero_layers(s0, [layer for layer in LAYERS if layer not in combo])
-            f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
-                    outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
-                    exclude=self.reject[train])
-            out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
-        self.cache[combo] = out
-        return out
+        result = {}
+        for kind, fold in self.splits.items():
+            out = np.full(len(data), np.nan)
+            for k in range(o.folds):
+                test, train = fold == k, fold != k
+                s0 = self.starts[kind, k].copy()
+                _zero_layers(s0, [layer for layer in LAYERS if layer not in combo])
+                f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
+                        outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
+                        exclude=self.reject[train], prior=prior)
+                out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
+            result[kind] = out
+        self.cache[key] = result
+        return result
+
+
+def heldout_score(held: dict, reject: np.ndarray) -> float:
+    """The selection criterion: the mean over the kinds of folds of the held-out RMS (m)."""
+    return float(np.mean([np.sqrt(np.mean(v[~reject] ** 2)) for v in held.values()]))
 
 
 def _zero_layers(state: ModelState, layers):
@@ -876,6 +1213,44 @@ def _zero_layers(state: ModelState, layers):
             state.terms.gear[:] = 0.0
         elif layer == "backlash":
             state.terms.backlash[:] = 0.0
+
+
+def _unseparated_frames(state: ModelState, data: Measurements, frames: tuple[str, ...], six: bool,
+                        sigma: np.ndarray, options: CalibrationOptions, robot: Robot) -> list[dict]:
+    """The frame parameters (base, tool) that these poses cannot separate, each with what absorbs it.
+
+    A target's translation is fixed as a whole when any of its axes is lost (a tool offset
+    measured at one tool orientation only moves with the base translation). Raises
+    CalibrationError when no frame parameter at all is identifiable."""
+    params = candidate_parameters(state.robot, data.target_names, (), frames, six, data.n_stations)
+    if not params:
+        return []
+    # where the base and a tool offset cannot be told apart, the base is kept (it is what the rows place)
+    params = [dataclasses.replace(p, priority=p.priority * 1e-2) if p.group in ("target", "tool_rot") else p
+              for p in params]
+    ident, lost = _data_check(state, data, params, sigma, options.rank_tolerance, robot)
+    if not lost:
+        return []
+    if len(lost) == len(params):
+        raise CalibrationError(f"the {len(data)} rows identify none of the {len(params)} frame parameters: nothing "
+                               f"useful can be calibrated ({_pose_summary(data)})")
+    why = {d["name"]: d for d in ident.dropped}
+    names = {params[j].name for j in lost}
+    for k, t in enumerate(data.target_names):
+        axes = target_parameter_names(data.target_names)[3 * k:3 * k + 3]
+        if names & set(axes):
+            names |= set(axes)
+    out = []
+    for p in params:
+        if p.name not in names:
+            continue
+        d = why.get(p.name, {})
+        absorbed = d.get("absorbed_by", [])
+        reason = f"{p.name} (absorbed by {' + '.join(absorbed)})" if absorbed else \
+            f"{p.name} (fixed with the other axes of its target)"
+        out.append({"name": p.name, "absorbed_by": absorbed, "coefficients": d.get("coefficients", []),
+                    "reason": reason, "kind": "data"})
+    return out
 
 
 def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | None = None) -> CalibrationResult:
@@ -918,7 +1293,15 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     nominal = start.copy()
     if not options.only:
         _zero_layers(start, requested)  # a calibration identifies its layers afresh
-    start = initial_frames(start, data, sigma, fit_base="base" in frames, fit_targets="tool" in frames)
+    six = uses_orientation(data)
+    # frame parameters these poses cannot separate (one tool orientation: the tool offset goes with the
+    # base translation) are fixed at their nominal values and reported; refused only if none is left
+    fixed_frames = _unseparated_frames(start, data, frames, six, sigma, options, robot)
+    if fixed_frames:
+        notes.append("fixed at their nominal values (the poses cannot separate them): " +
+                     "; ".join(d["reason"] for d in fixed_frames))
+    fit_targets = "tool" in frames and not any(d["name"].startswith(("tool_t", "target_")) for d in fixed_frames)
+    start = initial_frames(start, data, sigma, fit_base="base" in frames, fit_targets=fit_targets)
     rms0 = float(np.sqrt(np.mean(np.sum((data.p - predict(start, data)) ** 2, axis=1))))
     _say(options, f"{len(data)} measurements, {n_poses} distinct poses, {len(data.target_names)} target(s); "
                   f"closed-form frames: RMS {rms0 * 1e3:.3f} mm with the starting model")
@@ -937,15 +1320,18 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             "rigid placement (wrong robot, joint order, joint_map or units?)")
 
     # the model's own identifiability (random poses) fixes the parameterisation
-    candidates = candidate_parameters(start.robot, data.target_names, requested, frames)
-    structural = structural_identifiability(start, candidates, len(data.target_names), options.rank_tolerance)
-    keep = {candidates[j].name for j in structural.kept}
+    candidates = candidate_parameters(start.robot, data.target_names, requested, frames, six, data.n_stations)
+    structural = structural_identifiability(start, candidates, len(data.target_names), options.rank_tolerance,
+                                            orientation=six, n_stations=data.n_stations)
+    keep = {candidates[j].name for j in structural.kept} - {d["name"] for d in fixed_frames}
     _say(options, f"model: {len(candidates)} candidate parameters, structural rank {structural.rank} from positions")
 
     def params_for(layers) -> list[Param]:
-        return [p for p in candidate_parameters(start.robot, data.target_names, tuple(layers), frames) if p.name in keep]
+        return [p for p in candidate_parameters(start.robot, data.target_names, tuple(layers), frames, six,
+                                                data.n_stations) if p.name in keep]
 
     support_cache: dict[tuple, str | None] = {}
+    check = {"data": data, "sigma": sigma, "n_poses": n_poses}  # the rows the support is judged on
 
     def refusal(layers) -> str | None:
         """None if the data identifies this combination, else why not."""
@@ -953,17 +1339,18 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             return support_cache[layers]
         ps = params_for(layers)
         why = None
-        if n_poses < len(ps):
-            why = (f"{n_poses} distinct poses for the {len(ps)} parameters of {combo_name(layers)}: need at least "
+        cd, npo = check["data"], check["n_poses"]
+        if npo < len(ps):
+            why = (f"{npo} distinct poses for the {len(ps)} parameters of {combo_name(layers)}: need at least "
                    f"{len(ps)} poses" + (f" ({repeats} of the {len(data)} rows repeat a pose)" if repeats else ""))
         else:
-            ident, lost = _data_check(start, data, ps, sigma, options.rank_tolerance, robot)
+            ident, lost = _data_check(start, cd, ps, check["sigma"], options.rank_tolerance, robot)
             if lost:
                 reasons = "; ".join(d["reason"] for d in ident.dropped[:3])
-                why = (f"the {n_poses} poses identify only {ident.rank} of the {len(ps)} parameters of "
+                why = (f"the {npo} poses identify only {ident.rank} of the {len(ps)} parameters of "
                        f"{combo_name(layers)} (the model's structural rank); they cannot separate "
                        f"{', '.join(ps[j].name for j in lost[:6])} ({reasons}): too few or too similar poses, "
-                       f"{_pose_summary(data)}")
+                       f"{_pose_summary(cd)}")
         support_cache[layers] = why
         return why
 
@@ -982,27 +1369,51 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
 
     # the richest supported model on all data finds the outliers most reliably
     _say(options, f"fitting {combo_name(full)} ({len(params_for(full))} parameters)")
-    fit_full = fit(start, data, params_for(full), sigma, **fit_kw)
+    fit_full = fit(start, data, params_for(full), sigma, high_breakdown=True, **fit_kw)
     reject = fit_full.outliers.copy()
     if reject.any():
         _say(options, f"{reject.sum()} measurements rejected as outliers (rows {_row_list(data.rows[reject])})")
+        # the "enough poses" rule again, on the rows that are left
+        check["data"] = data.subset(~reject)
+        check["sigma"] = sigma[~reject]
+        check["n_poses"] = int(len(np.unique(check["data"].pose_ids())))
+        support_cache.clear()
+        why = refusal(full)
+        if why:
+            if explicit:
+                raise CalibrationError(f"after rejecting {reject.sum()} outlier rows: {why}")
+            reduced = full
+            for layer in ("backlash", "gear", "compliance", "geometry"):
+                if layer in reduced and refusal(reduced):
+                    notes.append(f"layer {layer} not considered after rejecting {reject.sum()} outlier rows: "
+                                 f"{refusal(reduced)}")
+                    reduced = tuple(x for x in reduced if x != layer)
+            if refusal(reduced):
+                raise CalibrationError(f"after rejecting {reject.sum()} outlier rows: {refusal(reduced)}")
+            full = reduced
+            _say(options, f"refitting {combo_name(full)} ({len(params_for(full))} parameters) without the outliers")
+            fit_full = fit(start, data, params_for(full), sigma, exclude=reject, **fit_kw)
+            reject = fit_full.outliers.copy()
+    n_poses_used = check["n_poses"]
 
     layer_rows: dict[tuple, dict] = {}
     chosen = full
     select = options.folds >= 2 and not options.only and len(full) > 0
     if select:
-        if n_poses < 2 * options.folds:
-            raise CalibrationError(f"{n_poses} distinct poses are too few for {options.folds}-fold cross-validation "
+        if n_poses_used < 2 * options.folds:
+            raise CalibrationError(f"{n_poses_used} distinct poses are too few for {options.folds}-fold cross-validation "
                                    "(use --folds 0 to keep every requested layer)")
         cv = _CrossValidator(start, data, sigma, options, reject, frames)
         fits = {full: fit_full}
 
         def evaluate(combo):
             if combo in layer_rows:
-                return layer_rows[combo]["heldout"]["rms_mm"]
+                return layer_rows[combo]["score_mm"]
             ps = params_for(combo)
-            _say(options, f"cross-validating {combo_name(combo)} ({len(ps)} parameters, {options.folds} folds)")
-            held = cv.heldout(combo, ps)
+            _say(options, f"cross-validating {combo_name(combo)} ({len(ps)} parameters, {options.folds} folds"
+                          + (", random and spatially blocked)" if options.blocked_folds else ")"))
+            helds = cv.heldout(combo, ps)
+            held = helds["random"]
             if combo not in fits:
                 s0 = start.copy()
                 _zero_layers(s0, [x for x in LAYERS if x not in combo])
@@ -1013,8 +1424,11 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                 "layers": list(combo), "name": combo_name(combo), "n_parameters": len(ps),
                 "training": error_statistics(np.linalg.norm(f.residuals[inl], axis=1)),
                 "heldout": error_statistics(held[~reject]), "variance_factor": f.variance_factor,
+                "score_mm": heldout_score(helds, reject) * 1e3,
             }
-            return layer_rows[combo]["heldout"]["rms_mm"]
+            if "blocked" in helds:
+                layer_rows[combo]["heldout_blocked"] = error_statistics(helds["blocked"][~reject])
+            return layer_rows[combo]["score_mm"]
 
         # backward elimination: drop the layer whose removal lowers the held-out error most, until none does
         current = full
@@ -1036,8 +1450,19 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         for baseline in ((), ("geometry",)):  # what the user has today, and plain DH calibration
             if baseline not in layer_rows and (not baseline or "geometry" in requested) and refusal(baseline) is None:
                 evaluate(baseline)
-        summary_line = ", ".join(f"{r['name']} {r['heldout']['rms_mm']:.4f}" for r in layer_rows.values())
-        _say(options, f"held-out RMS (mm): {summary_line}; kept: {combo_name(chosen)}")
+        # never worse than nominal on its own cross-validation: the frames-only model is the floor
+        if () in layer_rows and chosen != () and layer_rows[()]["score_mm"] < layer_rows[chosen]["score_mm"]:
+            warning = (f"the calibrated layers ({combo_name(chosen)}) predict held-out poses worse than the nominal "
+                       f"model (held-out RMS {layer_rows[chosen]['score_mm']:.4f} mm against "
+                       f"{layer_rows[()]['score_mm']:.4f} mm): kept the nominal model with its frames fitted")
+            notes.append("warning: " + warning)
+            _say(options, "warning: " + warning)
+            chosen = ()
+        summary_line = ", ".join(f"{r['name']} {r['heldout']['rms_mm']:.4f}"
+                                 + (f"/{r['heldout_blocked']['rms_mm']:.4f}" if "heldout_blocked" in r else "")
+                                 for r in layer_rows.values())
+        _say(options, f"held-out RMS (mm{', random/blocked folds' if options.blocked_folds else ''}): "
+                      f"{summary_line}; kept: {combo_name(chosen)}")
 
     final_params = params_for(chosen)
     if chosen == full:
@@ -1068,13 +1493,18 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         p = next(c for c in candidates if c.name == d["name"])
         if p.layer == "frames" or p.layer in chosen:
             dropped.append({**d, "kind": "structural"})
+    dropped += [{**d, "reason": f"{d['reason']}: fixed at its nominal value, the poses cannot separate it"}
+                for d in fixed_frames]
     for layer in requested:
         if layer not in chosen:
             with_ = [r for c, r in layer_rows.items() if layer in c]
             text = f"layer {layer} not kept: it did not lower the held-out error"
             if with_ and layer_rows.get(chosen):
-                best_with = min(with_, key=lambda r: r["heldout"]["rms_mm"])
-                text += (f" (held-out RMS {best_with['heldout']['rms_mm']:.4f} mm with it as {best_with['name']}, "
+                best_with = min(with_, key=lambda r: r["score_mm"])
+                text += (f" (held-out RMS {best_with['score_mm']:.4f} mm with it as {best_with['name']}, "
+                         f"{layer_rows[chosen]['score_mm']:.4f} mm without; mean of random and blocked folds)"
+                         if options.blocked_folds else
+                         f" (held-out RMS {best_with['heldout']['rms_mm']:.4f} mm with it as {best_with['name']}, "
                          f"{layer_rows[chosen]['heldout']['rms_mm']:.4f} mm without)")
             dropped.append({"name": layer, "absorbed_by": [], "coefficients": [], "reason": text, "kind": "layer"})
     parameters = parameter_table(final, nominal)
@@ -1121,7 +1551,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         "layers": layer_report,
         "statistics": {"training": training, "heldout": heldout},
         "parameters": parameters,
-        "frames": frames_report(final.state, data.target_names),
+        "frames": frames_report(final.state, data.target_names, data.station_names),
         "dropped": dropped,
         "identifiability": {
             "candidate_parameters": len(candidates), "structural_rank": structural.rank,

@@ -15,13 +15,25 @@ from compensation.io.results import write_calibration_outputs
 LAYER_HELP = "geometry,compliance,gear,backlash"
 
 
-def read_calibration_measurements(path: str, n_joints: int):
-    """The measurements CSV (compensation.cell.tracker's reader) as calibration Measurements;
-    backlash directions from its dir1..dirN columns if it has them, else from the row order."""
+def read_calibration_measurements(path: str, n_joints: int, mapping: str | None = None):
+    """The measurements CSV (compensation.io.measurements) as calibration Measurements;
+    backlash directions from its dir1..dirN columns if it has them, else from the row order.
+
+    mapping: a mapping YAML (compensation.io.real_exports) when the file is a real export."""
     from compensation.calibration.identification import Measurements  # noqa: PLC0415
     from compensation.io.measurements import read_measurements  # noqa: PLC0415
+    if mapping is not None:
+        import tempfile  # noqa: PLC0415
+
+        from compensation.io.real_exports import import_export, load_mapping, write_imported  # noqa: PLC0415
+        df = import_export(path, load_mapping(mapping))
+        with tempfile.TemporaryDirectory() as tmp:
+            write_imported(df, Path(tmp) / "measurements.csv")
+            return read_calibration_measurements(str(Path(tmp) / "measurements.csv"), n_joints)
     m = read_measurements(path, n_joints)
     data = Measurements.from_columns(m.q, m.positions, m.target)
+    data.attach(orientation=m.orientation, position_std=m.position_std, orientation_std=m.orientation_std,
+                temperature=m.temperature, station=m.station)
     if m.direction is not None:  # dir1..dirN columns: the approach directions, not the row order
         data.direction = np.asarray(m.direction, dtype=float)
     return data
@@ -51,10 +63,12 @@ def read_calibration_measurements(path: str, n_joints: int):
               help="Robust loss of the normalised point residuals.")
 @click.option("--outlier-sigma", default=5.0, show_default=True, type=click.FloatRange(min=1.0),
               help="Rows above this many robust sigmas are rejected and listed.")
+@click.option("--mapping", "mapping_path", default=None, type=click.Path(dir_okay=False), metavar="MAP.yaml",
+              help="Read --measurements as a real export through this mapping (see `compensate import --help`).")
 @click.option("--tracker-mm", default=None, metavar="X,Y,Z",
               help="Tracker head position in the measurement frame, mm (default: its origin, 0,0,0).")
 def command(robot_name, model_path, measurements_path, out_dir, terms, only, folds, seed, loss, outlier_sigma,
-            tracker_mm):
+            mapping_path, tracker_mm):
     """Calibrate a robot model from laser-tracker measurements of a point on the tool.
 
     Finds the base frame and the reflector offset(s) in closed form (the tracker can stand
@@ -88,7 +102,7 @@ def command(robot_name, model_path, measurements_path, out_dir, terms, only, fol
         raise click.UsageError("--only refits part of a calibrated model: give it with --model")
     check_writable(out_dir, directory=True)
     robot = load_robot(robot_name or model_path)
-    data = read_calibration_measurements(measurements_path, robot.n_joints)
+    data = read_calibration_measurements(measurements_path, robot.n_joints, mapping_path)
     say = lambda text: click.echo(f"calibrate: {text}")  # noqa: E731
     options = CalibrationOptions(terms=split_list(terms), only=split_list(only), folds=folds, seed=seed, loss=loss,
                                  outlier_threshold=outlier_sigma, progress=say)
