@@ -3,6 +3,7 @@ import builtins
 import importlib.util
 
 import numpy as np
+import pandas as pd
 import pytest
 from click.testing import CliRunner
 
@@ -69,9 +70,26 @@ def test_joint_table_and_parallel_chunks_agree(robots):
     assert np.allclose(CalibratedModel(model).pose(q + dq)[:, :3, 3], tool_pose(nominal, q)[:, :3, 3], atol=1e-6)
 
 
+def test_table_on_a_dask_local_cluster_is_identical(robots):
+    """The chunks run on a Dask LocalCluster (two worker processes, the models scattered once)
+    and give exactly the table of one process."""
+    distributed = pytest.importorskip("dask.distributed", reason="dask[distributed] is not installed")
+    model, nominal = robots
+    rpy = np.deg2rad([180, 0, 0])
+    one = cartesian_table(model, nominal, BOX, 0.05, rpy, chunk=10, holdout=0)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  host="127.0.0.1") as cluster:
+        on_dask = cartesian_table(model, nominal, BOX, 0.05, rpy, chunk=10, holdout=0, scheduler=cluster.scheduler_address)
+    assert one.chunks > 2 and on_dask.workers.startswith("dask tcp://127.0.0.1") and "(2 workers)" in on_dask.workers
+    pd.testing.assert_frame_equal(one.frame, on_dask.frame)
+
+
 def test_dask_and_parquet_errors_are_one_line(monkeypatch, tmp_path, robots):
     if importlib.util.find_spec("dask") is None:
         with pytest.raises(TableFileError, match="dask"):
+            run_chunks(len, [([1],)], scheduler="tcp://127.0.0.1:1")
+    else:
+        with pytest.raises(TableFileError, match="no Dask scheduler answers"):
             run_chunks(len, [([1],)], scheduler="tcp://127.0.0.1:1")
     real_import = builtins.__import__
 

@@ -61,21 +61,30 @@ def _chunk_joint(model: Robot, controller: Robot, q: np.ndarray) -> dict:
     return {"q_nom": q, "q_cor": corr.q_corrected, "dxyz": targets[:, :3, 3] - actual, "ok": corr.ok}
 
 
-def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | None = None):
-    """Run function(*args) over chunks: on a Dask cluster, with joblib, or in this process."""
+def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | None = None, shared: tuple = ()):
+    """[function(*shared, *args) for args in chunks], on a Dask cluster (``scheduler``: the
+    address of a dask.distributed scheduler), with joblib worker processes, or in this
+    process. ``shared`` (the models) goes to each Dask worker once (scattered, broadcast)
+    instead of with every chunk; joblib memory-maps the chunks' large arrays."""
     if scheduler:
         try:
             from dask.distributed import Client  # noqa: PLC0415
         except ImportError:
             raise TableFileError("--scheduler needs dask.distributed, which is not installed "
                                  "(pip install 'dask[distributed]')") from None
-        with Client(scheduler) as client:
-            futures = [client.submit(function, *args, pure=False) for args in chunks]
-            return client.gather(futures), f"dask {scheduler}"
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as exc:
+            raise TableFileError(f"--scheduler {scheduler}: no Dask scheduler answers there ({exc})") from None
+        with client:
+            shared_futures = client.scatter(list(shared), broadcast=True) if shared else []
+            futures = [client.submit(function, *shared_futures, *args, pure=False) for args in chunks]
+            n_workers = len(client.scheduler_info().get("workers", {}))
+            return client.gather(futures), f"dask {scheduler} ({n_workers} workers)"
     if jobs == 1 or len(chunks) == 1:
-        return [function(*args) for args in chunks], "1 process"
+        return [function(*shared, *args) for args in chunks], "1 process"
     from joblib import Parallel, delayed  # noqa: PLC0415
-    out = Parallel(n_jobs=jobs, backend="loky")(delayed(function)(*args) for args in chunks)
+    out = Parallel(n_jobs=jobs, backend="loky")(delayed(function)(*shared, *args) for args in chunks)
     return out, f"joblib x {jobs}"
 
 
@@ -132,9 +141,9 @@ def cartesian_table(model: Robot, controller: Robot, box: tuple, step: float, rp
     q0, ok0, _, _ = solve_nominal(controller, targets, q_seed)
     q_seed[ok0] = q0[ok0]
     say(f"grid {len(axes[0])} x {len(axes[1])} x {len(axes[2])} = {len(p)} nodes, chunks of {chunk}")
-    chunks = [(model, controller, targets[i:i + chunk], q_seed[i:i + chunk]) for i in range(0, len(p), chunk)]
+    chunks = [(targets[i:i + chunk], q_seed[i:i + chunk]) for i in range(0, len(p), chunk)]
     t0 = time.perf_counter()
-    parts, workers = run_chunks(_chunk_cartesian, chunks, jobs, scheduler)
+    parts, workers = run_chunks(_chunk_cartesian, chunks, jobs, scheduler, shared=(model, controller))
     seconds = time.perf_counter() - t0
     res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
     quat = matrix_to_quaternion_wxyz(R)
@@ -165,9 +174,9 @@ def joint_table(model: Robot, controller: Robot, q_job: np.ndarray, step: float,
     mesh = np.meshgrid(*axes, indexing="ij")
     q = np.stack([m.ravel() for m in mesh], axis=1)
     say(f"joint grid {' x '.join(str(len(a)) for a in axes)} = {nodes} nodes, chunks of {chunk}")
-    chunks = [(model, controller, q[i:i + chunk]) for i in range(0, len(q), chunk)]
+    chunks = [(q[i:i + chunk],) for i in range(0, len(q), chunk)]
     t0 = time.perf_counter()
-    parts, workers = run_chunks(_chunk_joint, chunks, jobs, scheduler)
+    parts, workers = run_chunks(_chunk_joint, chunks, jobs, scheduler, shared=(model, controller))
     seconds = time.perf_counter() - t0
     res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
     df = pd.DataFrame({f"q{i + 1}_deg": np.rad2deg(q[:, i]) for i in range(q.shape[1])})
