@@ -23,14 +23,15 @@ from robots.io import TableError  # noqa: E402
 # The order of `compensate --help`; a module in compensation/commands/ not listed here is
 # still found and listed after these.
 COMMAND_ORDER = ("demo", "robots", "show", "simulate", "poses", "calibrate", "vio", "fuse", "predict", "plan",
-                 "correct", "table", "export", "attribute", "report", "study")
+                 "correct", "table", "export", "export-model", "attribute", "report", "study")
 
 
 def _discover_commands() -> tuple[str, ...]:
     import pkgutil  # noqa: PLC0415
 
     from compensation import commands  # noqa: PLC0415
-    found = {m.name for m in pkgutil.iter_modules(commands.__path__) if not m.name.startswith("_")}
+    # a module export_model.py is the command export-model
+    found = {m.name.replace("_", "-") for m in pkgutil.iter_modules(commands.__path__) if not m.name.startswith("_")}
     return tuple(n for n in COMMAND_ORDER if n in found) + tuple(sorted(found - set(COMMAND_ORDER)))
 
 
@@ -48,7 +49,7 @@ class _Group(click.Group):
     def get_command(self, ctx, name):
         if name not in COMMANDS:
             return None
-        return importlib.import_module(f"compensation.commands.{name}").command
+        return importlib.import_module(f"compensation.commands.{name.replace('-', '_')}").command
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})

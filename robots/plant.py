@@ -107,6 +107,15 @@ def _chain_ops(robot: Robot) -> tuple[list[list], list[list]]:
     return between, link_q
 
 
+def joint_origins(robot: Robot) -> np.ndarray:
+    """The fixed transforms of the chain, (n + 1, 4, 4): [0] joint 1's origin in the base
+    frame, [b] joint b + 1's origin in link b's frame (after joint b's rotation), [n] the
+    flange in link n's frame; the URDF's joint origins. The flange in the base frame is
+    O_0 Rz(t_1) O_1 ... Rz(t_n) O_n with t = joint_map @ q (model angles without offsets)."""
+    between, _ = _chain_ops(robot)
+    return np.stack([_ops_transform(ops) for ops in between])
+
+
 def plant_positions(robot: Robot, q_controller: np.ndarray) -> np.ndarray:
     """Controller angles (..., n) to the plant's joint positions: joint_map @ q (no offsets)."""
     return robot.model_angles(q_controller)
@@ -216,11 +225,11 @@ def _geometry_xml(kind: str, T: np.ndarray, shape: str, rgba) -> str:
     return f"<collision>{_origin(T)}{geometry}</collision>"
 
 
-def _path_shapes(points, radius: float) -> list[tuple[np.ndarray, str]]:
+def _path_shapes(points, radius: float, kind: str = "capsule") -> list[tuple[np.ndarray, str]]:
     out = []
     for p, q in zip(points, points[1:]):
         L = float(np.linalg.norm(q - p))
-        out.append((_segment_pose(p, q), f'<capsule radius="{_f(radius)}" length="{_f(L)}"/>'))
+        out.append((_segment_pose(p, q), f'<{kind} radius="{_f(radius)}" length="{_f(L)}"/>'))
     if len(points) == 1:
         out.append((make_transform(np.eye(3), points[0]), f'<sphere radius="{_f(radius)}"/>'))
     return out
@@ -242,79 +251,123 @@ def _model_name(robot: Robot) -> str:
     return re.sub(r"[^A-Za-z0-9_]", "_", robot.name) or "robot"
 
 
-def _model_limits(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
-    """The box in model space that contains the image of the controller limits (loose)."""
-    M = robot.joint_map
+def _model_limits(robot: Robot, M: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The box that contains the image of the controller limits under M (default the
+    joint_map: the box in model space; loose when M couples joints)."""
+    M = robot.joint_map if M is None else M
     lo = np.minimum(M * robot.q_min, M * robot.q_max).sum(axis=1)
     hi = np.maximum(M * robot.q_min, M * robot.q_max).sum(axis=1)
     return lo, hi
 
 
-def robot_urdf(robot: Robot) -> str:
+@dataclass(frozen=True)
+class UrdfNames:
+    """Names of the links and joints of robot_urdf; ``{}`` in link / joint is the joint
+    number (1..n). The default is the plant's own layout (module docstring)."""
+
+    world: str = "world"
+    base_joint: str = "base"
+    base: str = "link0"
+    link: str = "link{}"
+    joint: str = "joint{}"
+    flange_joint: str = "flange_joint"
+    flange: str = "flange"
+    tool_joint: str = "tool_joint"
+    tool: str = "tool"
+
+    def link_name(self, b: int) -> str:
+        return self.base if b == 0 else self.link.format(b)
+
+
+# ROS-Industrial's frame names (REP-199): base_link, link_1 .. link_n, flange, tool0
+ROS_INDUSTRIAL_NAMES = UrdfNames(base_joint="world-base_link", base="base_link", link="link_{}", joint="joint_{}",
+                                 flange_joint="joint_{}-flange", flange="flange", tool_joint="flange-tool0", tool="tool0")
+
+
+def robot_urdf(robot: Robot, names: UrdfNames | None = None, axis_signs: np.ndarray | None = None, *,
+               comment: str = "", drake_filters: bool = True, segment: str = "capsule") -> str:
     """A URDF of the robot: DH rows as joint origins, capsules, inertials, flange and tool frames.
 
     Revolute joint i turns by the model angle (joint_map @ q)_i; theta_offset, beta, the
     base and the tool are fixed transforms. See the module docstring for the layout.
+
+    names: the link and joint names (default: the plant's). axis_signs (n,) of +-1: joint
+    i turns about sign_i * z, so that its position is sign_i * (model angle); with the signs
+    of joint_map's diagonal, a diagonal joint_map makes the URDF's positions the
+    controller's angles (limits and speeds follow). comment: text of an XML comment after
+    the robot element's start. drake_filters: write the drake:collision_filter_group
+    elements (Drake's parser reads them, other URDF readers skip them). segment: the shape
+    of a straight link piece, "capsule" (Drake's) or "cylinder" (what every URDF reader knows).
     """
+    names = names or UrdfNames()
     n = robot.n_joints
     between, link_q = _chain_ops(robot)
     shapes = _link_shapes(robot)
     radii = default_link_radii(robot)
-    lo, hi = _model_limits(robot)
-    vmax = np.abs(robot.joint_map) @ np.asarray(robot.max_velocity, dtype=float)
+    signs = np.ones(n) if axis_signs is None else np.asarray(axis_signs, dtype=float)
+    if signs.shape != (n,) or not np.all(np.abs(signs) == 1.0):
+        raise ValueError(f"robot_urdf: axis_signs must be {n} values of +1 or -1")
+    U = signs[:, None] * robot.joint_map  # URDF positions = U @ controller angles
+    lo, hi = _model_limits(robot, U)
+    vmax = np.abs(U) @ np.asarray(robot.max_velocity, dtype=float)
     mass = np.zeros(n) if robot.link_mass is None else np.asarray(robot.link_mass, dtype=float)
     com = np.zeros((n, 3)) if robot.link_com is None else np.asarray(robot.link_com, dtype=float)
 
     lines = ['<?xml version="1.0"?>',
              f'<robot name="{_model_name(robot)}" xmlns:drake="http://drake.mit.edu">']
+    if comment:
+        lines.append("<!--\n" + comment.replace("--", "- -").rstrip() + "\n-->")
 
     # link0: the base, a cylinder standing on the mounting plane
     r0, h0 = _base_size(robot)
     base_shape = f'<cylinder radius="{_f(r0)}" length="{_f(h0)}"/>'
     T0 = trans(z=0.5 * h0)
-    lines.append(f'<link name="link0">{_geometry_xml("visual", T0, base_shape, _WRIST_RGBA)}'
+    lines.append(f'<link name="{names.base}">{_geometry_xml("visual", T0, base_shape, _WRIST_RGBA)}'
                  f'{_geometry_xml("collision", T0, base_shape, None)}</link>')
     for b in range(1, n + 1):
         color = _ARM_RGBA if b <= 3 else _WRIST_RGBA if b % 2 else _ARM_RGBA
-        body = [f'<link name="link{b}">']
+        body = [f'<link name="{names.link_name(b)}">']
         com_b = (_ops_transform(link_q[b]) @ np.append(com[b - 1], 1.0))[:3]
         body.append(_inertial_xml(mass[b - 1], com_b, radii[b - 1]))
-        for T, shape in _path_shapes(shapes[b - 1].points, shapes[b - 1].radius):
+        for T, shape in _path_shapes(shapes[b - 1].points, shapes[b - 1].radius, segment):
             body.append(_geometry_xml("visual", T, shape, color))
             body.append(_geometry_xml("collision", T, shape, None))
         body.append("</link>")
         lines.append("".join(body))
     # flange: a thin disc; the tool: a thin capsule from the flange to the tool point
     rt = 0.35 * radii[-1]
-    flange = ['<link name="flange">']
+    flange = [f'<link name="{names.flange}">']
     disc = f'<cylinder radius="{_f(0.8 * radii[-1])}" length="{_f(0.1 * radii[-1])}"/>'
     flange.append(_geometry_xml("visual", trans(z=-0.05 * radii[-1]), disc, _TOOL_RGBA))
     tool_points = [np.zeros(3)] + ([robot.tool[:3, 3].copy()] if np.linalg.norm(robot.tool[:3, 3]) > 1e-6 else [])
     if len(tool_points) > 1:
-        for T, shape in _path_shapes(tool_points, rt):
+        for T, shape in _path_shapes(tool_points, rt, segment):
             flange.append(_geometry_xml("visual", T, shape, _TOOL_RGBA))
             flange.append(_geometry_xml("collision", T, shape, None))
     flange.append("</link>")
     lines.append("".join(flange))
-    lines.append(f'<link name="tool">{_inertial_xml(robot.payload_mass, robot.payload_com, _payload_radius(radii))}</link>')
+    lines.append(f'<link name="{names.tool}">'
+                 f'{_inertial_xml(robot.payload_mass, robot.payload_com, _payload_radius(radii))}</link>')
 
-    lines.append(f'<joint name="base" type="fixed"><parent link="world"/><child link="link0"/>'
-                 f'{_origin(robot.base)}</joint>')
+    lines.append(f'<joint name="{names.base_joint}" type="fixed"><parent link="{names.world}"/>'
+                 f'<child link="{names.base}"/>{_origin(robot.base)}</joint>')
     for b in range(1, n + 1):
+        axis = "0 0 1" if signs[b - 1] > 0 else "0 0 -1"
         lines.append(
-            f'<joint name="joint{b}" type="revolute"><parent link="link{b - 1}"/><child link="link{b}"/>'
-            f'{_origin(_ops_transform(between[b - 1]))}<axis xyz="0 0 1"/>'
+            f'<joint name="{names.joint.format(b)}" type="revolute"><parent link="{names.link_name(b - 1)}"/>'
+            f'<child link="{names.link_name(b)}"/>{_origin(_ops_transform(between[b - 1]))}<axis xyz="{axis}"/>'
             f'<limit lower="{_f(lo[b - 1])}" upper="{_f(hi[b - 1])}" effort="0" velocity="{_f(vmax[b - 1])}"/>'
             f'</joint>')
-    lines.append(f'<joint name="flange_joint" type="fixed"><parent link="link{n}"/><child link="flange"/>'
-                 f'{_origin(_ops_transform(between[n]))}</joint>')
-    lines.append(f'<joint name="tool_joint" type="fixed"><parent link="flange"/><child link="tool"/>'
-                 f'{_origin(robot.tool)}</joint>')
+    lines.append(f'<joint name="{names.flange_joint.format(n)}" type="fixed"><parent link="{names.link_name(n)}"/>'
+                 f'<child link="{names.flange}"/>{_origin(_ops_transform(between[n]))}</joint>')
+    lines.append(f'<joint name="{names.tool_joint}" type="fixed"><parent link="{names.flange}"/>'
+                 f'<child link="{names.tool}"/>{_origin(robot.tool)}</joint>')
 
     def members(k):
-        return ["link0"] if k == 0 else [f"link{k}", "flange", "tool"] if k == n else [f"link{k}"]
+        return [names.base] if k == 0 else [names.link_name(k), names.flange, names.tool] if k == n \
+            else [names.link_name(k)]
 
-    for i, j in _excluded_link_pairs(robot):
+    for i, j in (_excluded_link_pairs(robot) if drake_filters else []):
         name = f"ignore_{i}_{j}"
         body = "".join(f'<drake:member link="{m}"/>' for m in dict.fromkeys(members(i) + members(j)))
         lines.append(f'<drake:collision_filter_group name="{name}">{body}'
@@ -928,6 +981,6 @@ def meshcat_view(robot: Robot, q_controller=None, cell="reference_cell") -> str:
 
 __all__ = [
     "Cell", "CellError", "CellObject", "RobotPlant", "build_plant", "bundled_cells", "cell_frame",
-    "collision_checker", "default_link_radii", "load_cell", "meshcat_view", "parse_cell", "place_cell",
-    "plant_positions", "render_image", "render_png", "robot_urdf",
+    "collision_checker", "default_link_radii", "joint_origins", "load_cell", "meshcat_view", "parse_cell", "place_cell",
+    "plant_positions", "render_image", "render_png", "robot_urdf", "UrdfNames", "ROS_INDUSTRIAL_NAMES",
 ]

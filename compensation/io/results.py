@@ -45,3 +45,25 @@ def write_fusion_outputs(result, out_dir: Path, log_t0_ns: int = 0) -> list[str]
         write_covariance(out_dir / "corrected_camera_poses_cov.csv", t, tr.cov_fused)
         files += ["corrected_poses.tum", "corrected_camera_poses.tum", "corrected_camera_poses_cov.csv"]
     return files
+
+
+def read_parameter_table(model_path: str | Path) -> tuple[list[dict] | None, str | None]:
+    """The identified-parameter rows (name, value, std, delta_unit, ...) of the calibration
+    (calibration.json) or fusion (fusion.json) that wrote model_path, from the same folder;
+    (None, None) when neither is there. A file given directly is read as such a summary."""
+    import json  # noqa: PLC0415
+
+    path = Path(model_path)
+    candidates = [path] if path.suffix == ".json" else [path.with_name("calibration.json"), path.with_name("fusion.json")]
+    for c in candidates:
+        if c.is_file():
+            try:
+                data = json.loads(c.read_text())
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{c}: not a JSON file ({exc.msg}, line {exc.lineno})") from None
+            rows = data.get("parameters") if isinstance(data, dict) else None
+            if not isinstance(rows, list) or not all(isinstance(r, dict) and "name" in r and "std" in r for r in rows):
+                raise ValueError(f"{c}: parameters: expected a list of rows with name and std "
+                                 "(the parameter table of compensate calibrate / fuse)")
+            return rows, str(c)
+    return None, None
