@@ -2,7 +2,11 @@
 
 A description file is also the format of a calibrated model: identified extras
 (compliance, gear terms, targets, backlash, calibration metadata) live under keys of their own
-and every command that loads a robot accepts them.
+and every command that loads a robot accepts them. ``hand_eye: {xyz, rpy}`` (in the file's
+units, like base and tool) is the flange -> camera transform of a tool camera (OpenCV
+axes), as a camera + IMU fusion identifies it; models written before it had a key of its
+own carry it as ``calibration: camera: T_flange_cam: {xyz_mm, rpy_deg}``, which
+``hand_eye_of`` still reads.
 """
 from __future__ import annotations
 
@@ -30,7 +34,7 @@ CONVENTIONS = ("dh", "mdh")
 
 REQUIRED_TOP = ("name", "convention", "units", "joints")
 OPTIONAL_TOP = (
-    "vendor", "model", "payload", "joint_map", "base", "tool", "repeatability_mm",
+    "vendor", "model", "payload", "joint_map", "base", "tool", "hand_eye", "repeatability_mm",
     "source", "notes", "max_reach_mm",
     # identified extras written by calibration; each has its own reader in the error model
     "compliance", "gear", "targets", "backlash", "calibration",
@@ -62,6 +66,7 @@ class Robot:
     joint_map: np.ndarray = None
     base: np.ndarray = field(default_factory=lambda: np.eye(4))
     tool: np.ndarray = field(default_factory=lambda: np.eye(4))
+    hand_eye: np.ndarray | None = None  # flange -> tool camera (OpenCV axes), when known
     vendor: str = ""
     model: str = ""
     max_velocity: np.ndarray | None = None  # rad/s, controller axes
@@ -187,6 +192,7 @@ def parse_robot(data: Any, origin: str = "<memory>") -> Robot:
     joint_map = _parse_joint_map(data.get("joint_map", "identity"), n, fail)
     base = _parse_frame(data.get("base"), "base", L, A, fail)
     tool = _parse_frame(data.get("tool"), "tool", L, A, fail)
+    hand_eye = _parse_frame(data["hand_eye"], "hand_eye", L, A, fail) if data.get("hand_eye") is not None else None
 
     payload_mass, payload_com = 0.0, np.zeros(3)
     if "payload" in data:
@@ -207,7 +213,7 @@ def parse_robot(data: Any, origin: str = "<memory>") -> Robot:
         a=cols["a"] * L, alpha=cols["alpha"] * A, d=cols["d"] * L,
         theta_offset=cols["theta_offset"] * A, beta=cols["beta"] * A,
         q_min=cols["min"] * A, q_max=cols["max"] * A, joint_map=joint_map,
-        base=base, tool=tool, vendor=str(data.get("vendor", "")), model=str(data.get("model", "")),
+        base=base, tool=tool, hand_eye=hand_eye, vendor=str(data.get("vendor", "")), model=str(data.get("model", "")),
         max_velocity=cols["max_velocity"] * A if has["max_velocity"] else None,
         max_acceleration=cols["max_acceleration"] * A if has["max_acceleration"] else None,
         link_mass=cols["mass"] if has["mass"] else None,
@@ -279,7 +285,9 @@ def robot_to_dict(robot: Robot, length_unit: str = "mm", angle_unit: str = "deg"
         out["payload"] = {"mass": float(robot.payload_mass), "com": [float(v * L) for v in robot.payload_com]}
     if not np.allclose(robot.joint_map, np.eye(robot.n_joints)):
         out["joint_map"] = robot.joint_map.tolist()
-    for key, T in (("base", robot.base), ("tool", robot.tool)):
+    for key, T in (("base", robot.base), ("tool", robot.tool), ("hand_eye", robot.hand_eye)):
+        if T is None:
+            continue
         xyz, rpy = transform_to_xyz_rpy(T)
         out[key] = {"xyz": [float(v * L) for v in xyz], "rpy": [float(v * A) for v in rpy]}
     out["repeatability_mm"] = float(robot.repeatability_mm)
@@ -303,8 +311,8 @@ def with_nominal(model: Robot, nominal: Robot) -> Robot:
     the controller's model from the model file alone. A nominal that is itself a calibrated
     model hands on its own nominal."""
     source = embedded_nominal(nominal) or nominal
-    plain = source.replace(extras={k: v for k, v in source.extras.items()
-                                   if k not in ("calibration", "compliance", "gear", "backlash", "targets")})
+    plain = source.replace(hand_eye=None, extras={k: v for k, v in source.extras.items()
+                                                  if k not in ("calibration", "compliance", "gear", "backlash", "targets")})
     spec = model.extras.setdefault("calibration", {})
     spec[NOMINAL_KEY] = robot_to_dict(plain)
     spec.setdefault("nominal", plain.name)
@@ -318,3 +326,21 @@ def embedded_nominal(model: Robot) -> Robot | None:
     if not isinstance(data, dict):
         return None
     return parse_robot(data, origin=f"{model.name}: calibration.{NOMINAL_KEY}")
+
+
+def hand_eye_of(robot: Robot) -> np.ndarray | None:
+    """The flange -> camera transform a model carries: its ``hand_eye`` key, else the old
+    place ``calibration: camera: T_flange_cam: {xyz_mm, rpy_deg}``; None when it has neither."""
+    if robot.hand_eye is not None:
+        return robot.hand_eye.copy()
+    spec = robot.extras.get("calibration")
+    old = spec.get("camera", {}).get("T_flange_cam") if isinstance(spec, dict) and isinstance(spec.get("camera"), dict) \
+        else None
+    if old is None:
+        return None
+    fail = Fields(robot.path, DescriptionError)
+    if not isinstance(old, dict):
+        fail("calibration.camera.T_flange_cam", "expected {xyz_mm: [x, y, z], rpy_deg: [roll, pitch, yaw]}")
+    xyz = fail.vector(old.get("xyz_mm", [0, 0, 0]), 3, "calibration.camera.T_flange_cam.xyz_mm", what="[x, y, z]")
+    rpy = fail.vector(old.get("rpy_deg", [0, 0, 0]), 3, "calibration.camera.T_flange_cam.rpy_deg", what="[r, p, y]")
+    return xyz_rpy_to_transform(xyz * 1e-3, np.deg2rad(rpy))

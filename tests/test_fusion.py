@@ -330,7 +330,8 @@ def test_compensate_fuse_end_to_end(short_log):
     for name in ("model.yaml", "fusion.json", "residuals.csv", "corrected_poses.tum"):
         assert (dest / name).exists(), name
     model = load_robot(dest / "model.yaml")
-    assert "T_flange_cam" in model.extras["calibration"]["camera"]
+    he_mm = json.loads((dest / "fusion.json").read_text())["nuisances"]["T_flange_cam"]["xyz_mm"]
+    assert model.hand_eye is not None and np.abs(model.hand_eye[:3, 3] * 1e3 - np.asarray(he_mm)).max() < 1e-6
     p = predict_poses(model, np.deg2rad([[10, -80, 90, 0, 40, 0]]))
     assert np.all(np.isfinite(p))
     report = json.loads((dest / "fusion.json").read_text())

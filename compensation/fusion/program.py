@@ -1744,13 +1744,13 @@ def fuse(robot: Robot, inputs: FusionInputs, options: FusionOptions | None = Non
     dummy = Measurements(np.zeros((1, robot.n_joints)), np.zeros((1, 3)))
     model = calibrated_robot(state.model, dummy, calib.layers)
     nuis = nuisance_report(calib)
-    he = {k: v for k, v in nuis["T_flange_cam"].items() if k in ("xyz_mm", "rpy_deg")}
+    model.hand_eye = state.T_flange_cam.copy()  # its own key of the schema (robots.description.hand_eye_of)
     model.extras["calibration"] = {
         "method": "camera + IMU fusion (compensate fuse)", "terms": list(calib.layers),
         "frame": "base in the boards' frame levelled by the IMU; register it to a tracker with "
                  "`compensate calibrate --model model.yaml --measurements M.csv --only base,tool` (10 poses)",
         "tool": "the description's tool point (the camera does not see it)",
-        "camera": {"T_flange_cam": he, "time_offset_ms": float(state.time_offset * 1e3),
+        "camera": {"hand_eye": "the model's hand_eye key", "time_offset_ms": float(state.time_offset * 1e3),
                    "time_offset_convention": "camera stamp = encoder (IMU) time + offset"},
         "stops": int(report.stops_used),
         "date": __import__("datetime").datetime.now().isoformat(timespec="seconds"),
