@@ -979,8 +979,32 @@ def meshcat_view(robot: Robot, q_controller=None, cell="reference_cell") -> str:
     return meshcat.web_url()
 
 
+def meshcat_static_html(robot: Robot, q_controller=None, cell="reference_cell", *, points=None, vectors=None,
+                        scale: float = 100.0, rgba=(0.85, 0.1, 0.1, 1.0)) -> str:
+    """A self-contained HTML page of the robot at controller angles q in its cell, as Meshcat
+    draws it (three.js inline: it opens offline), with optional error vectors: a line from
+    each point (N, 3, world, m) along vectors (N, 3, m) times scale, and a dot at the point."""
+    from pydrake.geometry import Rgba, StartMeshcat  # noqa: PLC0415
+    if "meshcat" not in _MESHCAT:
+        _MESHCAT["meshcat"] = StartMeshcat()
+    meshcat = _MESHCAT["meshcat"]
+    meshcat.Delete()
+    diagram, plant, scene_graph, model, objects, urdf = _build(robot, cell, meshcat=meshcat)
+    rp = _make_robot_plant(robot, diagram, plant, scene_graph, model, objects, urdf)
+    rp.set_configuration(np.zeros(robot.n_joints) if q_controller is None else np.asarray(q_controller, dtype=float))
+    diagram.ForcedPublish(rp.context)
+    if points is not None and len(points):
+        p = np.asarray(points, dtype=float)
+        v = np.asarray(vectors, dtype=float) * scale
+        meshcat.SetLineSegments("/errors/vectors", p.T.copy(), (p + v).T.copy(), 2.0, Rgba(*rgba))
+        meshcat.SetLineSegments("/errors/points", p.T.copy(), (p + 1e-3).T.copy(), 6.0, Rgba(0.1, 0.1, 0.1, 1.0))
+    page = meshcat.StaticHtml()
+    meshcat.Delete()
+    return page
+
+
 __all__ = [
     "Cell", "CellError", "CellObject", "RobotPlant", "build_plant", "bundled_cells", "cell_frame",
-    "collision_checker", "default_link_radii", "joint_origins", "load_cell", "meshcat_view", "parse_cell", "place_cell",
+    "collision_checker", "default_link_radii", "joint_origins", "load_cell", "meshcat_static_html", "meshcat_view", "parse_cell", "place_cell",
     "plant_positions", "render_image", "render_png", "robot_urdf", "UrdfNames", "ROS_INDUSTRIAL_NAMES",
 ]

@@ -13,7 +13,9 @@
    which are not counted), and the floor (the true robot's deterministic model).
 6. A drilling job planned (OMPL transits, Drake collision checks), corrected with the
    camera-IMU model, and run on the TRUE robot: hole errors before and after.
-7. Attribution of the remaining error of the nominal model per joint, and the HTML report.
+7. Attribution of the remaining error of the CALIBRATED (camera-IMU, registered) model per
+   joint and angle, against the nominal; warnings (held-out or job poses outside the joint
+   ranges the calibration visited, refused rows); the HTML report (compensation.report).
 
 The camera frames are rendered at the stops only (capture: dwell), which keeps the run in
 minutes; the moves are then not imaged, so the camera-encoder time offset is not estimated
@@ -163,7 +165,9 @@ def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str],
     floor = val_run.true.tool_position(val_run.q_visits, val_run.backlash_states)
     models = {"uncompensated": ("nominal", nominal), "tracker_calibrated": ("tracker", tracker.state),
               "vio_calibrated": ("register", fused.robot)}
-    table = _evaluate(models, data, truth, reg, floor)
+    vectors: dict = {}
+    table = _evaluate(models, data, truth, reg, floor, vectors)
+    _write_heldout_errors(out / "heldout_errors.csv", truth[vectors.pop("_rows")], vectors)
     registered = calibrate(fused.robot, data.subset(reg), CalibrationOptions(only=("base", "tool"), folds=0)).robot
 
     progress(f"[5/6] drilling job '{JOB}': plan, correct with the camera-IMU model, run on the true robot")
@@ -176,8 +180,14 @@ def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str],
     from compensation.attribution import attribute_errors, write_attribution  # noqa: PLC0415
     from compensation.io.measurements import read_measurements  # noqa: PLC0415
     save_robot(nominal, out / "nominal.yaml")
+    save_robot(registered, out / "model_registered.yaml")
     validation = read_measurements(out / "validation_run" / "measurements.csv", nominal.n_joints)
-    write_attribution(attribute_errors(nominal, validation, model_name="nominal.yaml"), out / "attribute")
+    write_attribution(attribute_errors(registered, validation, nominal=nominal,
+                                       model_name="the camera + IMU model (registered to the tracker)"),
+                      out / "attribute")
+    warnings = region_warnings(nominal, cal_data.q, {"held-out validation poses": data.q,
+                                                      "drilling job": _trajectory_q(out, nominal)})
+    warnings += [f"drilling: refused: {r}" for r in drilling["refused"]]
     summary = {
         "demo": "the whole chain in the reference cell (compensate demo" + (" --quick)" if quick else ")"),
         "robot": nominal.name,
@@ -191,12 +201,46 @@ def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str],
                             "camera_capture": "dwell"},
         "drilling": drilling,
         "metric": "held-out poses: distance between the true tool point and the model's prediction, mm",
+        "protocol": (f"{int(len(data) - len(reg))} held-out poses of the working region, measured by the laser tracker "
+                     f"against the true tool point; the camera-IMU model was registered to the tracker on "
+                     f"{int(len(reg))} other poses (not counted); the floor is the true robot's own model"),
+        "warnings": warnings,
         "timings": timings,
     }
     summary["seconds"] = time.perf_counter() - started
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
     atomic_write_text(out / "report.html", build_report(out, "compensate demo"))
     return summary
+
+
+def _write_heldout_errors(path: Path, truth: np.ndarray, vectors: dict) -> None:
+    """heldout_errors.csv: the true tool point and, per model, its error vector and length (mm)."""
+    df = pd.DataFrame({f"{a}_mm": truth[:, k] * 1e3 for k, a in enumerate("xyz")})
+    for name, d in vectors.items():
+        for k, a in enumerate("xyz"):
+            df[f"{name}_d{a}_mm"] = d[:, k] * 1e3
+        df[f"{name}_mm"] = np.linalg.norm(d, axis=1) * 1e3
+    atomic_write_csv(df, path, float_format="%.6f")
+
+
+def _trajectory_q(out: Path, robot) -> np.ndarray:
+    tr = pd.read_csv(out / "drilling_corrected" / "trajectory.csv")
+    return np.deg2rad(tr[[f"q{i}_deg" for i in range(1, robot.n_joints + 1)]].to_numpy())
+
+
+def region_warnings(robot, q_calibration: np.ndarray, others: dict, margin_deg: float = 2.0) -> list[str]:
+    """One line per set of poses with joints outside the range the calibration visited (+- margin)."""
+    lo = q_calibration.min(axis=0) - np.deg2rad(margin_deg)
+    hi = q_calibration.max(axis=0) + np.deg2rad(margin_deg)
+    lines = []
+    for name, q in others.items():
+        outside = (q < lo) | (q > hi)
+        rows = np.any(outside, axis=1)
+        if rows.any():
+            joints = ", ".join(f"J{j + 1} ({int(outside[:, j].sum())})" for j in np.nonzero(outside.any(axis=0))[0])
+            lines.append(f"{name}: {int(rows.sum())} of {len(q)} poses outside the joint ranges of the calibration "
+                         f"run (by joint: {joints}); the model is extrapolated there")
+    return lines
 
 
 def summary_lines(summary: dict) -> list[str]:

@@ -192,8 +192,9 @@ def _measurements(run_dir: Path):
     return Measurements.from_columns(m.q, m.positions, m.target), truth
 
 
-def _evaluate(models: dict, data, truth, reg: np.ndarray, floor: np.ndarray) -> dict:
-    """Held-out errors (vs the true tool point) of every model on the poses not used to register."""
+def _evaluate(models: dict, data, truth, reg: np.ndarray, floor: np.ndarray, vectors: dict | None = None) -> dict:
+    """Held-out errors (vs the true tool point) of every model on the poses not used to register.
+    vectors: a dict to receive, per model and "floor", the (N, 3) error vectors (m) of the held-out poses."""
     from compensation.calibration.identification import (CalibrationOptions, calibrate, error_statistics,
                                                          predict)  # noqa: PLC0415
     ev = np.setdiff1d(np.arange(len(data)), reg)
@@ -212,9 +213,14 @@ def _evaluate(models: dict, data, truth, reg: np.ndarray, floor: np.ndarray) -> 
             state = calibrate(obj, data.subset(reg), CalibrationOptions(terms=(), folds=0)).state
         else:
             raise ValueError(kind)
-        e = np.linalg.norm(predict(state, test) - truth[ev], axis=1)
-        out[name] = error_statistics(e)
+        d = predict(state, test) - truth[ev]
+        out[name] = error_statistics(np.linalg.norm(d, axis=1))
+        if vectors is not None:
+            vectors[name] = d
     out["floor"] = error_statistics(np.linalg.norm(floor[ev] - truth[ev], axis=1))
+    if vectors is not None:
+        vectors["floor"] = floor[ev] - truth[ev]
+        vectors["_rows"] = ev
     return out
 
 
