@@ -1005,6 +1005,7 @@ def meshcat_static_html(robot: Robot, q_controller=None, cell="reference_cell", 
 
 __all__ = [
     "Cell", "CellError", "CellObject", "RobotPlant", "build_plant", "bundled_cells", "cell_frame",
-    "collision_checker", "default_link_radii", "joint_origins", "load_cell", "meshcat_static_html", "meshcat_view", "parse_cell", "place_cell",
+    "collision_checker", "default_link_radii", "joint_origins", "load_cell", "meshcat_static_html", "meshcat_view",
+    "parse_cell", "place_cell",
     "plant_positions", "render_image", "render_png", "robot_urdf", "UrdfNames", "ROS_INDUSTRIAL_NAMES",
 ]
