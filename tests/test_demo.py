@@ -1,6 +1,8 @@
 """`compensate demo --quick`: the whole chain in the full reference cell, end to end."""
 import json
 
+import pandas as pd
+
 from click.testing import CliRunner
 
 from compensation.cli import cli
@@ -21,3 +23,12 @@ def test_quick_demo_runs_the_chain_and_writes_summary_and_report(tmp_path):
     assert summary["drilling"]["after"]["mean_mm"] < 0.5 * summary["drilling"]["before"]["mean_mm"]
     page = (out / "report.html").read_text()
     assert "vio_calibrated" in page and "data:image/png;base64," in page
+    # the engineer's page: headline first, the attribution of the CALIBRATED model, the 3-D view
+    assert page.index("id='headline'") < page.index("id='attribution'") < page.index("id='appendix'")
+    assert f"{summary['vio_calibrated']['mean_mm']:.3f} mm" in page[:page.index("id='distributions'")]
+    attribution = (out / "attribute" / "summary.txt").read_text()
+    assert "camera + IMU model" in attribution
+    assert "<iframe title='3-D view' srcdoc=" in page
+    errors = pd.read_csv(out / "heldout_errors.csv")
+    assert len(errors) == summary["heldout_poses"]
+    assert abs(errors["vio_calibrated_mm"].mean() - summary["vio_calibrated"]["mean_mm"]) < 1e-5
