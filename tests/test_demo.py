@@ -2,7 +2,6 @@
 import json
 
 import pandas as pd
-
 from click.testing import CliRunner
 
 from compensation.cli import cli
