@@ -204,22 +204,27 @@ def _view3d(run_dir: Path, df: pd.DataFrame | None) -> str:
     if path is None:
         return ""
     robot = load_robot(path)
-    points = vectors = None
-    which = ""
+    arrows, drawn = [], []
     if df is not None:
         ms = _models_in(df)
-        which = next((m for m in ("vio_calibrated", "tracker_calibrated", "uncompensated") if m in ms), ms[0] if ms else "")
-        if which:
-            points = df[["x_mm", "y_mm", "z_mm"]].to_numpy() * 1e-3
-            vectors = df[[f"{which}_dx_mm", f"{which}_dy_mm", f"{which}_dz_mm"]].to_numpy() * 1e-3
+        before = "uncompensated" if "uncompensated" in ms else None
+        after = next((m for m in ("vio_calibrated", "tracker_calibrated") if m in ms), None)
+        # drawn in the robot's base frame: the world may be an instrument's, tilted and metres away
+        R, t = robot.base[:3, :3], robot.base[:3, 3]
+        points = (df[["x_mm", "y_mm", "z_mm"]].to_numpy() * 1e-3 - t) @ R
+        for m, rgba, colour in ((before, (0.85, 0.1, 0.1, 1.0), "red"), (after, (0.1, 0.6, 0.2, 1.0), "green")):
+            if m is not None:
+                v = df[[f"{m}_dx_mm", f"{m}_dy_mm", f"{m}_dz_mm"]].to_numpy() * 1e-3 @ R
+                arrows.append((m, points, v, rgba))
+                drawn.append(f"{colour}: {LABELS.get(m, m)}")
     try:
-        page = meshcat_static_html(robot, None, points=points, vectors=vectors, scale=VECTOR_SCALE)
+        page = meshcat_static_html(robot.replace(base=np.eye(4)), None, arrows=arrows, scale=VECTOR_SCALE)
     except Exception as exc:  # noqa: BLE001  (a page without its 3-D view is still a page)
         return (f"<section id='view3d'><h2>3-D view</h2><p class='warn'>not drawn: "
                 f"{html.escape(type(exc).__name__)}: {html.escape(str(exc)[:200])}</p></section>")
-    caption = (f"{robot.name} ({path.name}) at zero joint angles; " + (
-        f"red: the error vectors of {LABELS.get(which, which)} at the held-out poses, {VECTOR_SCALE:g} times their "
-        "length" if which else "no error vectors (no heldout_errors.csv)") + ". Drag to turn, scroll to zoom.")
+    caption = (f"{robot.name} ({path.name}) at zero joint angles, in its base frame; " + (
+        f"the error vectors at the held-out poses, {VECTOR_SCALE:g} times their length ({'; '.join(drawn)})"
+        if drawn else "no error vectors (no heldout_errors.csv)") + ". Drag to turn, scroll to zoom.")
     return ("<section id='view3d'><h2>3-D view</h2>"
             f"<iframe title='3-D view' srcdoc=\"{html.escape(page, quote=True)}\"></iframe>"
             f"<p class='caption'>{html.escape(caption)}</p></section>")

@@ -979,11 +979,12 @@ def meshcat_view(robot: Robot, q_controller=None, cell="reference_cell") -> str:
     return meshcat.web_url()
 
 
-def meshcat_static_html(robot: Robot, q_controller=None, cell="reference_cell", *, points=None, vectors=None,
-                        scale: float = 100.0, rgba=(0.85, 0.1, 0.1, 1.0)) -> str:
+def meshcat_static_html(robot: Robot, q_controller=None, cell="reference_cell", *, arrows=(),
+                        scale: float = 100.0) -> str:
     """A self-contained HTML page of the robot at controller angles q in its cell, as Meshcat
-    draws it (three.js inline: it opens offline), with optional error vectors: a line from
-    each point (N, 3, world, m) along vectors (N, 3, m) times scale, and a dot at the point."""
+    draws it (three.js inline: it opens offline), with optional error vectors: arrows is a
+    list of (name, points (N, 3, world, m), vectors (N, 3, m), rgba); each vector is drawn
+    from its point, scale times its length, with a dot at the point."""
     from pydrake.geometry import Rgba, StartMeshcat  # noqa: PLC0415
     if "meshcat" not in _MESHCAT:
         _MESHCAT["meshcat"] = StartMeshcat()
@@ -993,11 +994,17 @@ def meshcat_static_html(robot: Robot, q_controller=None, cell="reference_cell", 
     rp = _make_robot_plant(robot, diagram, plant, scene_graph, model, objects, urdf)
     rp.set_configuration(np.zeros(robot.n_joints) if q_controller is None else np.asarray(q_controller, dtype=float))
     diagram.ForcedPublish(rp.context)
-    if points is not None and len(points):
+    for name, points, vectors, rgba in arrows:
         p = np.asarray(points, dtype=float)
+        if not len(p):
+            continue
         v = np.asarray(vectors, dtype=float) * scale
-        meshcat.SetLineSegments("/errors/vectors", p.T.copy(), (p + v).T.copy(), 2.0, Rgba(*rgba))
-        meshcat.SetLineSegments("/errors/points", p.T.copy(), (p + 1e-3).T.copy(), 6.0, Rgba(0.1, 0.1, 0.1, 1.0))
+        meshcat.SetLineSegments(f"/errors/{name}", p.T.copy(), (p + v).T.copy(), 3.0, Rgba(*rgba))
+        meshcat.SetLineSegments(f"/errors/{name}_points", p.T.copy(), (p + 2e-3).T.copy(), 6.0, Rgba(0.1, 0.1, 0.1, 1.0))
+    # look at the robot (the world frame may be an instrument's, metres away); no grid at the world's z = 0
+    eye, target = _camera_view(robot, objects, np.deg2rad(75.0))
+    meshcat.SetCameraPose(eye, target)
+    meshcat.SetProperty("/Grid", "visible", False)
     page = meshcat.StaticHtml()
     meshcat.Delete()
     return page
