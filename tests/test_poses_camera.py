@@ -94,3 +94,16 @@ def test_poses_camera_without_a_hand_eye_is_one_line(tmp_path, cell, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "hand_eye" in err and "plain.yaml" in err
+
+
+def test_poses_camera_boards_far_from_the_robot_say_which_frame(tmp_path, cell, capsys):
+    robot, X, *_ = cell
+    sensor = write_inputs(tmp_path, cell, mount=X)  # boards in the world frame of a robot placed there ...
+    save_robot(robot.replace(base=np.eye(4) @ xyz_rpy_to_transform([40.0, 0, 0], [0, 0, 0])), tmp_path / "far.yaml")
+    with pytest.raises(SystemExit):  # ... read with a robot 40 m away
+        run(tmp_path, tmp_path / "far.yaml", sensor)
+    err = capsys.readouterr().err
+    assert "m from kuka_kr210_r2700's base" in err and "--boards-frame" in err
+    # the same boards given in the base frame of the robot that stands there
+    q = run(tmp_path, tmp_path / "far.yaml", sensor, "--boards-frame", "base").filter(like="q")
+    assert len(q) == N

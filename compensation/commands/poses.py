@@ -48,6 +48,9 @@ from compensation.commands._parsing import split_list, vector_mm
 @click.option("--boards", "boards_file", default=None, type=click.Path(exists=True, dir_okay=False), metavar="FILE",
               help="--camera: YAML with a 'boards' list (poses in the robot description's world frame); default: "
                    "the boards of the sensor.yaml.")
+@click.option("--boards-frame", type=click.Choice(["world", "base"]), default="world", show_default=True,
+              help="--camera: the frame of the boards' poses: the robot description's world (its base places the "
+                   "robot there) or the robot's base frame.")
 @click.option("--hand-eye-mm", default=None, metavar="X,Y,Z",
               help="--camera: flange -> camera translation, mm (default: the model's hand_eye, else the sensor.yaml's "
                    "T_flange_cam mount).")
@@ -56,7 +59,7 @@ from compensation.commands._parsing import split_list, vector_mm
               help="--camera: drop the least informative views until the run fits in this robot time.")
 def command(robot_name, n_poses, out_path, terms, tracker_mm, reflector_mm, acceptance_deg, candidates, seed,
             no_collision, dwell_s, settle_s, speed, camera_plan, log_dir, camera_yaml, boards_file, hand_eye_mm,
-            hand_eye_rpy_deg, max_minutes):
+            hand_eye_rpy_deg, max_minutes, boards_frame):
     """Plan calibration poses: inside the joint limits, collision-free in the cell, the
     reflector in the tracker's line of sight, chosen to maximise the information for the
     model (greedy D-optimal on the identification Jacobian) and ordered for short travel
@@ -89,7 +92,7 @@ def command(robot_name, n_poses, out_path, terms, tracker_mm, reflector_mm, acce
             if given is not None:
                 raise click.UsageError(f"{name} is for tracker poses; --camera plans board views")
         _board_views(robot, n_poses, out_path, terms, candidates or 3000, seed, no_collision, dwell_s, settle_s, speed,
-                     log_dir, camera_yaml, boards_file, hand_eye_mm, hand_eye_rpy_deg, max_minutes, say)
+                     log_dir, camera_yaml, boards_file, hand_eye_mm, hand_eye_rpy_deg, max_minutes, boards_frame, say)
         return
     if any(v is not None for v in (log_dir, camera_yaml, boards_file, hand_eye_mm, hand_eye_rpy_deg, max_minutes)):
         raise click.UsageError("--log, --camera-yaml, --boards, --hand-eye-* and --max-minutes need --camera")
@@ -116,7 +119,7 @@ def command(robot_name, n_poses, out_path, terms, tracker_mm, reflector_mm, acce
     click.echo(f"wrote {len(plan.q)} poses to {out_path}")
 
 
-def _camera_inputs(robot, log_dir, camera_yaml, boards_file, hand_eye_mm, hand_eye_rpy_deg):
+def _camera_inputs(robot, log_dir, camera_yaml, boards_file, hand_eye_mm, hand_eye_rpy_deg, boards_frame="world"):
     """(T_flange_cam, camera, boards in the robot's base frame, where each came from) from the files and options."""
     import yaml  # noqa: PLC0415
 
@@ -150,9 +153,14 @@ def _camera_inputs(robot, log_dir, camera_yaml, boards_file, hand_eye_mm, hand_e
         boards = boards_from_dict(items)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{boards_file or camera_yaml}: {exc}") from None
-    to_base = invert_transform(robot.base)
+    to_base = invert_transform(robot.base) if boards_frame == "world" else np.eye(4)
     for b in boards:  # the robot description's world frame -> its base frame
         b.T_world_board = to_base @ b.T_world_board
+    far = min(float(np.linalg.norm(b.T_world_board[:3, 3])) for b in boards)
+    if far > 1.5 * robot.reach():
+        raise ValueError(f"{boards_file or camera_yaml}: boards: the nearest board is {far:.2f} m from {robot.name}'s "
+                         f"base (reach {robot.reach():.2f} m): are the boards' poses in the frame --boards-frame "
+                         f"{boards_frame} says (world: the one {robot.path}'s base is given in)?")
     if hand_eye_mm is not None or hand_eye_rpy_deg is not None:
         xyz = vector_mm(hand_eye_mm or "0,0,0", "--hand-eye-mm")
         rpy = vector_mm(hand_eye_rpy_deg or "0,0,0", "--hand-eye-rpy-deg") * 1e3
@@ -175,11 +183,11 @@ def _camera_inputs(robot, log_dir, camera_yaml, boards_file, hand_eye_mm, hand_e
 
 
 def _board_views(robot, n_poses, out_path, terms, candidates, seed, no_collision, dwell_s, settle_s, speed,
-                 log_dir, camera_yaml, boards_file, hand_eye_mm, hand_eye_rpy_deg, max_minutes, say):
+                 log_dir, camera_yaml, boards_file, hand_eye_mm, hand_eye_rpy_deg, max_minutes, boards_frame, say):
     from compensation.fusion.board_poses import BoardPoseOptions, plan_board_poses  # noqa: PLC0415
 
     X, camera, boards, sources = _camera_inputs(robot, log_dir, camera_yaml, boards_file, hand_eye_mm,
-                                                hand_eye_rpy_deg)
+                                                hand_eye_rpy_deg, boards_frame)
     say(f"camera {camera.width} x {camera.height} from {sources['camera']}; {len(boards)} boards from "
         f"{sources['boards']}; hand-eye from {sources['hand_eye']}")
     options = BoardPoseOptions(n=n_poses, seed=seed, candidates=candidates,
