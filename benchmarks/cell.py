@@ -6,7 +6,7 @@ For 1280 x 1024 frames of two 6 x 4 boards of 40 mm tags in view (0.6-0.9 m, the
 moving and turning), on one core (OpenCV pinned to one thread, OPENBLAS_NUM_THREADS=1
 set below before numpy is imported: threaded BLAS and OpenCV make timings swing on a
 small machine), it measures in one run:
-- rendering (compensation.vision.camera.render_image: ray casting with 2 x 2 samples a
+- rendering (compensation.cell.renderer.render_image: ray casting with 2 x 2 samples a
   pixel, plus noise), its parts, and the PNG encoding of the log writer; against Drake's
   RenderEngineVtk (EGL) rendering the same boards as textured boxes at the same
   resolution (a pinhole without distortion: VTK has none), the baseline;

@@ -4,39 +4,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
-import numpy as np
 
 from robots.description import load_robot
 from robots.io import check_writable
 
 from compensation.commands._parsing import split_list, vector_mm
+from compensation.calibration.inputs import read_calibration_measurements
 from compensation.io.results import write_calibration_outputs
 
 LAYER_HELP = "geometry,compliance,gear,backlash"
-
-
-def read_calibration_measurements(path: str, n_joints: int, mapping: str | None = None):
-    """The measurements CSV (compensation.io.measurements) as calibration Measurements;
-    backlash directions from its dir1..dirN columns if it has them, else from the row order.
-
-    mapping: a mapping YAML (compensation.io.real_exports) when the file is a real export."""
-    from compensation.calibration.identification import Measurements  # noqa: PLC0415
-    from compensation.io.measurements import read_measurements  # noqa: PLC0415
-    if mapping is not None:
-        import tempfile  # noqa: PLC0415
-
-        from compensation.io.real_exports import import_export, load_mapping, write_imported  # noqa: PLC0415
-        df = import_export(path, load_mapping(mapping))
-        with tempfile.TemporaryDirectory() as tmp:
-            write_imported(df, Path(tmp) / "measurements.csv")
-            return read_calibration_measurements(str(Path(tmp) / "measurements.csv"), n_joints)
-    m = read_measurements(path, n_joints)
-    data = Measurements.from_columns(m.q, m.positions, m.target)
-    data.attach(orientation=m.orientation, position_std=m.position_std, orientation_std=m.orientation_std,
-                temperature=m.temperature, station=m.station)
-    if m.direction is not None:  # dir1..dirN columns: the approach directions, not the row order
-        data.direction = np.asarray(m.direction, dtype=float)
-    return data
 
 
 @click.command(name="calibrate")

@@ -50,7 +50,7 @@ GOALS = {"C": 0.30, "B": 0.45, "D": 0.40}
 
 def load_series(data_dir: Path, name: str, work: Path):
     """Import one series with the mapping (as `compensate import` does) and read it back as calibration data."""
-    from compensation.commands.calibrate import read_calibration_measurements  # noqa: PLC0415
+    from compensation.calibration.inputs import read_calibration_measurements  # noqa: PLC0415
     from compensation.io.real_exports import import_export, load_mapping, write_imported  # noqa: PLC0415
     out = work / f"{name}.csv"
     mapping = load_mapping(MAPPING)
