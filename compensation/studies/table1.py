@@ -60,7 +60,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
-from robots.io import atomic_write_csv, atomic_write_text
+from robots.io import atomic_directory, atomic_write_csv, atomic_write_text
 from robots.transforms import invert_transform
 
 RESULTS = Path(__file__).resolve().parents[2] / "analysis" / "benchmarks" / "results" / "table1.json"
@@ -506,16 +506,7 @@ def run_study(out_dir: str | Path, options: Table1Options | None = None, run_dir
     t0 = time.perf_counter()
     result = analyse_run(run_dir, options.estimators, options, say)
     timings["analyse_s"] = time.perf_counter() - t0
-    for name in options.estimators:
-        atomic_write_csv(result.tables[name][list(TABLE_COLUMNS)], out / f"table1_{name}.csv", float_format="%.6f")
-        atomic_write_csv(result.moves[name], out / f"moves_{name}.csv", float_format="%.6f")
-    for name, (stamps, T, what) in result.trajectories.items():
-        from compensation.vio.tum import write_tum  # noqa: PLC0415
-        write_tum(out / f"trajectory_{name}.tum", np.asarray(stamps, dtype=np.int64) * 1e-9, T,
-                  comments=[f"{what}; t: s since 1970 ({'camera' if name == 'pnp' else 'IMU'} clock)"])
     primary = options.estimators[0]
-    atomic_write_csv(result.tables[primary][list(TABLE_COLUMNS)], out / "table1.csv", float_format="%.6f")
-    atomic_write_csv(result.moves[primary], out / "moves.csv", float_format="%.6f")
     timings["total_s"] = time.perf_counter() - start
     if not options.keep_images and (run_dir / "cam0" / "data").exists() and run_dir == out / "run":
         shutil.rmtree(run_dir / "cam0" / "data", ignore_errors=True)
@@ -532,7 +523,18 @@ def run_study(out_dir: str | Path, options: Table1Options | None = None, run_dir
                           "|measured - real| over the moves (not |mean measured - mean real|)",
         "frame_free": "distances between consecutive stops: no registration of the estimator's frame to the tracker's",
     }
-    atomic_write_text(out / "table1.json", json.dumps(_jsonable(report), indent=2) + "\n")
+    with atomic_directory(out, command=report["command"]) as stage:  # the whole set, or the old one
+        for name in options.estimators:
+            atomic_write_csv(result.tables[name][list(TABLE_COLUMNS)], stage / f"table1_{name}.csv",
+                             float_format="%.6f")
+            atomic_write_csv(result.moves[name], stage / f"moves_{name}.csv", float_format="%.6f")
+        for name, (stamps, T, what) in result.trajectories.items():
+            from compensation.vio.tum import write_tum  # noqa: PLC0415
+            write_tum(stage / f"trajectory_{name}.tum", np.asarray(stamps, dtype=np.int64) * 1e-9, T,
+                      comments=[f"{what}; t: s since 1970 ({'camera' if name == 'pnp' else 'IMU'} clock)"])
+        atomic_write_csv(result.tables[primary][list(TABLE_COLUMNS)], stage / "table1.csv", float_format="%.6f")
+        atomic_write_csv(result.moves[primary], stage / "moves.csv", float_format="%.6f")
+        atomic_write_text(stage / "table1.json", json.dumps(_jsonable(report), indent=2) + "\n")
     return report
 
 
