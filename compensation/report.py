@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from robots.io import MANIFEST
+
 STAT_KEYS = ("mean_mm", "rms_mm", "p95_mm", "max_mm")
 SECTION_ORDER = ("summary", "calibration", "tracker", "vio", "fusion", "fuse", "plan", "correct", "correction",
                  "table", "attribute", "attribution")
@@ -73,8 +75,9 @@ def build_report(run_dir: str | Path, title: str | None = None) -> str:
     if not run_dir.is_dir():
         raise FileNotFoundError(f"{run_dir}: not a run directory")
     skip = ("cam0", "imu0", "joints", "state_groundtruth_estimate0", "data")
-    files = [p for p in sorted(run_dir.rglob("*")) if p.is_file()
-             and not any(part in skip for part in p.relative_to(run_dir).parts[:-1])]
+    files = [p for p in sorted(run_dir.rglob("*")) if p.is_file() and p.name != MANIFEST
+             and not any(part in skip for part in p.relative_to(run_dir).parts[:-1])
+             and not any(part.startswith(".") for part in p.relative_to(run_dir).parts)]  # staging left by a kill
     jsons = sorted((p for p in files if p.suffix == ".json"), key=lambda p: _section_key(p, run_dir))
     pngs = sorted((p for p in files if p.suffix == ".png"), key=lambda p: _section_key(p, run_dir))[:MAX_FIGURES]
     texts = sorted((p for p in files if p.suffix == ".txt"), key=lambda p: _section_key(p, run_dir))
