@@ -290,11 +290,18 @@ class OutputError(ValueError):
 MANIFEST = "manifest.json"
 
 
-def check_writable(path: str | Path, directory: bool = False) -> None:
+def check_writable(path: str | Path, directory: bool = False, command: str | None = None) -> None:
     """Refuse, before any computation, an output that could not be written: an existing
     path of the wrong kind, a parent that is a file, or a folder where files cannot be
-    created (checked by creating and removing a temporary file, which also holds for root)."""
+    created (checked by creating and removing a temporary file, which also holds for root);
+    with command, an output folder whose manifest holds the result of another command."""
     path = Path(path)
+    if directory and command and path.is_dir():
+        previous = read_manifest(path)
+        other = previous.get("command") if previous else None
+        if other and other != command:  # one result per folder: never mix or delete another's files
+            raise OutputError(f"{path}: holds the result of {other} ({MANIFEST}); write the result of "
+                              f"{command} into another folder")
     if path.exists() and path.is_dir() != directory:
         raise OutputError(f"{path}: exists and is {'not ' if directory else ''}a directory")
     folder = path if directory else path.parent
@@ -326,7 +333,8 @@ class atomic_directory:  # noqa: N801 (used as a context manager, like open)
     a kill it stays as a hidden folder, ignored). Publishing first marks
     the old manifest incomplete, so that a run killed while moving files (a few renames)
     leaves a set that ``check_complete`` refuses. Files of the previous manifest that the new
-    run does not write are removed, so no old file stands beside new ones.
+    run does not write are removed, so no old file stands beside new ones; a folder holding
+    the result of another command is refused before any work (its files are never touched).
 
     replace=True swaps the whole of DIR for the staging folder (for a run directory that
     must not mix with anything else); manifest=None writes no manifest (two program files
@@ -342,7 +350,7 @@ class atomic_directory:  # noqa: N801 (used as a context manager, like open)
         self.stage: Path | None = None
 
     def __enter__(self) -> Path:
-        check_writable(self.out, directory=True)
+        check_writable(self.out, directory=True, command=None if self.replace or not self.manifest else self.command)
         self.created = not self.out.exists()
         if self.replace:  # staged beside DIR, renamed onto it
             self.out.absolute().parent.mkdir(parents=True, exist_ok=True)

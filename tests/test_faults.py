@@ -565,3 +565,16 @@ def test_fuse_with_an_accelerometer_bias_jump_in_the_file(fusion_log, clean_fusi
     T, _ = fit_rigid_transform(b, a)
     moved = b @ T[:3, :3].T + T[:3, 3]
     assert np.linalg.norm(a - moved, axis=1).max() * 1e3 < 0.03
+
+
+def test_a_folder_holding_another_commands_result_is_refused_untouched(tmp_path, capsys):
+    run = tmp_path / "run"
+    code, _, err = run_main(["simulate", "--robot", "kuka_kr6_r900", "--poses", "6", "--no-camera", "--out", str(run)],
+                            capsys)
+    assert code == 0, err
+    before = sorted(p.name for p in run.iterdir())
+    code, stdout, err = run_main(["attribute", "--model", "kuka_kr6_r900", "--measurements",
+                                  str(run / "measurements.csv"), "--out", str(run)], capsys)
+    assert code == 2
+    assert f"{run}: holds the result of compensate simulate" in error_line(err)
+    assert sorted(p.name for p in run.iterdir()) == before  # the run's files were not replaced or removed

@@ -133,7 +133,7 @@ def command(model_path, measurements_path, out_dir, nominal_path, orders, backla
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UserInputError(f"--out {out}: exists and is not a directory")
-    check_writable(out, directory=True)
+    check_writable(out, directory=True, command="compensate attribute")
     N = len(data)
     notes = []
 

@@ -138,7 +138,7 @@ def command(robot_name, model_path, measurements_path, out_dir, terms, only, fol
         raise click.UsageError("give exactly one of --robot (a fresh calibration) or --model (refit a model)")
     if only is not None and model_path is None:
         raise click.UsageError("--only refits part of a calibrated model: give it with --model")
-    check_writable(out_dir, directory=True)
+    check_writable(out_dir, directory=True, command="compensate calibrate")
     robot = load_robot(robot_name or model_path)
     data = read_calibration_measurements(measurements_path, robot.n_joints)
     say = lambda text: click.echo(f"calibrate: {text}")  # noqa: E731

@@ -106,7 +106,7 @@ def command(model_arg, nominal_arg, targets_path, job_path, out_path, tolerance,
     if (targets_path is None) == (job_path is None):
         raise click.UsageError("give exactly one of --targets T.csv and --job J.yaml")
     from robots.io import check_writable  # noqa: PLC0415
-    check_writable(out_path, directory=job_path is not None)
+    check_writable(out_path, directory=job_path is not None, command="compensate correct --job" if job_path else None)
     model, nominal, controller = load_model_and_controller(model_arg, nominal_arg)
     if targets_path:
         _correct_targets(model, controller, targets_path, Path(out_path), force, no_collision, backlash, position_only)

@@ -108,7 +108,7 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
     layers = _split(terms)
     settings = FrontendSettings(frames_per_stop=frames_per_stop, motion_rate_hz=motion_rate_hz, workers=workers)
     out = Path(out_dir)
-    check_writable(out, directory=True)
+    check_writable(out, directory=True, command="compensate fuse")
     out.mkdir(parents=True, exist_ok=True)  # the detection cache lives here
     inputs = inputs_from_log(log_dir, settings, cache_dir=out, progress=say, detect=camera == "boards")
     if inputs.q_joints.shape[1] != robot.n_joints:

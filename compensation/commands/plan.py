@@ -93,7 +93,7 @@ def command(robot_name, job_path, out_dir, speed, start_text, seed, clearance, n
     from robots.io import check_writable  # noqa: PLC0415
     from trajectories.planning import PlanOptions, plan_job  # noqa: PLC0415
 
-    check_writable(out_dir, directory=True)
+    check_writable(out_dir, directory=True, command="compensate plan")
     robot = load_robot(robot_name)
     job = load_job(job_path)
     options = PlanOptions(speed=speed, seed=seed, clearance_mm=clearance,

@@ -109,7 +109,7 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise click.UsageError(f"--out {out}: exists and is not a directory")
-    check_writable(out, directory=True)
+    check_writable(out, directory=True, command="compensate vio")
     out.mkdir(parents=True, exist_ok=True)
     log = read_euroc(log_dir)
     n = len(log.cam_stamps_ns)

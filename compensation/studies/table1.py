@@ -523,7 +523,7 @@ def run_study(out_dir: str | Path, options: Table1Options | None = None, run_dir
                           "|measured - real| over the moves (not |mean measured - mean real|)",
         "frame_free": "distances between consecutive stops: no registration of the estimator's frame to the tracker's",
     }
-    with atomic_directory(out, command=report["command"]) as stage:  # the whole set, or the old one
+    with atomic_directory(out, command="compensate study table1") as stage:  # the whole set, or the old one
         for name in options.estimators:
             atomic_write_csv(result.tables[name][list(TABLE_COLUMNS)], stage / f"table1_{name}.csv",
                              float_format="%.6f")
