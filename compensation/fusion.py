@@ -984,7 +984,7 @@ class FusionInputs:
     stops: np.ndarray | None = None  # (S, 2) still intervals of the encoders, s
     stop_frames: dict | None = None  # stop index -> frame indices detected for it
     moving_frames: np.ndarray | None = None  # frame indices detected while moving
-    unreadable: list = dataclasses.field(default_factory=list)  # [{frame, file, reason}] frames skipped (missing, corrupt...)
+    unreadable: list = dataclasses.field(default_factory=list)  # [{frame, file, reason}] frames skipped (corrupt...)
     converted: list = dataclasses.field(default_factory=list)  # [{frame, file, kind}] colour / 16-bit frames made grey
 
     def selection(self, settings: "FrontendSettings"):
@@ -1039,7 +1039,8 @@ def select_frames(t_frames: np.ndarray, stops: np.ndarray, settings: FrontendSet
     return per_stop, moving
 
 
-def _detect(log, frames: np.ndarray, settings: FrontendSettings, cache_dir=None, progress=None) -> tuple[dict, float, dict]:
+def _detect(log, frames: np.ndarray, settings: FrontendSettings, cache_dir=None, progress=None
+            ) -> tuple[dict, float, dict]:
     """Detections {frame: {tag: corners}} of the chosen frames, by the VIO's front end
     (compensation.vio.frontend.detect_log: one detection pipeline, its cache of the whole
     log used when it is there), the frames it could not read left out; and its statistics."""

@@ -14,11 +14,9 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
-from click.testing import CliRunner
 
-from compensation.cli import cli, main
+from compensation.cli import main
 from robots.description import load_robot, save_robot
-from robots.transforms import make_transform
 from test_export import KUKA_Q, trajectory_dir
 
 
@@ -407,7 +405,8 @@ def test_one_row_two_metres_off_is_named(tmp_path, capsys):
 @pytest.mark.parametrize("text, expect", [
     ("q1_deg;q2_deg;q3_deg;q4_deg;q5_deg;q6_deg\n0;-90;90;0;30,5;0\n",
      "row 1: the columns are separated by ';' and the numbers have decimal commas"),
-    ("q1_deg\tq2_deg\tq3_deg\tq4_deg\tq5_deg\tq6_deg\n0\t-90\t90\t0\t30\t0\n", "row 1: the columns are separated by tabs"),
+    ("q1_deg\tq2_deg\tq3_deg\tq4_deg\tq5_deg\tq6_deg\n0\t-90\t90\t0\t30\t0\n",
+     "row 1: the columns are separated by tabs"),
     ("q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg\n0,-90,90,0,30,0\n0,-90,90,0,30,5,0\n",
      "row 3: 7 values for 6 columns: decimal commas?"),
 ])
@@ -511,7 +510,7 @@ def test_gross_tracker_outliers_keep_the_calibration_within_target(tmp_path, cap
     assert err_mm.mean() < 0.1 and err_mm.mean() < 0.1 * nominal_mm.mean(), (err_mm.mean(), nominal_mm.mean())
 
 
-# ------------------------------------------------------------------------------ also: camera and IMU faults in the files
+# ------------------------------------------------------------------------------ also: camera and IMU faults in files
 
 
 @pytest.fixture(scope="module")
