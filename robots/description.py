@@ -133,6 +133,8 @@ def load_robot(name_or_path: str | Path) -> Robot:
             raise DescriptionError(
                 f"{text}: no such file and no bundled robot of that name "
                 f"(bundled: {', '.join(bundled_names())})")
+    from .io import check_complete  # noqa: PLC0415  (io sits beside, imported late to stay light)
+    check_complete(path.parent)  # a model of a run cut short while publishing is not used as if complete
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:

@@ -196,6 +196,8 @@ def test_run_killed_while_publishing_is_refused_by_readers(tmp_path, monkeypatch
                             capsys)
     assert code == 2 and "incomplete result" in error_line(err) and "compensate plan" in error_line(err)
     assert not (tmp_path / "a.src").exists()
+    joints_csv(tmp_path / "j.csv", [[0, -90, 90, 0, 30, 0]])  # its robot.yaml is not taken as a model either
+    assert "incomplete result" in predict_refused(tmp_path, capsys, tmp_path / "j.csv", str(d / "robot.yaml"))
 
 
 
