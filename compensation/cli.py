@@ -73,7 +73,8 @@ def main(argv=None):
     except click.ClickException as exc:
         exc.show()
         sys.exit(exc.exit_code)
-    except (DescriptionError, TableError, UserInputError, FileNotFoundError, KeyError, ValueError) as exc:
+    except (DescriptionError, TableError, UserInputError, KeyError, ValueError, OSError) as exc:
+        # OSError: a disk full or a permission lost during the work (output paths are checked before it)
         if debug:
             raise
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
