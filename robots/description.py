@@ -131,6 +131,8 @@ def bundled_path(name: str) -> Path:
 def load_robot(name_or_path: str | Path) -> Robot:
     """Load a bundled robot by name, or any description / calibrated model YAML by path."""
     data, origin = load_document(name_or_path, bundled_names, bundled_path, DescriptionError, "robot")
+    from robots.io import check_complete  # noqa: PLC0415  (io sits beside, imported late to stay light)
+    check_complete(Path(origin).parent)  # a model of a run cut short while publishing is not used as if complete
     return parse_robot(data, origin)
 
 

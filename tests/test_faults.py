@@ -14,11 +14,9 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
-from click.testing import CliRunner
 
-from compensation.cli import cli, main
+from compensation.cli import main
 from robots.description import load_robot, save_robot
-from robots.transforms import make_transform
 from test_export import KUKA_Q, trajectory_dir
 
 
@@ -199,6 +197,8 @@ def test_run_killed_while_publishing_is_refused_by_readers(tmp_path, monkeypatch
                             capsys)
     assert code == 2 and "incomplete result" in error_line(err) and "compensate plan" in error_line(err)
     assert not (tmp_path / "a.src").exists()
+    joints_csv(tmp_path / "j.csv", [[0, -90, 90, 0, 30, 0]])  # its robot.yaml is not taken as a model either
+    assert "incomplete result" in predict_refused(tmp_path, capsys, tmp_path / "j.csv", str(d / "robot.yaml"))
 
 
 
@@ -408,7 +408,8 @@ def test_one_row_two_metres_off_is_named(tmp_path, capsys):
 @pytest.mark.parametrize("text, expect", [
     ("q1_deg;q2_deg;q3_deg;q4_deg;q5_deg;q6_deg\n0;-90;90;0;30,5;0\n",
      "row 1: the columns are separated by ';' and the numbers have decimal commas"),
-    ("q1_deg\tq2_deg\tq3_deg\tq4_deg\tq5_deg\tq6_deg\n0\t-90\t90\t0\t30\t0\n", "row 1: the columns are separated by tabs"),
+    ("q1_deg\tq2_deg\tq3_deg\tq4_deg\tq5_deg\tq6_deg\n0\t-90\t90\t0\t30\t0\n",
+     "row 1: the columns are separated by tabs"),
     ("q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg\n0,-90,90,0,30,0\n0,-90,90,0,30,5,0\n",
      "row 3: 7 values for 6 columns: decimal commas?"),
 ])
@@ -512,7 +513,7 @@ def test_gross_tracker_outliers_keep_the_calibration_within_target(tmp_path, cap
     assert err_mm.mean() < 0.1 and err_mm.mean() < 0.1 * nominal_mm.mean(), (err_mm.mean(), nominal_mm.mean())
 
 
-# ------------------------------------------------------------------------------ also: camera and IMU faults in the files
+# ------------------------------------------------------------------------------ also: camera and IMU faults in files
 
 
 @pytest.fixture(scope="module")
@@ -566,3 +567,16 @@ def test_fuse_with_an_accelerometer_bias_jump_in_the_file(fusion_log, clean_fusi
     T, _ = fit_rigid_transform(b, a)
     moved = b @ T[:3, :3].T + T[:3, 3]
     assert np.linalg.norm(a - moved, axis=1).max() * 1e3 < 0.03
+
+
+def test_a_folder_holding_another_commands_result_is_refused_untouched(tmp_path, capsys):
+    run = tmp_path / "run"
+    code, _, err = run_main(["simulate", "--robot", "kuka_kr6_r900", "--poses", "6", "--no-camera", "--out", str(run)],
+                            capsys)
+    assert code == 0, err
+    before = sorted(p.name for p in run.iterdir())
+    code, stdout, err = run_main(["attribute", "--model", "kuka_kr6_r900", "--measurements",
+                                  str(run / "measurements.csv"), "--out", str(run)], capsys)
+    assert code == 2
+    assert f"{run}: holds the result of compensate simulate" in error_line(err)
+    assert sorted(p.name for p in run.iterdir()) == before  # the run's files were not replaced or removed

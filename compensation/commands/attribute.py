@@ -56,7 +56,7 @@ def command(model_path, measurements_path, out_dir, nominal_path, orders, backla
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UserInputError(f"--out {out}: exists and is not a directory")
-    check_writable(out, directory=True)
+    check_writable(out, directory=True, command="compensate attribute")
     notes: list[str] = []
     nominal = None if nominal_path else embedded_nominal(robot)
     nominal_ref = nominal_path or (None if nominal is not None else nominal_of(robot))
