@@ -13,8 +13,8 @@ import pytest
 import yaml
 
 from compensation.vio.imu_model import ImuData
-from compensation.vio.camera_residual import (camera_jacobians, camera_residual, huber_cost, huber_weights,
-                                              predicted_image_velocity)
+from compensation.estimation.robust import huber_cost, huber_sqrt_weights
+from compensation.vio.camera_residual import camera_jacobians, camera_residual, predicted_image_velocity
 from compensation.vio.estimator import (FLAG_BITS, VioOptions, compose_preintegrated, flag_names, run_vio, so3_exp,
                                         so3_log)
 from compensation.vio.marginalization import MarginalPrior, schur_complement
@@ -88,7 +88,7 @@ def test_predicted_image_velocity_is_the_derivative_of_the_projection(rng):
 def test_huber_weights_give_the_gradient_of_the_robust_cost(rng):
     r = rng.normal(0, 3, (50, 2))
     k = 2.0
-    w = huber_weights(r, k)
+    w = huber_sqrt_weights(r, k)
     # d rho(|r|^2) / d r = 2 rho' r = 2 w^2 r
     h = 1e-6
     for i in range(2):

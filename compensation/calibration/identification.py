@@ -40,6 +40,7 @@ from typing import Callable
 import numpy as np
 import scipy.linalg
 
+from compensation.estimation.robust import robust_scale, robust_weight
 from robots.description import Robot
 from robots.error_model import ARCSEC, GEAR_TERMS, ErrorTerms, backlash_offset, error_terms_of, gear_basis, \
     gravity_torques, with_error_terms
@@ -591,21 +592,9 @@ class Fit:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
 
 
-CHI3_MEDIAN = 1.5382  # median of the chi distribution with 3 degrees of freedom
-
-
-def _robust_weights(z: np.ndarray, loss: str, k: float) -> np.ndarray:
-    if loss == "linear":
-        return np.ones_like(z)
-    if loss == "cauchy":
-        return 1.0 / (1.0 + (z / k) ** 2)
-    return np.where(z <= k, 1.0, k / np.maximum(z, 1e-300))
-
-
 def _robust_scale(u: np.ndarray, mask: np.ndarray) -> float:
-    """Per-axis robust sigma multiplier from the normalised residual norms (chi_3 under the model)."""
-    values = u[mask] if np.any(mask) else u
-    return max(float(np.median(values)) / CHI3_MEDIAN, 1e-9)
+    """Per-axis robust sigma multiplier from the normalised position residual norms (chi_3)."""
+    return robust_scale(u, 3, mask)
 
 
 def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray, *,
@@ -637,7 +626,7 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
         for _ in range(iterations):
             counters["iterations"] += 1
             u = np.linalg.norm(e, axis=1) / sigma
-            w = base_w * _robust_weights(u / _robust_scale(u, active), loss, loss_scale) if robust_on else base_w.copy()
+            w = base_w * robust_weight(u / _robust_scale(u, active), loss, loss_scale) if robust_on else base_w.copy()
             w[~active] = 0.0
             A = _weighted_matrix(J, w)
             b = (np.sqrt(w)[:, None] * e).reshape(-1)

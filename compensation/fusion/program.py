@@ -76,6 +76,7 @@ from robots.transforms import invert_transform, matrix_to_rotvec, rotvec_to_matr
 from compensation.calibration.identification import (DEG, LAYERS, Measurements, ModelState, Param,
                                                      analyse_identifiability, apply_step, calibrated_robot,
                                                      candidate_parameters, error_statistics, initial_state)
+from compensation.estimation.robust import huber_weight, robust_scale
 
 # a-priori sizes (1 sigma) of the parameters, REFERENCE_CELL.md and data sheets
 PRIOR_SIGMA = {
@@ -97,7 +98,6 @@ BOUNDS = {
     "compliance": (0.0, 1e-5), "gear": (-5 * 60 * ARCSEC, 5 * 60 * ARCSEC), "backlash": (0.0, 0.05 * DEG),
     "time": (-0.05, 0.05), "handeye_length": (-0.05, 0.05),
 }
-CHI6_MEDIAN = 2.3126  # median of the chi distribution with 6 degrees of freedom
 
 
 class FusionError(ValueError):
@@ -549,13 +549,13 @@ def solve_program(problem: FusionProblem, state: FusionState, *, max_iterations:
 
     groups = [g for g in (~problem.obs.moving, problem.obs.moving) if g.any()]
 
-    def robust_scale(d, mask):
+    def scale_by_kind(d, mask):
         """Per observation: the robust sigma multiplier of its kind (stops, moving frames), which
         carry different floors."""
         out = np.ones(N)
         for g in groups:
             m = g & mask
-            out[g] = max(float(np.median(d[m])) / CHI6_MEDIAN, 1e-9) if m.any() else 1.0
+            out[g] = robust_scale(d[m], 6) if m.any() else 1.0
         return out
 
     def cost_of(r, W, w, dev):
@@ -570,8 +570,8 @@ def solve_program(problem: FusionProblem, state: FusionState, *, max_iterations:
             counters["iterations"] += 1
             d = _mahalanobis(r, W)
             if robust_on:
-                z = d / robust_scale(d, active)
-                w = np.where(z <= huber, 1.0, huber / np.maximum(z, 1e-300))
+                z = d / scale_by_kind(d, active)
+                w = huber_weight(z, huber)
             else:
                 w = np.ones(N)
             w = np.where(active, w, 0.0)
@@ -620,7 +620,7 @@ def solve_program(problem: FusionProblem, state: FusionState, *, max_iterations:
         if not robust:
             break
         d = _mahalanobis(r, W)
-        new = (d / robust_scale(d, mask) > outlier_threshold) & active
+        new = (d / scale_by_kind(d, mask) > outlier_threshold) & active
         if np.array_equal(new, outliers):
             break
         outliers = new
@@ -637,7 +637,7 @@ def solve_program(problem: FusionProblem, state: FusionState, *, max_iterations:
     except np.linalg.LinAlgError:
         cov_s = np.linalg.pinv(H / np.outer(cn, cn))
     cov = max(vf, 1.0) * cov_s / np.outer(cn, cn)
-    scale = robust_scale(d, inlier)
+    scale = scale_by_kind(d, inlier)
     dev = problem.prior(state)
     return SolveResult(state, params, r, d / scale, outliers, cov, vf, counters["iterations"],
                        time.perf_counter() - started, step_prog.name,
@@ -1428,8 +1428,8 @@ def level_from_imu(inputs: FusionInputs, obs: PoseObservations, stop_ranges: np.
             sw = np.repeat(np.sqrt(w), 3)
             x, *_ = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)
             e = np.linalg.norm((A @ x - y).reshape(-1, 3), axis=1)
-            scale = max(np.median(e) / 1.5382, 1e-6)
-            w_new = np.where(e / scale <= 3.0, 1.0, 3.0 * scale / np.maximum(e, 1e-12))
+            scale = robust_scale(e, 3, floor=1e-6)  # accelerometer residuals: 3-vectors
+            w_new = huber_weight(e, 3.0 * scale)
             if np.allclose(w_new, w):
                 break
             w = w_new
@@ -1597,7 +1597,7 @@ def fused_trajectory(calib: CameraCalibration, inputs: FusionInputs, traj: Joint
         if m.sum() < 5:
             continue
         d = _mahalanobis(pose_residual(T_c[m], T_m[m]), np.linalg.inv(cov_c[m] + cov_m[m]))
-        k = max(float(np.median(d)) / CHI6_MEDIAN, 1.0)
+        k = robust_scale(d, 6, floor=1.0)
         cov_c[m] *= k * k
         scales[name] = k
         bad = np.zeros(N, bool)

@@ -24,9 +24,9 @@ p <- p + d_p, R <- R Exp(d_theta), p_bc <- p_bc + d_pbc, R_bc <- R_bc Exp(d_phi)
 td <- td + d_td, P_w <- P_w + d_P.
 
 Robust weighting: Huber on |r| with threshold k (whitened units, i.e. multiples of
-sigma_px): rho(s) = s for s = |r|^2 <= k^2, 2 k sqrt(s) - k^2 above. ``huber_weights``
-gives sqrt(rho'(s)), the factor residual and Jacobian rows are scaled by (IRLS without
-the second-order term, like Ceres's robustified Gauss-Newton).
+sigma_px): rho(s) = s for s = |r|^2 <= k^2, 2 k sqrt(s) - k^2 above, from
+``compensation.estimation.robust`` (``huber_sqrt_weights`` gives sqrt(rho'(s)), the factor
+residual and Jacobian rows are scaled by; ``huber_cost`` gives rho).
 
 Every function is vectorised over observations (leading dimension n); no Python loop.
 """
@@ -92,23 +92,6 @@ def camera_jacobians(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info) -> Ca
     ext[:, :, 3:] = np.cross(A, P_c[:, None, :])            # d P_c / d phi = [P_c]x
     J_td = np.einsum("nij,nj->ni", S, vel)
     return CameraJacobians(r, pose, ext, J_td, J_point, Z)
-
-
-def huber_weights(r: np.ndarray, k: float) -> np.ndarray:
-    """sqrt(rho'(|r|^2)) of whitened residuals r (n, 2): 1 inside k, sqrt(k / |r|) beyond."""
-    s = np.linalg.norm(r, axis=-1)
-    if not np.isfinite(k) or k <= 0:
-        return np.ones_like(s)
-    return np.where(s > k, np.sqrt(k / np.maximum(s, 1e-300)), 1.0)
-
-
-def huber_cost(r: np.ndarray, k: float) -> np.ndarray:
-    """rho(|r|^2) per observation (n,): the robust cost that ``huber_weights`` minimises."""
-    s2 = np.sum(r * r, axis=-1)
-    if not np.isfinite(k) or k <= 0:
-        return s2
-    s = np.sqrt(s2)
-    return np.where(s > k, 2.0 * k * s - k * k, s2)
 
 
 def predicted_image_velocity(p, R, v, omega_b, p_bc, R_bc, P_w) -> np.ndarray:

@@ -88,8 +88,8 @@ import cv2
 import numpy as np
 import scipy.linalg
 
-from compensation.vio.camera_residual import camera_jacobians, camera_residual, huber_cost, huber_weights, \
-    predicted_image_velocity
+from compensation.estimation.robust import huber_cost, huber_sqrt_weights
+from compensation.vio.camera_residual import camera_jacobians, camera_residual, predicted_image_velocity
 from compensation.vision.frontend import FrameObservations, FrontendOptions, board_corners, detect_log, observations
 from compensation.vio.imu_residual import ImuState, imu_sqrt_information, whitened
 from compensation.vio.marginalization import MarginalPrior, schur_complement
@@ -818,7 +818,7 @@ class _Window:
                              np.concatenate([f.kvel for f in fr]), np.repeat([f.td_ref for f in fr], counts),
                              np.concatenate([f.kS for f in fr]))
         k = o.huber_threshold
-        w = huber_weights(J.r, k)
+        w = huber_sqrt_weights(J.r, k)
         cost = huber_cost(J.r, k)
         A = np.concatenate([J.pose, J.td[:, :, None]], axis=2) * w[:, None, None]
         r = J.r * w[:, None]
@@ -893,7 +893,7 @@ class _Window:
         p_wc, R_wc = self.camera_poses(s)
         J = camera_jacobians(p_wc, R_wc, np.zeros(3), np.eye(3), self.td, *args)
         k = self.o.huber_threshold
-        w = huber_weights(J.r, k)
+        w = huber_sqrt_weights(J.r, k)
         Jc = np.concatenate([J.pose, J.td[:, :, None]], axis=2) @ self.camera_map(R_wc)   # (n, 2, 13)
         A = np.concatenate([Jc, J.point], axis=2) * w[:, None, None]
         g0 = self.g0

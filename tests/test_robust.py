@@ -1,0 +1,42 @@
+import numpy as np
+import pytest
+from scipy.stats import chi
+
+from compensation.estimation.robust import (CHI_MEDIAN, huber_sqrt_weights, huber_weight, robust_scale,
+                                            robust_weight)
+
+
+def test_chi_medians_are_the_chi_distributions_medians():
+    for dof, value in CHI_MEDIAN.items():
+        assert abs(value - chi(dof).median()) < 1e-4
+
+
+def test_robust_scale_of_whitened_vectors_is_one(rng):
+    for dof in (1, 3, 6):
+        norms = np.linalg.norm(rng.normal(size=(200000, dof)), axis=1)
+        assert abs(robust_scale(norms, dof) - 1.0) < 0.01
+    # one dimension: the MAD scale
+    x = rng.normal(0.0, 2.0, 1001)
+    assert np.isclose(robust_scale(np.abs(x), 1), 1.4826 * np.median(np.abs(x)))
+
+
+def test_robust_scale_takes_the_mask_and_falls_back_to_all():
+    u = np.array([1.0, 2.0, 3.0, 100.0])
+    assert robust_scale(u, 3, np.array([True, True, True, False])) == 2.0 / CHI_MEDIAN[3]
+    assert robust_scale(u, 3, np.zeros(4, bool)) == robust_scale(u, 3)
+    assert robust_scale(np.zeros(3), 3, floor=1e-6) == 1e-6
+
+
+def test_huber_sqrt_weights_are_the_root_of_the_irls_weights(rng):
+    r = rng.normal(0, 3, (50, 2))
+    assert np.allclose(huber_sqrt_weights(r, 2.0) ** 2, huber_weight(np.linalg.norm(r, axis=1), 2.0))
+    assert np.all(huber_sqrt_weights(r, np.inf) == 1.0)
+
+
+def test_robust_weight_knows_its_losses():
+    z = np.array([0.5, 3.0, 6.0])
+    assert np.array_equal(robust_weight(z, "huber", 3.0), [1.0, 1.0, 0.5])
+    assert np.allclose(robust_weight(z, "cauchy", 3.0), 1.0 / (1.0 + (z / 3.0) ** 2))
+    assert np.array_equal(robust_weight(z, "linear", 3.0), np.ones(3))
+    with pytest.raises(ValueError, match="unknown robust loss"):
+        robust_weight(z, "tukey", 3.0)
