@@ -45,7 +45,7 @@ corner in consecutive frames, which is correlated with the corner's own noise an
 td towards half a frame period (measured: td drifting by 5 ms a frame at rest).
 
 Initialisation (no hand-given pose): the first frame that sees enough tags of a known
-board gives the camera pose by PnP (cv2.solvePnP, SQPnP then iterative refinement, on the
+board gives the camera pose by PnP (vision.pnp.solve_pnp, SQPnP then iterative refinement, on the
 known world corners) and, through the extrinsic prior, the body pose in the board (world)
 frame. Static start (gyro and accelerometer quiet over ``init_static_s``): gyro bias = mean
 gyro, accelerometer bias = mean specific force minus gravity in the body frame, v = 0.
@@ -84,13 +84,13 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
-import cv2
 import numpy as np
 import scipy.linalg
 
 from compensation.estimation.robust import huber_cost, huber_sqrt_weights
 from compensation.vio.camera_residual import camera_jacobians, camera_residual, predicted_image_velocity
 from compensation.vision.frontend import FrameObservations, FrontendOptions, board_corners, detect_log, observations
+from compensation.vision.pnp import solve_pnp
 from compensation.vio.imu_residual import ImuState, imu_sqrt_information, whitened
 from compensation.vio.marginalization import MarginalPrior, schur_complement
 from compensation.vio.preintegration import ImuNoise, Preintegrated, preintegrate_intervals
@@ -305,17 +305,7 @@ def _pnp(obs: FrameObservations) -> np.ndarray | None:
     m = obs.known
     if m.sum() < 8:
         return None
-    P = obs.P_w[m].astype(np.float64).reshape(-1, 1, 3)
-    z = obs.z[m].astype(np.float64).reshape(-1, 1, 2)
-    K = np.eye(3)
-    ok, rvec, tvec = cv2.solvePnP(P, z, K, None, flags=cv2.SOLVEPNP_SQPNP)
-    if not ok:
-        return None
-    ok, rvec, tvec = cv2.solvePnP(P, z, K, None, rvec, tvec, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok:
-        return None
-    R_cw, _ = cv2.Rodrigues(rvec)
-    return invert_transform(make_transform(R_cw, tvec.ravel()))
+    return solve_pnp(obs.P_w[m], obs.z[m], np.eye(3), None, refine="iterative")
 
 
 @dataclass

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from compensation.vision.pnp import solve_pnp
 from robots.transforms import invert_transform, make_transform, matrix_to_rotvec, rotvec_to_matrix, skew
 
 INIT_METHODS = {
@@ -134,25 +135,15 @@ def pose_jacobian(camera, T_world_cam: np.ndarray, P: np.ndarray, h: float = 1e-
 def board_pose(camera, detections: dict, boards, sigma_px: float | None = None, min_tags: int = 1,
                guess: np.ndarray | None = None) -> BoardPose | None:
     """The camera pose T_world_cam of one frame by PnP on every detected tag corner of the
-    known boards (cv2.solvePnP SQPnP, then Levenberg-Marquardt), with its covariance
+    known boards (compensation.vision.pnp.solve_pnp: SQPnP, then Levenberg-Marquardt), with its covariance
     sigma_px^2 (J^T J)^-1 (sigma_px: given, or from the residuals). None with fewer than
     min_tags tags."""
     P, px, n_tags = tag_correspondences(detections, boards)
     if n_tags < max(1, min_tags) or len(P) < 4:
         return None
-    if guess is not None:
-        T_cw = invert_transform(guess)
-        rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
-        tvec = T_cw[:3, 3].reshape(3, 1).copy()
-        ok = True
-    else:
-        ok, rvec, tvec = cv2.solvePnP(P, px, camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
-    if not ok:
+    T = solve_pnp(P, px, camera.K, camera.dist, guess=guess)
+    if T is None:
         return None
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-    rvec, tvec = cv2.solvePnPRefineLM(P, px, camera.K, camera.dist, rvec, tvec, crit)
-    T_cw = make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
-    T = invert_transform(T_cw)
     r = (px - _project(camera, T, P)).ravel()
     rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2.0))
     J = pose_jacobian(camera, T, P)
