@@ -11,9 +11,10 @@ import pandas as pd
 import pytest
 
 from compensation.cli import main
-from compensation.studies.table1 import (TABLE_COLUMNS, Table1Options, average_stops, moves_frame, rest_intervals,
+from compensation.studies.table1 import (TABLE_COLUMNS, Table1Options, average_stops, moves_frame,
                                          run_study, stop_windows, table1_scenario, table_frame)
 from robots.transforms import make_transform, rotvec_to_matrix
+from trajectories.stops import find_stops
 
 HAS_VIO = importlib.util.find_spec("compensation.vio.estimator") is not None
 
@@ -28,9 +29,9 @@ def _stream():
     return 10_000_000_000 + np.round(t * 1e9).astype(np.int64), q
 
 
-def test_rest_intervals_and_stop_windows():
+def test_stops_and_stop_windows():
     stamps, q = _stream()
-    rests = (rest_intervals(stamps, q) - stamps[0]) * 1e-9
+    rests = (find_stops(stamps, q) - stamps[0]) * 1e-9
     assert len(rests) == 3
     assert np.allclose(rests[:, 0], [0.0, 1.2, 2.4], atol=0.005) and np.allclose(rests[:, 1], [1.0, 2.2, 2.996], atol=0.005)
     meas = stamps[0] + np.round(np.array([0.5, 1.95, 2.7]) * 1e9).astype(np.int64)

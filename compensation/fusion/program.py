@@ -72,6 +72,7 @@ from robots.description import Robot
 from robots.error_model import ARCSEC, gravity_torques
 from robots.kinematics import geometric_jacobian, identification_jacobian, link_frames
 from robots.transforms import invert_transform, matrix_to_rotvec, rotvec_to_matrix
+from trajectories.stops import find_stops as stops_of_stream
 
 from compensation.calibration.identification import (DEG, LAYERS, Measurements, ModelState, Param,
                                                      analyse_identifiability, apply_step, calibrated_robot,
@@ -999,22 +1000,9 @@ class FusionInputs:
 def find_stops(t: np.ndarray, q: np.ndarray, min_stop_s: float = 0.25, counts: float = 1.5,
                resolution: float = 6e-6) -> np.ndarray:
     """(S, 2) start and end times of the intervals where no joint moves (the encoders hold
-    within `counts` counts) for at least min_stop_s."""
-    still = np.all(np.abs(np.diff(q, axis=0)) <= counts * resolution, axis=1)
-    out = []
-    k = 0
-    n = len(still)
-    while k < n:
-        if not still[k]:
-            k += 1
-            continue
-        j = k
-        while j < n and still[j]:
-            j += 1
-        if t[j] - t[k] >= min_stop_s:
-            out.append((t[k], t[j]))
-        k = j
-    return np.array(out).reshape(-1, 2)
+    within `counts` counts) for at least min_stop_s: trajectories.stops.find_stops with the
+    encoders' tolerance."""
+    return stops_of_stream(t, q, counts * resolution, min_stop_s)
 
 
 def select_frames(t_frames: np.ndarray, stops: np.ndarray, settings: FrontendSettings) -> tuple[dict, np.ndarray]:

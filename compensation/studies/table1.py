@@ -62,6 +62,7 @@ import pandas as pd
 
 from robots.io import atomic_write_csv, atomic_write_text
 from robots.transforms import invert_transform
+from trajectories.stops import find_stops, stop_index
 
 RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "table1.json"
 SCENARIO = "paper_table1"
@@ -120,24 +121,16 @@ def _capture(options: Table1Options) -> str:
 # stops
 
 
-def rest_intervals(stamps_ns: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """(K, 2) int64 [first, last] stamps of the runs of samples where no joint moves (the
-    encoder counts do not change from one sample to the next)."""
-    still = np.all(np.diff(q, axis=0) == 0.0, axis=1)  # sample i -> i+1 unchanged
-    edges = np.diff(np.concatenate([[0], still.astype(np.int8), [0]]))
-    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]  # ends: index of the last still step + 1
-    return np.stack([stamps_ns[starts], stamps_ns[ends]], axis=1).astype(np.int64)
-
-
 def stop_windows(joint_stamps_ns: np.ndarray, q: np.ndarray, measurement_ns: np.ndarray, margin_s: float = 0.05,
                  half_window_s: float = 0.25) -> np.ndarray:
     """(M, 2) int64 stamps [start, end] of each measurement's averaging window: the rest
-    (still encoders) that contains the measurement, less margin_s at both ends, within
-    +-half_window_s of the measurement. A measurement outside any rest is an error."""
-    rests = rest_intervals(np.asarray(joint_stamps_ns, dtype=np.int64), np.asarray(q, dtype=float))
+    (trajectories.stops.find_stops: still encoders) that contains the measurement, less
+    margin_s at both ends, within +-half_window_s of the measurement. A measurement outside
+    any rest is an error."""
+    rests = find_stops(np.asarray(joint_stamps_ns, dtype=np.int64), q)  # the encoder counts do not change
     m = np.asarray(measurement_ns, dtype=np.int64)
-    k = np.searchsorted(rests[:, 0], m, side="right") - 1
-    ok = (k >= 0) & (m <= rests[np.clip(k, 0, None), 1])
+    k = stop_index(m, rests)
+    ok = k >= 0
     if not np.all(ok):
         i = int(np.nonzero(~ok)[0][0])
         raise ValueError(f"tracker measurement {i + 1} (stamp {m[i]}) is not taken while the robot is at rest")

@@ -32,6 +32,7 @@ from scipy.optimize import least_squares
 
 from compensation.vision.pnp import solve_pnp
 from robots.transforms import invert_transform, make_transform, matrix_to_rotvec, rotvec_to_matrix, skew
+from trajectories.stops import find_stops, stop_index
 
 INIT_METHODS = {
     "tsai": cv2.CALIB_HAND_EYE_TSAI,
@@ -173,6 +174,23 @@ def joints_at(stream, stamps_ns: np.ndarray) -> np.ndarray:
     x = (np.asarray(stamps_ns, dtype=np.int64) - s[0]).astype(float)
     xs = (s - s[0]).astype(float)
     return np.stack([np.interp(x, xs, stream.q[:, j]) for j in range(stream.q.shape[1])], axis=1)
+
+
+def frames_at_rest(stream, stamps_ns: np.ndarray) -> np.ndarray:
+    """(M,) bool: the frames at stamps_ns whose neighbours before and after both fall in one
+    stop of the encoders.JointStream (trajectories.stops.find_stops: the counts do not change),
+    so the flange interpolated at the frame stands still whatever the camera's clock offset."""
+    s = np.asarray(stream.stamp_ns, dtype=np.int64)
+    stops = find_stops(s, stream.q).astype(float)
+    # joints_at holds the first and last samples beyond the stream's ends: still there too
+    head = [] if len(stops) and stops[0, 0] == s[0] else [[-np.inf, s[0]]]
+    tail = [] if len(stops) and stops[-1, 1] == s[-1] else [[s[-1], np.inf]]
+    stops = np.concatenate([np.reshape(head, (-1, 2)), stops, np.reshape(tail, (-1, 2))])
+    stops[0, 0], stops[-1, 1] = -np.inf, np.inf
+    k = stop_index(np.asarray(stamps_ns, dtype=np.int64), stops)
+    still = np.zeros(len(k), bool)
+    still[1:-1] = (k[:-2] >= 0) & (k[:-2] == k[2:])
+    return still
 
 
 # ------------------------------------------------------------------------------------
@@ -390,11 +408,7 @@ def hand_eye_from_log(log, robot, boards=None, frames=None, sigma_flange=None, m
         raise ValueError(f"{log.root}: the log has no joints stream (joints/data.csv): no flange poses")
     boards = boards if boards is not None else log.boards
     if frames is None:
-        n = len(log.image_paths)
-        q = joints_at(log.joints, log.cam_stamps_ns)
-        still = np.zeros(n, bool)
-        still[1:-1] = (np.abs(q[2:] - q[:-2]).max(axis=1) == 0.0)
-        idx = np.nonzero(still)[0]
+        idx = np.nonzero(frames_at_rest(log.joints, log.cam_stamps_ns))[0]
         frames = idx[np.unique(np.linspace(0, len(idx) - 1, min(len(idx), max_frames)).round().astype(int))] \
             if len(idx) else np.zeros(0, int)
     T_cam, covs, used = [], [], []
