@@ -50,7 +50,7 @@ from compensation.calibration.identification import (CalibrationOptions, Measure
 from compensation.cell.tracker import TrackerModel  # noqa: E402
 from robots import load_robot  # noqa: E402
 from robots.transforms import xyz_rpy_to_transform  # noqa: E402
-from robots.error_model import backlash_state  # noqa: E402
+from robots.error_model import backlash_sequence  # noqa: E402
 from compensation.cell.true_robot import draw_true_robot, with_tool  # noqa: E402
 
 TARGET_S = 0.5
@@ -72,11 +72,7 @@ def make_problem(n_poses: int, seed: int):
     rng = np.random.default_rng(seed)
     lo, hi = np.maximum(nominal.q_min + 0.09, -np.pi), np.minimum(nominal.q_max - 0.09, np.pi)
     q = rng.uniform(lo, hi, size=(n_poses, 6))
-    states = np.empty_like(q)
-    state, previous = np.ones(6), q[0]
-    for k in range(n_poses):
-        state = backlash_state(previous, q[k], state, true.backlash)
-        states[k], previous = state, q[k]
+    states = backlash_sequence(q, true.backlash)
     p_true = true.tool_position(q, states, displacement=true.draw_displacements(n_poses, rng))
     return nominal, Measurements(q, TrackerModel().measure(p_true, rng))
 

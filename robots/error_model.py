@@ -315,3 +315,51 @@ def backlash_state(q_from: np.ndarray, q_to: np.ndarray, state_from: np.ndarray,
     smooth = u * u * u * (10.0 - 15.0 * u + 6.0 * u * u)
     s = np.where((d != 0) & (L > 0), s0 + (d - s0) * smooth, s0)
     return np.where(width > 0, np.clip(s, -1.0, 1.0), 0.0)
+
+
+def backlash_sequence(q: np.ndarray, width: np.ndarray, initial: np.ndarray | None = None,
+                      take_up: float = BACKLASH_TAKE_UP) -> np.ndarray:
+    """(N, n) backlash state at each row of q (N, n) when the rows are run in order: the
+    play operator ``backlash_state`` applied from row to row, starting from ``initial``
+    (default: every joint has last moved in +) and no move into the first row.
+
+    The same numbers as the loop over the rows, faster: from a full state (+-1) a row that
+    does not move, moves the way the state points, or reverses by at least the take-up
+    (take_up x width) ends exactly at the sign of its motion, so such stretches are the
+    forward-filled signs of the moves. Only the rows after a shorter reversal, until the
+    state is full again, go through backlash_state one at a time."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    width = np.asarray(width, dtype=float)
+    N, n = q.shape
+    out = np.empty_like(q)
+    if N == 0:
+        return out
+    state = np.ones(n) if initial is None else np.asarray(initial, dtype=float)
+    step = np.diff(q, axis=0, prepend=q[:1])
+    sign = np.sign(step)
+    has = np.broadcast_to(width > 0, (n,))
+    # the comparison backlash_state makes for a full reversal: L = take_up x |d - s0| x width / 2
+    full_reversal = np.abs(step) >= take_up * 2.0 * 0.5 * width
+    out[0] = state = backlash_state(q[0], q[0], state, width, take_up)
+    k, span = 1, 32  # span: rows looked at in one go; doubles while the stretch goes on
+    while k < N:
+        d = sign[k]
+        if np.all((np.abs(state) == 1.0) & ((d == 0) | (d == state) | full_reversal[k]) | ~has):
+            end = min(N, k + span)
+            d = sign[k:end]
+            rows = np.where(d != 0, np.arange(k, end)[:, None], -1)
+            last = np.maximum.accumulate(rows, axis=0)  # the last row that moved each joint
+            filled = np.where(last >= 0, sign[np.maximum(last, 0), np.arange(n)], state)
+            before = np.concatenate([state[None], filled[:-1]])
+            exact = (d == 0) | (d == before) | full_reversal[k:end] | ~has
+            bad = np.nonzero(~np.all(exact, axis=1))[0]
+            stop = k + (int(bad[0]) if len(bad) else end - k)
+            span = 32 if len(bad) else min(2 * span, 4096)
+            if stop > k:
+                out[k:stop] = np.where(has, filled[:stop - k], 0.0)
+                state = out[stop - 1]
+                k = stop
+                continue
+        out[k] = state = backlash_state(q[k - 1], q[k], state, width, take_up)
+        k += 1
+    return out

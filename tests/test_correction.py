@@ -39,12 +39,8 @@ def cell():
 
 def true_states(true, q):
     """The true robot's backlash states along the commands run in order (its own play model)."""
-    from robots.error_model import backlash_state
-    out, state, prev = np.empty_like(q), np.ones(q.shape[1]), q[0]
-    for k in range(len(q)):
-        state = backlash_state(prev, q[k], state, true.backlash)
-        out[k], prev = state, q[k]
-    return out
+    from robots.error_model import backlash_sequence
+    return backlash_sequence(q, true.backlash)
 
 
 def true_errors(true, q, desired, seed):

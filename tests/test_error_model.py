@@ -118,3 +118,23 @@ def test_predict_command_applies_backlash_from_the_row_order(kr6, tmp_path):
                               "--out", str(tmp_path / "p.csv")])
     assert res.exit_code == 0 and "no backlash" in res.output
     assert "row order" in runner.invoke(cli, ["predict", "--help"]).output
+
+
+def test_backlash_sequence_is_the_play_operator_row_by_row(rng):
+    from robots.error_model import backlash_sequence, backlash_state
+    width = np.array([1e-4, 2e-4, 0.0, 1.5e-4, 3e-4, 1e-4])
+    for trial in range(40):
+        n_rows = int(rng.integers(1, 300))
+        if trial % 3 == 0:  # long moves: every row ends at its sign
+            q = rng.uniform(-3, 3, (n_rows, 6))
+        elif trial % 3 == 1:  # moves about the take-up: short reversals leave fractions
+            q = np.cumsum(rng.normal(0, 3e-4, (n_rows, 6)), axis=0)
+        else:  # quantised, with joints that often stand still
+            q = np.round(np.cumsum(rng.normal(0, 5e-4, (n_rows, 6)) * (rng.random((n_rows, 6)) < 0.5), axis=0) / 1e-4) * 1e-4
+        initial = None if trial % 2 else rng.uniform(-1, 1, 6)
+        expected = np.empty_like(q)
+        state, prev = (np.ones(6) if initial is None else initial), q[0]
+        for k in range(n_rows):
+            state = backlash_state(prev, q[k], state, width)
+            expected[k], prev = state, q[k]
+        assert np.array_equal(backlash_sequence(q, width, initial), expected)

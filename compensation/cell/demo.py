@@ -60,12 +60,8 @@ def _derived_scenario(name: str, out: Path, every: int, limit: int | None, captu
 
 
 def _true_states(true, q):
-    from robots.error_model import backlash_state  # noqa: PLC0415
-    out, state, prev = np.empty_like(q), np.ones(q.shape[1]), q[0]
-    for k in range(len(q)):
-        state = backlash_state(prev, q[k], state, true.backlash)
-        out[k], prev = state, q[k]
-    return out
+    from robots.error_model import backlash_sequence  # noqa: PLC0415
+    return backlash_sequence(q, true.backlash)
 
 
 def drilling_errors(model, nominal, true, job_name: str, progress) -> dict:

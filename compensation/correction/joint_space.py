@@ -42,7 +42,7 @@ import numpy as np
 
 from robots.description import Robot
 from robots.error_model import _gravity_torques, effective_angles, error_terms_of, gravity_torques, \
-    last_move_directions, tool_pose_with_errors
+    backlash_sequence, last_move_directions, tool_pose_with_errors
 from robots.kinematics import _cos_sin, _pose_and_jacobian, _pose_residual, _residual_and_jacobian, _soa_poses, \
     _tool_residual, geometric_jacobian, inverse_kinematics, tool_pose
 from robots.transforms import make_transform, rotation_error, rotvec_to_matrix
@@ -103,26 +103,6 @@ def backlash_widths(model: Robot) -> np.ndarray:
 
 # (N, n) +1/-1: the sign each joint last moved when the rows are run in order
 directions_in_order = last_move_directions
-
-
-def backlash_sequence(q: np.ndarray, widths: np.ndarray, initial: np.ndarray | None = None) -> np.ndarray:
-    """(N, n) backlash state at each row when the rows are run in order, by the play model
-    of compensation.cell.true_robot.backlash_state (the one home of the backlash model): +1 after a
-    move in + longer than the take-up, -1 after one in -, in between after a short
-    reversal. Before the first row every joint is taken to have moved in +. A loop over
-    the rows (about 10 us a row): the slow part of a correction with backlash."""
-    from robots.error_model import backlash_state  # noqa: PLC0415
-
-    q = np.atleast_2d(np.asarray(q, dtype=float))
-    widths = np.asarray(widths, dtype=float)
-    out = np.empty_like(q)
-    state = np.ones(q.shape[1]) if initial is None else np.asarray(initial, dtype=float).copy()
-    prev = q[0]
-    for k in range(q.shape[0]):
-        state = backlash_state(prev, q[k], state, widths)
-        out[k] = state
-        prev = q[k]
-    return out
 
 
 class CalibratedModel:
