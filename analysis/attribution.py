@@ -30,8 +30,9 @@ so a fit to measured residuals and the attribution of a known truth are comparab
 
 Redundant parameters (theta_offset_1 versus a base rotation, joint 6 versus the tool
 offset when the tool point lies on axis 6, ...) cannot be told apart by any measurement.
-``identifiable_columns`` picks one set by a fixed preference: base, then tool, then the
-joints' a, alpha, d, theta_offset in joint order, then the Hayati betas;
+``identifiable_columns`` (robots.identifiability) picks one set by a fixed preference:
+base, then tool, then the joints' a, alpha, d, theta_offset in joint order, then the
+Hayati betas;
 ``attribute(..., canonical=True)`` re-expresses a geometric deviation in that set, so
 that both analyses put an unobservable difference in the same group.
 """
@@ -44,12 +45,12 @@ import pandas as pd
 
 from robots.description import Robot
 from robots.error_model import ARCSEC, error_terms_of, gravity_torques, predict_poses
+from robots.identifiability import identifiable_columns
 from robots.kinematics import JOINT_PARAMETERS, geometric_jacobian, identification_jacobian, parameter_names
 from robots.transforms import fit_rigid_transform, matrix_to_rotvec
 
 MM = 1e3
 GEOMETRY_MODES = ("full", "offsets", "none")
-_ZERO_COLUMN = 1e-9  # m per unit parameter, RMS over poses: a column this small is not observable
 
 
 @dataclass(frozen=True)
@@ -163,32 +164,6 @@ def sensitivity_columns(robot: Robot, q: np.ndarray, *, geometry: str = "full", 
                         joint=i + 1) for i in range(n)]
     A = np.concatenate(blocks, axis=2) if blocks else np.zeros((N, 3, 0))
     return A, cols
-
-
-def identifiable_columns(A: np.ndarray, tol: float = 1e-3) -> np.ndarray:
-    """Which columns of A (N, 3, p) or (m, p) can be told apart, kept greedily in column order.
-
-    A column is dropped when it is (numerically) zero, or when the part of it that the
-    columns kept before it cannot explain is smaller than ``tol`` times its norm (the sine
-    of its angle to their span). Columns come in preference order, so the first of a
-    redundant pair is kept.
-    """
-    A2 = A.reshape(-1, A.shape[-1])
-    m, p = A2.shape
-    kept = np.zeros(p, dtype=bool)
-    basis = np.zeros((m, 0))
-    norms = np.linalg.norm(A2, axis=0)
-    for j in range(p):
-        if norms[j] <= _ZERO_COLUMN * np.sqrt(m):
-            continue
-        v = A2[:, j] / norms[j]
-        for _ in range(2):  # Gram-Schmidt twice for numerical orthogonality
-            v = v - basis @ (basis.T @ v)
-        r = np.linalg.norm(v)
-        if r >= tol:
-            kept[j] = True
-            basis = np.column_stack([basis, v / r])
-    return kept
 
 
 def variance_shares(contributions: dict[str, np.ndarray], total: np.ndarray | None = None) -> dict[str, float]:

@@ -44,12 +44,13 @@ from scipy import stats as st
 from robots.description import Robot
 from robots.error_model import ARCSEC, gravity_torques
 from robots.error_model import last_move_directions  # noqa: F401  (its old home; tests import it from here)
+from robots.identifiability import identifiable_columns
 from robots.kinematics import geometric_jacobian
 
 from robots.transforms import fit_rigid_transform
 
-from analysis.attribution import (MM, Column, contributions_by, error_stats_mm, identifiable_columns,
-                                  joint_position_jacobian, sensitivity_columns, variance_shares)
+from analysis.attribution import (MM, Column, contributions_by, error_stats_mm, joint_position_jacobian,
+                                  sensitivity_columns, variance_shares)
 
 ORDER_WORDS = {1: "once per revolution", 2: "twice per revolution", 3: "three times per revolution",
                4: "four times per revolution"}

@@ -5,8 +5,8 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
-from analysis.attribution import attribute, identifiable_columns, sensitivity_columns, variance_shares, \
-    workspace_sample
+from analysis.attribution import attribute, sensitivity_columns, variance_shares, workspace_sample
+from robots.identifiability import identifiable_columns
 from analysis.hotspots import grid_hotspots, influential_joints, kmeans_hotspots
 from analysis.residuals import binned_by_joint, fit_error_sources, last_move_directions, register_rigid
 from analysis.text import summary_text

@@ -45,6 +45,7 @@ from robots.description import Robot
 from robots.error_model import ARCSEC, GEAR_TERMS, ErrorTerms, backlash_offset, error_terms_of, gear_basis, \
     gravity_torques, with_error_terms
 from robots.error_model import last_move_directions
+from robots.identifiability import absorption, kept_spectrum, pivoted_columns
 from robots.error_model import last_move_directions as directions_from_sequence  # noqa: F401  (the old name)
 from robots.kinematics import JOINT_PARAMETERS, identification_jacobian, link_frames
 from robots.transforms import fit_rigid_transform, matrix_to_rotvec, transform_to_xyz_rpy
@@ -504,19 +505,10 @@ def analyse_identifiability(A: np.ndarray, params: list[Param], tolerance: float
     zero = (np.abs(A).max(axis=0) if A.size else np.zeros(P)) * plausible < 1e-3
     As = np.where(zero, 0.0, A / np.where(zero, 1.0, norms))
     prio = np.array([p.priority for p in params])
-    # QR with column pivoting of the priority-scaled columns: the diagonal of R divided by the
-    # priority is each column's distance from the span of the columns pivoted before it
-    R, order = scipy.linalg.qr(As * prio, mode="r", pivoting=True)
-    diag = np.abs(np.diag(R))[:len(order)] / prio[order[:R.shape[0]]] if R.size else np.zeros(0)
-    kept, dropped_idx = [], [j for j in range(P) if zero[j]]
-    for pos, j in enumerate(order):
-        if not zero[j]:
-            (kept if pos < len(diag) and diag[pos] > tolerance else dropped_idx).append(j)
-    kept.sort()
+    kept, dropped_idx = pivoted_columns(As, prio, tolerance, zero)
     dropped = []
     gram = As.T @ As
-    Gk = gram[np.ix_(kept, kept)]
-    for j in sorted(dropped_idx):
+    for j in dropped_idx:
         name = params[j].name
         if zero[j]:
             reason = f"{name} has no effect on the measured positions"
@@ -530,11 +522,10 @@ def analyse_identifiability(A: np.ndarray, params: list[Param], tolerance: float
                          "does not move the measured point (it sits on the joint's axis?)"
             dropped.append({"name": name, "absorbed_by": [], "coefficients": [], "reason": reason})
             continue
-        coef = np.linalg.lstsq(Gk, gram[kept, j], rcond=None)[0]  # normal equations of a_j ~ A_kept c
+        coef, explained = absorption(gram, kept, j)
         big = np.argsort(-np.abs(coef))
         top = [b for b in big[:4] if abs(coef[b]) >= 0.25 * abs(coef[big[0]])]
         absorbers = [params[kept[b]].name for b in top]
-        explained = float(np.sqrt(max(coef @ gram[kept, j], 0.0)))  # |projection| of the unit column
         reason = f"{name} is absorbed by {' + '.join(absorbers)}"
         if params[j].name.startswith("d") and robot is not None and params[j].group == "joint":
             i = params[j].index // 5
@@ -544,15 +535,9 @@ def analyse_identifiability(A: np.ndarray, params: list[Param], tolerance: float
         dropped.append({"name": name, "absorbed_by": absorbers,
                         "coefficients": [float(coef[b]) for b in top], "reason": reason,
                         "explained": float(explained)})
-    # singular values from the small Gram matrices (P x P), not from the tall Jacobian
-    s = np.sqrt(np.clip(np.linalg.eigvalsh(Gk), 0.0, None))[::-1] if kept else np.zeros(0)
-    cond = float(s[0] / s[-1]) if len(s) and s[-1] > 0 else float("inf")
     # observability index O1 on the prior-scaled weighted Jacobian
     scales = np.array([PRIOR_SCALE[params[j].kind] for j in kept]) * norms[kept]
-    sp = np.sqrt(np.clip(np.linalg.eigvalsh(Gk * np.outer(scales, scales)), 0.0, None)) if kept else np.zeros(0)
-    m = len(sp)
-    n_poses = n_poses or max(1, A.shape[0] // 3)
-    o1 = float(np.exp(np.mean(np.log(np.maximum(sp, 1e-300)))) / np.sqrt(n_poses)) if m else 0.0
+    s, cond, o1 = kept_spectrum(gram[np.ix_(kept, kept)], scales, n_poses or max(1, A.shape[0] // 3))
     return Identifiability(kept, dropped, cond, o1, s, len(kept))
 
 
