@@ -13,7 +13,8 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from compensation.calibration.identification import (CalibrationError, CalibrationOptions, Measurements,
+from compensation.calibration.identification import (CalibrationError, CalibrationOptions, Measurements, Param,
+                                                     apply_step,
                                                      calibrate, candidate_parameters, error_statistics,
                                                      initial_frames, initial_state, predict,
                                                      structural_identifiability)
@@ -24,7 +25,7 @@ from compensation.cell.tracker import TrackerModel
 from robots.description import load_robot, parse_robot
 from robots.error_model import ARCSEC
 from compensation.cell.true_robot import ErrorSources, draw_true_robot, with_tool
-from robots.error_model import backlash_state
+from robots.error_model import backlash_sequence
 from robots.transforms import xyz_rpy_to_transform
 
 GEOMETRY_SOURCES = ("dh_lengths", "dh_angles", "hayati_beta", "base", "tool")
@@ -49,11 +50,7 @@ def visit(true, q, seed, tracker=TrackerModel()):
 
     Returns (measured positions, true positions), m."""
     rng = np.random.default_rng(seed)
-    states = np.empty_like(q)
-    state, previous = np.ones(q.shape[1]), q[0]
-    for k in range(len(q)):
-        state = backlash_state(previous, q[k], state, true.backlash)
-        states[k], previous = state, q[k]
+    states = backlash_sequence(q, true.backlash)
     displacement = true.draw_displacements(len(q), rng) if true.repeatability_sigma > 0 else None
     p_true = true.tool_position(q, states, displacement=displacement)
     return tracker.measure(p_true, rng), p_true
@@ -405,3 +402,12 @@ def test_acceptance_study_kr210_full_cell(tmp_path):
     assert full["mean_mm"] <= TARGETS["heldout_mean_mm"] and full["max_mm"] <= TARGETS["heldout_max_mm"], full
     assert full["mean_mm"] < geometry["mean_mm"] < nominal["mean_mm"]
     assert result["ratio_to_floor"]["mean"] < 1.5
+
+
+def test_apply_step_refuses_a_parameter_of_no_model_group():
+    robot = kr210()
+    data = Measurements(np.zeros((1, 6)), np.zeros((1, 3)))
+    state = initial_state(robot, data)
+    stray = Param("handeye_x", "handeye", "frames", 0, "length")
+    with pytest.raises(ValueError, match="handeye"):
+        apply_step(state, [stray], np.array([1e-3]))

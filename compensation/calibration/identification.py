@@ -318,15 +318,33 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
     for k in np.unique(target):
         rows = target == k
         J_chart[rows] = identification_jacobian(_with_tool(robot, state.offsets[k]), q_eff[rows])[:, :3]
-    J = np.zeros((N, 3, len(params)))
+    J = model_parameter_columns(J_chart, params, robot, tau, basis, data.direction)
+    for c, p in enumerate(params):
+        if p.group == "target":
+            k, axis = divmod(p.index, 3)
+            rows = target == k
+            J[rows, :, c] = F[rows, :3, axis]
+    return positions, J
+
+
+MODEL_GROUPS = ("joint", "base", "compliance", "gear", "backlash")  # the robot model's parameters
+
+
+def model_parameter_columns(J_chart: np.ndarray, params: list[Param], robot: Robot, tau: np.ndarray | None,
+                            basis: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """The Jacobian (N, m, P) of a pose quantity w.r.t. params, filled in the columns of the
+    robot model's parameters (MODEL_GROUPS) from the chart Jacobian J_chart (N, m, 5 n + 12 ...)
+    of robots.kinematics.identification_jacobian at the effective angles, and zero in the
+    others (targets, hand-eye, time: their callers fill them). Compliance and gear act
+    through the joint angle (their columns are the theta column times the torque tau (N, n)
+    or the gear basis (N, n, 4)); backlash shifts the controller angle by -width / 2 times
+    the direction (N, n) each joint last moved."""
+    n = robot.n_joints
+    J = np.zeros(J_chart.shape[:2] + (len(params),))
     J_ctrl = None
     for c, p in enumerate(params):
         if p.group in ("joint", "base"):
             J[:, :, c] = J_chart[:, :, p.index]
-        elif p.group == "target":
-            k, axis = divmod(p.index, 3)
-            rows = target == k
-            J[rows, :, c] = F[rows, :3, axis]
         elif p.group == "compliance":
             J[:, :, c] = J_chart[:, :, 5 * p.index + 3] * (tau[:, p.index, None] if tau is not None else 0.0)
         elif p.group == "gear":
@@ -334,9 +352,9 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
             J[:, :, c] = J_chart[:, :, 5 * i + 3] * basis[:, i, term, None]
         elif p.group == "backlash":
             if J_ctrl is None:
-                J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map  # d p / d controller angle
-            J[:, :, c] = -0.5 * J_ctrl[:, :, p.index] * data.direction[:, p.index, None]
-    return positions, J
+                J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map  # d (pose) / d controller angle
+            J[:, :, c] = -0.5 * J_ctrl[:, :, p.index] * direction[:, p.index, None]
+    return J
 
 
 def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> ModelState:
@@ -357,8 +375,11 @@ def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> Mode
             out.terms.compliance[p.index] += d
         elif p.group == "backlash":
             out.terms.backlash[p.index] += d
-        else:
+        elif p.group == "gear":
             out.terms.gear.flat[p.index] += d
+        else:
+            raise ValueError(f"apply_step: parameter {p.name} of group '{p.group}' is not one of the model's "
+                             f"({', '.join(MODEL_GROUPS + ('target',))})")
     if np.any(chart):
         robot = apply_parameter_update(robot, chart)
     out.robot = _with_tool(robot, out.offsets[0])

@@ -76,7 +76,8 @@ from trajectories.stops import find_stops as stops_of_stream
 
 from compensation.calibration.identification import (DEG, LAYERS, Measurements, ModelState, Param,
                                                      analyse_identifiability, apply_step, calibrated_robot,
-                                                     candidate_parameters, error_statistics, initial_state)
+                                                     candidate_parameters, error_statistics, initial_state,
+                                                     model_parameter_columns)
 from compensation.estimation.robust import huber_weight, robust_scale
 
 # a-priori sizes (1 sigma) of the parameters, REFERENCE_CELL.md and data sheets
@@ -314,22 +315,9 @@ def camera_pose_jacobian(state: FusionState, q: np.ndarray, direction: np.ndarra
     cam_robot = robot.replace(tool=state.T_flange_cam)
     J_chart = identification_jacobian(cam_robot, q_eff)
     T = link_frames(robot, q_eff)[:, -1] @ state.T_flange_cam
-    N = len(q)
-    J = np.zeros((N, 6, len(params)))
-    J_ctrl = None
+    J = model_parameter_columns(J_chart, params, robot, tau, basis, direction)
     for c, p in enumerate(params):
-        if p.group in ("joint", "base"):
-            J[:, :, c] = J_chart[:, :, p.index]
-        elif p.group == "compliance":
-            J[:, :, c] = J_chart[:, :, 5 * p.index + 3] * (tau[:, p.index, None] if tau is not None else 0.0)
-        elif p.group == "gear":
-            i, term = divmod(p.index, 4)
-            J[:, :, c] = J_chart[:, :, 5 * i + 3] * basis[:, i, term, None]
-        elif p.group == "backlash":
-            if J_ctrl is None:
-                J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map
-            J[:, :, c] = -0.5 * J_ctrl[:, :, p.index] * direction[:, p.index, None]
-        elif p.group == "handeye":
+        if p.group == "handeye":
             J[:, :, c] = J_chart[:, :, 5 * n + 6 + p.index]
         elif p.group == "time" and qdot is not None:
             # q(t_stamp - offset): the pose moves back along the joint velocity
