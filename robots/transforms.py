@@ -1,10 +1,28 @@
-"""Rigid-transform helpers: the one home for rotations and 4x4 transforms.
+"""Rigid transforms and the Lie groups SO(3) / SE(3): the one home for rotations, 4x4
+transforms, their exp and log maps, Jacobians and perturbations.
 
-Everything is batched: a leading shape (..., ) is carried through. Rotations lean on
-scipy's Rotation; only the elementary DH factors, which need batching over joint
-angles in hot loops, are built by hand.
+Everything is batched: a leading shape (..., ) is carried through. Conversions lean on
+scipy's Rotation (``rotvec_to_matrix``, ``matrix_to_rotvec``: exact everywhere, also near
+pi); ``so3_exp`` / ``so3_log`` are the same maps in plain numpy for hot loops, where a
+scipy call costs ~0.1 ms; the elementary DH factors are built by hand too.
+
+Perturbation convention (one for the whole product): on the right, in the body (child)
+frame.
+
+    R (+) d  = R Exp(d)                          d (3,) rad
+    T (+) xi = T [Exp(w), v; 0, 1]               xi = (w, v): rotation first, both in T's frame
+    T_a (-) T_b = xi with T_a = T_b (+) xi       (``boxplus``, ``boxminus``)
+
+so that Exp(phi + d) ~ Exp(phi) Exp(Jr(phi) d) with the right Jacobian Jr
+(``so3_right_jacobian``), Log(Exp(phi) Exp(d)) ~ phi + Jr(phi)^-1 d, and the left Jacobian
+Jl(phi) = Jr(-phi) = int_0^1 Exp(s phi) ds. A covariance of a pose is a covariance of xi.
+Modules that state residuals in another chart say so where they do and convert at their
+edge (the camera fusion's [position, world rotation] pose residual; the VIO's and the IMU
+residual's states order (p, v, theta, ...) with theta a right perturbation as here).
 """
 from __future__ import annotations
+
+from math import factorial
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -149,3 +167,172 @@ def fit_rigid_transform(source: np.ndarray, target: np.ndarray, weights: np.ndar
         raise ValueError("fit_rigid_transform: the source points coincide, no scale")
     scale = float(np.sum(ww * np.einsum("ij,ij->i", yc, xc @ R.T)) / spread)
     return make_transform(R, my - scale * R @ mx), scale
+
+
+# ------------------------------------------------------------------------------------
+# SO(3) in plain numpy (batched; scipy's Rotation costs ~0.1 ms a call in this hot loop)
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Exp of rotation vectors (..., 3) -> (..., 3, 3) (Rodrigues, series near 0)."""
+    phi = np.asarray(phi, dtype=float)
+    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
+    th = np.sqrt(th2)
+    small = th2 < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / (ths * ths))
+    K = skew(phi)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Log of rotations (..., 3, 3) -> (..., 3); near pi through scipy."""
+    R = np.asarray(R, dtype=float)
+    w = vee(R)
+    c = np.clip(0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0), -1.0, 1.0)
+    s = np.linalg.norm(w, axis=-1)
+    th = np.arctan2(s, c)
+    small = s < 1e-6
+    f = np.where(small, 1.0 + th * th / 6.0, th / np.where(small, 1.0, s))
+    out = w * f[..., None]
+    far = c < -0.9
+    if np.any(far):
+        out[far] = matrix_to_rotvec(R[far])
+    return out
+
+
+def vee(M: np.ndarray) -> np.ndarray:
+    """The axial vector (..., 3) of the skew part (M - M^T) / 2 of matrices (..., 3, 3): skew(vee(S)) = S."""
+    w = np.empty(M.shape[:-2] + (3,))
+    w[..., 0] = 0.5 * (M[..., 2, 1] - M[..., 1, 2])
+    w[..., 1] = 0.5 * (M[..., 0, 2] - M[..., 2, 0])
+    w[..., 2] = 0.5 * (M[..., 1, 0] - M[..., 0, 1])
+    return w
+
+
+def so3_log_small(R: np.ndarray) -> np.ndarray:
+    """Log of rotations within ~10 degrees of the identity (..., 3, 3) -> (..., 3): the skew
+    part w = sin(theta) axis and theta = asin |w| by its series (error < 1e-9 below 10 deg)."""
+    w = vee(R)
+    s2 = np.sum(w * w, axis=-1)[..., None]
+    return w * (1.0 + s2 * (1.0 / 6.0 + s2 * (3.0 / 40.0 + s2 * (5.0 / 112.0 + s2 * 35.0 / 1152.0))))
+
+
+# ------------------------------------------------------------------------------------
+# SO(3) Jacobians: series coefficients, right and left Jacobians, the inverse right Jacobian
+
+_SERIES_TERMS = 9          # terms of the Taylor series, enough to 1e-16 below _SERIES_BELOW
+_SERIES_BELOW = 1.0        # use the series for |phi| below this (radians)
+
+
+_NAMES = ("c1", "c2", "c3", "c4", "d2", "d3", "d4")
+
+
+def _series_table() -> np.ndarray:
+    """Taylor coefficients in theta^2, shape (_SERIES_TERMS, 7), of the columns _NAMES:
+    c_n = sum_k (-1)^k theta^2k / (2k+n)!  and  d_n = c_n'(theta) / theta."""
+    table = np.zeros((_SERIES_TERMS, len(_NAMES)))
+    for col, name in enumerate(_NAMES):
+        n = int(name[1])
+        for k in range(_SERIES_TERMS + 1):
+            if name[0] == "c" and k < _SERIES_TERMS:
+                table[k, col] = (-1) ** k / factorial(2 * k + n)
+            elif name[0] == "d" and 1 <= k:
+                table[k - 1, col] = (-1) ** k * 2 * k / factorial(2 * k + n)
+    return table
+
+
+_SERIES = _series_table()
+
+
+def so3_series_coefficients(theta: np.ndarray) -> dict[str, np.ndarray]:
+    """c_n = sum_k (-1)^k theta^2k / (2k+n)!, n = 1..4, and d_n = c_n'(theta)/theta.
+
+    c1 = sin t / t, c2 = (1 - cos t)/t^2, c3 = (t - sin t)/t^3, c4 = (t^2/2 - 1 + cos t)/t^4:
+    closed forms above _SERIES_BELOW, Taylor series (no cancellation) below.
+    """
+    theta = np.asarray(theta, dtype=float)
+    small = theta < _SERIES_BELOW
+    powers = (theta**2)[..., None] ** np.arange(_SERIES_TERMS)
+    series = powers @ _SERIES                              # (..., 7)
+    out = {name: series[..., col] for col, name in enumerate(_NAMES)}
+    if np.all(small):
+        return out
+    t = np.where(small, 1.0, theta)          # keep the closed forms finite where unused
+    s, c = np.sin(t), np.cos(t)
+    closed = {
+        "c1": s / t,
+        "c2": (1 - c) / t**2,
+        "c3": (t - s) / t**3,
+        "c4": (t**2 / 2 - 1 + c) / t**4,
+        "d2": (t * s + 2 * c - 2) / t**4,
+        "d3": (3 * s - 2 * t - t * c) / t**5,
+        "d4": (4 - 4 * c - t**2 - t * s) / t**6,
+    }
+    return {name: np.where(small, out[name], closed[name]) for name in _NAMES}
+
+
+def so3_right_jacobian(phi: np.ndarray) -> np.ndarray:
+    """Right Jacobian of SO(3): Exp(phi + d) ~ Exp(phi) Exp(Jr(phi) d). Batched (..., 3)."""
+    phi = np.asarray(phi, dtype=float)
+    k = so3_series_coefficients(np.linalg.norm(phi, axis=-1))
+    K = skew(phi)
+    return np.eye(3) - k["c2"][..., None, None] * K + k["c3"][..., None, None] * (K @ K)
+
+
+def so3_right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
+    """Inverse right Jacobian: Log(Exp(phi) Exp(d)) ~ phi + Jr^-1(phi) d  (|phi| < pi)."""
+    phi = np.asarray(phi, dtype=float)
+    theta = np.linalg.norm(phi, axis=-1)
+    small = theta < 0.2
+    t = np.where(small, 1.0, theta)
+    closed = 1 / t**2 - (1 + np.cos(t)) / (2 * t * np.sin(t))
+    th2 = theta**2
+    series = 1 / 12 + th2 * (1 / 720 + th2 * (1 / 30240 + th2 * (1 / 1209600 + th2 / 47900160)))
+    e = np.where(small, series, closed)
+    K = skew(phi)
+    return np.eye(3) + 0.5 * K + e[..., None, None] * (K @ K)
+
+
+def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
+    """Left Jacobian J_l(phi) = int_0^1 Exp(s phi) ds = Jr(-phi) (Gamma1 of the step)."""
+    return so3_right_jacobian(-np.asarray(phi, dtype=float))
+
+
+# ------------------------------------------------------------------------------------
+# pose perturbations (the convention of the module docstring) and the mean pose
+
+
+def boxplus(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """T (+) xi = T [Exp(w), v] (batched over leading axes of both)."""
+    xi = np.asarray(xi, dtype=float)
+    return np.asarray(T, dtype=float) @ make_transform(rotvec_to_matrix(xi[..., :3]), xi[..., 3:])
+
+
+def boxminus(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """xi with T_a = T_b (+) xi: (log(R_b^T R_a), R_b^T (t_a - t_b)), (..., 6)."""
+    T_a, T_b = np.asarray(T_a, dtype=float), np.asarray(T_b, dtype=float)
+    Rbt = np.swapaxes(T_b[..., :3, :3], -1, -2)
+    w = matrix_to_rotvec(Rbt @ T_a[..., :3, :3])
+    v = np.einsum("...ij,...j->...i", Rbt, T_a[..., :3, 3] - T_b[..., :3, 3])
+    return np.concatenate([w, v], axis=-1)
+
+
+def conjugation_jacobian(X: np.ndarray) -> np.ndarray:
+    """M (6, 6) with X^-1 [Exp(w), v] X = [Exp(w'), v'] and (w', v') = M (w, v) to first
+    order: how a perturbation of A maps onto A X (the flange pose's error on the camera's)."""
+    R, t = X[:3, :3], X[:3, 3]
+    M = np.zeros((6, 6))
+    M[:3, :3] = R.T
+    M[3:, :3] = -R.T @ skew(t)
+    M[3:, 3:] = R.T
+    return M
+
+
+def mean_pose(T: np.ndarray) -> np.ndarray:
+    """Mean of poses (N, 4, 4): mean translation, chordal-mean rotation (SVD projection)."""
+    T = np.asarray(T, dtype=float)
+    U, _, Vt = np.linalg.svd(T[:, :3, :3].sum(axis=0))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return make_transform(U @ D @ Vt, T[:, :3, 3].mean(axis=0))

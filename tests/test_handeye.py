@@ -12,10 +12,9 @@ from compensation.cell.scenario import build_run, camera_setup, default_board_po
 from compensation.vision.boards import default_boards
 from compensation.vision.camera import CameraModel, project
 from compensation.io.euroc import read_euroc
-from compensation.vision.handeye import (board_pose, boxminus, boxplus, calibrate_hand_eye,
-                                         conjugation_jacobian, flange_poses, hand_eye_from_log, mean_pose)
+from compensation.vision.handeye import board_pose, calibrate_hand_eye, flange_poses, hand_eye_from_log
 from robots.description import load_robot
-from robots.transforms import xyz_rpy_to_transform
+from robots.transforms import boxminus, boxplus, conjugation_jacobian, mean_pose, xyz_rpy_to_transform
 
 CAMERA = CameraModel()
 ROBOT = load_robot("kuka_kr6_r900")

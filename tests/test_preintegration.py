@@ -20,10 +20,9 @@ from compensation.vio.imu_residual import (GRAVITY, ImuState, imu_covariance,
                                            imu_information, imu_residual,
                                            imu_residual_jacobians, imu_sqrt_information,
                                            whitened)
-from compensation.vio.preintegration import (ImuNoise, Preintegrated, _gammas,
-                                             preintegrate_intervals, so3_left_jacobian,
-                                             so3_right_jacobian, so3_right_jacobian_inv)
-from robots.transforms import matrix_to_rotvec, rot_x, rot_y, rot_z, rotation_error, rotvec_to_matrix
+from compensation.vio.preintegration import ImuNoise, Preintegrated, _gammas, preintegrate_intervals
+from robots.transforms import (matrix_to_rotvec, rot_x, rot_y, rot_z, rotation_error, rotvec_to_matrix,
+                               so3_left_jacobian, so3_right_jacobian, so3_right_jacobian_inv)
 
 EUROC = ImuNoise(gyroscope_noise_density=1.6968e-4, accelerometer_noise_density=2.0e-3,
                  gyroscope_random_walk=1.9393e-5, accelerometer_random_walk=3.0e-3)

@@ -55,3 +55,29 @@ def test_bad_input():
         fit_rigid_transform(np.eye(3), np.eye(3), np.zeros(3))
     with pytest.raises(ValueError, match="coincide"):
         fit_rigid_transform(np.ones((4, 3)), np.ones((4, 3)), with_scale=True)
+
+
+def test_so3_maps_and_jacobians_follow_the_right_perturbation_convention():
+    from robots.transforms import (boxminus, boxplus, rotvec_to_matrix, so3_exp, so3_left_jacobian, so3_log,
+                                   so3_log_small, so3_right_jacobian, so3_right_jacobian_inv)
+    rng = np.random.default_rng(5)
+    phi = np.concatenate([rng.normal(0, 1.0, (20, 3)), rng.normal(0, 1e-5, (5, 3)), np.zeros((1, 3))])
+    assert np.allclose(so3_exp(phi), rotvec_to_matrix(phi), atol=1e-13)
+    assert np.allclose(so3_log(so3_exp(phi)), phi, atol=1e-10)
+    small = rng.normal(0, 0.05, (20, 3))
+    assert np.allclose(so3_log_small(so3_exp(small)), small, atol=1e-9)
+    h = 1e-6
+    Jr, Jl, Jri = so3_right_jacobian(phi), so3_left_jacobian(phi), so3_right_jacobian_inv(phi)
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        # Exp(phi + d) = Exp(phi) Exp(Jr d) = Exp(Jl d) Exp(phi)
+        right = so3_log(np.swapaxes(so3_exp(phi), -1, -2) @ so3_exp(phi + d)) / h
+        left = so3_log(so3_exp(phi + d) @ np.swapaxes(so3_exp(phi), -1, -2)) / h
+        assert np.allclose(right, Jr[..., k], atol=1e-5) and np.allclose(left, Jl[..., k], atol=1e-5)
+        # Log(Exp(phi) Exp(d)) = phi + Jr^-1 d
+        assert np.allclose((so3_log(so3_exp(phi) @ so3_exp(d)) - phi) / h, Jri[..., k], atol=1e-5)
+    assert np.allclose(Jri @ Jr, np.eye(3), atol=1e-12)
+    T = boxplus(np.eye(4), rng.normal(0, 0.5, 6))
+    xi = rng.normal(0, 0.1, (4, 6))
+    assert np.allclose(boxminus(boxplus(T, xi), T), xi, atol=1e-12)

@@ -27,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, skew
+from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, so3_right_jacobian
 from compensation.vio.imu_model import G, ImuData, ImuModel
 
 
@@ -54,17 +54,6 @@ class ImuTruth:
 
 def _gravity_vector(gravity: float) -> np.ndarray:
     return np.array([0.0, 0.0, -gravity])
-
-
-def _right_jacobian(phi: np.ndarray) -> np.ndarray:
-    """SO(3) right Jacobian J_r(phi) (..., 3, 3)."""
-    th = np.linalg.norm(phi, axis=-1)[..., None, None]
-    S = skew(phi)
-    small = th < 1e-6
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
-    b = np.where(small, 1.0 / 6.0 - th ** 2 / 120.0, (ths - np.sin(ths)) / ths ** 3)
-    return np.eye(3) - a * S + b * (S @ S)
 
 
 def _signals(t, R, p, v, a, omega_body, gravity) -> ImuTruth:
@@ -127,7 +116,7 @@ def true_imu_signals(t: np.ndarray, motion, gravity: float = G, window: int = 3)
     phi_q = np.einsum("nd,ndc->nc", tq ** powers, coef)
     dphi_q = np.einsum("nd,ndc->nc", np.where(powers > 0, powers * tq ** np.maximum(powers - 1, 0), 0.0), coef) / scale
     R = Rk @ rotvec_to_matrix(phi_q)
-    omega_b = np.einsum("nij,nj->ni", _right_jacobian(phi_q), dphi_q)
+    omega_b = np.einsum("nij,nj->ni", so3_right_jacobian(phi_q), dphi_q)
     return _signals(t, R, p, v, a, omega_b, gravity)
 
 

@@ -61,7 +61,7 @@ import numpy as np
 import pandas as pd
 
 from robots.io import atomic_write_csv, atomic_write_text
-from robots.transforms import invert_transform
+from robots.transforms import invert_transform, mean_pose
 from trajectories.stops import find_stops, stop_index
 
 RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "table1.json"
@@ -148,7 +148,6 @@ def average_stops(stamps_ns: np.ndarray, T: np.ndarray, windows_ns: np.ndarray, 
     """Per window: the mean pose of the samples inside it (chordal mean rotation, mean
     translation) taken to a point at T_pose_point (4 x 4 or a point (3,)): (M, 3) points
     (NaN where no sample), (M,) sample counts, (M,) RMS scatter of the per-sample points."""
-    from compensation.vision.handeye import mean_pose  # noqa: PLC0415
     stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
     lever = np.asarray(T_pose_point, dtype=float)
     p_lever = lever[:3, 3] if lever.shape == (4, 4) else lever

@@ -94,7 +94,7 @@ from compensation.vision.pnp import solve_pnp
 from compensation.vio.imu_residual import ImuState, imu_sqrt_information, whitened
 from compensation.vio.marginalization import MarginalPrior, schur_complement
 from compensation.vio.preintegration import ImuNoise, Preintegrated, preintegrate_intervals
-from robots.transforms import invert_transform, make_transform, matrix_to_rotvec, skew
+from robots.transforms import invert_transform, make_transform, skew, so3_exp, so3_log, so3_log_small, vee
 
 FLAGS = ("no_tags", "few_tags", "imu_gap", "imu_saturated", "dropped_frame", "out_of_order", "not_supported",
          "imu_only", "not_initialised", "reseeded")
@@ -238,62 +238,17 @@ def flag_names(bits: int) -> str:
 
 
 # ------------------------------------------------------------------------------------
-# SO(3) in plain numpy (batched; scipy's Rotation costs ~0.1 ms a call in this hot loop)
-
-
-def so3_exp(phi: np.ndarray) -> np.ndarray:
-    """Exp of rotation vectors (..., 3) -> (..., 3, 3) (Rodrigues, series near 0)."""
-    phi = np.asarray(phi, dtype=float)
-    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
-    th = np.sqrt(th2)
-    small = th2 < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / (ths * ths))
-    K = skew(phi)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
-def so3_log(R: np.ndarray) -> np.ndarray:
-    """Log of rotations (..., 3, 3) -> (..., 3); near pi through scipy."""
-    R = np.asarray(R, dtype=float)
-    w = _vee_skew(R)
-    c = np.clip(0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0), -1.0, 1.0)
-    s = np.linalg.norm(w, axis=-1)
-    th = np.arctan2(s, c)
-    small = s < 1e-6
-    f = np.where(small, 1.0 + th * th / 6.0, th / np.where(small, 1.0, s))
-    out = w * f[..., None]
-    far = c < -0.9
-    if np.any(far):
-        out[far] = matrix_to_rotvec(R[far])
-    return out
-
-
-def _vee_skew(M: np.ndarray) -> np.ndarray:
-    w = np.empty(M.shape[:-2] + (3,))
-    w[..., 0] = 0.5 * (M[..., 2, 1] - M[..., 1, 2])
-    w[..., 1] = 0.5 * (M[..., 0, 2] - M[..., 2, 0])
-    w[..., 2] = 0.5 * (M[..., 1, 0] - M[..., 0, 1])
-    return w
-
-
-def log_small(R: np.ndarray) -> np.ndarray:
-    """Log of rotations within ~10 degrees of the identity (..., 3, 3) -> (..., 3): the skew
-    part w = sin(theta) axis and theta = asin |w| by its series (error < 1e-9 below 10 deg)."""
-    w = _vee_skew(R)
-    s2 = np.sum(w * w, axis=-1)[..., None]
-    return w * (1.0 + s2 * (1.0 / 6.0 + s2 * (3.0 / 40.0 + s2 * (5.0 / 112.0 + s2 * 35.0 / 1152.0))))
+# SO(3) shorthands of this module (the maps themselves: robots.transforms)
 
 
 def _log_any(R: np.ndarray) -> np.ndarray:
     """Log of one rotation: the series below 10 degrees, the general form above."""
-    return log_small(R) if R[0, 0] + R[1, 1] + R[2, 2] > 2.97 else so3_log(R)
+    return so3_log_small(R) if R[0, 0] + R[1, 1] + R[2, 2] > 2.97 else so3_log(R)
 
 
 def _rot_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     """sin |Log(R_a^T R_b)| (the angle, for the small angles it is used on)."""
-    return np.linalg.norm(_vee_skew(np.swapaxes(R_a, -1, -2) @ R_b), axis=-1)
+    return np.linalg.norm(vee(np.swapaxes(R_a, -1, -2) @ R_b), axis=-1)
 
 
 # ------------------------------------------------------------------------------------
@@ -848,7 +803,7 @@ class _Window:
         caches) at the current state, over [d_p, d_theta of the frame, the 7 globals]."""
         vis = self.vis
         p_wc, R_wc = self.camera_poses(sv)
-        d = np.concatenate([p_wc - vis.pc0[sv], log_small(np.swapaxes(vis.Rc0[sv], 1, 2) @ R_wc),
+        d = np.concatenate([p_wc - vis.pc0[sv], so3_log_small(np.swapaxes(vis.Rc0[sv], 1, 2) @ R_wc),
                             (self.td - vis.td0[sv])[:, None]], axis=1)
         Hc = vis.H[sv]
         Hd = np.einsum("nij,nj->ni", Hc, d)
@@ -861,9 +816,9 @@ class _Window:
         """(Hq (m, 30, 30), gq (m, 30), cost) of the IMU quadratics fi at the current state."""
         x, q = self.x, self.imu
         i, j = fi, fi + 1
-        d = np.concatenate([x.p[i] - q.pi0[fi], log_small(np.swapaxes(q.Ri0[fi], 1, 2) @ x.R[i]), x.v[i] - q.vi0[fi],
+        d = np.concatenate([x.p[i] - q.pi0[fi], so3_log_small(np.swapaxes(q.Ri0[fi], 1, 2) @ x.R[i]), x.v[i] - q.vi0[fi],
                             x.ba[i] - q.bai0[fi], x.bg[i] - q.bgi0[fi],
-                            x.p[j] - q.pj0[fi], log_small(np.swapaxes(q.Rj0[fi], 1, 2) @ x.R[j]), x.v[j] - q.vj0[fi],
+                            x.p[j] - q.pj0[fi], so3_log_small(np.swapaxes(q.Rj0[fi], 1, 2) @ x.R[j]), x.v[j] - q.vj0[fi],
                             x.ba[j] - q.baj0[fi], x.bg[j] - q.bgj0[fi]], axis=1)
         Hq = q.H[fi]
         Hd = np.einsum("nij,nj->ni", Hq, d)

@@ -31,9 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from compensation.vio.preintegration import (Preintegrated, so3_right_jacobian,
-                                             so3_right_jacobian_inv)
-from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, skew
+from compensation.vio.preintegration import Preintegrated
+from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, skew, so3_right_jacobian, so3_right_jacobian_inv
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 STATE_DIM = 15

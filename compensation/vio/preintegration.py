@@ -58,11 +58,10 @@ seconds since 1970 resolve only ~0.2 us.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from math import factorial
 
 import numpy as np
 
-from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, skew
+from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, skew, so3_series_coefficients
 
 # 9-dimensional error-state slices of a preintegrated delta (the residual's order)
 P, V, THETA = slice(0, 3), slice(3, 6), slice(6, 9)
@@ -71,91 +70,13 @@ BA, BG = slice(0, 3), slice(3, 6)
 
 
 # ---------------------------------------------------------------------------------------
-# SO(3) series: coefficients, right Jacobian and its inverse, the Gamma functions
+# the Gamma functions of a sub-step (SO(3) series and Jacobians: robots.transforms)
 # ---------------------------------------------------------------------------------------
-
-_SERIES_TERMS = 9          # terms of the Taylor series, enough to 1e-16 below _SERIES_BELOW
-_SERIES_BELOW = 1.0        # use the series for |phi| below this (radians)
-
-
-_NAMES = ("c1", "c2", "c3", "c4", "d2", "d3", "d4")
-
-
-def _series_table() -> np.ndarray:
-    """Taylor coefficients in theta^2, shape (_SERIES_TERMS, 7), of the columns _NAMES:
-    c_n = sum_k (-1)^k theta^2k / (2k+n)!  and  d_n = c_n'(theta) / theta."""
-    table = np.zeros((_SERIES_TERMS, len(_NAMES)))
-    for col, name in enumerate(_NAMES):
-        n = int(name[1])
-        for k in range(_SERIES_TERMS + 1):
-            if name[0] == "c" and k < _SERIES_TERMS:
-                table[k, col] = (-1) ** k / factorial(2 * k + n)
-            elif name[0] == "d" and 1 <= k:
-                table[k - 1, col] = (-1) ** k * 2 * k / factorial(2 * k + n)
-    return table
-
-
-_SERIES = _series_table()
-
-
-def _coefficients(theta: np.ndarray) -> dict[str, np.ndarray]:
-    """c_n = sum_k (-1)^k theta^2k / (2k+n)!, n = 1..4, and d_n = c_n'(theta)/theta.
-
-    c1 = sin t / t, c2 = (1 - cos t)/t^2, c3 = (t - sin t)/t^3, c4 = (t^2/2 - 1 + cos t)/t^4:
-    closed forms above _SERIES_BELOW, Taylor series (no cancellation) below.
-    """
-    theta = np.asarray(theta, dtype=float)
-    small = theta < _SERIES_BELOW
-    powers = (theta**2)[..., None] ** np.arange(_SERIES_TERMS)
-    series = powers @ _SERIES                              # (..., 7)
-    out = {name: series[..., col] for col, name in enumerate(_NAMES)}
-    if np.all(small):
-        return out
-    t = np.where(small, 1.0, theta)          # keep the closed forms finite where unused
-    s, c = np.sin(t), np.cos(t)
-    closed = {
-        "c1": s / t,
-        "c2": (1 - c) / t**2,
-        "c3": (t - s) / t**3,
-        "c4": (t**2 / 2 - 1 + c) / t**4,
-        "d2": (t * s + 2 * c - 2) / t**4,
-        "d3": (3 * s - 2 * t - t * c) / t**5,
-        "d4": (4 - 4 * c - t**2 - t * s) / t**6,
-    }
-    return {name: np.where(small, out[name], closed[name]) for name in _NAMES}
-
-
-def so3_right_jacobian(phi: np.ndarray) -> np.ndarray:
-    """Right Jacobian of SO(3): Exp(phi + d) ~ Exp(phi) Exp(Jr(phi) d). Batched (..., 3)."""
-    phi = np.asarray(phi, dtype=float)
-    k = _coefficients(np.linalg.norm(phi, axis=-1))
-    K = skew(phi)
-    return np.eye(3) - k["c2"][..., None, None] * K + k["c3"][..., None, None] * (K @ K)
-
-
-def so3_right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
-    """Inverse right Jacobian: Log(Exp(phi) Exp(d)) ~ phi + Jr^-1(phi) d  (|phi| < pi)."""
-    phi = np.asarray(phi, dtype=float)
-    theta = np.linalg.norm(phi, axis=-1)
-    small = theta < 0.2
-    t = np.where(small, 1.0, theta)
-    closed = 1 / t**2 - (1 + np.cos(t)) / (2 * t * np.sin(t))
-    th2 = theta**2
-    series = 1 / 12 + th2 * (1 / 720 + th2 * (1 / 30240 + th2 * (1 / 1209600 + th2 / 47900160)))
-    e = np.where(small, series, closed)
-    K = skew(phi)
-    return np.eye(3) + 0.5 * K + e[..., None, None] * (K @ K)
-
-
-def so3_left_jacobian(phi: np.ndarray) -> np.ndarray:
-    """Left Jacobian J_l(phi) = int_0^1 Exp(s phi) ds = Jr(-phi) (Gamma1 of the step)."""
-    return so3_right_jacobian(-np.asarray(phi, dtype=float))
-
 
 def _gammas(phi: np.ndarray, a: np.ndarray):
     """Gamma1 = int_0^1 Exp(s phi) ds, Gamma2 = int_0^1 (1-s) Exp(s phi) ds, the right
     Jacobian Jr(phi), and the derivatives d(Gamma1 a)/dphi, d(Gamma2 a)/dphi. Batched."""
-    k = _coefficients(np.linalg.norm(phi, axis=-1))
+    k = so3_series_coefficients(np.linalg.norm(phi, axis=-1))
     c2, c3, c4 = (k[n][..., None, None] for n in ("c2", "c3", "c4"))
     d2, d3, d4 = (k[n][..., None, None] for n in ("d2", "d3", "d4"))
     I = np.eye(3)

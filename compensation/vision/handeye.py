@@ -14,8 +14,9 @@ transforms at once, each pose's residual whitened by its covariance (the camera 
 plus the flange pose's mapped through X). The absolute form uses each pose once, so the
 residuals are independent and the covariance (J^T J)^-1 is the estimate's.
 
-Pose perturbations (everywhere in this module): T (+) xi = T [Exp(w), v; 0, 1] for
-xi = (w, v): a rotation w (rad) and a translation v (m), both in T's own (child) frame.
+Pose perturbations (everywhere in this module): robots.transforms' convention, T (+) xi =
+T [Exp(w), v; 0, 1] for xi = (w, v): a rotation w (rad) and a translation v (m), both in
+T's own (child) frame (``boxplus``, ``boxminus``, ``conjugation_jacobian`` live there).
 Covariances of poses and of the results are of xi; the error of an estimate X_est of
 X_true is xi = X_true (-) X_est with X_true = X_est (+) xi.
 
@@ -31,7 +32,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from compensation.vision.pnp import solve_pnp
-from robots.transforms import invert_transform, make_transform, matrix_to_rotvec, rotvec_to_matrix, skew
+from robots.transforms import (boxminus, boxplus, conjugation_jacobian, invert_transform, make_transform,
+                               matrix_to_rotvec, mean_pose)
 from trajectories.stops import find_stops, stop_index
 
 INIT_METHODS = {
@@ -42,44 +44,6 @@ INIT_METHODS = {
     "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS,
 }
 ROBOT_WORLD_METHODS = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
-
-
-# ------------------------------------------------------------------------------------
-# pose perturbations
-
-
-def boxplus(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
-    """T (+) xi = T [Exp(w), v] (batched over leading axes of both)."""
-    xi = np.asarray(xi, dtype=float)
-    return np.asarray(T, dtype=float) @ make_transform(rotvec_to_matrix(xi[..., :3]), xi[..., 3:])
-
-
-def boxminus(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
-    """xi with T_a = T_b (+) xi: (log(R_b^T R_a), R_b^T (t_a - t_b)), (..., 6)."""
-    T_a, T_b = np.asarray(T_a, dtype=float), np.asarray(T_b, dtype=float)
-    Rbt = np.swapaxes(T_b[..., :3, :3], -1, -2)
-    w = matrix_to_rotvec(Rbt @ T_a[..., :3, :3])
-    v = np.einsum("...ij,...j->...i", Rbt, T_a[..., :3, 3] - T_b[..., :3, 3])
-    return np.concatenate([w, v], axis=-1)
-
-
-def conjugation_jacobian(X: np.ndarray) -> np.ndarray:
-    """M (6, 6) with X^-1 [Exp(w), v] X = [Exp(w'), v'] and (w', v') = M (w, v) to first
-    order: how a perturbation of A maps onto A X (the flange pose's error on the camera's)."""
-    R, t = X[:3, :3], X[:3, 3]
-    M = np.zeros((6, 6))
-    M[:3, :3] = R.T
-    M[3:, :3] = -R.T @ skew(t)
-    M[3:, 3:] = R.T
-    return M
-
-
-def mean_pose(T: np.ndarray) -> np.ndarray:
-    """Mean of poses (N, 4, 4): mean translation, chordal-mean rotation (SVD projection)."""
-    T = np.asarray(T, dtype=float)
-    U, _, Vt = np.linalg.svd(T[:, :3, :3].sum(axis=0))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return make_transform(U @ D @ Vt, T[:, :3, 3].mean(axis=0))
 
 
 # ------------------------------------------------------------------------------------
