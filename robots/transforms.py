@@ -17,7 +17,8 @@ so that Exp(phi + d) ~ Exp(phi) Exp(Jr(phi) d) with the right Jacobian Jr
 (``so3_right_jacobian``), Log(Exp(phi) Exp(d)) ~ phi + Jr(phi)^-1 d, and the left Jacobian
 Jl(phi) = Jr(-phi) = int_0^1 Exp(s phi) ds. A covariance of a pose is a covariance of xi.
 Modules that state residuals in another chart say so where they do and convert at their
-edge (the camera fusion's [position, world rotation] pose residual; the VIO's and the IMU
+edge (the camera fusion's pose residual is [position, rotation vector] in the parent frame,
+its covariances from this module's by ``parent_frame_covariance``; the VIO's and the IMU
 residual's states order (p, v, theta, ...) with theta a right perturbation as here).
 """
 from __future__ import annotations
@@ -328,6 +329,17 @@ def conjugation_jacobian(X: np.ndarray) -> np.ndarray:
     M[3:, :3] = -R.T @ skew(t)
     M[3:, 3:] = R.T
     return M
+
+
+def parent_frame_covariance(T: np.ndarray, cov_xi: np.ndarray) -> np.ndarray:
+    """The covariance (..., 6, 6) of a pose T's [position, rotation vector] perturbation in its
+    parent frame (p <- p + dp, R <- Exp(dtheta) R: the camera fusion's pose residual) from the
+    covariance of xi = (w, v) of this module's convention: dp = R v, dtheta = R w."""
+    R = np.asarray(T, dtype=float)[..., :3, :3]
+    B = np.zeros(R.shape[:-2] + (6, 6))
+    B[..., :3, 3:] = R
+    B[..., 3:, :3] = R
+    return B @ cov_xi @ np.swapaxes(B, -1, -2)
 
 
 def mean_pose(T: np.ndarray) -> np.ndarray:

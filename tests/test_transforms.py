@@ -81,3 +81,13 @@ def test_so3_maps_and_jacobians_follow_the_right_perturbation_convention():
     T = boxplus(np.eye(4), rng.normal(0, 0.5, 6))
     xi = rng.normal(0, 0.1, (4, 6))
     assert np.allclose(boxminus(boxplus(T, xi), T), xi, atol=1e-12)
+
+
+def test_parent_frame_covariance_maps_the_right_perturbation():
+    from robots.transforms import boxplus, matrix_to_rotvec, parent_frame_covariance
+    rng = np.random.default_rng(6)
+    T = boxplus(np.eye(4), rng.normal(0, 0.7, 6))
+    xi = rng.normal(0, 1e-3, 6)
+    Tp = boxplus(T, xi)
+    y = np.concatenate([Tp[:3, 3] - T[:3, 3], matrix_to_rotvec(Tp[:3, :3] @ T[:3, :3].T)])
+    assert np.allclose(parent_frame_covariance(T, np.outer(xi, xi)), np.outer(y, y), atol=1e-15)

@@ -71,7 +71,7 @@ import scipy.linalg
 from robots.description import Robot
 from robots.error_model import ARCSEC, gravity_torques
 from robots.kinematics import geometric_jacobian, identification_jacobian, link_frames
-from robots.transforms import invert_transform, matrix_to_rotvec, rotvec_to_matrix
+from robots.transforms import invert_transform, matrix_to_rotvec, parent_frame_covariance, rotvec_to_matrix
 from trajectories.stops import find_stops as stops_of_stream
 
 from compensation.calibration.identification import (DEG, LAYERS, Measurements, ModelState, Param,
@@ -1088,17 +1088,6 @@ def _board_at_origin(board):
     return b
 
 
-def _my_cov(T_board_cam: np.ndarray, cov_xi: np.ndarray) -> np.ndarray:
-    """compensation.vision.handeye's pose covariance (xi = (w, v) in the camera frame, right
-    perturbation) as the covariance of [position, rotation vector] of a left perturbation in the
-    board frame (this module's convention)."""
-    R = T_board_cam[:3, :3]
-    B = np.zeros((6, 6))
-    B[:3, 3:] = R  # dp = R v
-    B[3:, :3] = R  # dtheta = R w
-    return B @ cov_xi @ B.T
-
-
 def robust_board_pose(camera, detections: dict, board, min_tags: int, outlier_px: float,
                       sigma_px: float | None = None):
     """(T_board_cam, cov (this module's convention), tags used, tags rejected, rms px) by PnP on
@@ -1123,7 +1112,7 @@ def robust_board_pose(camera, detections: dict, board, min_tags: int, outlier_px
         limit = max(outlier_px, 8.0 * float(np.median(err)))
         bad = [i for i, e in zip(ids, err) if e > limit]
         if not bad:
-            return bp.T_world_cam, _my_cov(bp.T_world_cam, bp.cov), len(ids), rejected, bp.rms_px
+            return bp.T_world_cam, parent_frame_covariance(bp.T_world_cam, bp.cov), len(ids), rejected, bp.rms_px
         rejected += bad
         dets = {i: c for i, c in dets.items() if i not in bad}
     return None
