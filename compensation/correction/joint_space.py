@@ -541,15 +541,13 @@ def lin_interpolation_errors(model: Robot, nominal: Robot, q_a: np.ndarray, q_b:
     cal = CalibratedModel(model, target)
     d = None
     if direction is not None and np.any(cal.backlash):
-        # the play model sample by sample: a joint may turn round inside a move
-        from robots.error_model import backlash_state  # noqa: PLC0415
-        qc = q_cmd.reshape(K, S, n)
-        states = np.empty_like(qc)
-        state, prev = np.asarray(direction, dtype=float).copy(), q_a
-        for j in range(S):
-            state = backlash_state(prev, qc[:, j], state, cal.backlash)
-            states[:, j], prev = state, qc[:, j]
-        d = states.reshape(K * S, n)
+        # the play model sample by sample (a joint may turn round inside a move): the K moves
+        # side by side as columns of one sequence that starts at q_a in the given states
+        qc = np.swapaxes(q_cmd.reshape(K, S, n), 0, 1)
+        rows = np.concatenate([np.broadcast_to(q_a, (K, n))[None], qc]).reshape(S + 1, K * n)
+        states = backlash_sequence(rows, np.tile(cal.backlash, K),
+                                   np.broadcast_to(np.asarray(direction, dtype=float), (K, n)).ravel())
+        d = np.swapaxes(states[1:].reshape(S, K, n), 0, 1).reshape(K * S, n)
     actual = cal.pose(q_cmd, d)[:, :3, 3].reshape(K, S, 3)
     desired = desired_a[:, None] + s[None, :, None] * (desired_b - desired_a)[:, None]
     return np.linalg.norm(actual - desired, axis=2).max(axis=1)
