@@ -19,7 +19,7 @@ import numpy as np
 
 # Median of the chi distribution with d degrees of freedom (the norm of d unit normals),
 # rounded to the four decimals the estimators have always used (scipy.stats.chi(d).median()).
-# d = 1 gives the MAD constant: 1 / 0.6745 = 1.4826.
+# d = 1 gives the MAD constant: 1 / CHI_MEDIAN[1] = 1.4826.
 CHI_MEDIAN = {1: 1.0 / 1.4826, 2: 1.1774, 3: 1.5382, 6: 2.3126}
 
 LOSSES = ("huber", "cauchy", "linear")
