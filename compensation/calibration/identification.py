@@ -40,10 +40,12 @@ from typing import Callable
 import numpy as np
 import scipy.linalg
 
+from compensation.estimation.robust import CHI_MEDIAN, robust_scale, robust_weight
 from robots.description import Robot, with_nominal
 from robots.error_model import ARCSEC, GEAR_TERMS, ErrorTerms, backlash_offset, error_terms_of, gear_basis, \
     gravity_torques, with_error_terms
 from robots.error_model import last_move_directions
+from robots.identifiability import absorption, kept_spectrum, pivoted_columns
 from robots.error_model import last_move_directions as directions_from_sequence  # noqa: F401  (the old name)
 from robots.kinematics import JOINT_PARAMETERS, identification_jacobian, link_frames
 from robots.transforms import fit_rigid_transform, matrix_to_rotvec, rotvec_to_matrix, transform_to_xyz_rpy
@@ -420,24 +422,12 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
     for k in np.unique(target):
         rows = target == k
         J_chart[rows] = identification_jacobian(_with_tool(robot, state.offsets[k]), q_eff[rows])[:, :m]
-    J = np.zeros((N, m, len(params)))
-    J_ctrl = None
+    J = model_parameter_columns(J_chart, params, robot, tau, basis, data.direction)
     for c, p in enumerate(params):
-        if p.group in ("joint", "base", "tool_rot"):
-            J[:, :, c] = J_chart[:, :, p.index]
-        elif p.group == "target":
+        if p.group == "target":
             k, axis = divmod(p.index, 3)
             rows = target == k
             J[rows, :3, c] = F[rows, :3, axis]
-        elif p.group == "compliance":
-            J[:, :, c] = J_chart[:, :, 5 * p.index + 3] * (tau[:, p.index, None] if tau is not None else 0.0)
-        elif p.group == "gear":
-            i, term = divmod(p.index, 4)
-            J[:, :, c] = J_chart[:, :, 5 * i + 3] * basis[:, i, term, None]
-        elif p.group == "backlash":
-            if J_ctrl is None:
-                J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map  # d p / d controller angle
-            J[:, :, c] = -0.5 * J_ctrl[:, :, p.index] * data.direction[:, p.index, None]
     R = F[:, :3, :3] @ robot.tool[:3, :3]
     S = state.station_frames(data)
     if S is not None:  # rows of other stations: everything seen through that station's frame
@@ -464,6 +454,36 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
     return positions, J
 
 
+MODEL_GROUPS = ("joint", "base", "compliance", "gear", "backlash")  # the robot model's parameters
+
+
+def model_parameter_columns(J_chart: np.ndarray, params: list[Param], robot: Robot, tau: np.ndarray | None,
+                            basis: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """The Jacobian (N, m, P) of a pose quantity w.r.t. params, filled in the columns of the
+    robot model's parameters (MODEL_GROUPS) from the chart Jacobian J_chart (N, m, 5 n + 12 ...)
+    of robots.kinematics.identification_jacobian at the effective angles, and zero in the
+    others (targets, hand-eye, time: their callers fill them). Compliance and gear act
+    through the joint angle (their columns are the theta column times the torque tau (N, n)
+    or the gear basis (N, n, 4)); backlash shifts the controller angle by -width / 2 times
+    the direction (N, n) each joint last moved."""
+    n = robot.n_joints
+    J = np.zeros(J_chart.shape[:2] + (len(params),))
+    J_ctrl = None
+    for c, p in enumerate(params):
+        if p.group in ("joint", "base", "tool_rot"):
+            J[:, :, c] = J_chart[:, :, p.index]
+        elif p.group == "compliance":
+            J[:, :, c] = J_chart[:, :, 5 * p.index + 3] * (tau[:, p.index, None] if tau is not None else 0.0)
+        elif p.group == "gear":
+            i, term = divmod(p.index, 4)
+            J[:, :, c] = J_chart[:, :, 5 * i + 3] * basis[:, i, term, None]
+        elif p.group == "backlash":
+            if J_ctrl is None:
+                J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map  # d (pose) / d controller angle
+            J[:, :, c] = -0.5 * J_ctrl[:, :, p.index] * direction[:, p.index, None]
+    return J
+
+
 def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> ModelState:
     """The state with a parameter step applied in the chart of predict_and_jacobian."""
     from robots.kinematics import apply_parameter_update  # noqa: PLC0415
@@ -486,8 +506,11 @@ def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> Mode
             out.terms.compliance[p.index] += d
         elif p.group == "backlash":
             out.terms.backlash[p.index] += d
-        else:
+        elif p.group == "gear":
             out.terms.gear.flat[p.index] += d
+        else:
+            raise ValueError(f"apply_step: parameter {p.name} of group '{p.group}' is not one of the model's "
+                             f"({', '.join(MODEL_GROUPS + ('target',))})")
     if np.any(chart):
         robot = apply_parameter_update(robot, chart)
     out.robot = _with_tool(robot, out.offsets[0])
@@ -653,19 +676,10 @@ def analyse_identifiability(A: np.ndarray, params: list[Param], tolerance: float
     zero = (np.abs(A).max(axis=0) if A.size else np.zeros(P)) * plausible < 1e-3
     As = np.where(zero, 0.0, A / np.where(zero, 1.0, norms))
     prio = np.array([p.priority for p in params])
-    # QR with column pivoting of the priority-scaled columns: the diagonal of R divided by the
-    # priority is each column's distance from the span of the columns pivoted before it
-    R, order = scipy.linalg.qr(As * prio, mode="r", pivoting=True)
-    diag = np.abs(np.diag(R))[:len(order)] / prio[order[:R.shape[0]]] if R.size else np.zeros(0)
-    kept, dropped_idx = [], [j for j in range(P) if zero[j]]
-    for pos, j in enumerate(order):
-        if not zero[j]:
-            (kept if pos < len(diag) and diag[pos] > tolerance else dropped_idx).append(j)
-    kept.sort()
+    kept, dropped_idx = pivoted_columns(As, prio, tolerance, zero)
     dropped = []
     gram = As.T @ As
-    Gk = gram[np.ix_(kept, kept)]
-    for j in sorted(dropped_idx):
+    for j in dropped_idx:
         name = params[j].name
         if zero[j]:
             reason = f"{name} has no effect on the measured positions"
@@ -679,11 +693,10 @@ def analyse_identifiability(A: np.ndarray, params: list[Param], tolerance: float
                          "does not move the measured point (it sits on the joint's axis?)"
             dropped.append({"name": name, "absorbed_by": [], "coefficients": [], "reason": reason})
             continue
-        coef = np.linalg.lstsq(Gk, gram[kept, j], rcond=None)[0]  # normal equations of a_j ~ A_kept c
+        coef, explained = absorption(gram, kept, j)
         big = np.argsort(-np.abs(coef))
         top = [b for b in big[:4] if abs(coef[b]) >= 0.25 * abs(coef[big[0]])]
         absorbers = [params[kept[b]].name for b in top]
-        explained = float(np.sqrt(max(coef @ gram[kept, j], 0.0)))  # |projection| of the unit column
         reason = f"{name} is absorbed by {' + '.join(absorbers)}"
         if params[j].name.startswith("d") and robot is not None and params[j].group == "joint":
             i = params[j].index // 5
@@ -693,15 +706,9 @@ def analyse_identifiability(A: np.ndarray, params: list[Param], tolerance: float
         dropped.append({"name": name, "absorbed_by": absorbers,
                         "coefficients": [float(coef[b]) for b in top], "reason": reason,
                         "explained": float(explained)})
-    # singular values from the small Gram matrices (P x P), not from the tall Jacobian
-    s = np.sqrt(np.clip(np.linalg.eigvalsh(Gk), 0.0, None))[::-1] if kept else np.zeros(0)
-    cond = float(s[0] / s[-1]) if len(s) and s[-1] > 0 else float("inf")
     # observability index O1 on the prior-scaled weighted Jacobian
     scales = np.array([PRIOR_SCALE[params[j].kind] for j in kept]) * norms[kept]
-    sp = np.sqrt(np.clip(np.linalg.eigvalsh(Gk * np.outer(scales, scales)), 0.0, None)) if kept else np.zeros(0)
-    m = len(sp)
-    n_poses = n_poses or max(1, A.shape[0] // 3)
-    o1 = float(np.exp(np.mean(np.log(np.maximum(sp, 1e-300)))) / np.sqrt(n_poses)) if m else 0.0
+    s, cond, o1 = kept_spectrum(gram[np.ix_(kept, kept)], scales, n_poses or max(1, A.shape[0] // 3))
     return Identifiability(kept, dropped, cond, o1, s, len(kept))
 
 
@@ -763,23 +770,13 @@ class Fit:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
 
 
-CHI_MEDIAN = {3: 1.5382, 6: 2.3660}  # medians of the chi distributions with 3 and 6 degrees of freedom
 CHI3_MEDIAN = CHI_MEDIAN[3]
 ORIENTATION_SIGMA = 1.7e-4  # rad: a 6-DoF probe's orientation sigma (data-sheet class 0.01 deg) when the file has none
 
 
-def _robust_weights(z: np.ndarray, loss: str, k: float) -> np.ndarray:
-    if loss == "linear":
-        return np.ones_like(z)
-    if loss == "cauchy":
-        return 1.0 / (1.0 + (z / k) ** 2)
-    return np.where(z <= k, 1.0, k / np.maximum(z, 1e-300))
-
-
 def _robust_scale(u: np.ndarray, mask: np.ndarray, dof: int = 3) -> float:
     """Per-axis robust sigma multiplier from the normalised residual norms (chi_dof under the model)."""
-    values = u[mask] if np.any(mask) else u
-    return max(float(np.median(values)) / CHI_MEDIAN[dof], 1e-9)
+    return robust_scale(u, dof, mask)
 
 
 def orientation_sigma(data: Measurements) -> np.ndarray | None:
@@ -854,7 +851,7 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
         for _ in range(iterations):
             counters["iterations"] += 1
             u = np.linalg.norm(r, axis=1)
-            w = _robust_weights(u / _robust_scale(u, active, dof), loss, loss_scale) if robust_on else np.ones(N)
+            w = robust_weight(u / _robust_scale(u, active, dof), loss, loss_scale) if robust_on else np.ones(N)
             w[~active] = 0.0
             A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
             b = (np.sqrt(w)[:, None] * r).reshape(-1)

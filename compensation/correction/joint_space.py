@@ -42,7 +42,7 @@ import numpy as np
 
 from robots.description import Robot
 from robots.error_model import _gravity_torques, effective_angles, error_terms_of, gravity_torques, \
-    last_move_directions, tool_pose_with_errors
+    backlash_sequence, last_move_directions, tool_pose_with_errors
 from robots.kinematics import _cos_sin, _pose_and_jacobian, _pose_residual, _residual_and_jacobian, _soa_poses, \
     _tool_residual, geometric_jacobian, inverse_kinematics, tool_pose
 from robots.transforms import make_transform, rotation_error, rotvec_to_matrix
@@ -124,26 +124,6 @@ def backlash_widths(model: Robot) -> np.ndarray:
 
 # (N, n) +1/-1: the sign each joint last moved when the rows are run in order
 directions_in_order = last_move_directions
-
-
-def backlash_sequence(q: np.ndarray, widths: np.ndarray, initial: np.ndarray | None = None) -> np.ndarray:
-    """(N, n) backlash state at each row when the rows are run in order, by the play model
-    of compensation.cell.true_robot.backlash_state (the one home of the backlash model): +1 after a
-    move in + longer than the take-up, -1 after one in -, in between after a short
-    reversal. Before the first row every joint is taken to have moved in +. A loop over
-    the rows (about 10 us a row): the slow part of a correction with backlash."""
-    from robots.error_model import backlash_state  # noqa: PLC0415
-
-    q = np.atleast_2d(np.asarray(q, dtype=float))
-    widths = np.asarray(widths, dtype=float)
-    out = np.empty_like(q)
-    state = np.ones(q.shape[1]) if initial is None else np.asarray(initial, dtype=float).copy()
-    prev = q[0]
-    for k in range(q.shape[0]):
-        state = backlash_state(prev, q[k], state, widths)
-        out[k] = state
-        prev = q[k]
-    return out
 
 
 class CalibratedModel:
@@ -602,15 +582,13 @@ def lin_interpolation_errors(model: Robot, nominal: Robot, q_a: np.ndarray, q_b:
     cal = CalibratedModel(model, target)
     d = None
     if direction is not None and np.any(cal.backlash):
-        # the play model sample by sample: a joint may turn round inside a move
-        from robots.error_model import backlash_state  # noqa: PLC0415
-        qc = q_cmd.reshape(K, S, n)
-        states = np.empty_like(qc)
-        state, prev = np.asarray(direction, dtype=float).copy(), q_a
-        for j in range(S):
-            state = backlash_state(prev, qc[:, j], state, cal.backlash)
-            states[:, j], prev = state, qc[:, j]
-        d = states.reshape(K * S, n)
+        # the play model sample by sample (a joint may turn round inside a move): the K moves
+        # side by side as columns of one sequence that starts at q_a in the given states
+        qc = np.swapaxes(q_cmd.reshape(K, S, n), 0, 1)
+        rows = np.concatenate([np.broadcast_to(q_a, (K, n))[None], qc]).reshape(S + 1, K * n)
+        states = backlash_sequence(rows, np.tile(cal.backlash, K),
+                                   np.broadcast_to(np.asarray(direction, dtype=float), (K, n)).ravel())
+        d = np.swapaxes(states[1:].reshape(S, K, n), 0, 1).reshape(K * S, n)
     actual = cal.pose(q_cmd, d)[:, :3, 3].reshape(K, S, 3)
     desired = desired_a[:, None] + s[None, :, None] * (desired_b - desired_a)[:, None]
     return np.linalg.norm(actual - desired, axis=2).max(axis=1)

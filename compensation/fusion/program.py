@@ -71,11 +71,14 @@ import scipy.linalg
 from robots.description import Robot, with_nominal
 from robots.error_model import ARCSEC, gravity_torques
 from robots.kinematics import geometric_jacobian, identification_jacobian, link_frames
-from robots.transforms import invert_transform, matrix_to_rotvec, rotvec_to_matrix
+from robots.transforms import invert_transform, matrix_to_rotvec, parent_frame_covariance, rotvec_to_matrix
+from trajectories.stops import find_stops as stops_of_stream
 
 from compensation.calibration.identification import (DEG, LAYERS, Measurements, ModelState, Param,
                                                      analyse_identifiability, apply_step, calibrated_robot,
-                                                     candidate_parameters, error_statistics, initial_state)
+                                                     candidate_parameters, error_statistics, initial_state,
+                                                     model_parameter_columns)
+from compensation.estimation.robust import huber_weight, robust_scale
 
 # a-priori sizes (1 sigma) of the parameters, REFERENCE_CELL.md and data sheets
 PRIOR_SIGMA = {
@@ -97,7 +100,6 @@ BOUNDS = {
     "compliance": (0.0, 1e-5), "gear": (-5 * 60 * ARCSEC, 5 * 60 * ARCSEC), "backlash": (0.0, 0.05 * DEG),
     "time": (-0.05, 0.05), "handeye_length": (-0.05, 0.05),
 }
-CHI6_MEDIAN = 2.3126  # median of the chi distribution with 6 degrees of freedom
 
 
 class FusionError(ValueError):
@@ -313,22 +315,9 @@ def camera_pose_jacobian(state: FusionState, q: np.ndarray, direction: np.ndarra
     cam_robot = robot.replace(tool=state.T_flange_cam)
     J_chart = identification_jacobian(cam_robot, q_eff)
     T = link_frames(robot, q_eff)[:, -1] @ state.T_flange_cam
-    N = len(q)
-    J = np.zeros((N, 6, len(params)))
-    J_ctrl = None
+    J = model_parameter_columns(J_chart, params, robot, tau, basis, direction)
     for c, p in enumerate(params):
-        if p.group in ("joint", "base"):
-            J[:, :, c] = J_chart[:, :, p.index]
-        elif p.group == "compliance":
-            J[:, :, c] = J_chart[:, :, 5 * p.index + 3] * (tau[:, p.index, None] if tau is not None else 0.0)
-        elif p.group == "gear":
-            i, term = divmod(p.index, 4)
-            J[:, :, c] = J_chart[:, :, 5 * i + 3] * basis[:, i, term, None]
-        elif p.group == "backlash":
-            if J_ctrl is None:
-                J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map
-            J[:, :, c] = -0.5 * J_ctrl[:, :, p.index] * direction[:, p.index, None]
-        elif p.group == "handeye":
+        if p.group == "handeye":
             J[:, :, c] = J_chart[:, :, 5 * n + 6 + p.index]
         elif p.group == "time" and qdot is not None:
             # q(t_stamp - offset): the pose moves back along the joint velocity
@@ -549,13 +538,13 @@ def solve_program(problem: FusionProblem, state: FusionState, *, max_iterations:
 
     groups = [g for g in (~problem.obs.moving, problem.obs.moving) if g.any()]
 
-    def robust_scale(d, mask):
+    def scale_by_kind(d, mask):
         """Per observation: the robust sigma multiplier of its kind (stops, moving frames), which
         carry different floors."""
         out = np.ones(N)
         for g in groups:
             m = g & mask
-            out[g] = max(float(np.median(d[m])) / CHI6_MEDIAN, 1e-9) if m.any() else 1.0
+            out[g] = robust_scale(d[m], 6) if m.any() else 1.0
         return out
 
     def cost_of(r, W, w, dev):
@@ -570,8 +559,8 @@ def solve_program(problem: FusionProblem, state: FusionState, *, max_iterations:
             counters["iterations"] += 1
             d = _mahalanobis(r, W)
             if robust_on:
-                z = d / robust_scale(d, active)
-                w = np.where(z <= huber, 1.0, huber / np.maximum(z, 1e-300))
+                z = d / scale_by_kind(d, active)
+                w = huber_weight(z, huber)
             else:
                 w = np.ones(N)
             w = np.where(active, w, 0.0)
@@ -620,7 +609,7 @@ def solve_program(problem: FusionProblem, state: FusionState, *, max_iterations:
         if not robust:
             break
         d = _mahalanobis(r, W)
-        new = (d / robust_scale(d, mask) > outlier_threshold) & active
+        new = (d / scale_by_kind(d, mask) > outlier_threshold) & active
         if np.array_equal(new, outliers):
             break
         outliers = new
@@ -637,7 +626,7 @@ def solve_program(problem: FusionProblem, state: FusionState, *, max_iterations:
     except np.linalg.LinAlgError:
         cov_s = np.linalg.pinv(H / np.outer(cn, cn))
     cov = max(vf, 1.0) * cov_s / np.outer(cn, cn)
-    scale = robust_scale(d, inlier)
+    scale = scale_by_kind(d, inlier)
     dev = problem.prior(state)
     return SolveResult(state, params, r, d / scale, outliers, cov, vf, counters["iterations"],
                        time.perf_counter() - started, step_prog.name,
@@ -1001,22 +990,9 @@ class FusionInputs:
 def find_stops(t: np.ndarray, q: np.ndarray, min_stop_s: float = 0.25, counts: float = 1.5,
                resolution: float = 6e-6) -> np.ndarray:
     """(S, 2) start and end times of the intervals where no joint moves (the encoders hold
-    within `counts` counts) for at least min_stop_s."""
-    still = np.all(np.abs(np.diff(q, axis=0)) <= counts * resolution, axis=1)
-    out = []
-    k = 0
-    n = len(still)
-    while k < n:
-        if not still[k]:
-            k += 1
-            continue
-        j = k
-        while j < n and still[j]:
-            j += 1
-        if t[j] - t[k] >= min_stop_s:
-            out.append((t[k], t[j]))
-        k = j
-    return np.array(out).reshape(-1, 2)
+    within `counts` counts) for at least min_stop_s: trajectories.stops.find_stops with the
+    encoders' tolerance."""
+    return stops_of_stream(t, q, counts * resolution, min_stop_s)
 
 
 def select_frames(t_frames: np.ndarray, stops: np.ndarray, settings: FrontendSettings) -> tuple[dict, np.ndarray]:
@@ -1093,17 +1069,6 @@ def _board_at_origin(board):
     return b
 
 
-def _my_cov(T_board_cam: np.ndarray, cov_xi: np.ndarray) -> np.ndarray:
-    """compensation.vision.handeye's pose covariance (xi = (w, v) in the camera frame, right
-    perturbation) as the covariance of [position, rotation vector] of a left perturbation in the
-    board frame (this module's convention)."""
-    R = T_board_cam[:3, :3]
-    B = np.zeros((6, 6))
-    B[:3, 3:] = R  # dp = R v
-    B[3:, :3] = R  # dtheta = R w
-    return B @ cov_xi @ B.T
-
-
 def robust_board_pose(camera, detections: dict, board, min_tags: int, outlier_px: float,
                       sigma_px: float | None = None):
     """(T_board_cam, cov (this module's convention), tags used, tags rejected, rms px) by PnP on
@@ -1128,7 +1093,7 @@ def robust_board_pose(camera, detections: dict, board, min_tags: int, outlier_px
         limit = max(outlier_px, 8.0 * float(np.median(err)))
         bad = [i for i, e in zip(ids, err) if e > limit]
         if not bad:
-            return bp.T_world_cam, _my_cov(bp.T_world_cam, bp.cov), len(ids), rejected, bp.rms_px
+            return bp.T_world_cam, parent_frame_covariance(bp.T_world_cam, bp.cov), len(ids), rejected, bp.rms_px
         rejected += bad
         dets = {i: c for i, c in dets.items() if i not in bad}
     return None
@@ -1409,8 +1374,8 @@ def level_from_imu(inputs: FusionInputs, obs: PoseObservations, stop_ranges: np.
             sw = np.repeat(np.sqrt(w), 3)
             x, *_ = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)
             e = np.linalg.norm((A @ x - y).reshape(-1, 3), axis=1)
-            scale = max(np.median(e) / 1.5382, 1e-6)
-            w_new = np.where(e / scale <= 3.0, 1.0, 3.0 * scale / np.maximum(e, 1e-12))
+            scale = robust_scale(e, 3, floor=1e-6)  # accelerometer residuals: 3-vectors
+            w_new = huber_weight(e, 3.0 * scale)
             if np.allclose(w_new, w):
                 break
             w = w_new
@@ -1578,7 +1543,7 @@ def fused_trajectory(calib: CameraCalibration, inputs: FusionInputs, traj: Joint
         if m.sum() < 5:
             continue
         d = _mahalanobis(pose_residual(T_c[m], T_m[m]), np.linalg.inv(cov_c[m] + cov_m[m]))
-        k = max(float(np.median(d)) / CHI6_MEDIAN, 1.0)
+        k = robust_scale(d, 6, floor=1.0)
         cov_c[m] *= k * k
         scales[name] = k
         bad = np.zeros(N, bool)

@@ -14,8 +14,9 @@ transforms at once, each pose's residual whitened by its covariance (the camera 
 plus the flange pose's mapped through X). The absolute form uses each pose once, so the
 residuals are independent and the covariance (J^T J)^-1 is the estimate's.
 
-Pose perturbations (everywhere in this module): T (+) xi = T [Exp(w), v; 0, 1] for
-xi = (w, v): a rotation w (rad) and a translation v (m), both in T's own (child) frame.
+Pose perturbations (everywhere in this module): robots.transforms' convention, T (+) xi =
+T [Exp(w), v; 0, 1] for xi = (w, v): a rotation w (rad) and a translation v (m), both in
+T's own (child) frame (``boxplus``, ``boxminus``, ``conjugation_jacobian`` live there).
 Covariances of poses and of the results are of xi; the error of an estimate X_est of
 X_true is xi = X_true (-) X_est with X_true = X_est (+) xi.
 
@@ -30,7 +31,10 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from robots.transforms import invert_transform, make_transform, matrix_to_rotvec, rotvec_to_matrix, skew
+from compensation.vision.pnp import solve_pnp
+from robots.transforms import (boxminus, boxplus, conjugation_jacobian, invert_transform, make_transform,
+                               matrix_to_rotvec, mean_pose)
+from trajectories.stops import find_stops, stop_index
 
 INIT_METHODS = {
     "tsai": cv2.CALIB_HAND_EYE_TSAI,
@@ -40,44 +44,6 @@ INIT_METHODS = {
     "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS,
 }
 ROBOT_WORLD_METHODS = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
-
-
-# ------------------------------------------------------------------------------------
-# pose perturbations
-
-
-def boxplus(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
-    """T (+) xi = T [Exp(w), v] (batched over leading axes of both)."""
-    xi = np.asarray(xi, dtype=float)
-    return np.asarray(T, dtype=float) @ make_transform(rotvec_to_matrix(xi[..., :3]), xi[..., 3:])
-
-
-def boxminus(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
-    """xi with T_a = T_b (+) xi: (log(R_b^T R_a), R_b^T (t_a - t_b)), (..., 6)."""
-    T_a, T_b = np.asarray(T_a, dtype=float), np.asarray(T_b, dtype=float)
-    Rbt = np.swapaxes(T_b[..., :3, :3], -1, -2)
-    w = matrix_to_rotvec(Rbt @ T_a[..., :3, :3])
-    v = np.einsum("...ij,...j->...i", Rbt, T_a[..., :3, 3] - T_b[..., :3, 3])
-    return np.concatenate([w, v], axis=-1)
-
-
-def conjugation_jacobian(X: np.ndarray) -> np.ndarray:
-    """M (6, 6) with X^-1 [Exp(w), v] X = [Exp(w'), v'] and (w', v') = M (w, v) to first
-    order: how a perturbation of A maps onto A X (the flange pose's error on the camera's)."""
-    R, t = X[:3, :3], X[:3, 3]
-    M = np.zeros((6, 6))
-    M[:3, :3] = R.T
-    M[3:, :3] = -R.T @ skew(t)
-    M[3:, 3:] = R.T
-    return M
-
-
-def mean_pose(T: np.ndarray) -> np.ndarray:
-    """Mean of poses (N, 4, 4): mean translation, chordal-mean rotation (SVD projection)."""
-    T = np.asarray(T, dtype=float)
-    U, _, Vt = np.linalg.svd(T[:, :3, :3].sum(axis=0))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return make_transform(U @ D @ Vt, T[:, :3, 3].mean(axis=0))
 
 
 # ------------------------------------------------------------------------------------
@@ -134,25 +100,15 @@ def pose_jacobian(camera, T_world_cam: np.ndarray, P: np.ndarray, h: float = 1e-
 def board_pose(camera, detections: dict, boards, sigma_px: float | None = None, min_tags: int = 1,
                guess: np.ndarray | None = None) -> BoardPose | None:
     """The camera pose T_world_cam of one frame by PnP on every detected tag corner of the
-    known boards (cv2.solvePnP SQPnP, then Levenberg-Marquardt), with its covariance
+    known boards (compensation.vision.pnp.solve_pnp: SQPnP, then Levenberg-Marquardt), with its covariance
     sigma_px^2 (J^T J)^-1 (sigma_px: given, or from the residuals). None with fewer than
     min_tags tags."""
     P, px, n_tags = tag_correspondences(detections, boards)
     if n_tags < max(1, min_tags) or len(P) < 4:
         return None
-    if guess is not None:
-        T_cw = invert_transform(guess)
-        rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
-        tvec = T_cw[:3, 3].reshape(3, 1).copy()
-        ok = True
-    else:
-        ok, rvec, tvec = cv2.solvePnP(P, px, camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
-    if not ok:
+    T = solve_pnp(P, px, camera.K, camera.dist, guess=guess)
+    if T is None:
         return None
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-    rvec, tvec = cv2.solvePnPRefineLM(P, px, camera.K, camera.dist, rvec, tvec, crit)
-    T_cw = make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
-    T = invert_transform(T_cw)
     r = (px - _project(camera, T, P)).ravel()
     rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2.0))
     J = pose_jacobian(camera, T, P)
@@ -182,6 +138,23 @@ def joints_at(stream, stamps_ns: np.ndarray) -> np.ndarray:
     x = (np.asarray(stamps_ns, dtype=np.int64) - s[0]).astype(float)
     xs = (s - s[0]).astype(float)
     return np.stack([np.interp(x, xs, stream.q[:, j]) for j in range(stream.q.shape[1])], axis=1)
+
+
+def frames_at_rest(stream, stamps_ns: np.ndarray) -> np.ndarray:
+    """(M,) bool: the frames at stamps_ns whose neighbours before and after both fall in one
+    stop of the encoders.JointStream (trajectories.stops.find_stops: the counts do not change),
+    so the flange interpolated at the frame stands still whatever the camera's clock offset."""
+    s = np.asarray(stream.stamp_ns, dtype=np.int64)
+    stops = find_stops(s, stream.q).astype(float)
+    # joints_at holds the first and last samples beyond the stream's ends: still there too
+    head = [] if len(stops) and stops[0, 0] == s[0] else [[-np.inf, s[0]]]
+    tail = [] if len(stops) and stops[-1, 1] == s[-1] else [[s[-1], np.inf]]
+    stops = np.concatenate([np.reshape(head, (-1, 2)), stops, np.reshape(tail, (-1, 2))])
+    stops[0, 0], stops[-1, 1] = -np.inf, np.inf
+    k = stop_index(np.asarray(stamps_ns, dtype=np.int64), stops)
+    still = np.zeros(len(k), bool)
+    still[1:-1] = (k[:-2] >= 0) & (k[:-2] == k[2:])
+    return still
 
 
 # ------------------------------------------------------------------------------------
@@ -399,11 +372,7 @@ def hand_eye_from_log(log, robot, boards=None, frames=None, sigma_flange=None, m
         raise ValueError(f"{log.root}: the log has no joints stream (joints/data.csv): no flange poses")
     boards = boards if boards is not None else log.boards
     if frames is None:
-        n = len(log.image_paths)
-        q = joints_at(log.joints, log.cam_stamps_ns)
-        still = np.zeros(n, bool)
-        still[1:-1] = (np.abs(q[2:] - q[:-2]).max(axis=1) == 0.0)
-        idx = np.nonzero(still)[0]
+        idx = np.nonzero(frames_at_rest(log.joints, log.cam_stamps_ns))[0]
         frames = idx[np.unique(np.linspace(0, len(idx) - 1, min(len(idx), max_frames)).round().astype(int))] \
             if len(idx) else np.zeros(0, int)
     T_cam, covs, used = [], [], []
