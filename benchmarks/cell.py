@@ -13,8 +13,9 @@ small machine), it measures in one run:
 - detection (compensation.vision.camera.detect_tags) with each refiner, in frames and
   tags per second, against OpenCV's AprilTag refiner with its default parameters;
 - corner accuracy against the projected truth, per refiner, over poses spanning the
-  cell's range (0.3-1.0 m, frontal to 40 degrees oblique): the fitted bias (the numbers
-  behind camera.MEASURED_CORNER_BIAS) and the residual errors after removing it; and
+  cell's range (0.3-1.0 m, frontal to 40 degrees oblique): the fitted bias (what a user
+  would pass to detect_tags as a CornerBias; the product applies none) and the residual
+  errors after removing it; and
   the same for the VTK render;
 - the time a 30 s, 100 Hz log costs (render + PNG per frame, for 3000 frames).
 Results go to benchmarks/results/cell.txt; one frame, downscaled, to
@@ -154,7 +155,7 @@ def _accuracy(camera, items, rng, refine, images=None):
     errs, outs, found, total = [], [], 0, 0
     for k, (T, b) in enumerate(items):
         img = renderer.render_image(camera, T, [b], rng) if images is None else images[k]
-        det = cam.detect_tags(camera, img, refine, correct_bias=False)
+        det = cam.detect_tags(camera, img, refine)
         truth = renderer.truth_corners(camera, T, [b])
         _, e, u = renderer.corner_errors(det, truth)
         errs.append(e)

@@ -11,10 +11,10 @@ import pytest
 from compensation.cell import renderer
 from compensation.vision.boards import (CharucoTarget, TagBoard, board_texture, boards_from_dict,
                                         boards_to_dict, dictionary)
-from compensation.vision.camera import (MEASURED_CORNER_BIAS, CameraModel, detect_tags, distort_normalized,
+from compensation.vision.camera import (CameraModel, detect_tags, distort_normalized,
                                         look_at, project, undistort_pixels)
-from compensation.cell.renderer import (RenderSettings, corner_errors, fit_corner_bias, render_clean,
-                                        render_image, truth_corners)
+from compensation.cell.renderer import (RenderSettings, corner_errors, fit_corner_bias, measure_corner_bias,
+                                        render_clean, render_image, truth_corners)
 from robots.transforms import make_transform, rot_x, rot_y, xyz_rpy_to_transform
 
 CAM = CameraModel()
@@ -35,9 +35,9 @@ def board():
     return TagBoard(T_world_board=xyz_rpy_to_transform([0.8, -0.3, 0.2], np.deg2rad([100.0, 5.0, -30.0])))
 
 
-def _errors(board, T, rng, refine="edges", correct=True, camera=CAM):
+def _errors(board, T, rng, refine="edges", camera=CAM):
     img = render_image(camera, T, [board], rng)
-    det = detect_tags(camera, img, refine, correct_bias=correct)
+    det = detect_tags(camera, img, refine)
     ids, e, u = corner_errors(det, truth_corners(camera, T, [board]))
     return img, det, ids, e, u
 
@@ -126,22 +126,31 @@ def test_oblique_views(board):
         assert norm.mean() < 0.1 and np.sqrt((norm ** 2).mean()) < 0.3, (dist, tx, ty, norm.mean())
 
 
-def test_opencv_refiners_are_biased_and_the_measured_correction_removes_it(board):
+def test_opencv_refiners_are_biased_and_a_users_measured_bias_removes_it(board):
+    """The product applies no bias of its own (a real camera is not our renderer); a user who
+    measured a refiner's bias for a camera (here the cell's measure_corner_bias, on other
+    views) passes it and the corners come back unbiased. The edge refiner needs none."""
     rng = np.random.default_rng(4)
     T = _board_pose_view(board, 0.6, 20.0, -15.0)
     img = render_image(CAM, T, [board], rng)
     truth = truth_corners(CAM, T, [board])
+    others = [_board_pose_view(board, d, tx, ty) for d, tx, ty in ((0.45, 0, 10), (0.8, -25, 0), (0.6, 10, 30))]
     for refine in ("subpix", "apriltag"):
-        raw = detect_tags(CAM, img, refine, correct_bias=False)
+        raw = detect_tags(CAM, img, refine)
         _, e, u = corner_errors(raw, truth)
         fitted = fit_corner_bias(e, u)
         # the raw refiners are off by a few tenths of a pixel (issue 5), ...
         assert np.hypot(*fitted.offset_px) > 0.3 or abs(fitted.outward_px) > 0.1, refine
-        # ... the stored correction takes most of it away
-        _, e2, u2 = corner_errors(detect_tags(CAM, img, refine), truth)
+        # ... a bias measured on other views of the same camera takes most of it away
+        measured, _ = measure_corner_bias(CAM, [board], others, np.random.default_rng(9), refine)
+        _, e2, u2 = corner_errors(detect_tags(CAM, img, refine, bias=measured), truth)
         left = fit_corner_bias(e2, u2)
         assert np.hypot(*left.offset_px) < 0.1 and abs(left.outward_px) < 0.1, (refine, left)
-    assert MEASURED_CORNER_BIAS["apriltag"].offset_px[0] > 0.3
+        if refine == "apriltag":
+            assert measured.offset_px[0] > 0.3    # its pixel-centre convention (centres at 0.5)
+    _, e, u = corner_errors(detect_tags(CAM, img), truth)   # the default: edges, no correction
+    left = fit_corner_bias(e, u)
+    assert np.hypot(*left.offset_px) < 0.02 and abs(left.outward_px) < 0.02, left
 
 
 def test_image_noise_of_a_flat_region_is_two_grey_levels(board):

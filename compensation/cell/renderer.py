@@ -357,7 +357,7 @@ def measure_corner_bias(camera: CameraModel, boards, T_world_cams, rng: np.rando
         inside = {i: c for i, c in truth.items()
                   if (c[:, 0] >= 0).all() and (c[:, 0] <= camera.width - 1).all()
                   and (c[:, 1] >= 0).all() and (c[:, 1] <= camera.height - 1).all()}
-        det = detect_tags(camera, img, refine, correct_bias=False)
+        det = detect_tags(camera, img, refine)
         _, e, u = corner_errors(det, truth)
         errs.append(e)
         outs.append(u)

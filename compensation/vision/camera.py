@@ -145,21 +145,13 @@ class CornerBias:
         return c - np.asarray(self.offset_px) - self.outward_px * u
 
 
-# Measured on rendered frames of the reference cell by benchmarks/cell.py (24
-# views of a 6 x 4 board of 40 mm tags, 0.3-1.0 m, 0-40 degrees oblique, noise sigma 2;
-# 576 tags; figures in benchmarks/results/cell.txt). Residual rms after the
-# correction: edges 0.022 px, subpix 0.11, contour 0.16, apriltag 0.40 (outliers to 1.4 px),
-# none 0.47. The AprilTag refiner's offset is its pixel-centre convention (centres at 0.5).
-MEASURED_CORNER_BIAS = {
-    "edges": CornerBias((0.0, 0.0), 0.0),
-    "subpix": CornerBias((0.0, 0.0), -0.20),
-    "apriltag": CornerBias((0.431, 0.437), -0.027),
-    "contour": CornerBias((0.0, 0.0), -0.71),
-    "none": CornerBias((-0.01, 0.0), -0.52),
-}
-# Per-axis corner noise after the correction (rms / sqrt 2, same measurement), px: the
-# sigma a reprojection residual of each refiner should be weighted with.
-MEASURED_CORNER_SIGMA = {"edges": 0.015, "subpix": 0.08, "apriltag": 0.28, "contour": 0.115, "none": 0.325}
+# OpenCV's quads (refine "none") follow the contour of the thresholded tag, which runs
+# through the centres of its outermost dark pixels: half a pixel inside the tag's edge. The
+# edge refiner starts its profiles from the quad's corners moved outward by that half pixel
+# (a geometric convention of the contour, not a measurement; the refiner converges from
+# anywhere within its profile half width of 1.2-3.5 px, so the exact seed hardly matters).
+CONTOUR_HALF_PIXEL = 0.5
+_EDGE_SEED = CornerBias((0.0, 0.0), -CONTOUR_HALF_PIXEL)
 
 
 def detector_parameters(refine: str = "edges") -> cv2.aruco.DetectorParameters:
@@ -345,15 +337,17 @@ def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.nda
 
 
 def detect_tags(camera: CameraModel, image: np.ndarray, refine: str = "edges",
-                correct_bias: bool = True, bias: CornerBias | None = None) -> dict[int, np.ndarray]:
+                bias: CornerBias | None = None) -> dict[int, np.ndarray]:
     """AprilTag 36h11 tags in an 8-bit image: {tag id: (4, 2) corners in pixels}, aruco order.
 
-    refine: "edges" (default: aruco quads, then ``refine_corners_edges``; unbiased, 0.02 px
-    rms in the cell's range; a tag whose four sides cannot all be fitted is left out), or
-    one of OpenCV's refiners "subpix", "apriltag", "contour", "none". With correct_bias, the
-    refiner's measured bias (``MEASURED_CORNER_BIAS``, or ``bias``) is removed. Tuned
-    DetectorParameters: ``detector_parameters``. A repeated id (two tags of the same id in
-    view) is ambiguous and left out."""
+    refine: "edges" (default: aruco quads, then ``refine_corners_edges``; a tag whose four
+    sides cannot all be fitted is left out), or one of OpenCV's refiners "subpix",
+    "apriltag", "contour", "none". No bias correction is applied by default: OpenCV's
+    refiners are biased by a few tenths of a pixel (each its own way), and a bias measured
+    on one camera's images is not another's. ``bias``: a CornerBias the user measured for
+    this camera and refiner (e.g. against a calibration target), removed from every corner.
+    Tuned DetectorParameters: ``detector_parameters``. A repeated id (two tags of the same
+    id in view) is ambiguous and left out."""
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError("detect_tags needs a single-channel uint8 image")
     corners, ids, _ = _detector(refine).detectMarkers(image)
@@ -362,10 +356,10 @@ def detect_tags(camera: CameraModel, image: np.ndarray, refine: str = "edges",
     ids = ids.ravel().astype(int)
     c = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
     if refine == "edges":  # tags whose sides cannot be fitted (cut by the image border, occluded) are dropped
-        c, ok = refine_corners_edges(camera, image, MEASURED_CORNER_BIAS["none"].correct(c))
+        c, ok = refine_corners_edges(camera, image, _EDGE_SEED.correct(c))
         ids, c = ids[ok], c[ok]
-    if correct_bias:
-        c = (bias or MEASURED_CORNER_BIAS[refine]).correct(c)
+    if bias is not None:
+        c = bias.correct(c)
     out: dict[int, np.ndarray] = {}
     for i, cc in zip(ids, c):
         if i in out:  # the same id twice: ambiguous, keep neither

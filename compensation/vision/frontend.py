@@ -1,7 +1,7 @@
 """The visual front end: AprilTag detections of every frame turned into corner observations.
 
-Per frame, ``camera.detect_tags`` (the edge-fit refiner and its measured corner-bias
-correction by default) gives {tag id: (4, 2) corners}. Tag identity is the data
+Per frame, ``camera.detect_tags`` (the edge-fit refiner; no bias correction unless the
+user gives a CornerBias measured for the camera) gives {tag id: (4, 2) corners}. Tag identity is the data
 association: corner c of tag i is the same physical point in every frame. Tags of the
 log's known boards have known corners in the world (board) frame; any other tag is an
 unknown landmark, one 3-D point per corner, which the estimator initialises and estimates.
@@ -28,16 +28,16 @@ from typing import Callable
 
 import numpy as np
 
-from compensation.vision.camera import CameraModel, detect_tags, undistort_pixels
+from compensation.vision.camera import CameraModel, CornerBias, detect_tags, undistort_pixels
 
 CACHE_NAME = "detections.npz"
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2   # 2: the edge refiner's seed is the contour's half pixel, no cell-measured bias
 
 
 @dataclass(frozen=True)
 class FrontendOptions:
     refine: str = "edges"            # camera.detect_tags refiner
-    correct_bias: bool = True        # remove the refiner's measured corner bias
+    corner_bias: CornerBias | None = None   # a bias the user measured for this camera and refiner (None: none)
     workers: int = 2                 # processes for detection (1: in this process)
     chunk: int = 32                  # frames per job
 
@@ -132,7 +132,7 @@ def observations(camera: CameraModel, detections: dict[int, np.ndarray], known: 
 # detection over a log
 
 
-def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, correct_bias: bool):
+def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, corner_bias: CornerBias | None):
     import cv2  # noqa: PLC0415
     cv2.setNumThreads(1)
     out = []
@@ -143,7 +143,7 @@ def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, correct_bi
             continue
         if img.ndim == 3:
             img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        out.append(detect_tags(camera, img, refine=refine, correct_bias=correct_bias))
+        out.append(detect_tags(camera, img, refine=refine, bias=corner_bias))
     return out
 
 
@@ -151,7 +151,7 @@ def _cache_key(log, options: FrontendOptions) -> str:
     h = hashlib.sha1()
     h.update(np.asarray(log.cam_stamps_ns, dtype=np.int64).tobytes())
     h.update(repr(log.camera).encode())
-    h.update(f"{options.refine}/{options.correct_bias}/{_CACHE_VERSION}".encode())
+    h.update(f"{options.refine}/{options.corner_bias}/{_CACHE_VERSION}".encode())
     for p in log.image_paths:
         h.update(str(Path(p).name).encode())
     return h.hexdigest()
@@ -217,14 +217,14 @@ def detect_log(log, options: FrontendOptions | None = None, cache_dir: str | Pat
         from joblib import Parallel, delayed  # noqa: PLC0415
         par = Parallel(n_jobs=workers, backend="loky", return_as="generator")
         done = 0
-        for part in par(delayed(_detect_chunk)(log.camera, c, options.refine, options.correct_bias) for c in chunks):
+        for part in par(delayed(_detect_chunk)(log.camera, c, options.refine, options.corner_bias) for c in chunks):
             results.extend(part)
             done += len(part)
             if len(chunks) >= 10 and (done // options.chunk) % max(1, len(chunks) // 10) == 0:
                 say(f"  detection: {done}/{n} frames ({done / (time.perf_counter() - start):.0f} frames/s)")
     else:
         for c in chunks:
-            results.extend(_detect_chunk(log.camera, c, options.refine, options.correct_bias))
+            results.extend(_detect_chunk(log.camera, c, options.refine, options.corner_bias))
     bad = [i for i, r in enumerate(results) if r is None]
     results = [r if r is not None else {} for r in results]
     seconds = time.perf_counter() - start
