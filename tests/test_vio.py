@@ -338,6 +338,33 @@ def test_held_extrinsic_and_time_offset(short_log):
     assert np.sqrt(np.mean(np.sum(e ** 2, axis=1))) < 0.05e-3
 
 
+def test_corner_noise_is_estimated_from_the_data(short_log, estimate):
+    """No corner noise is typed in: the estimator takes it from the log (robust scale of the
+    per-board PnP residuals). Our renderer's corners scatter 0.016 px; real AprilTag corners
+    0.25-0.4 px: the same log with 0.3 px of seeded noise added to every corner must give
+    0.3 px, and the poses' reported uncertainty must follow."""
+    from compensation.vision.corner_noise import reprojection_scale
+    log, detections, _ = short_log
+    s = estimate.summary
+    assert s["corner_sigma_source"].startswith("estimated")
+    assert 0.012 < s["corner_sigma_px"] < 0.022, s["corner_sigma_px"]     # renderer: 0.016-0.018
+    rng = np.random.default_rng(11)
+    noisy = [{i: c + rng.normal(0.0, 0.3, c.shape) for i, c in d.items()} for d in detections]
+    est = reprojection_scale(log.camera, noisy, log.boards)
+    assert abs(est.sigma_px - 0.3) < 0.03, est
+    res = run_vio(log, VioOptions(), detections=noisy)
+    assert abs(res.summary["corner_sigma_px"] - 0.3) < 0.03
+    ok = _compared(log, res)
+    cam_ref = _gt_at(log, res.t_s[ok]) @ log.T_imu_cam
+    e = res.T_world_cam[ok, :3, 3] - cam_ref[:, :3, 3]
+    sd = np.sqrt(np.einsum("nii->ni", res.cov_cam[ok][:, :3, :3]))
+    sd0 = np.sqrt(np.einsum("nii->ni", estimate.cov_cam[_compared(log, estimate)][:, :3, :3]))
+    # 19x the corner noise; the IMU then carries more of the pose (measured 5.2x the std): with a
+    # typed-in 0.016 px the std would stay where it was and miss the errors below
+    assert np.median(sd) > 3 * np.median(sd0)
+    assert np.mean(np.abs(e) / sd < 3) > 0.9
+
+
 def test_keyframe_policy_and_causal_output(short_log, estimate):
     log, detections, _ = short_log
     for options in (VioOptions(keyframes="motion"), VioOptions(output="newest", frames_per_solve=1)):

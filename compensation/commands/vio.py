@@ -71,7 +71,10 @@ def _json(x):
 @click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True,
               help="Processes for the tag detection (excluded from the back end's real-time figure).")
 @click.option("--no-cache", is_flag=True, help="Detect again even when DIR/detections.npz holds this log's tags.")
-def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, output, workers, no_cache):
+@click.option("--corner-sigma-px", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="PX",
+              help="Corner noise per axis, px (default: estimated from the log's per-board PnP residuals).")
+def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, output, workers, no_cache,
+            corner_sigma_px):
     """Visual-inertial estimation of the tool pose (the seed paper's sliding-window estimator,
     after VINS-Mono): AprilTag corners of the log's boards and the IMU, fused with the
     camera-IMU extrinsic and time offset estimated online.
@@ -121,7 +124,8 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
         (out / CACHE_NAME).unlink()
     detections, det = detect_log(log, FrontendOptions(workers=workers), cache_dir=out, progress=click.echo)
     options = VioOptions(window=window, estimate_extrinsic=not no_extrinsic, estimate_time_offset=not no_time_offset,
-                         keyframes=keyframes, output=output, frames_per_solve=min(5, window - 1))
+                         keyframes=keyframes, output=output, frames_per_solve=min(5, window - 1),
+                         corner_sigma_px=corner_sigma_px)
     res = run_vio(log, options, progress=click.echo, detections=detections)
 
     ok = res.supported

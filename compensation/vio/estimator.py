@@ -90,6 +90,7 @@ import scipy.linalg
 
 from compensation.vio.camera_residual import camera_jacobians, camera_residual, huber_cost, huber_weights, \
     predicted_image_velocity
+from compensation.vision.corner_noise import reprojection_scale
 from compensation.vision.frontend import FrameObservations, FrontendOptions, board_corners, detect_log, observations
 from compensation.vio.imu_residual import ImuState, imu_sqrt_information, whitened
 from compensation.vio.marginalization import MarginalPrior, schur_complement
@@ -109,15 +110,16 @@ PERM = np.array([0, 1, 2, 6, 7, 8, 3, 4, 5, 9, 10, 11, 12, 13, 14])
 
 @dataclass
 class VioOptions:
-    """Options of ``run_vio`` (defaults for the reference cell's camera and IMU)."""
+    """Options of ``run_vio``. Nothing here is a figure of our simulator: the corner noise is
+    estimated from the log unless given; the IMU's noise comes from its sensor.yaml (data
+    sheet); the priors are data-sheet-style sizes a user can change."""
 
     window: int = 8                          # frames in the sliding window
     max_iterations: int = 4                  # LM iterations per frame
     stop_decrease: float = 1e-2              # stop when the predicted cost decrease is below this (chi^2 units)
     huber_threshold: float = 3.0             # Huber threshold, in corner sigmas
-    corner_sigma_px: float = 0.03            # corner noise per axis: 1.8 x the measured rms (0.016-0.018 px,
-                                             # edge refiner): a tag's corners share its edge fits and the
-                                             # frames at a stop repeat their systematic part
+    corner_sigma_px: float | None = None     # corner noise per axis, px (None: estimated from the log, the
+                                             # robust scale of per-board PnP residuals; vision.corner_noise)
     estimate_extrinsic: bool = True
     estimate_time_offset: bool = True
     keyframes: str = "all"                   # all | motion
@@ -128,7 +130,7 @@ class VioOptions:
     extrinsic_sigma_m: float = 0.005         # extrinsic prior, per axis
     extrinsic_sigma_deg: float = 1.0
     time_offset_s: float = 0.0               # time offset prior mean (t_imu = t_cam + td)
-    time_offset_sigma_s: float = 0.005       # the cell's +-5 ms
+    time_offset_sigma_s: float = 0.005       # prior: unsynchronised camera and IMU clocks are a few ms apart
     min_tags: int = 2                        # fewer known tags: few_tags
     min_init_tags: int = 4                   # known tags for PnP initialisation / re-seeding
     init_static_s: float = 0.3               # IMU span judged for a static start
@@ -164,7 +166,7 @@ class VioOptions:
             raise ValueError(f"VioOptions.output must be smoothed or newest, got {self.output!r}")
         if self.frames_per_solve < 1 or self.frames_per_solve >= self.window:
             raise ValueError("VioOptions.frames_per_solve must be between 1 and window - 1")
-        if self.corner_sigma_px <= 0 or self.max_iterations < 1:
+        if (self.corner_sigma_px is not None and not self.corner_sigma_px > 0) or self.max_iterations < 1:
             raise ValueError("VioOptions: corner_sigma_px must be positive and max_iterations >= 1")
 
 
@@ -1305,6 +1307,20 @@ class _Run:
             raise ValueError(f"run_vio: {len(detections)} detections for {n} camera frames")
         self.n = n
         self._detections = detections
+        self.corner_noise = None
+        self.sigma_source = "option"
+        if o.corner_sigma_px is None:   # from the data: a real camera is not our renderer
+            self.corner_noise = reprojection_scale(log.camera, [d or {} for d in detections], log.boards,
+                                                   min_tags=o.min_init_tags)
+            if self.corner_noise is not None and self.corner_noise.sigma_px > 0:
+                self.o = o = replace(o, corner_sigma_px=self.corner_noise.sigma_px)
+                self.sigma_source = "estimated (robust scale of per-board PnP residuals)"
+                self.say(f"corner noise estimated from {self.corner_noise.views} board views: "
+                         f"{self.corner_noise.sigma_px:.3f} px per axis")
+            else:  # no frame can be initialised either (PnP on known tags): the weight is moot
+                self.corner_noise = None
+                self.o = o = replace(o, corner_sigma_px=1.0)
+                self.sigma_source = "none (no known board in view to estimate it from)"
         self.model = log.imu_model
         self.gravity = np.array([0.0, 0.0, -float(self.model.gravity)])
         self.imu = _ImuStream.from_log(log, o)
@@ -1826,6 +1842,8 @@ class _Run:
             "reprojection_p95_px": (float(np.percentile(np.concatenate(stats["norms"]), 95)) * o.corner_sigma_px
                                     if stats["norms"] else float("nan")),    # of |r| per corner (2-D)
             "corner_sigma_px": o.corner_sigma_px,
+            "corner_sigma_source": self.sigma_source,
+            "corner_noise_estimate": None if self.corner_noise is None else self.corner_noise.as_dict(),
             "iterations": {"mean": float(its.mean()), "max": int(its.max())},
             "flags": {name: int(np.count_nonzero(bits & FLAG_BITS[name])) for name in FLAGS},
             "log_seconds": span,

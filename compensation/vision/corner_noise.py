@@ -1,0 +1,92 @@
+"""How noisy a camera's tag corners are, estimated from the log itself.
+
+A corner's noise depends on the camera, the lens, the light, the print and the detector:
+our renderer gives 0.016 px per axis with the edge refiner, real AprilTag corners scatter
+0.25-0.4 px. No default can be right for both, so the estimators take it from the data:
+
+- ``reprojection_scale``: the robust scale (1.4826 x MAD, corrected for the 6 pose degrees
+  of freedom) of the per-board PnP residuals of a sample of frames. Each board is fitted
+  on its own, so that an error of the boards' layout does not count as corner noise. This
+  is the per-frame corner error the pose cannot explain (random and systematic parts).
+- ``static_floor``: of stop-averaged corners, the part of that error which averaging the
+  frames of a stop does not remove (what is left of the fit's residual scale once the
+  averaged frame-to-frame scatter is taken out).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MAD_TO_SIGMA = 1.4826  # sigma of a normal distribution per unit of its median absolute deviation
+
+
+def robust_scale(r: np.ndarray) -> float:
+    """1.4826 x the median absolute deviation of residuals r (any shape), about their median."""
+    r = np.asarray(r, dtype=float).ravel()
+    r = r[np.isfinite(r)]
+    if r.size == 0:
+        return float("nan")
+    return float(MAD_TO_SIGMA * np.median(np.abs(r - np.median(r))))
+
+
+@dataclass
+class CornerNoise:
+    """A corner-noise estimate: sigma_px per axis, from ``residuals`` values in ``views`` views."""
+
+    sigma_px: float
+    views: int
+    residuals: int
+    rms_px: float          # plain per-axis RMS of the same residuals (outliers included)
+
+    def as_dict(self) -> dict:
+        return {"sigma_px": self.sigma_px, "views": self.views, "residuals": self.residuals, "rms_px": self.rms_px}
+
+
+def reprojection_scale(camera, detections: list[dict], boards, min_tags: int = 4, max_frames: int = 60,
+                       ) -> CornerNoise | None:
+    """Per-axis corner noise of a log: the robust scale of per-board PnP residuals.
+
+    detections: one {tag id: (4, 2) px} per frame; boards: the known boards (their poses do
+    not matter, each board is fitted alone). Up to ``max_frames`` frames with a board of at
+    least ``min_tags`` tags in view, spread evenly over the log, are used. None when no
+    frame has one."""
+    from compensation.vision.handeye import _project, board_pose, tag_correspondences  # noqa: PLC0415
+
+    ids = [set(int(j) for j in b.ids) for b in boards]
+    usable = [k for k, det in enumerate(detections)
+              if det and any(sum(1 for i in det if int(i) in s) >= min_tags for s in ids)]
+    if not usable:
+        return None
+    pick = np.unique(np.linspace(0, len(usable) - 1, min(max_frames, len(usable))).round().astype(int))
+    res, views = [], 0
+    for k in (usable[i] for i in pick):
+        for b in boards:
+            bp = board_pose(camera, detections[k], [b], min_tags=min_tags)
+            if bp is None:
+                continue
+            P, px, _ = tag_correspondences(detections[k], [b])
+            r = (px - _project(camera, bp.T_world_cam, P)).ravel()
+            if len(r) <= 12:
+                continue
+            res.append(r * np.sqrt(len(r) / (len(r) - 6)))   # the pose took 6 degrees of freedom
+            views += 1
+    if not res:
+        return None
+    r = np.concatenate(res)
+    return CornerNoise(robust_scale(r), views, int(r.size), float(np.sqrt(np.mean(r * r))))
+
+
+def static_floor(residual_sigma_px: np.ndarray, averaged_scatter_px: np.ndarray) -> float:
+    """The corner error of stop-averaged views that averaging does not remove, per axis, px.
+
+    residual_sigma_px: (m,) per-axis residual scale of each stop-averaged board fit (dof
+    corrected); averaged_scatter_px: (m,) the frame-to-frame scatter of its corners divided
+    by sqrt(frames) (what is left of the random part after averaging; NaN: unknown, taken as
+    zero). The floor is the median over the fits of sqrt(residual^2 - scatter^2), at least 0."""
+    s = np.asarray(residual_sigma_px, dtype=float)
+    a = np.nan_to_num(np.asarray(averaged_scatter_px, dtype=float), nan=0.0)
+    ok = np.isfinite(s)
+    if not ok.any():
+        return float("nan")
+    return float(np.median(np.sqrt(np.clip(s[ok] ** 2 - a[ok] ** 2, 0.0, None))))
