@@ -798,7 +798,8 @@ def simulate_tracker_run(scenario: Scenario, out_dir: str | Path, progress: Call
 def camera_modules_available() -> bool:
     """True when the camera helper's simulator (camera, imu, euroc modules) is installed."""
     import importlib.util  # noqa: PLC0415
-    return all(importlib.util.find_spec(f"compensation.sensors.{m}") is not None for m in ("camera", "imu", "euroc"))
+    return all(importlib.util.find_spec(m) is not None
+               for m in ("compensation.cell.renderer", "compensation.cell.imu", "compensation.io.euroc"))
 
 
 # ------------------------------------------------------------------------------------
