@@ -45,6 +45,7 @@ from robots.error_model import ARCSEC, GEAR_TERMS, ErrorTerms, backlash_offset, 
     gravity_torques, with_error_terms
 from robots.error_model import last_move_directions
 from robots.error_model import last_move_directions as directions_from_sequence  # noqa: F401  (the old name)
+from robots.priors import DEFAULT_PRIORS, ParameterPriors
 from robots.kinematics import JOINT_PARAMETERS, identification_jacobian, link_frames
 from robots.transforms import fit_rigid_transform, matrix_to_rotvec, transform_to_xyz_rpy
 
@@ -53,10 +54,9 @@ GROUPS = ("base", "tool") + LAYERS  # what --only may name
 DEG = np.pi / 180.0
 DEG_PER_KNM = DEG * 1e-3  # compliance unit of the model files: deg/kNm in rad/(N m)
 
-# a-priori sizes of each kind of parameter (REFERENCE_CELL.md magnitudes): they scale the
-# observability index and the pose planner's information matrix, nothing else
-PRIOR_SCALE = {"length": 0.3e-3, "angle": 0.03 * DEG, "compliance": 1e-7, "gear": 30 * ARCSEC,
-               "backlash": 0.005 * DEG}
+# a-priori sizes of each kind of parameter: robots.priors (data-sheet-style, shared with the
+# fusion; CalibrationOptions.priors overrides them). They scale the observability index, the
+# "poorly determined" flags and the pose planner's information matrix, nothing else
 
 # generous upper sizes: a column whose effect at this size stays below 1e-3 of the noise is "no effect"
 PLAUSIBLE_SCALE = {"length": 1e-3, "angle": 1e-3, "compliance": 1e-6, "gear": 3e-4, "backlash": 1e-4}
@@ -142,6 +142,7 @@ class CalibrationOptions:
     include_repeatability: bool = True  # add the robot's repeatability (3 sigma) to the tracker's sigma
     rank_tolerance: float = 1e-6
     max_iterations: int = 60
+    priors: ParameterPriors = DEFAULT_PRIORS  # a-priori sizes (robots.priors: data-sheet-style defaults)
     progress: Callable[[str], None] | None = None
 
 
@@ -490,7 +491,8 @@ def _weighted_matrix(J: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def analyse_identifiability(A: np.ndarray, params: list[Param], tolerance: float = 1e-6,
-                            n_poses: int | None = None, robot: Robot | None = None) -> Identifiability:
+                            n_poses: int | None = None, robot: Robot | None = None,
+                            priors: ParameterPriors = DEFAULT_PRIORS) -> Identifiability:
     """Which columns of the weighted Jacobian A (rows, P) the data separates, and what absorbs the rest.
 
     Columns are scaled to unit norm; QR with column pivoting on the priority-weighted columns
@@ -547,7 +549,7 @@ def analyse_identifiability(A: np.ndarray, params: list[Param], tolerance: float
     s = np.sqrt(np.clip(np.linalg.eigvalsh(Gk), 0.0, None))[::-1] if kept else np.zeros(0)
     cond = float(s[0] / s[-1]) if len(s) and s[-1] > 0 else float("inf")
     # observability index O1 on the prior-scaled weighted Jacobian
-    scales = np.array([PRIOR_SCALE[params[j].kind] for j in kept]) * norms[kept]
+    scales = np.array([priors.of_kind(params[j].kind) for j in kept]) * norms[kept]
     sp = np.sqrt(np.clip(np.linalg.eigvalsh(Gk * np.outer(scales, scales)), 0.0, None)) if kept else np.zeros(0)
     m = len(sp)
     n_poses = n_poses or max(1, A.shape[0] // 3)
@@ -816,11 +818,12 @@ def combo_name(layers) -> str:
 
 
 def _data_check(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray,
-                tolerance: float, robot: Robot) -> tuple[Identifiability, list[int]]:
+                tolerance: float, robot: Robot, priors: ParameterPriors = DEFAULT_PRIORS
+                ) -> tuple[Identifiability, list[int]]:
     """Identifiability of the (structurally identifiable) params with this data, and the ones it loses."""
     _, J = predict_and_jacobian(state, data, params)
     A = _weighted_matrix(J, 1.0 / sigma ** 2)
-    ident = analyse_identifiability(A, params, tolerance, len(np.unique(data.pose_ids())), robot)
+    ident = analyse_identifiability(A, params, tolerance, len(np.unique(data.pose_ids())), robot, priors)
     lost = [j for j in range(len(params)) if j not in ident.kept]
     return ident, lost
 
@@ -948,7 +951,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             why = (f"{n_poses} distinct poses for the {len(ps)} parameters of {combo_name(layers)}: need at least "
                    f"{len(ps)} poses" + (f" ({repeats} of the {len(data)} rows repeat a pose)" if repeats else ""))
         else:
-            ident, lost = _data_check(start, data, ps, sigma, options.rank_tolerance, robot)
+            ident, lost = _data_check(start, data, ps, sigma, options.rank_tolerance, robot, options.priors)
             if lost:
                 reasons = "; ".join(d["reason"] for d in ident.dropped[:3])
                 why = (f"the {n_poses} poses identify only {ident.rank} of the {len(ps)} parameters of "
@@ -1039,7 +1042,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         s0 = start.copy()
         _zero_layers(s0, [x for x in LAYERS if x not in chosen and x in requested])
         final = fit(s0, data, final_params, sigma, **fit_kw)
-    ident, _ = _data_check(final.state, data, final_params, sigma, options.rank_tolerance, robot)
+    ident, _ = _data_check(final.state, data, final_params, sigma, options.rank_tolerance, robot, options.priors)
     final.identifiability = ident
     training = error_statistics(np.linalg.norm(final.residuals[~final.outliers], axis=1))
     layer_report = []
@@ -1070,7 +1073,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             dropped.append({"name": layer, "absorbed_by": [], "coefficients": [], "reason": text, "kind": "layer"})
     parameters = parameter_table(final, nominal)
     for row in parameters:
-        prior = PRIOR_SCALE[next(p.kind for p in final_params if p.name == row["name"])]
+        prior = options.priors.of_kind(next(p.kind for p in final_params if p.name == row["name"]))
         si_std = row["std"] / _readable(next(p for p in final_params if p.name == row["name"]), final.state, nominal)[5]
         row["poorly_determined"] = bool(si_std > prior)
     weak = [r["name"] for r in parameters if r["poorly_determined"] and r["layer"] != "frames"]

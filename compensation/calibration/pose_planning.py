@@ -30,7 +30,8 @@ import numpy as np
 from robots.description import Robot
 from robots.kinematics import link_frames
 
-from compensation.calibration.identification import (LAYERS, Measurements, ModelState, PRIOR_SCALE,
+from robots.priors import DEFAULT_PRIORS, ParameterPriors
+from compensation.calibration.identification import (LAYERS, Measurements, ModelState,
                                                      candidate_parameters,
                                                      predict_and_jacobian, structural_identifiability,
                                                      tracker_sigma)
@@ -61,6 +62,7 @@ class PosePlanOptions:
     dwell_s: float = 1.0
     settle_s: float = 0.5
     speed: float = 1.0
+    priors: ParameterPriors = DEFAULT_PRIORS  # a-priori sizes that scale the information (robots.priors)
     progress: Callable[[str], None] | None = None
 
 
@@ -193,7 +195,7 @@ def feasible_candidates(robot: Robot, options: PosePlanOptions, rng: np.random.G
 
 
 def _information_blocks(robot: Robot, q: np.ndarray, p: np.ndarray, reflector: np.ndarray,
-                        layers: tuple[str, ...], tracker: np.ndarray):
+                        layers: tuple[str, ...], tracker: np.ndarray, priors: ParameterPriors = DEFAULT_PRIORS):
     """Weighted, prior-scaled Jacobian blocks (m, 3, P) of the identifiable parameters at q."""
     layers = tuple(x for x in layers if x in LAYERS and x != "backlash")  # backlash depends on the order
     if "compliance" in layers and not (robot.has_masses or robot.payload_mass > 0):
@@ -208,7 +210,7 @@ def _information_blocks(robot: Robot, q: np.ndarray, p: np.ndarray, reflector: n
     data = Measurements(q, p)
     _, J = predict_and_jacobian(state, data, params)
     sigma = tracker_sigma(p, tracker)
-    scales = np.array([PRIOR_SCALE[x.kind] for x in params])
+    scales = np.array([priors.of_kind(x.kind) for x in params])
     return J * scales / sigma[:, None, None], params
 
 
@@ -336,7 +338,7 @@ def plan_poses(robot: Robot, options: PosePlanOptions | None = None) -> PosePlan
         raise PosePlanningError(
             f"only {len(q)} of {draws} random poses are feasible ({counts}); {options.n} are needed: move the "
             "tracker (--tracker-mm), widen --acceptance-deg or ask for fewer poses")
-    G, params = _information_blocks(robot, q, p, reflector, options.layers, tracker)
+    G, params = _information_blocks(robot, q, p, reflector, options.layers, tracker, options.priors)
     if options.n < len(params):
         warnings.append(f"{options.n} poses for {len(params)} parameters: the calibration will refuse "
                         "fewer poses than parameters")

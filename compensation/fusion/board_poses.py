@@ -32,6 +32,7 @@ import numpy as np
 
 from robots.description import Robot
 from robots.kinematics import inverse_kinematics
+from robots.priors import DEFAULT_PRIORS, ParameterPriors
 from robots.transforms import invert_transform, make_transform, rotvec_to_matrix
 
 
@@ -57,6 +58,7 @@ class BoardPoseOptions:
     speed: float = 0.5
     max_duration_s: float | None = None
     board_weights: tuple[float, ...] | None = None  # relative share of candidates per board
+    priors: ParameterPriors = DEFAULT_PRIORS  # a-priori sizes that scale the information (robots.priors)
     progress: Callable[[str], None] | None = None
 
 
@@ -227,7 +229,7 @@ def plan_board_poses(robot: Robot, T_flange_cam: np.ndarray, camera, boards,
     if len(q) < options.n:
         raise ValueError(f"only {len(q)} feasible board views for {options.n} poses: add boards, widen the "
                          "distance or tilt range, or ask for fewer poses")
-    G, params = information_blocks(robot, T_flange_cam, q, options.layers)
+    G, params = information_blocks(robot, T_flange_cam, q, options.layers, options.priors)
     say(f"selecting {options.n} of {len(q)} poses for {len(params)} parameters (greedy D-optimal, 6-row pose blocks)")
     sel = np.array(greedy_d_optimal(G, options.n, np.deg2rad(options.min_separation_deg), q))
     order = order_poses(robot, q[sel])

@@ -26,8 +26,10 @@ Costs:
   (a tag whose corners leave its median, or an id seen in few of the frames, is dropped:
   a misread tag), then one PnP per board in view (compensation.vision.handeye.board_pose,
   tags that miss the fit rejected) gives the pose and its covariance from the corner
-  noise with a 0.01 px systematic floor (averaging frames does not remove the static
-  part of the detector's error). While moving, single frames at 10 Hz, at the encoders'
+  noise (the frame-to-frame scatter over the dwell, averaged) with a systematic floor
+  (averaging frames does not remove the static part of the detector's error), which is
+  estimated from the stops: the board fits' residual scale less the averaged scatter
+  (``FrontendSettings.corner_floor_px`` sets it instead). While moving, single frames at 10 Hz, at the encoders'
   interpolated angles q(t_stamp - offset): they observe the time offset (the pose moves
   with the joint velocity). For fixed intrinsics and rigid boards the per-board pose and
   its covariance carry, to first order, all the corners' information (the boards' poses
@@ -36,9 +38,10 @@ Costs:
   repeatability at the stops, a motion floor while moving), with a robust (Huber) loss
   and outlier rejection, each kind on its own robust scale. The same residual takes
   stop-averaged VIO poses (compensation.vio, world = the boards' frame) instead;
-- priors from the nominal model and the data sheets (REFERENCE_CELL.md sizes: 0.3 mm,
-  0.03 deg, beta 0.02 deg, gear 30 arcsec, backlash 0.005 deg, camera offset 5 ms, the
-  mount drawing, a board survey).
+- priors from the nominal model and data-sheet-style sizes (robots.priors.ParameterPriors,
+  shared with the tracker calibration; ``FusionOptions.priors`` overrides them: DH
+  tolerances, reducer data sheets, the camera mount drawing, the clock offset, a board
+  survey).
 
 Constraints: the parameters stay within physical bounds (bounding boxes: compliance and
 backlash not negative, DH deviations within a few data-sheet sigmas, the time offset within
@@ -70,27 +73,15 @@ import scipy.linalg
 
 from robots.description import Robot
 from robots.error_model import ARCSEC, gravity_torques
+from robots.priors import DEFAULT_PRIORS, ParameterPriors
 from robots.kinematics import geometric_jacobian, identification_jacobian, link_frames
 from robots.transforms import invert_transform, matrix_to_rotvec, rotvec_to_matrix
 
+from compensation.vision.corner_noise import static_floor
 from compensation.calibration.identification import (DEG, LAYERS, Measurements, ModelState, Param,
                                                      analyse_identifiability, apply_step, calibrated_robot,
                                                      candidate_parameters, error_statistics, initial_state)
 
-# a-priori sizes (1 sigma) of the parameters, REFERENCE_CELL.md and data sheets
-PRIOR_SIGMA = {
-    "length": 0.3e-3,          # DH a, d
-    "angle": 0.03 * DEG,       # DH alpha, theta offset
-    "beta": 0.02 * DEG,        # Hayati beta
-    "compliance": 1e-6,        # rad/(N m): weak (the cell's joints are 0.5e-7 .. 8e-7)
-    "gear": 30 * ARCSEC,       # each harmonic term (|error| <= 1 arcmin)
-    "backlash": 0.005 * DEG,   # dead band width
-    "handeye_length": 5e-3,    # camera mount drawing
-    "handeye_angle": 1.0 * DEG,
-    "time": 5e-3,              # camera clock offset (REFERENCE_CELL.md: up to +-5 ms)
-    "board_length": 1e-3,      # survey of the board layout
-    "board_angle": 0.1 * DEG,
-}
 # physical bounds on the deviations from nominal (bounding-box constraints)
 BOUNDS = {
     "length": (-3e-3, 3e-3), "angle": (-0.5 * DEG, 0.5 * DEG), "beta": (-0.5 * DEG, 0.5 * DEG),
@@ -227,17 +218,18 @@ def nuisance_parameters(n_boards: int, free_boards=()) -> list[Param]:
     return out
 
 
-def prior_sigma(p: Param) -> float:
+def prior_sigma(p: Param, priors: ParameterPriors = DEFAULT_PRIORS) -> float:
+    """The a-priori 1-sigma of a decision variable (robots.priors; inf: no prior)."""
     if p.group == "joint":
-        return PRIOR_SIGMA["beta"] if p.name.startswith("beta") else PRIOR_SIGMA[p.kind]
+        return priors.beta if p.name.startswith("beta") else priors.of_kind(p.kind)
     if p.group in ("compliance", "gear", "backlash"):
-        return PRIOR_SIGMA[p.group]
+        return priors.of_kind(p.group)
     if p.group == "handeye":
-        return PRIOR_SIGMA["handeye_" + p.kind]
+        return priors.handeye_length if p.kind == "length" else priors.handeye_angle
     if p.group == "time":
-        return PRIOR_SIGMA["time"]
+        return priors.time
     if p.group == "board":
-        return PRIOR_SIGMA["board_" + p.kind]
+        return priors.board_length if p.kind == "length" else priors.board_angle
     return np.inf  # the base: no prior (anywhere in the board frame)
 
 
@@ -362,9 +354,9 @@ class FusionProblem:
     """
 
     def __init__(self, obs: PoseObservations, traj: JointTrajectory | None, params: list[Param],
-                 start: FusionState):
+                 start: FusionState, priors: ParameterPriors = DEFAULT_PRIORS):
         self.obs, self.traj, self.params, self.start = obs, traj, params, start
-        self.sigma_prior = np.array([prior_sigma(p) for p in params])
+        self.sigma_prior = np.array([prior_sigma(p, priors) for p in params])
         self.bounds = np.array([parameter_bounds(p) for p in params]).reshape(-1, 2)
         self.has_time = any(p.group == "time" for p in params)
 
@@ -692,7 +684,8 @@ def structural_camera_identifiability(robot: Robot, T_flange_cam: np.ndarray, pa
     return analyse_identifiability(A, params, tolerance, n_samples, robot)
 
 
-def information_blocks(robot: Robot, T_flange_cam: np.ndarray, q: np.ndarray, layers: tuple[str, ...]):
+def information_blocks(robot: Robot, T_flange_cam: np.ndarray, q: np.ndarray, layers: tuple[str, ...],
+                       priors: ParameterPriors = DEFAULT_PRIORS):
     """Weighted, prior-scaled camera-pose Jacobian blocks (m, 6, P) of the structurally identifiable
     robot and hand-eye parameters at configurations q (the pose planner's information)."""
     cands = robot_candidates(robot, layers) + nuisance_parameters(0)[:6]
@@ -701,12 +694,13 @@ def information_blocks(robot: Robot, T_flange_cam: np.ndarray, q: np.ndarray, la
     state = FusionState(_model_state(robot), T_flange_cam.copy(), 0.0, np.zeros((0, 4, 4)))
     direction = np.ones_like(q)
     _, J = camera_pose_jacobian(state, q, direction, params)
-    scales = np.array([prior_sigma(p) if np.isfinite(prior_sigma(p)) else 1e-3 for p in params])
+    scales = np.array([prior_sigma(p, priors) if np.isfinite(prior_sigma(p, priors)) else 1e-3 for p in params])
     return J * scales * _typical_weights(len(q))[:, :, None], params
 
 
 def camera_parameters(state: FusionState, obs: PoseObservations, layers: tuple[str, ...], free_boards=(),
-                      estimate_time: bool = True, tolerance: float = 1e-6) -> tuple[list[Param], list[dict], object]:
+                      estimate_time: bool = True, tolerance: float = 1e-6, priors: ParameterPriors = DEFAULT_PRIORS
+                      ) -> tuple[list[Param], list[dict], object]:
     """The program's decision variables for these layers: the structurally identifiable robot
     parameters (random configurations, the current base so gravity loads the joints as in the
     cell), then the hand-eye, the time offset (when moving frames observe it) and the free
@@ -722,7 +716,8 @@ def camera_parameters(state: FusionState, obs: PoseObservations, layers: tuple[s
     W = problem.information(state)
     L = np.linalg.cholesky(W)
     A = np.einsum("nji,njp->nip", L, J).reshape(-1, len(params))  # L^T J: whitened rows
-    ident = analyse_identifiability(A, params, tolerance, len(np.unique(obs.stop[obs.stop >= 0])) or len(obs), robot)
+    ident = analyse_identifiability(A, params, tolerance, len(np.unique(obs.stop[obs.stop >= 0])) or len(obs), robot,
+                                    priors)
     lost = [params[j] for j in range(len(params)) if j not in ident.kept]
     for d in ident.dropped:
         dropped.append({**d, "kind": "data", "reason": d["reason"] + " (these poses cannot separate it)"})
@@ -782,6 +777,7 @@ class FusionOptions:
     # offset (0.5 m/s x 10 us = 5 um) without outweighing the stops on the robot's parameters
     T_flange_cam: np.ndarray | None = None  # hand-eye first guess (None: compensation.vision.handeye)
     rank_tolerance: float = 1e-6
+    priors: ParameterPriors = DEFAULT_PRIORS  # a-priori sizes (robots.priors: data-sheet-style defaults)
     progress: Callable[[str], None] | None = None
 
 
@@ -867,7 +863,7 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
                   f"hand-eye and board -> base first guesses: {init_method}")
 
     def params_for(layers):
-        return camera_parameters(start, obs, layers, free, estimate_time, options.rank_tolerance)
+        return camera_parameters(start, obs, layers, free, estimate_time, options.rank_tolerance, options.priors)
 
     kw = dict(max_iterations=options.max_iterations, huber=options.huber,
               outlier_threshold=options.outlier_threshold, solver=options.solver)
@@ -876,7 +872,7 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
     _say(options, f"program: {len(params)} decision variables ({n_robot} "
                   f"robot, {sum(p.group == 'handeye' for p in params)} hand-eye, {int(estimate_time)} time offset, "
                   f"{6 * len(free)} board); rank {ident.rank}, condition {ident.condition_number:.3g}")
-    full = solve_program(FusionProblem(obs, traj, params, start), start, **kw)
+    full = solve_program(FusionProblem(obs, traj, params, start, options.priors), start, **kw)
     _say(options, f"solved {', '.join(requested)}: {full.iterations} iterations, {full.seconds:.2f} s ({full.solver}), "
                   f"{int(full.outliers.sum())} outliers, variance factor {full.variance_factor:.3g}")
     reject = full.outliers.copy()
@@ -904,7 +900,7 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
             err = np.full(len(obs_s), np.nan)
             for k in range(options.folds):
                 test = fold_s == k
-                pr = FusionProblem(obs_s, None, ps, start)
+                pr = FusionProblem(obs_s, None, ps, start, options.priors)
                 res = solve_program(pr, s0, exclude=test | reject_s, **kw)
                 T_pred = camera_poses(res.state, obs_s.q[test], obs_s.direction[test])
                 T_meas = pr.measured_world(res.state)[test]
@@ -933,7 +929,7 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
              f"; kept {'+'.join(chosen)}")
     if chosen != requested:
         params, dropped, ident = params_for(chosen)
-        final = solve_program(FusionProblem(obs, traj, params, start), _zero(full.state, chosen), **kw)
+        final = solve_program(FusionProblem(obs, traj, params, start, options.priors), _zero(full.state, chosen), **kw)
         for x in requested:
             if x not in chosen:
                 dropped.append({"name": x, "absorbed_by": [], "coefficients": [], "kind": "layer",
@@ -957,9 +953,9 @@ class FrontendSettings:
     stop_margin_s: float = 0.03  # frames this close to a stop's ends are left out (camera offset <= 5 ms)
     min_tags: int = 4  # tags of a board in a frame for its pose
     tag_outlier_px: float = 1.0  # a tag whose corners miss the board's fit by more (RMS): rejected
-    corner_floor_px: float = 0.01  # systematic corner error of a static view: averaging frames does not
-    # remove it (the edge refiner's 0.022 px RMS against the renderer's truth, cell.txt; measured again
-    # on the stops of a rendered run by the acceptance study)
+    corner_floor_px: float | None = None  # systematic corner error of a static view, px per axis: averaging
+    # frames does not remove it. None: estimated from the stops (compensation.vision.corner_noise.static_floor:
+    # the board fits' residual scale less the averaged frame-to-frame scatter)
     min_tags_moving: int = 12  # tags of a board in a single moving frame for its pose
     workers: int = 2
 
@@ -1194,6 +1190,8 @@ class FrontendReport:
     corner_scatter_px: float
     no_tag_stretches: list
     detection_seconds: float
+    corner_floor_px: float = float("nan")
+    corner_floor_source: str = ""
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -1210,6 +1208,7 @@ def observations_from_inputs(inputs: FusionInputs, settings: FrontendSettings | 
     board_ids = [set(int(i) for i in b.ids) for b in inputs.boards]
     tags_rejected = frames_rejected = 0
     without, scatters = [], []
+    stop_fits = []  # (row, per-axis residual scale, averaged scatter): covariances scaled once the floor is known
     for s, frames in per_stop.items():
         a, b = stops[s]
         dets = [inputs.detections.get(int(k), {}) for k in frames]
@@ -1222,14 +1221,16 @@ def observations_from_inputs(inputs: FusionInputs, settings: FrontendSettings | 
             if len(mean) < settings.min_tags:
                 continue
             n_f = len(frames)
-            sigma = float(np.hypot(scatter / np.sqrt(n_f) if np.isfinite(scatter) else 0.03, settings.corner_floor_px))
-            fit = robust_board_pose(inputs.camera, mean, board, settings.min_tags, settings.tag_outlier_px, sigma)
+            fit = robust_board_pose(inputs.camera, mean, board, settings.min_tags, settings.tag_outlier_px, 1.0)
             if fit is None:
                 continue
-            T, cov, n_tags, rejected, _ = fit
+            T, cov, n_tags, rejected, rms = fit          # cov: per unit corner sigma
             tags_rejected += len(rejected)
             if np.isfinite(scatter):
                 scatters.append(scatter)
+            m = 8 * n_tags                               # residuals of the fit (4 corners x 2 axes a tag)
+            resid_sigma = rms * np.sqrt(m / 2.0 / max(m - 6, 1))   # per axis, the pose's 6 dof taken out
+            stop_fits.append((len(rows["t"]), resid_sigma, scatter / np.sqrt(n_f) if np.isfinite(scatter) else np.nan))
             rows["t"].append(t_mid), rows["board"].append(j), rows["T"].append(T), rows["cov"].append(cov)
             rows["stop"].append(s), rows["q"].append(q_stop), rows["direction"].append(traj.direction_at(t_mid))
             rows["n"].append(n_f), rows["label"].append(f"stop {s} board {board.name} ({n_tags} tags, {n_f} frames)")
@@ -1239,6 +1240,16 @@ def observations_from_inputs(inputs: FusionInputs, settings: FrontendSettings | 
     for s in range(len(stops)):
         if s not in per_stop:
             without.append(int(s))
+    if settings.corner_floor_px is not None:
+        floor, floor_source = float(settings.corner_floor_px), "option"
+    elif stop_fits:
+        floor = static_floor(np.array([f[1] for f in stop_fits]), np.array([f[2] for f in stop_fits]))
+        floor_source = f"estimated from {len(stop_fits)} stop-averaged board fits"
+    else:
+        floor, floor_source = 0.0, "none (no stop to estimate it from)"
+    for row, resid_sigma, averaged in stop_fits:
+        sigma = float(np.hypot(averaged, floor)) if np.isfinite(averaged) else max(resid_sigma, floor)
+        rows["cov"][row] = rows["cov"][row] * sigma ** 2
     moving_used = 0
     for k in moving:
         det = inputs.detections.get(int(k), {})
@@ -1250,7 +1261,7 @@ def observations_from_inputs(inputs: FusionInputs, settings: FrontendSettings | 
             T, cov, n_tags, rejected, rms = fit
             tags_rejected += len(rejected)
             # single frame: the corner noise plus the static floor (the residual RMS alone can be lucky)
-            cov = cov * max(1.0, (np.hypot(rms, settings.corner_floor_px) / max(rms, 1e-9)) ** 2)
+            cov = cov * max(1.0, (np.hypot(rms, floor) / max(rms, 1e-9)) ** 2)
             q, _ = traj.at(t)
             rows["t"].append(t), rows["board"].append(j), rows["T"].append(T), rows["cov"].append(cov)
             rows["stop"].append(-1), rows["q"].append(q), rows["direction"].append(traj.direction_at(t))
@@ -1278,7 +1289,7 @@ def observations_from_inputs(inputs: FusionInputs, settings: FrontendSettings | 
                             int(sum(len(v) for v in per_stop.values())),
                             int(len(moving)), moving_used, tags_rejected, frames_rejected, sorted(set(without)),
                             float(np.median(scatters)) if scatters else float("nan"), stretches,
-                            inputs.detection_seconds)
+                            inputs.detection_seconds, floor, floor_source)
     return obs, traj, report
 
 
