@@ -259,6 +259,34 @@ def test_fused_poses_beat_both_inputs_on_the_log(short_log, short_inputs):
     assert rms["fused"] < 0.012, rms
 
 
+def test_corner_floor_is_estimated_from_the_stops(short_inputs):
+    """The static corner floor is what averaging a stop's frames does not remove. Estimated
+    from the data (no renderer figure): random per-frame noise added to every corner (0.3 px,
+    real AprilTag scatter) raises the scatter but hardly the floor; a fixed per-corner error
+    (0.1 px per axis, the same in every frame of the run) raises the floor to ~0.1 px."""
+    import copy
+    from compensation.fusion.program import FrontendSettings, observations_from_inputs
+    settings = FrontendSettings(frames_per_stop=12)
+    _, _, base = observations_from_inputs(short_inputs, settings)
+    assert base.corner_floor_source.startswith("estimated")
+    assert 0.0 <= base.corner_floor_px < 0.03, base.corner_floor_px   # renderer: ~0.01 px
+    rng = np.random.default_rng(21)
+
+    def altered(f):
+        inp = copy.copy(short_inputs)
+        inp.detections = {k: {i: f(i, c) for i, c in d.items()} for k, d in short_inputs.detections.items()}
+        return observations_from_inputs(inp, settings)
+
+    _, _, noisy = altered(lambda i, c: c + rng.normal(0.0, 0.3, c.shape))
+    assert noisy.corner_scatter_px > 0.25
+    assert noisy.corner_floor_px < 0.05, noisy.corner_floor_px       # 0.3 / sqrt(12) = 0.087 averaged away
+    _, _, static = altered(lambda i, c: c + np.random.default_rng(1000 + int(i)).normal(0.0, 0.1, (4, 2)))
+    assert abs(static.corner_floor_px - 0.1) < 0.03, static.corner_floor_px
+    # the option wins over the estimate
+    _, _, given = observations_from_inputs(short_inputs, FrontendSettings(frames_per_stop=12, corner_floor_px=0.2))
+    assert given.corner_floor_px == 0.2 and given.corner_floor_source == "option"
+
+
 def test_faults_are_listed_and_the_result_holds(short_log, short_inputs):
     import copy
     out, run = short_log
