@@ -65,7 +65,7 @@ class ParameterPriors:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> "ParameterPriors":
+    def from_dict(cls, d: dict | None) -> ParameterPriors:
         """Defaults with the given fields replaced (SI units); unknown keys are refused."""
         d = dict(d or {})
         names = {f.name for f in fields(cls)}

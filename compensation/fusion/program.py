@@ -29,8 +29,8 @@ Costs:
   noise (the frame-to-frame scatter over the dwell, averaged) with a systematic floor
   (averaging frames does not remove the static part of the detector's error), which is
   estimated from the stops: the board fits' residual scale less the averaged scatter
-  (``FrontendSettings.corner_floor_px`` sets it instead). While moving, single frames at 10 Hz, at the encoders'
-  interpolated angles q(t_stamp - offset): they observe the time offset (the pose moves
+  (``FrontendSettings.corner_floor_px`` sets it instead). While moving, single frames at
+  10 Hz, at the encoders' interpolated angles q(t_stamp - offset): they observe the time offset (the pose moves
   with the joint velocity). For fixed intrinsics and rigid boards the per-board pose and
   its covariance carry, to first order, all the corners' information (the boards' poses
   are decision variables of their own when free), at a hundredth of the rows. Each
@@ -946,7 +946,7 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
 class FrontendSettings:
     """How the log's frames become observations."""
 
-    refine: str = "edges"  # compensation.vision.camera.detect_tags refiner (0.02 px, unbiased)
+    refine: str = "edges"  # compensation.vision.camera.detect_tags refiner (the edge fit, unbiased)
     frames_per_stop: int = 20  # frames averaged at each stop (spread over the dwell)
     motion_rate_hz: float = 10.0  # frames used while moving (for the time offset)
     min_stop_s: float = 0.25  # encoders still for at least this long: a stop

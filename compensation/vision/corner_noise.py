@@ -53,7 +53,7 @@ def reprojection_scale(camera, detections: list[dict], boards, min_tags: int = 4
     frame has one."""
     from compensation.vision.handeye import _project, board_pose, tag_correspondences  # noqa: PLC0415
 
-    ids = [set(int(j) for j in b.ids) for b in boards]
+    ids = [{int(j) for j in b.ids} for b in boards]
     usable = [k for k, det in enumerate(detections)
               if det and any(sum(1 for i in det if int(i) in s) >= min_tags for s in ids)]
     if not usable:
