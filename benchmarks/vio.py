@@ -6,7 +6,7 @@ detection time per frame.
 On one core (OPENBLAS_NUM_THREADS=1 set below before numpy is imported: the window's dense
 solves are ~100 x 100, threaded BLAS only adds overhead and makes timings swing on a shared
 machine; OpenCV pinned to one thread), for a 100 Hz camera and a 200 Hz IMU:
-- detection (compensation.vision.frontend / camera.detect_tags with the edge refiner and its
+- detection (compensation.vision.frontend / camera.detect_tags with the edge refiner, no
   bias correction): ms per frame on one core, excluded from the real-time target;
 - the back end (compensation.vio.estimator.run_vio with the detections given: corner
   observations, preintegration, the sliding-window solves, marginalisation, covariances,
@@ -131,7 +131,7 @@ def main(argv=None) -> int:
             d = detect_tags(log.camera, img)
             per.append(time.perf_counter() - t0)
             tags.append(len(d))
-        say("detection (camera.detect_tags, edge refiner + bias correction; excluded from the real-time target)")
+        say("detection (camera.detect_tags, edge refiner; excluded from the real-time target)")
         say(f"  one core        {np.median(per) * 1e3:7.2f} ms a frame (median of {len(k)}), "
             f"{np.mean(tags):.1f} tags a frame")
         detections, stats = detect_log(log, FrontendOptions(workers=2))
