@@ -365,6 +365,18 @@ def test_corner_noise_is_estimated_from_the_data(short_log, estimate):
     assert np.mean(np.abs(e) / sd < 3) > 0.9
 
 
+def test_imu_sample_delay_comes_from_the_log(short_log, estimate):
+    """The IMU's lag is what its sensor.yaml states (the cell's averaging IMU: half a period,
+    2.5 ms at 200 Hz), not a default of the estimator: without the statement the samples are
+    taken at their stamps and the unexplained 2.5 ms lands in the estimated time offset."""
+    log, detections, _ = short_log
+    assert log.imu_extras["sample_delay_s"] == pytest.approx(0.5 / log.imu_model.rate_hz)
+    bare = dataclasses.replace(log, imu_extras={k: v for k, v in log.imu_extras.items() if k != "sample_delay_s"})
+    res = run_vio(bare, VioOptions(T_imu_cam=log.T_imu_cam @ PERTURBATION), detections=detections)
+    shift = res.time_offset_s - estimate.time_offset_s
+    assert abs(abs(shift) - 0.0025) < 0.0005, shift
+
+
 def test_keyframe_policy_and_causal_output(short_log, estimate):
     log, detections, _ = short_log
     for options in (VioOptions(keyframes="motion"), VioOptions(output="newest", frames_per_solve=1)):

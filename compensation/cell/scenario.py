@@ -971,7 +971,10 @@ def simulate_camera_log(run: CellRun, out_dir: str | Path, progress: Callable[[s
                 render_frames(setup.camera, T_world_cam, boards, stream_rng(sc.seed, "run/camera"), settings=setup.render),
                 imu, setup.imu, imu_stamps_ns=imu_stamps, T_imu_cam=T_imu_cam, groundtruth=groundtruth,
                 extras=extras, imu_extras={"T_flange_imu": {"data": [float(v) for v in setup.T_flange_imu.reshape(-1)],
-                                                            "rows": 4, "cols": 4}},
+                                                            "rows": 4, "cols": 4},
+                                           # the cell's IMU averages each period (oversample > 1): its samples
+                                           # lag their stamps by half a period (what a data sheet would state)
+                                           "sample_delay_s": 0.5 / setup.imu.rate_hz if setup.oversample > 1 else 0.0},
                 workers=workers, progress=frame_progress)
     return ["cam0/data.csv", "cam0/sensor.yaml", f"cam0/data/ ({len(t_cam)} PNG)", "imu0/data.csv",
             "imu0/sensor.yaml", "state_groundtruth_estimate0/data.csv"]

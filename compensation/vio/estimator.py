@@ -61,11 +61,12 @@ the world axes), for the camera (``cov_cam``) and the IMU (``cov_pose``). With
 ``reanchor`` (smoothed output) the IMU poses are the camera poses times the final
 extrinsic. Flags per frame (``FLAGS``) say where the estimate is weak or missing.
 
-IMU timing: an ADIS16448-class IMU (the reference cell's, and EuRoC's) averages its
-internal samples over each output period and stamps the end of it, so a sample is the
-mean over [t - T, t] and lags its stamp by T / 2. ``imu_delay_s`` (default T / 2) moves the
-samples to the middle of their averaging window; td is then the clock offset alone (set
-0 for an IMU that samples at its stamps).
+IMU timing: an IMU that averages its internal samples over each output period and stamps
+the end of it (the ADIS16448 class, EuRoC's) gives the mean over [t - T, t], which lags its
+stamp by T / 2. ``imu_delay_s`` moves the samples back by that lag (default: the
+``sample_delay_s`` the log's imu0/sensor.yaml states, from the IMU's data sheet; 0, samples
+at their stamps, when it states none); td is then the clock offset alone (an unstated lag
+ends up in td, which is estimated).
 
 Bad input: a camera stamp that does not increase is skipped (``out_of_order``); a stamp
 gap of more than 1.5 frame periods flags the next frame ``dropped_frame``; IMU samples
@@ -137,7 +138,8 @@ class VioOptions:
     static_gyro_rad_s: float = 0.02          # static: |gyro - mean| rms below this
     static_accel_m_s2: float = 0.15          # static: |accel - mean| rms below this
     init_frames: int = 30                    # frames of the moving-start alignment (gyro bias, td, velocity)
-    imu_delay_s: float | None = None         # IMU samples lag their stamps by this (None: half a period)
+    imu_delay_s: float | None = None         # IMU samples lag their stamps by this (None: imu0/sensor.yaml's
+                                             # sample_delay_s, else 0)
     max_imu_gap_s: float | None = None       # IMU sample spacing beyond this is a gap (None: 2.5 periods)
     imu_gap_accel_sigma: float = 10.0        # m/s^2 of unknown acceleration over missing IMU time
     imu_gap_gyro_sigma: float = 2.0          # rad/s of unknown rate over missing IMU time
@@ -443,7 +445,11 @@ class _ImuStream:
         finite = np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(accel), axis=1) & np.isfinite(t)
         keep = order_ok & ~sat & finite
         period = 1.0 / model.rate_hz
-        delay = 0.5 * period if options.imu_delay_s is None else float(options.imu_delay_s)
+        if options.imu_delay_s is not None:
+            delay = float(options.imu_delay_s)
+        else:  # the log states its IMU's lag (data sheet: averaging IMUs lag by half a period), or none
+            extras = getattr(log, "imu_extras", None) or {}
+            delay = float(extras.get("sample_delay_s", 0.0))
         t = t - delay
         noise = ImuNoise(model.gyro_noise_density, model.accel_noise_density, model.gyro_random_walk,
                          model.accel_random_walk, sample_period=period)
