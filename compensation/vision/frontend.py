@@ -1,7 +1,7 @@
 """The visual front end: AprilTag detections of every frame turned into corner observations.
 
-Per frame, ``camera.detect_tags`` (the edge-fit refiner and its measured corner-bias
-correction by default) gives {tag id: (4, 2) corners}. Tag identity is the data
+Per frame, ``camera.detect_tags`` (the edge-fit refiner; no bias correction unless the
+user gives a CornerBias measured for the camera) gives {tag id: (4, 2) corners}. Tag identity is the data
 association: corner c of tag i is the same physical point in every frame. Tags of the
 log's known boards have known corners in the world (board) frame; any other tag is an
 unknown landmark, one 3-D point per corner, which the estimator initialises and estimates.
@@ -29,16 +29,16 @@ from typing import Callable
 
 import numpy as np
 
-from compensation.vision.camera import CameraModel, detect_tags, undistort_pixels
+from compensation.vision.camera import CameraModel, CornerBias, detect_tags, undistort_pixels
 
 CACHE_NAME = "detections.npz"
-_CACHE_VERSION = 2  # 2: keyed by the images' sizes and times, skipped frames kept
+_CACHE_VERSION = 3  # 3: keyed by the images' sizes and times, skipped frames kept; no cell-measured bias
 
 
 @dataclass(frozen=True)
 class FrontendOptions:
     refine: str = "edges"            # camera.detect_tags refiner
-    correct_bias: bool = True        # remove the refiner's measured corner bias
+    corner_bias: CornerBias | None = None   # a bias the user measured for this camera and refiner (None: none)
     workers: int = 2                 # processes for detection (1: in this process)
     chunk: int = 32                  # frames per job
 
@@ -163,7 +163,7 @@ def read_grey(path: str | Path, camera: CameraModel | None = None) -> tuple[np.n
     return img, note
 
 
-def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, correct_bias: bool):
+def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, corner_bias: CornerBias | None):
     import cv2  # noqa: PLC0415
     cv2.setNumThreads(1)
     out = []
@@ -172,7 +172,7 @@ def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, correct_bi
         if img is None:
             out.append((None, note))
             continue
-        out.append((detect_tags(camera, img, refine=refine, correct_bias=correct_bias), note))
+        out.append((detect_tags(camera, img, refine=refine, bias=corner_bias), note))
     return out
 
 
@@ -183,7 +183,7 @@ def _cache_key(log, options: FrontendOptions, frames: np.ndarray | None = None) 
     h = hashlib.sha1()
     h.update(np.asarray(log.cam_stamps_ns, dtype=np.int64).tobytes())
     h.update(repr(log.camera).encode())
-    h.update(f"{options.refine}/{options.correct_bias}/{_CACHE_VERSION}".encode())
+    h.update(f"{options.refine}/{options.corner_bias}/{_CACHE_VERSION}".encode())
     paths = log.image_paths if frames is None else [log.image_paths[int(k)] for k in frames]
     if frames is not None:
         h.update(b"frames" + np.asarray(frames, dtype=np.int64).tobytes())
@@ -272,14 +272,14 @@ def detect_log(log, options: FrontendOptions | None = None, cache_dir: str | Pat
         from joblib import Parallel, delayed  # noqa: PLC0415
         par = Parallel(n_jobs=workers, backend="loky", return_as="generator")
         done = 0
-        for part in par(delayed(_detect_chunk)(log.camera, c, options.refine, options.correct_bias) for c in chunks):
+        for part in par(delayed(_detect_chunk)(log.camera, c, options.refine, options.corner_bias) for c in chunks):
             results.extend(part)
             done += len(part)
             if len(chunks) >= 10 and (done // options.chunk) % max(1, len(chunks) // 10) == 0:
                 say(f"  detection: {done}/{n} frames ({done / (time.perf_counter() - start):.0f} frames/s)")
     else:
         for c in chunks:
-            results.extend(_detect_chunk(log.camera, c, options.refine, options.correct_bias))
+            results.extend(_detect_chunk(log.camera, c, options.refine, options.corner_bias))
     out: list[dict] = [{} for _ in range(n_all)]
     unreadable, converted = [], []
     for k, p, (det, note) in zip(index.tolist(), paths, results):
