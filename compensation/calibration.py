@@ -183,6 +183,8 @@ class CalibrationOptions:
     include_repeatability: bool = True  # add the robot's repeatability (3 sigma) to the tracker's sigma
     rank_tolerance: float = 1e-6
     max_iterations: int = 60
+    prior_strengths: tuple[float, ...] = (10.0, 3.0, 1.0)  # candidate prior widths (x PRIOR_SCALE), chosen by held-out error
+    prior_strength: float | None | str = "auto"  # "auto": chosen among None and prior_strengths; else this one
     blocked_folds: bool = True  # judge layers on spatially blocked folds too (extrapolation), beside random ones
     progress: Callable[[str], None] | None = None
 
@@ -592,8 +594,13 @@ def validate_measurements(robot: Robot, data: Measurements) -> list[str]:
     # scale: the spread of the measured points against the spread the joint angles give
     x = link_frames(robot, data.q)[:, -1] @ robot.tool
     x = x[:, :3, 3]
-    spread_model = np.sqrt(np.mean(np.sum((x - x.mean(axis=0)) ** 2, axis=1)))
-    spread_meas = np.sqrt(np.mean(np.sum((data.p - data.p.mean(axis=0)) ** 2, axis=1)))
+    def spread(v):  # around each station's centre: each tracker placement has a frame of its own
+        c = np.zeros_like(v)
+        for st in np.unique(data.station):
+            c[data.station == st] = v[data.station == st].mean(axis=0)
+        return np.sqrt(np.mean(np.sum((v - c) ** 2, axis=1)))
+
+    spread_model, spread_meas = spread(x), spread(data.p)
     if spread_model > 1e-3:
         ratio = spread_meas / spread_model
         if not 0.5 < ratio < 2.0:
@@ -851,6 +858,9 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
         counters["jacobians"] += 1
         balance(e, active)
         r, Jw = whiten(e), whiten_jacobian(J)
+        # the prior weighs against the data at the data's actual scatter (robust variance factor),
+        # not at the instrument's sigma alone
+        Ds = D * (_robust_scale(np.linalg.norm(r, axis=1), active, dof) ** 2 if np.any(D) else 1.0)
         previous_cost = np.inf
         for _ in range(iterations):
             counters["iterations"] += 1
@@ -862,9 +872,9 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
             cn = np.linalg.norm(A, axis=0)
             cn[cn == 0] = 1.0
             As = A / cn
-            H = As.T @ As + np.diag(D / cn ** 2)
-            g = As.T @ b - D * deviation / cn
-            cost = float(b @ b) + float(np.sum(D * deviation ** 2))
+            H = As.T @ As + np.diag(Ds / cn ** 2)
+            g = As.T @ b - Ds * deviation / cn
+            cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
             accepted = False
             for _ in range(12):
                 try:
@@ -875,7 +885,7 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
                 trial = apply_step(state, params, step_s / cn)
                 e_trial = pose_rows(trial, data, params, tau, jacobian=False)[0]
                 dev_trial = deviation + step_s / cn
-                cost_trial = float(np.sum(w * np.sum(whiten(e_trial) ** 2, axis=1))) + float(np.sum(D * dev_trial ** 2))
+                cost_trial = float(np.sum(w * np.sum(whiten(e_trial) ** 2, axis=1))) + float(np.sum(Ds * dev_trial ** 2))
                 if cost_trial <= cost * (1 + 1e-12):
                     accepted = True
                     break
@@ -929,10 +939,11 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     cn = np.linalg.norm(A, axis=0)
     cn[cn == 0] = 1.0
     As = A / cn
+    Dv = D * variance_factor
     try:
-        cov_s = np.linalg.inv(As.T @ As + np.diag(D / cn ** 2))
+        cov_s = np.linalg.inv(As.T @ As + np.diag(Dv / cn ** 2))
     except np.linalg.LinAlgError:
-        cov_s = np.linalg.pinv(As.T @ As + np.diag(D / cn ** 2))
+        cov_s = np.linalg.pinv(As.T @ As + np.diag(Dv / cn ** 2))
     cov = variance_factor * cov_s / np.outer(cn, cn)
     u = np.linalg.norm(r, axis=1)
     z = u / _robust_scale(u, inlier, dof)
@@ -1200,6 +1211,27 @@ class _CrossValidator:
         return result
 
 
+PRIOR_GROUPS = ("joint", "gear", "backlash")  # pulled to nominal; frames are free, compliance is physical
+
+
+def prior_for(params: list[Param], strength: float | None) -> np.ndarray | None:
+    """(P,) prior 1-sigma of each parameter's deviation from nominal: strength x PRIOR_SCALE for the
+    groups in PRIOR_GROUPS, none (inf) for the others; None without priors."""
+    if strength is None:
+        return None
+    return np.array([strength * PRIOR_SCALE[p.kind] if p.group in PRIOR_GROUPS else np.inf for p in params])
+
+
+def significantly_better(errors_a: np.ndarray, errors_b: np.ndarray) -> bool:
+    """Whether held-out errors a (per row, m) are lower than b, paired by row, by more than one standard
+    error of the mean difference of their squares."""
+    d = errors_b ** 2 - errors_a ** 2
+    d = d[np.isfinite(d)]
+    if d.size < 2:
+        return bool(np.mean(d) > 0) if d.size else False
+    return bool(np.mean(d) > np.std(d, ddof=1) / np.sqrt(d.size))
+
+
 def heldout_score(held: dict, reject: np.ndarray) -> float:
     """The selection criterion: the mean over the kinds of folds of the held-out RMS (m)."""
     return float(np.mean([np.sqrt(np.mean(v[~reject] ** 2)) for v in held.values()]))
@@ -1214,6 +1246,36 @@ def _zero_layers(state: ModelState, layers):
             state.terms.gear[:] = 0.0
         elif layer == "backlash":
             state.terms.backlash[:] = 0.0
+
+
+def _tilt_only_compliance(robot: Robot, q: np.ndarray) -> list[int]:
+    """Joints (0-based) whose gravity torque vanishes at every row when the base stands level
+    (its axis parallel to gravity): their torque, and so their compliance, is seen only through
+    the base's tilt."""
+    if not (robot.has_masses or robot.payload_mass > 0):
+        return []
+    level = dataclasses.replace(robot, base=np.eye(4))
+    tau = np.abs(gravity_torques(level, q))
+    top = tau.max()
+    if top <= 0:
+        return []
+    return [i for i in range(robot.n_joints) if tau[:, i].max() <= 1e-9 * top]
+
+
+def _implausible_compliance(f: Fit, tilt_only: list[int]) -> list[tuple[str, str]]:
+    """(name, why) of the fitted compliances that cannot be physical (see calibrate)."""
+    values = {p.index: f.state.terms.compliance[p.index] for p in f.params if p.group == "compliance"}
+    loaded = [v for i, v in values.items() if i not in tilt_only]
+    out = []
+    for i, v in values.items():
+        if v < 0:
+            out.append((f"c{i + 1}", f"a negative compliance ({v / DEG_PER_KNM:.3g} deg/kNm) is not physical"))
+        elif i in tilt_only and loaded and v > max(loaded):
+            out.append((f"c{i + 1}", f"joint {i + 1}'s axis is vertical on a level base (its gravity torque comes "
+                                     f"only from the base's tilt) and its fitted compliance {v / DEG_PER_KNM:.3g} "
+                                     "deg/kNm exceeds every weight-carrying joint's: it stands in for other errors "
+                                     f"periodic in q{i + 1}"))
+    return out
 
 
 def _unseparated_frames(state: ModelState, data: Measurements, frames: tuple[str, ...], six: bool,
@@ -1316,6 +1378,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     structural = structural_identifiability(start, candidates, len(data.target_names), options.rank_tolerance,
                                             orientation=six, n_stations=data.n_stations)
     keep = {candidates[j].name for j in structural.kept} - {d["name"] for d in fixed_frames}
+    tilt_only = _tilt_only_compliance(start.robot, data.q) if "compliance" in requested else []
     _say(options, f"model: {len(candidates)} candidate parameters, structural rank {structural.rank} from positions")
 
     def params_for(layers) -> list[Param]:
@@ -1397,6 +1460,27 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                                    "(use --folds 0 to keep every requested layer)")
         cv = _CrossValidator(start, data, sigma, options, reject, frames)
         fits = {full: fit_full}
+        # how hard poorly identified parameters are pulled to their nominal values: chosen by the
+        # held-out error of the richest model (none, or PRIOR_SCALE times a strength)
+        prior_scores, prior_rows = {}, {}
+        for strength in ((None,) + tuple(options.prior_strengths) if options.prior_strength == "auto"
+                         else (options.prior_strength,)):
+            ps = params_for(full)
+            helds = cv.heldout(full, ps, prior_for(ps, strength))
+            prior_scores[strength] = heldout_score(helds, reject) * 1e3
+            prior_rows[strength] = np.concatenate([v[~reject] for v in helds.values()])
+            _say(options, f"priors {'none' if strength is None else f'{strength:g} x a-priori sizes'}: held-out RMS "
+                          f"{prior_scores[strength]:.4f} mm ({combo_name(full)})")
+        # the strongest prior whose held-out error is within one standard error of the best one
+        best = min(prior_scores, key=prior_scores.get)
+        prior_strength = best
+        for strength in reversed(list(prior_scores)):
+            if strength == best or not significantly_better(prior_rows[best], prior_rows[strength]):
+                prior_strength = strength
+                break
+        if prior_strength is not None:
+            fits = {}
+        held_rows: dict[tuple, np.ndarray] = {}
 
         def evaluate(combo):
             if combo in layer_rows:
@@ -1404,12 +1488,12 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             ps = params_for(combo)
             _say(options, f"cross-validating {combo_name(combo)} ({len(ps)} parameters, {options.folds} folds"
                           + (", random and spatially blocked)" if options.blocked_folds else ")"))
-            helds = cv.heldout(combo, ps)
+            helds = cv.heldout(combo, ps, prior_for(ps, prior_strength))
             held = helds["random"]
             if combo not in fits:
                 s0 = start.copy()
                 _zero_layers(s0, [x for x in LAYERS if x not in combo])
-                fits[combo] = fit(s0, data, ps, sigma, exclude=reject, **fit_kw)
+                fits[combo] = fit(s0, data, ps, sigma, exclude=reject, prior=prior_for(ps, prior_strength), **fit_kw)
             f = fits[combo]
             inl = ~(f.outliers | reject)
             layer_rows[combo] = {
@@ -1420,6 +1504,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             }
             if "blocked" in helds:
                 layer_rows[combo]["heldout_blocked"] = error_statistics(helds["blocked"][~reject])
+            held_rows[combo] = np.concatenate([v[~reject] for v in helds.values()])
             return layer_rows[combo]["score_mm"]
 
         # backward elimination: drop the layer whose removal lowers the held-out error most, until none does
@@ -1434,8 +1519,11 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             if not trials:
                 break
             layer, value = min(trials.items(), key=lambda kv: kv[1])
-            if value <= evaluate(current):
-                current = tuple(x for x in current if x != layer)
+            smaller = tuple(x for x in current if x != layer)
+            # keep the layer only if it lowers the held-out error by more than one standard error of the
+            # paired difference (the one-standard-error rule): a layer that helps by noise is left out
+            if not significantly_better(held_rows[current], held_rows[smaller]):
+                current = smaller
             else:
                 break
         chosen = current
@@ -1457,14 +1545,29 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                       f"{summary_line}; kept: {combo_name(chosen)}")
 
     final_params = params_for(chosen)
-    if chosen == full:
+    if not select:
+        prior_strength, prior_scores = None, {}
+    if chosen == full and prior_strength is None:
         final = fit_full
     elif select and chosen in fits:
         final = fits[chosen]
     else:
         s0 = start.copy()
         _zero_layers(s0, [x for x in LAYERS if x not in chosen and x in requested])
-        final = fit(s0, data, final_params, sigma, **fit_kw)
+        final = fit(s0, data, final_params, sigma, prior=prior_for(final_params, prior_strength), **fit_kw)
+    # compliance kept only where physically plausible: no joint is negatively compliant, and a joint whose
+    # gravity torque comes only from the base's tilt (axis vertical on a level base) is not softer than
+    # every joint that carries the arm's weight; the others are fixed at zero and the model refitted
+    implausible = _implausible_compliance(final, tilt_only) if "compliance" in chosen else []
+    if implausible:
+        for name, why in implausible:
+            notes.append(f"{name} fixed at 0: {why}")
+            keep.discard(name)
+        final_params = params_for(chosen)
+        s0 = start.copy()
+        _zero_layers(s0, [x for x in LAYERS if x not in chosen and x in requested])
+        final = fit(s0, data, final_params, sigma, exclude=reject, prior=prior_for(final_params, prior_strength),
+                    **fit_kw)
     ident, _ = _data_check(final.state, data, final_params, sigma, options.rank_tolerance, robot)
     final.identifiability = ident
     training = error_statistics(np.linalg.norm(final.residuals[~final.outliers], axis=1))
@@ -1539,6 +1642,10 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                                                + (", combined with the robot's repeatability / 3"
                                                   if options.include_repeatability and robot.repeatability_mm else "")}},
         "terms": {"requested": list(requested), "kept": list(chosen), "only": list(options.only) if options.only else None},
+        "priors": {"strength": prior_strength, "groups": list(PRIOR_GROUPS),
+                   "heldout_rms_mm": {("none" if k is None else f"{k:g}"): v for k, v in prior_scores.items()},
+                   "definition": "prior 1-sigma of a parameter's deviation from nominal = strength x its a-priori "
+                                 "size; the strength with the lowest held-out RMS is used"},
         "layers": layer_report,
         "statistics": {"training": training, "heldout": heldout},
         "parameters": parameters,

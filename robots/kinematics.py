@@ -286,7 +286,10 @@ def identification_jacobian(robot: Robot, q: np.ndarray) -> np.ndarray:
     J = np.zeros((N, 6, 5 * n + 12))
 
     def rotation(col, axis, origin):
-        J[:, :3, col] = np.cross(axis, p - origin)
+        r = p - origin  # axis x r, written out: np.cross's axis handling costs more than the product here
+        J[:, 0, col] = axis[..., 1] * r[:, 2] - axis[..., 2] * r[:, 1]
+        J[:, 1, col] = axis[..., 2] * r[:, 0] - axis[..., 0] * r[:, 2]
+        J[:, 2, col] = axis[..., 0] * r[:, 1] - axis[..., 1] * r[:, 0]
         J[:, 3:, col] = axis
 
     def translation(col, axis):
