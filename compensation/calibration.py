@@ -183,6 +183,7 @@ class CalibrationOptions:
     include_repeatability: bool = True  # add the robot's repeatability (3 sigma) to the tracker's sigma
     rank_tolerance: float = 1e-6
     max_iterations: int = 60
+    residual_gp: bool = True  # consider a GP residual layer over the joint angles (kept only if held-out error drops)
     prior_strengths: tuple[float, ...] = (10.0, 3.0, 1.0)  # candidate prior widths (x PRIOR_SCALE), chosen by held-out error
     prior_strength: float | None | str = "auto"  # "auto": chosen among None and prior_strengths; else this one
     blocked_folds: bool = True  # judge layers on spatially blocked folds too (extrapolation), beside random ones
@@ -1188,6 +1189,7 @@ class _CrossValidator:
                 self.starts[kind, k] = initial_frames(start, data.subset(train), sigma[train],
                                                       fit_base="base" in frames, fit_targets="tool" in frames)
         self.cache: dict[tuple, dict] = {}
+        self.states: dict[tuple, ModelState] = {}
 
     def heldout(self, combo: tuple, params: list[Param], prior: np.ndarray | None = None) -> dict:
         """Held-out position error (N,) m of every row per kind of fold, each predicted by the fit without its fold."""
@@ -1206,8 +1208,26 @@ class _CrossValidator:
                         outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
                         exclude=self.reject[train], prior=prior)
                 out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
+                self.states[key, kind, k] = f.state
             result[kind] = out
         self.cache[key] = result
+        return result
+
+    def residual_layer(self, combo: tuple, prior: np.ndarray | None, fit_layer, apply_layer) -> dict:
+        """Held-out errors (per kind of fold) of the fold fits of combo with a residual layer on top:
+        fit_layer(q, residuals, sigma) on each fold's training rows, apply_layer(layer, q) -> (M, 3) on its test rows."""
+        key = (combo, None if prior is None else tuple(np.round(prior, 12)))
+        data, result = self.data, {}
+        for kind, fold in self.splits.items():
+            out = np.full(len(data), np.nan)
+            for k in range(self.options.folds):
+                test, train = fold == k, fold != k
+                state = self.states[key, kind, k]
+                use = train & ~self.reject
+                layer = fit_layer(data.q[use], data.p[use] - predict(state, data.subset(use)), self.sigma[use])
+                pred = predict(state, data.subset(test)) + apply_layer(layer, data.q[test])
+                out[test] = np.linalg.norm(data.p[test] - pred, axis=1)
+            result[kind] = out
         return result
 
 
@@ -1568,6 +1588,43 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         _zero_layers(s0, [x for x in LAYERS if x not in chosen and x in requested])
         final = fit(s0, data, final_params, sigma, exclude=reject, prior=prior_for(final_params, prior_strength),
                     **fit_kw)
+    # a Gaussian-process residual layer over the joint angles, kept only when it lowers the held-out error
+    residual_gp, gp_report, gp_dropped = None, None, []
+    if select and options.residual_gp and n_poses_used >= 4 * options.folds:
+        from compensation.residual_gp import fit_residual_gp  # noqa: PLC0415
+        prior_c = prior_for(params_for(chosen), prior_strength)
+        key = (chosen, None if prior_c is None else tuple(np.round(prior_c, 12)))
+        if key not in cv.cache:
+            cv.heldout(chosen, params_for(chosen), prior_c)
+        without = cv.cache[key]
+        _say(options, f"cross-validating a GP residual layer on {combo_name(chosen)}")
+        seed = options.seed
+        inl = ~final.outliers
+        # hyperparameters from all rows (seeded restarts), re-optimised in each fold from there
+        full_gp = fit_residual_gp(data.q[inl], data.p[inl] - predict(final.state, data.subset(inl)), sigma[inl],
+                                  seed=seed)
+        with_gp = cv.residual_layer(chosen, prior_c, lambda q, e, sg: fit_residual_gp(q, e, sg, seed=seed,
+                                                                                      start=full_gp),
+                                    lambda g, q: g.predict(q))
+        a = np.concatenate([v[~reject] for v in with_gp.values()])
+        b = np.concatenate([v[~reject] for v in without.values()])
+        kept_gp = significantly_better(a, b) and all(
+            significantly_better(with_gp[k][~reject], without[k][~reject]) or
+            np.sqrt(np.mean(with_gp[k][~reject] ** 2)) <= np.sqrt(np.mean(without[k][~reject] ** 2))
+            for k in with_gp)
+        gp_report = {"kept": bool(kept_gp),
+                     "heldout_with": {k: error_statistics(v[~reject]) for k, v in with_gp.items()},
+                     "heldout_without": {k: error_statistics(v[~reject]) for k, v in without.items()}}
+        _say(options, "GP residual layer: held-out RMS " + ", ".join(
+            f"{k} {gp_report['heldout_with'][k]['rms_mm']:.4f} (without {gp_report['heldout_without'][k]['rms_mm']:.4f})"
+            for k in with_gp) + f" mm: {'kept' if kept_gp else 'not kept'}")
+        if kept_gp:
+            residual_gp = full_gp
+            gp_report["hyperparameters"] = {"length_deg": [float(v) for v in np.rad2deg(residual_gp.length)],
+                                            "signal_mm": residual_gp.signal * 1e3, "noise_mm": residual_gp.noise * 1e3}
+        else:
+            gp_dropped.append({"name": "residual_gp", "absorbed_by": [], "coefficients": [], "kind": "layer",
+                               "reason": "GP residual layer not kept: it did not lower the held-out error"})
     ident, _ = _data_check(final.state, data, final_params, sigma, options.rank_tolerance, robot)
     final.identifiability = ident
     training = error_statistics(np.linalg.norm(final.residuals[~final.outliers], axis=1))
@@ -1583,7 +1640,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
 
     # what was fixed, and why
     chosen_names = {p.name for p in final_params}
-    dropped = []
+    dropped = list(gp_dropped)
     for d in structural.dropped:
         p = next(c for c in candidates if c.name == d["name"])
         if p.layer == "frames" or p.layer in chosen:
@@ -1627,7 +1684,13 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         "training_rms_mm": round(training["rms_mm"], 5),
         "heldout_rms_mm": None if not heldout else round(heldout["rms_mm"], 5),
         "outliers": int(final.outliers.sum()),
+        "region": {"q_min_deg": [float(v) for v in np.rad2deg(data.q[~final.outliers].min(axis=0))],
+                   "q_max_deg": [float(v) for v in np.rad2deg(data.q[~final.outliers].max(axis=0))]},
     })
+    if residual_gp is not None:
+        result_robot.extras["residual_gp"] = residual_gp.to_dict()
+    elif not options.only:  # a refit of frames keeps the model's residual layer (it lives in joint space)
+        result_robot.extras.pop("residual_gp", None)
     if result_robot.extras["calibration"]["refit"] is None:
         del result_robot.extras["calibration"]["refit"]
     outlier_rows = [{"row": int(data.rows[i]), "target": data.target_names[data.target[i]],
@@ -1665,6 +1728,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                    "jacobian_evaluations": final.jacobian_evaluations, "variance_factor": final.variance_factor,
                    "outlier_threshold_sigma": options.outlier_threshold},
         "outliers": outlier_rows,
+        "residual_gp": gp_report,
         "notes": notes,
     }
     return CalibrationResult(result_robot, final.state, final, chosen, layer_report, parameters, dropped, ident,

@@ -116,9 +116,10 @@ def _nll(theta: np.ndarray, x: np.ndarray, y: np.ndarray, sigma_floor: float):
 
 
 def fit_residual_gp(q: np.ndarray, residuals: np.ndarray, sigma: np.ndarray | float, seed: int = 0,
-                    restarts: int = 2) -> ResidualGP:
+                    restarts: int = 6, start: "ResidualGP | None" = None) -> ResidualGP:
     """GP of residuals (N, 3) m over controller angles q (N, n) rad; sigma: the measurements' 1-sigma (m),
-    a floor under the fitted noise. Hyperparameters by maximum marginal likelihood (seeded restarts)."""
+    a floor under the fitted noise. Hyperparameters by maximum marginal likelihood (seeded restarts;
+    given a start, one optimisation from its hyperparameters, as cross-validation folds do)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     y = np.asarray(residuals, dtype=float)
     N, n = q.shape
@@ -127,11 +128,17 @@ def fit_residual_gp(q: np.ndarray, residuals: np.ndarray, sigma: np.ndarray | fl
     rms = float(np.sqrt(np.mean(y ** 2))) or 1e-6
     rng = np.random.default_rng(seed)
     best = None
-    for r in range(restarts):
-        scale = 0.5 if r == 0 else rng.uniform(0.2, 1.5)
-        theta0 = np.concatenate([np.log(spread * scale), [np.log(rms), np.log(max(rms * 0.7, 1e-9))]])
+    for r in range(1 if start is not None else restarts):
+        # the likelihood has a trivial optimum (long scales, no signal): starts from short and long scales,
+        # per joint log-uniform over [0.02, 1] of its spread (seeded)
+        scale = np.full(n, 0.1) if r == 0 else np.exp(rng.uniform(np.log(0.02), 0.0, size=n))
+        theta0 = np.concatenate([np.log(spread * scale), [np.log(rms * 0.7), np.log(max(rms * 0.7, 1e-9))]])
+        if start is not None:
+            theta0 = np.concatenate([np.log(start.length), [np.log(start.signal), np.log(max(start.noise - floor, 1e-9))]])
         bounds = [(np.log(s * 0.02), np.log(s * 50.0)) for s in spread] + \
             [(np.log(rms * 1e-3), np.log(rms * 10)), (np.log(1e-9), np.log(rms * 10))]
+        lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
+        theta0 = np.clip(theta0, lo, hi)
         res = scipy.optimize.minimize(_nll, theta0, args=(q, y, floor), jac=True, method="L-BFGS-B",
                                       bounds=bounds, options={"maxiter": 200})
         if best is None or res.fun < best.fun:
@@ -143,3 +150,22 @@ def fit_residual_gp(q: np.ndarray, residuals: np.ndarray, sigma: np.ndarray | fl
     L = np.linalg.cholesky(K)
     alpha = scipy.linalg.cho_solve((L, True), y)
     return ResidualGP(q.copy(), alpha, length, signal, noise, L, q.min(axis=0), q.max(axis=0))
+
+
+def model_positions(robot, q: np.ndarray, target: str | None = None, direction: np.ndarray | None = None):
+    """A model's tool poses (N, 4, 4) at controller angles q with every term it has, its GP residual
+    layer included (positions only; zero outside the layer's region), and the rows outside the
+    model's region of validity (the joint ranges of its calibration data; None if it records none)."""
+    from robots.error_model import predict_poses  # noqa: PLC0415
+    T = predict_poses(robot, q, target, direction)
+    spec = robot.extras.get("residual_gp")
+    if spec is not None and target is None:
+        gp = ResidualGP.from_dict(spec, f"{robot.path}: residual_gp")
+        T[:, :3, 3] += gp.predict(q)
+    region = (robot.extras.get("calibration") or {}).get("region")
+    outside = None
+    if isinstance(region, dict) and "q_min_deg" in region and "q_max_deg" in region:
+        lo, hi = np.deg2rad(region["q_min_deg"]), np.deg2rad(region["q_max_deg"])
+        if len(lo) == np.atleast_2d(q).shape[1]:
+            outside = np.any((np.atleast_2d(q) < lo) | (np.atleast_2d(q) > hi), axis=1)
+    return T, outside

@@ -32,10 +32,10 @@ OPTIONAL_TOP = (
     "vendor", "model", "payload", "joint_map", "base", "tool", "repeatability_mm",
     "source", "notes", "max_reach_mm",
     # identified extras written by calibration; each has its own reader in the error model
-    "compliance", "gear", "targets", "backlash", "calibration",
+    "compliance", "gear", "targets", "backlash", "calibration", "residual_gp",
 )
 # carried through load and save unchanged; the error model reads the identified ones
-EXTRA_KEYS = ("compliance", "gear", "targets", "backlash", "calibration", "notes", "max_reach_mm")
+EXTRA_KEYS = ("compliance", "gear", "targets", "backlash", "calibration", "notes", "max_reach_mm", "residual_gp")
 JOINT_REQUIRED = ("a", "alpha", "d", "theta_offset", "min", "max")
 JOINT_OPTIONAL = ("beta", "max_velocity", "max_acceleration", "mass", "com", "radius")
 FRAME_KEYS = ("xyz", "rpy")

@@ -7,7 +7,8 @@ import click
 import numpy as np
 
 from robots.description import load_robot
-from robots.error_model import error_terms_of, last_move_directions, predict_poses
+from compensation.residual_gp import model_positions
+from robots.error_model import error_terms_of, last_move_directions
 from robots.io import atomic_write_csv, joint_angles, poses_frame, read_table
 
 
@@ -41,7 +42,10 @@ def command(model_path, joints_path, out_path, target, backlash_mode):
     q = joint_angles(df, joints_path, robot.n_joints)
     has_backlash = bool(np.any(error_terms_of(robot).backlash))
     direction = last_move_directions(q) if has_backlash and backlash_mode == "order" else None
-    poses = poses_frame(predict_poses(robot, q, target, direction))
+    T, outside = model_positions(robot, q, target, direction)
+    poses = poses_frame(T)
+    if outside is not None:
+        poses["outside_region"] = outside.astype(int)
     for keep in ("t_s", "id"):
         if keep in df.columns:
             poses.insert(0, keep, df[keep].to_numpy())
@@ -52,4 +56,9 @@ def command(model_path, joints_path, out_path, target, backlash_mode):
         used = "backlash ignored (--backlash none)"
     else:
         used = "backlash from the row order"
+    if "residual_gp" in robot.extras and target is None:
+        used += "; GP residual layer applied inside its region"
     click.echo(f"wrote {len(poses)} poses to {out_path} ({used})")
+    if outside is not None and outside.any():
+        click.echo(f"warning: {int(outside.sum())} of {len(q)} rows lie outside the joint ranges the model was "
+                   f"calibrated on (column outside_region = 1; first: row {int(np.nonzero(outside)[0][0]) + 2})")

@@ -67,8 +67,8 @@ def _roundtrip(robot, work: Path, name: str):
 
 
 def _errors(robot, data) -> np.ndarray:
-    from robots.error_model import predict_poses  # noqa: PLC0415
-    p = predict_poses(robot, data.q, direction=data.direction)[:, :3, 3]
+    from compensation.residual_gp import model_positions  # noqa: PLC0415  (what `compensate predict` uses)
+    p = model_positions(robot, data.q, direction=data.direction)[0][:, :3, 3]
     return np.linalg.norm(p - data.p, axis=1)
 
 
