@@ -1444,7 +1444,12 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
 
     # the richest supported model on all data finds the outliers most reliably
     _say(options, f"fitting {combo_name(full)} ({len(params_for(full))} parameters)")
-    fit_full = fit(start, data, params_for(full), sigma, high_breakdown=True, **fit_kw)
+    # the trimmed (high-breakdown) start for calibrations; a re-registration of a calibrated model's frames
+    # (--only base,tool, often 10-20 rows) starts from the closed-form frames: with so few rows per frame
+    # parameter, a trimmed half can be fitted to fit unusually well and the model's own error in the
+    # other rows would be taken for gross errors
+    frames_only_refit = bool(options.only) and set(options.only) <= {"base", "tool"}
+    fit_full = fit(start, data, params_for(full), sigma, high_breakdown=not frames_only_refit, **fit_kw)
     reject = fit_full.outliers.copy()
     if reject.any():
         _say(options, f"{reject.sum()} measurements rejected as outliers (rows {_row_list(data.rows[reject])})")
