@@ -184,7 +184,7 @@ class CalibrationOptions:
     rank_tolerance: float = 1e-6
     max_iterations: int = 60
     residual_gp: bool = True  # consider a GP residual layer over the joint angles (kept only if held-out error drops)
-    prior_strengths: tuple[float, ...] = (10.0, 3.0, 1.0)  # candidate prior widths (x PRIOR_SCALE), chosen by held-out error
+    prior_strengths: tuple[float, ...] = (1.0,)  # candidate prior widths (x PRIOR_SCALE), chosen by held-out error
     prior_strength: float | None | str = "auto"  # "auto": chosen among None and prior_strengths; else this one
     blocked_folds: bool = True  # judge layers on spatially blocked folds too (extrapolation), beside random ones
     progress: Callable[[str], None] | None = None
@@ -1191,8 +1191,12 @@ class _CrossValidator:
         self.cache: dict[tuple, dict] = {}
         self.states: dict[tuple, ModelState] = {}
 
-    def heldout(self, combo: tuple, params: list[Param], prior: np.ndarray | None = None) -> dict:
-        """Held-out position error (N,) m of every row per kind of fold, each predicted by the fit without its fold."""
+    def heldout(self, combo: tuple, params: list[Param], prior: np.ndarray | None = None,
+                warm: ModelState | None = None) -> dict:
+        """Held-out position error (N,) m of every row per kind of fold, each predicted by the fit without its fold.
+
+        warm: the same model fitted to all rows; each fold's fit starts from it (the fold's own
+        optimum is found from there in a few iterations; its frames are the fold's closed-form ones)."""
         key = (combo, None if prior is None else tuple(np.round(prior, 12)))
         if key in self.cache:
             return self.cache[key]
@@ -1202,7 +1206,12 @@ class _CrossValidator:
             out = np.full(len(data), np.nan)
             for k in range(o.folds):
                 test, train = fold == k, fold != k
-                s0 = self.starts[kind, k].copy()
+                if warm is not None:
+                    s0 = warm.copy()
+                    s0.robot = dataclasses.replace(s0.robot, base=self.starts[kind, k].robot.base)
+                    s0.stations = None if self.starts[kind, k].stations is None else self.starts[kind, k].stations.copy()
+                else:
+                    s0 = self.starts[kind, k].copy()
                 _zero_layers(s0, [layer for layer in LAYERS if layer not in combo])
                 f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
                         outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
@@ -1513,13 +1522,13 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             ps = params_for(combo)
             _say(options, f"cross-validating {combo_name(combo)} ({len(ps)} parameters, {options.folds} folds"
                           + (", random and spatially blocked)" if options.blocked_folds else ")"))
-            helds = cv.heldout(combo, ps, prior_for(ps, prior_strength))
-            held = helds["random"]
             if combo not in fits:
                 s0 = start.copy()
                 _zero_layers(s0, [x for x in LAYERS if x not in combo])
                 fits[combo] = fit(s0, data, ps, sigma, exclude=reject, prior=prior_for(ps, prior_strength), **fit_kw)
             f = fits[combo]
+            helds = cv.heldout(combo, ps, prior_for(ps, prior_strength), warm=f.state)
+            held = helds["random"]
             inl = ~(f.outliers | reject)
             layer_rows[combo] = {
                 "layers": list(combo), "name": combo_name(combo), "n_parameters": len(ps),
