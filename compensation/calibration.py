@@ -184,6 +184,7 @@ class CalibrationOptions:
     rank_tolerance: float = 1e-6
     max_iterations: int = 60
     residual_gp: bool = True  # consider a GP residual layer over the joint angles (kept only if held-out error drops)
+    gp_kernels: tuple[str, ...] = ("ard", "additive")  # kernels tried for it (compensation.residual_gp)
     prior_strengths: tuple[float, ...] = (1.0,)  # candidate prior widths (x PRIOR_SCALE), chosen by held-out error
     prior_strength: float | None | str = "auto"  # "auto": chosen among None and prior_strengths; else this one
     blocked_folds: bool = True  # judge layers on spatially blocked folds too (extrapolation), beside random ones
@@ -1233,8 +1234,9 @@ class _CrossValidator:
                 test, train = fold == k, fold != k
                 state = self.states[key, kind, k]
                 use = train & ~self.reject
-                layer = fit_layer(data.q[use], data.p[use] - predict(state, data.subset(use)), self.sigma[use])
-                pred = predict(state, data.subset(test)) + apply_layer(layer, data.q[test])
+                R = state.robot.base[:3, :3]  # the layer works in the robot's base frame
+                layer = fit_layer(data.q[use], (data.p[use] - predict(state, data.subset(use))) @ R, self.sigma[use])
+                pred = predict(state, data.subset(test)) + apply_layer(layer, data.q[test]) @ R.T
                 out[test] = np.linalg.norm(data.p[test] - pred, axis=1)
             result[kind] = out
         return result
@@ -1611,32 +1613,40 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         if key not in cv.cache:
             cv.heldout(chosen, params_for(chosen), prior_c)
         without = cv.cache[key]
-        _say(options, f"cross-validating a GP residual layer on {combo_name(chosen)}")
         seed = options.seed
         inl = ~final.outliers
-        # hyperparameters from all rows (seeded restarts), re-optimised in each fold from there
-        full_gp = fit_residual_gp(data.q[inl], data.p[inl] - predict(final.state, data.subset(inl)), sigma[inl],
-                                  seed=seed)
-        with_gp = cv.residual_layer(chosen, prior_c, lambda q, e, sg: fit_residual_gp(q, e, sg, seed=seed,
-                                                                                      start=full_gp),
-                                    lambda g, q: g.predict(q))
-        a = np.concatenate([v[~reject] for v in with_gp.values()])
+        R = final.state.robot.base[:3, :3]
+        e_base = (data.p[inl] - predict(final.state, data.subset(inl))) @ R  # residuals in the base frame
         b = np.concatenate([v[~reject] for v in without.values()])
-        kept_gp = significantly_better(a, b) and all(
-            significantly_better(with_gp[k][~reject], without[k][~reject]) or
-            np.sqrt(np.mean(with_gp[k][~reject] ** 2)) <= np.sqrt(np.mean(without[k][~reject] ** 2))
-            for k in with_gp)
-        gp_report = {"kept": bool(kept_gp),
-                     "heldout_with": {k: error_statistics(v[~reject]) for k, v in with_gp.items()},
-                     "heldout_without": {k: error_statistics(v[~reject]) for k, v in without.items()}}
-        _say(options, "GP residual layer: held-out RMS " + ", ".join(
-            f"{k} {gp_report['heldout_with'][k]['rms_mm']:.4f} (without {gp_report['heldout_without'][k]['rms_mm']:.4f})"
-            for k in with_gp) + f" mm: {'kept' if kept_gp else 'not kept'}")
-        if kept_gp:
-            residual_gp = full_gp
-            gp_report["hyperparameters"] = {"length_deg": [float(v) for v in np.rad2deg(residual_gp.length)],
-                                            "signal_mm": residual_gp.signal * 1e3, "noise_mm": residual_gp.noise * 1e3}
-        else:
+        gp_report = {"kept": None, "heldout_without": {k: error_statistics(v[~reject]) for k, v in without.items()},
+                     "kernels": {}}
+        best_kernel, best_rows = None, b
+        for kernel in options.gp_kernels:
+            _say(options, f"cross-validating a GP residual layer ({kernel} kernel) on {combo_name(chosen)}")
+            # hyperparameters from all rows (seeded restarts), re-optimised in each fold from there
+            full_gp = fit_residual_gp(data.q[inl], e_base, sigma[inl], seed=seed, kernel=kernel)
+            with_gp = cv.residual_layer(chosen, prior_c, lambda q, e, sg, g0=full_gp: fit_residual_gp(
+                q, e, sg, seed=seed, start=g0), lambda g, q: g.predict(q))
+            a = np.concatenate([v[~reject] for v in with_gp.values()])
+            # kept when it lowers the pooled held-out error by more than one standard error and makes
+            # neither kind of fold (random, blocked) worse
+            ok = significantly_better(a, b) and all(
+                np.sqrt(np.mean(with_gp[k][~reject] ** 2)) <= np.sqrt(np.mean(without[k][~reject] ** 2))
+                for k in with_gp)
+            gp_report["kernels"][kernel] = {
+                "heldout_with": {k: error_statistics(v[~reject]) for k, v in with_gp.items()}, "admissible": bool(ok),
+                "length_deg": [float(v) for v in np.rad2deg(full_gp.length)],
+                "signal_mm": [float(v) for v in np.atleast_1d(full_gp.signal) * 1e3],
+                "noise_mm": full_gp.noise * 1e3}
+            _say(options, f"GP residual layer ({kernel}): held-out RMS " + ", ".join(
+                f"{k} {np.sqrt(np.mean(with_gp[k][~reject] ** 2)) * 1e3:.4f} (without "
+                f"{np.sqrt(np.mean(without[k][~reject] ** 2)) * 1e3:.4f})" for k in with_gp) + " mm")
+            if ok and (best_kernel is None or significantly_better(a, best_rows) or
+                       np.mean(a ** 2) < np.mean(best_rows ** 2)):
+                best_kernel, best_rows, residual_gp = kernel, a, full_gp
+        gp_report["kept"] = best_kernel
+        _say(options, f"GP residual layer: {'kept, ' + best_kernel + ' kernel' if best_kernel else 'not kept'}")
+        if best_kernel is None:
             gp_dropped.append({"name": "residual_gp", "absorbed_by": [], "coefficients": [], "kind": "layer",
                                "reason": "GP residual layer not kept: it did not lower the held-out error"})
     ident, _ = _data_check(final.state, data, final_params, sigma, options.rank_tolerance, robot)
