@@ -1628,9 +1628,9 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             with_gp = cv.residual_layer(chosen, prior_c, lambda q, e, sg, g0=full_gp: fit_residual_gp(
                 q, e, sg, seed=seed, start=g0), lambda g, q: g.predict(q))
             a = np.concatenate([v[~reject] for v in with_gp.values()])
-            # kept when it lowers the pooled held-out error by more than one standard error and makes
-            # neither kind of fold (random, blocked) worse
-            ok = significantly_better(a, b) and all(
+            # kept when it found structure (its signal above its noise), lowers the pooled held-out error by
+            # more than one standard error, and makes neither kind of fold (random, blocked) worse
+            ok = float(np.max(full_gp.signal)) > full_gp.noise and significantly_better(a, b) and all(
                 np.sqrt(np.mean(with_gp[k][~reject] ** 2)) <= np.sqrt(np.mean(without[k][~reject] ** 2))
                 for k in with_gp)
             gp_report["kernels"][kernel] = {

@@ -73,3 +73,28 @@ def test_two_stations_calibrate_one_robot_with_one_base_each(series):
         test.station_names = result.data.station_names
         e = np.linalg.norm(predict(result.state, test) - test.p, axis=1).mean()
         assert e < 0.55e-3, (name, e)
+
+
+def test_cli_calibrates_a_real_export_through_its_mapping_and_predict_flags_rows_outside(tmp_path):
+    import pandas as pd  # noqa: PLC0415
+    from click.testing import CliRunner  # noqa: PLC0415
+
+    from compensation.cli import cli  # noqa: PLC0415
+    mapping = Path(__file__).resolve().parents[1] / "docs" / "mappings" / "ipa_ur10.yaml"
+    runner = CliRunner()
+    res = runner.invoke(cli, ["calibrate", "--robot", "ur10", "--mapping", str(mapping), "--measurements",
+                              str(DATA / "Series_D" / "measurements_iso_cubes.csv"), "--terms", "geometry",
+                              "--folds", "0", "--out", str(tmp_path / "cal")])
+    assert res.exit_code == 0, res.output
+    summary = __import__("json").loads((tmp_path / "cal" / "calibration.json").read_text())
+    assert summary["statistics"]["training"]["mean_mm"] < 0.45  # D's own geometric fit (nominal: 0.8 mm)
+    names = {row["name"] for row in summary["parameters"]}
+    assert {"tool_rx", "tool_ry", "tool_rz"} <= names  # 6-DoF rows: the tool rotation is identified too
+    joints = pd.DataFrame({f"q{i}_deg": [0.0, 0.0] for i in range(1, 7)})  # inside D's ranges
+    joints.loc[1, "q1_deg"] = 340.0  # D's q1 spans -82 .. 322 deg
+    joints.to_csv(tmp_path / "j.csv", index=False)
+    res = runner.invoke(cli, ["predict", "--model", str(tmp_path / "cal" / "model.yaml"), "--joints",
+                              str(tmp_path / "j.csv"), "--out", str(tmp_path / "p.csv")])
+    assert res.exit_code == 0, res.output
+    assert pd.read_csv(tmp_path / "p.csv")["outside_region"].tolist() == [0, 1]
+    assert "1 of 2 rows lie outside the joint ranges" in res.output and "first: row 3" in res.output
