@@ -27,6 +27,22 @@ tracker (world) frame. The steps, each a function of its own:
    a layer that does not lower the held-out error is not kept; the report holds
    training and held-out statistics per layer combination.
 
+Real data (issue 12) added, each chosen by held-out data, nothing set per dataset:
+- rows may carry a measured orientation (6-DoF probe): the fit then has six rows per pose,
+  the orientation weighted by its own std, the two blocks balanced by variance components,
+  and the tool frame's rotation is identified; a `station` per row gives each tracker
+  placement its own base frame (shared robot parameters);
+- the fit starts with least trimmed squares of the frames (`_trimmed_start`) against 25-40 %
+  gross errors, and the "enough poses" rule is applied again to the rows left after rejection;
+- poorly identified parameters (geometry, gear, backlash) are pulled to nominal by a prior
+  whose strength is chosen by held-out error; compliances that cannot be physical are fixed;
+- layers are judged on random folds and on spatially blocked folds (k-means regions of the
+  joint space), kept only when they lower the held-out error by more than one standard error,
+  and never in place of a nominal model that predicts better;
+- a GP residual layer over the joint angles (compensation.residual_gp, ARD or additive
+  kernel) is kept when it lowers the held-out error; the model records its region of validity;
+- frame parameters that the poses cannot separate are fixed at nominal and reported.
+
 Everything here takes arrays (SI: m, rad) and returns arrays and dataclasses; reading
 and writing files is the CLI's job (compensation/commands/calibrate.py).
 """

@@ -106,6 +106,9 @@ def run_study(data_dir: Path, seed: int = 0, n_train: int = 200, n_register: int
             calibrated = _roundtrip(result.robot, work, f"{model}_C")
             out["models"][model] = {"kept_layers": list(result.layers), "calibrate_s": round(seconds, 2),
                                     "cv_heldout": result.summary["statistics"]["heldout"],
+                                    "prior_strength": (result.summary.get("priors") or {}).get("strength"),
+                                    "residual_gp": (result.summary.get("residual_gp") or {}).get("kept"),
+                                    "outliers": int(result.fit.outliers.sum()),
                                     "notes": result.notes}
             rows = {"C": error_statistics(_errors(calibrated, series["C"].subset(test_c)))}
             for name in ("B", "D"):
