@@ -27,6 +27,10 @@ def load_model_and_controller(model_arg: str, nominal_arg: str | None):
         nominal = load_robot(name)
     if nominal.n_joints != model.n_joints:
         raise DescriptionError(f"--nominal {nominal.name} has {nominal.n_joints} joints, the model {model.n_joints}")
+    if "residual_gp" in model.extras:
+        import click  # noqa: PLC0415
+        click.echo("note: the model's GP residual layer is not used here (corrections and tables use its "
+                   "parametric terms; `compensate predict` applies the layer)", err=True)
     return model, nominal, controller_model(model, nominal)
 
 
