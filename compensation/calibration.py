@@ -1015,8 +1015,8 @@ def _trimmed_start(state, data, params, sigma, active, whiten, dof, threshold, m
 def _consistent_scale(u_trimmed: np.ndarray, fraction: float, dof: int) -> float:
     """Robust sigma multiplier from the smallest `fraction` of chi_dof-distributed norms: their median
     estimates the fraction/2-quantile of chi_dof."""
-    from scipy.stats import chi  # noqa: PLC0415
-    q = float(chi.ppf(min(max(fraction, 0.05), 1.0) / 2.0, dof))
+    from scipy.special import gammaincinv  # noqa: PLC0415  (scipy.stats costs 2.5 s to import)
+    q = float(np.sqrt(2.0 * gammaincinv(dof / 2.0, min(max(fraction, 0.05), 1.0) / 2.0)))  # chi_dof quantile
     return max(float(np.median(u_trimmed)) / q, 1e-9)
 
 
@@ -1230,9 +1230,10 @@ class _CrossValidator:
                 else:
                     s0 = self.starts[kind, k].copy()
                 _zero_layers(s0, [layer for layer in LAYERS if layer not in combo])
+                # the rows were judged on all data (reject): a fold refits the others by least squares
                 f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
                         outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
-                        exclude=self.reject[train], prior=prior)
+                        exclude=self.reject[train], prior=prior, robust=False)
                 out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
                 self.states[key, kind, k] = f.state
             result[kind] = out
@@ -1641,6 +1642,11 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             _say(options, f"cross-validating a GP residual layer ({kernel} kernel) on {combo_name(chosen)}")
             # hyperparameters from all rows (seeded restarts), re-optimised in each fold from there
             full_gp = fit_residual_gp(data.q[inl], e_base, sigma[inl], seed=seed, kernel=kernel)
+            if float(np.max(full_gp.signal)) <= full_gp.noise:  # no structure above the noise: nothing to validate
+                gp_report["kernels"][kernel] = {"admissible": False, "signal_mm": [float(v) for v in
+                                                np.atleast_1d(full_gp.signal) * 1e3], "noise_mm": full_gp.noise * 1e3}
+                _say(options, f"GP residual layer ({kernel}): its signal is below its noise, not kept")
+                continue
             with_gp = cv.residual_layer(chosen, prior_c, lambda q, e, sg, g0=full_gp: fit_residual_gp(
                 q, e, sg, seed=seed, start=g0), lambda g, q: g.predict(q))
             a = np.concatenate([v[~reject] for v in with_gp.values()])

@@ -150,8 +150,12 @@ def _nll(theta: np.ndarray, x: np.ndarray, y: np.ndarray, floor: float, kernel: 
     return float(nll), grad
 
 
+HYPER_ROWS = 200  # rows (a seeded random subset) the hyperparameters are optimised on; the mean uses all rows
+
+
 def fit_residual_gp(q: np.ndarray, residuals: np.ndarray, sigma: np.ndarray | float, seed: int = 0,
-                    restarts: int = 6, start: "ResidualGP | None" = None, kernel: str = "ard") -> ResidualGP:
+                    restarts: int = 6, start: "ResidualGP | None" = None, kernel: str = "ard",
+                    hyper_rows: int = HYPER_ROWS) -> ResidualGP:
     """GP of residuals (N, 3) m (base frame) over controller angles q (N, n) rad; sigma: the
     measurements' 1-sigma (m), a floor under the fitted noise. Hyperparameters by maximum marginal
     likelihood (seeded restarts; given a start, one optimisation from its hyperparameters, as
@@ -168,6 +172,7 @@ def fit_residual_gp(q: np.ndarray, residuals: np.ndarray, sigma: np.ndarray | fl
     spread = np.maximum(q.max(axis=0) - q.min(axis=0), 1e-3)
     rms = float(np.sqrt(np.mean(y ** 2))) or 1e-6
     rng = np.random.default_rng(seed)
+    sub = np.sort(rng.choice(N, size=hyper_rows, replace=False)) if N > hyper_rows else np.arange(N)
     bounds = [(np.log(s * 0.01), np.log(s * 50.0)) for s in spread] + \
         [(np.log(rms * 1e-4), np.log(rms * 10))] * ns + [(np.log(1e-9), np.log(rms * 10))]
     lo, hi = np.array([b[0] for b in bounds]), np.array([b[1] for b in bounds])
@@ -181,7 +186,7 @@ def fit_residual_gp(q: np.ndarray, residuals: np.ndarray, sigma: np.ndarray | fl
         if start is not None:
             theta0 = np.concatenate([np.log(start.length), np.log(np.atleast_1d(start.signal)),
                                      [np.log(max(start.noise - floor, 1e-9))]])
-        res = scipy.optimize.minimize(_nll, np.clip(theta0, lo, hi), args=(q, y, floor, kernel), jac=True,
+        res = scipy.optimize.minimize(_nll, np.clip(theta0, lo, hi), args=(q[sub], y[sub], floor, kernel), jac=True,
                                       method="L-BFGS-B", bounds=bounds, options={"maxiter": 200})
         if best is None or res.fun < best.fun:
             best = res
