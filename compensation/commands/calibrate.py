@@ -129,6 +129,15 @@ def command(robot_name, model_path, measurements_path, out_dir, terms, only, fol
     moved, so the rows must be in the order the robot visited them; model.yaml keeps it
     under `backlash` (`compensate predict` applies it with the row order of its joints file).
 
+    Rows with a measured orientation (qw, qx, qy, qz, e.g. a T-Mac probe) are fitted as 6-DoF
+    rows, weighted by their rx_std_deg ... columns; x_std_mm ... are read but the weights come
+    from the tracker model; a `station` column gives each tracker placement its own base frame.
+    Gross errors are found from a trimmed start (up to about 40 % of the rows), and the pose
+    counts are checked again after they are rejected. Layers, the strength of the priors that
+    pull poorly identified parameters to nominal, and a GP residual layer over the joint angles
+    are chosen by held-out error on random and spatially blocked folds; the model records the
+    joint ranges it was calibrated on (`compensate predict` flags rows outside them).
+
     \b
     Outputs in DIR:
       model.yaml        the calibrated model (loads wherever --robot or --model is taken)
@@ -141,6 +150,7 @@ def command(robot_name, model_path, measurements_path, out_dir, terms, only, fol
       compensate calibrate --robot kuka_kr210_r2700 --measurements run/measurements.csv --out calib
       compensate calibrate --robot kuka_kr210_r2700 --measurements m.csv --terms geometry --out geo
       compensate calibrate --model calib/model.yaml --measurements new.csv --only base,tool --out calib2
+      compensate calibrate --robot ur10 --mapping docs/mappings/ipa_ur10.yaml --measurements export.csv --out c
     """
     from compensation.calibration import CalibrationOptions, calibrate  # noqa: PLC0415
 
