@@ -1487,6 +1487,16 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         check["n_poses"] = int(len(np.unique(check["data"].pose_ids())))
         support_cache.clear()
         why = refusal(full)
+        if why and not full:
+            # frames only: each pose gives three equations, so fewer poses than frame parameters still
+            # determine them when the rank says so (a 10-row re-registration with 2 rows rejected)
+            ident_f, lost_f = _data_check(start, check["data"], params_for(()), check["sigma"],
+                                          options.rank_tolerance, robot)
+            if not lost_f:
+                notes.append(f"after rejecting {reject.sum()} outlier rows, {check['n_poses']} poses remain for the "
+                             f"{len(params_for(()))} frame parameters: they still determine them (three equations "
+                             "per pose)")
+                why = None
         if why:
             if explicit:
                 raise CalibrationError(f"after rejecting {reject.sum()} outlier rows: {why}")
