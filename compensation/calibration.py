@@ -939,10 +939,12 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
         state, e, J, deviation = solve(state, mask, False, max_iterations, deviation)
         if not robust:
             break
-        u = np.linalg.norm(whiten(e), axis=1)
+        # gross errors are judged on the positions (what is measured to 0.01 mm and predicted): an
+        # orientation block of a model that is somewhat worse there would otherwise cost whole rows
+        u = np.linalg.norm(e[:, :3], axis=1) / sigma
         # every row not excluded by the caller is judged against the refined model (rows set aside by
         # the trimmed start come back when they fit it)
-        new = (u / _robust_scale(u, mask, dof) > outlier_threshold) & base_active
+        new = (u / _robust_scale(u, mask, 3) > outlier_threshold) & base_active
         if np.array_equal(new, outliers) and it > 0:
             break
         outliers = new
@@ -963,8 +965,8 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     except np.linalg.LinAlgError:
         cov_s = np.linalg.pinv(As.T @ As + np.diag(Dv / cn ** 2))
     cov = variance_factor * cov_s / np.outer(cn, cn)
-    u = np.linalg.norm(r, axis=1)
-    z = u / _robust_scale(u, inlier, dof)
+    u = np.linalg.norm(e[:, :3], axis=1) / sigma
+    z = u / _robust_scale(u, inlier, 3)
     out = Fit(state, params, e[:, :3], w / sigma ** 2, outliers | exclude, z, cov, variance_factor,
               counters["iterations"], counters["jacobians"])
     if sig_r is not None:

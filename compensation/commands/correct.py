@@ -153,10 +153,29 @@ def _correct_targets(model, controller, targets_path, out: Path, force, no_colli
     for keep in ("id", "label", "segment"):
         if keep in df.columns:
             out_df.insert(0, keep, df[keep].to_numpy())
+    outside = outside_region(model, corr.q_corrected)
+    if outside is not None:
+        out_df["outside_region"] = outside.astype(int)
     atomic_write_csv(out_df, out, float_format="%.9f")
     ok = corr.ok
     click.echo(f"corrected {ok.sum()} of {len(corr)} targets (mean correction "
                f"{corr.position_correction_m[ok].mean() * 1e3 if ok.any() else 0:.3f} mm); wrote {out}")
+    if outside is not None and outside.any():
+        click.echo(f"warning: {int(outside.sum())} corrected rows lie outside the joint ranges the model was "
+                   f"calibrated on (column outside_region = 1; first: row {int(np.nonzero(outside)[0][0]) + 2})")
+
+
+def outside_region(model, q: np.ndarray):
+    """(N,) bool: rows outside the joint ranges of the model's calibration data, or None if it records none."""
+    region = (model.extras.get("calibration") or {}).get("region") if isinstance(model.extras.get("calibration"),
+                                                                               dict) else None
+    if not isinstance(region, dict) or "q_min_deg" not in region or "q_max_deg" not in region:
+        return None
+    lo, hi = np.deg2rad(region["q_min_deg"]), np.deg2rad(region["q_max_deg"])
+    q = np.atleast_2d(q)
+    if len(lo) != q.shape[1]:
+        return None
+    return np.any((q < lo) | (q > hi), axis=1)
 
 
 def _correct_job(model, controller, job_path, out: Path, tolerance_m, force, no_collision):

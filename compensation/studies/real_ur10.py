@@ -16,8 +16,8 @@ predict_poses with every term the model has). The protocols:
 Rows of the table, each predicted on the same held-out rows:
 - nominal: the bundled ur10 description with base and tool fitted on the same training rows
   (`--terms frames`);
-- plain LM: plain geometric calibration (DH + Hayati beta, linear loss, no layer selection:
-  `--terms geometry --folds 0 --loss linear`);
+- plain LM: plain geometric calibration (DH + Hayati beta, linear loss, no outlier rejection,
+  no layer selection: `--terms geometry --folds 0 --loss linear`, no row rejected);
 - product: `compensate calibrate --robot ur10` with its defaults.
 
 Errors are the distance between the measured T-Mac point and the model's prediction (mm),
@@ -81,7 +81,7 @@ def _split(n: int, k: int, seed: int):
 
 MODELS = {
     "nominal": dict(terms=()),
-    "plain_lm": dict(terms=("geometry",), folds=0, loss="linear"),
+    "plain_lm": dict(terms=("geometry",), folds=0, loss="linear", outlier_threshold=float("inf")),
     "product": dict(),
 }
 
