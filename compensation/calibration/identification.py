@@ -27,6 +27,22 @@ tracker (world) frame. The steps, each a function of its own:
    a layer that does not lower the held-out error is not kept; the report holds
    training and held-out statistics per layer combination.
 
+Real data (issue 12) added, each chosen by held-out data, nothing set per dataset:
+- rows may carry a measured orientation (6-DoF probe): the fit then has six rows per pose,
+  the orientation weighted by its own std, the two blocks balanced by variance components,
+  and the tool frame's rotation is identified; a `station` per row gives each tracker
+  placement its own base frame (shared robot parameters);
+- the fit starts with least trimmed squares of the frames (`_trimmed_start`) against 25-40 %
+  gross errors, and the "enough poses" rule is applied again to the rows left after rejection;
+- poorly identified parameters (geometry, gear, backlash) are pulled to nominal by a prior
+  whose strength is chosen by held-out error; compliances that cannot be physical are fixed;
+- layers are judged on random folds and on spatially blocked folds (k-means regions of the
+  joint space), kept only when they lower the held-out error by more than one standard error,
+  and never in place of a nominal model that predicts better;
+- a GP residual layer over the joint angles (compensation.calibration.residual_gp, ARD or additive
+  kernel) is kept when it lowers the held-out error; the model records its region of validity;
+- frame parameters that the poses cannot separate are fixed at nominal and reported.
+
 Everything here takes arrays (SI: m, rad) and returns arrays and dataclasses; reading
 and writing files is the CLI's job (compensation/commands/calibrate.py).
 """
@@ -184,6 +200,10 @@ class CalibrationOptions:
     include_repeatability: bool = True  # add the robot's repeatability (3 sigma) to the tracker's sigma
     rank_tolerance: float = 1e-6
     max_iterations: int = 60
+    residual_gp: bool = True  # consider a GP residual layer over the joint angles (kept only if held-out error drops)
+    gp_kernels: tuple[str, ...] = ("ard", "additive")  # kernels tried for it (compensation.calibration.residual_gp)
+    prior_strengths: tuple[float, ...] = (1.0,)  # candidate prior widths (x PRIOR_SCALE), chosen by held-out error
+    prior_strength: float | None | str = "auto"  # "auto": chosen among None and prior_strengths; else this one
     blocked_folds: bool = True  # judge layers on spatially blocked folds too (extrapolation), beside random ones
     priors: ParameterPriors = DEFAULT_PRIORS  # a-priori sizes (robots.priors: data-sheet-style defaults)
     progress: Callable[[str], None] | None = None
@@ -615,8 +635,13 @@ def validate_measurements(robot: Robot, data: Measurements) -> list[str]:
     # scale: the spread of the measured points against the spread the joint angles give
     x = link_frames(robot, data.q)[:, -1] @ robot.tool
     x = x[:, :3, 3]
-    spread_model = np.sqrt(np.mean(np.sum((x - x.mean(axis=0)) ** 2, axis=1)))
-    spread_meas = np.sqrt(np.mean(np.sum((data.p - data.p.mean(axis=0)) ** 2, axis=1)))
+    def spread(v):  # around each station's centre: each tracker placement has a frame of its own
+        c = np.zeros_like(v)
+        for st in np.unique(data.station):
+            c[data.station == st] = v[data.station == st].mean(axis=0)
+        return np.sqrt(np.mean(np.sum((v - c) ** 2, axis=1)))
+
+    spread_model, spread_meas = spread(x), spread(data.p)
     if spread_model > 1e-3:
         ratio = spread_meas / spread_model
         if not 0.5 < ratio < 2.0:
@@ -849,6 +874,9 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
         counters["jacobians"] += 1
         balance(e, active)
         r, Jw = whiten(e), whiten_jacobian(J)
+        # the prior weighs against the data at the data's actual scatter (robust variance factor),
+        # not at the instrument's sigma alone
+        Ds = D * (_robust_scale(np.linalg.norm(r, axis=1), active, dof) ** 2 if np.any(D) else 1.0)
         previous_cost = np.inf
         for _ in range(iterations):
             counters["iterations"] += 1
@@ -860,9 +888,9 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
             cn = np.linalg.norm(A, axis=0)
             cn[cn == 0] = 1.0
             As = A / cn
-            H = As.T @ As + np.diag(D / cn ** 2)
-            g = As.T @ b - D * deviation / cn
-            cost = float(b @ b) + float(np.sum(D * deviation ** 2))
+            H = As.T @ As + np.diag(Ds / cn ** 2)
+            g = As.T @ b - Ds * deviation / cn
+            cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
             accepted = False
             for _ in range(12):
                 try:
@@ -873,7 +901,7 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
                 trial = apply_step(state, params, step_s / cn)
                 e_trial = pose_rows(trial, data, params, tau, jacobian=False)[0]
                 dev_trial = deviation + step_s / cn
-                cost_trial = float(np.sum(w * np.sum(whiten(e_trial) ** 2, axis=1))) + float(np.sum(D * dev_trial ** 2))
+                cost_trial = float(np.sum(w * np.sum(whiten(e_trial) ** 2, axis=1))) + float(np.sum(Ds * dev_trial ** 2))
                 if cost_trial <= cost * (1 + 1e-12):
                     accepted = True
                     break
@@ -909,10 +937,12 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
         state, e, J, deviation = solve(state, mask, False, max_iterations, deviation)
         if not robust:
             break
-        u = np.linalg.norm(whiten(e), axis=1)
+        # gross errors are judged on the positions (what is measured to 0.01 mm and predicted): an
+        # orientation block of a model that is somewhat worse there would otherwise cost whole rows
+        u = np.linalg.norm(e[:, :3], axis=1) / sigma
         # every row not excluded by the caller is judged against the refined model (rows set aside by
         # the trimmed start come back when they fit it)
-        new = (u / _robust_scale(u, mask, dof) > outlier_threshold) & base_active
+        new = (u / _robust_scale(u, mask, 3) > outlier_threshold) & base_active
         if np.array_equal(new, outliers) and it > 0:
             break
         outliers = new
@@ -927,13 +957,14 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     cn = np.linalg.norm(A, axis=0)
     cn[cn == 0] = 1.0
     As = A / cn
+    Dv = D * variance_factor
     try:
-        cov_s = np.linalg.inv(As.T @ As + np.diag(D / cn ** 2))
+        cov_s = np.linalg.inv(As.T @ As + np.diag(Dv / cn ** 2))
     except np.linalg.LinAlgError:
-        cov_s = np.linalg.pinv(As.T @ As + np.diag(D / cn ** 2))
+        cov_s = np.linalg.pinv(As.T @ As + np.diag(Dv / cn ** 2))
     cov = variance_factor * cov_s / np.outer(cn, cn)
-    u = np.linalg.norm(r, axis=1)
-    z = u / _robust_scale(u, inlier, dof)
+    u = np.linalg.norm(e[:, :3], axis=1) / sigma
+    z = u / _robust_scale(u, inlier, 3)
     out = Fit(state, params, e[:, :3], w / sigma ** 2, outliers | exclude, z, cov, variance_factor,
               counters["iterations"], counters["jacobians"])
     if sig_r is not None:
@@ -984,8 +1015,8 @@ def _trimmed_start(state, data, params, sigma, active, whiten, dof, threshold, m
 def _consistent_scale(u_trimmed: np.ndarray, fraction: float, dof: int) -> float:
     """Robust sigma multiplier from the smallest `fraction` of chi_dof-distributed norms: their median
     estimates the fraction/2-quantile of chi_dof."""
-    from scipy.stats import chi  # noqa: PLC0415
-    q = float(chi.ppf(min(max(fraction, 0.05), 1.0) / 2.0, dof))
+    from scipy.special import gammaincinv  # noqa: PLC0415  (scipy.stats costs 2.5 s to import)
+    q = float(np.sqrt(2.0 * gammaincinv(dof / 2.0, min(max(fraction, 0.05), 1.0) / 2.0)))  # chi_dof quantile
     return max(float(np.median(u_trimmed)) / q, 1e-9)
 
 
@@ -1176,9 +1207,14 @@ class _CrossValidator:
                 self.starts[kind, k] = initial_frames(start, data.subset(train), sigma[train],
                                                       fit_base="base" in frames, fit_targets="tool" in frames)
         self.cache: dict[tuple, dict] = {}
+        self.states: dict[tuple, ModelState] = {}
 
-    def heldout(self, combo: tuple, params: list[Param], prior: np.ndarray | None = None) -> dict:
-        """Held-out position error (N,) m of every row per kind of fold, each predicted by the fit without its fold."""
+    def heldout(self, combo: tuple, params: list[Param], prior: np.ndarray | None = None,
+                warm: ModelState | None = None) -> dict:
+        """Held-out position error (N,) m of every row per kind of fold, each predicted by the fit without its fold.
+
+        warm: the same model fitted to all rows; each fold's fit starts from it (the fold's own
+        optimum is found from there in a few iterations; its frames are the fold's closed-form ones)."""
         key = (combo, None if prior is None else tuple(np.round(prior, 12)))
         if key in self.cache:
             return self.cache[key]
@@ -1188,15 +1224,62 @@ class _CrossValidator:
             out = np.full(len(data), np.nan)
             for k in range(o.folds):
                 test, train = fold == k, fold != k
-                s0 = self.starts[kind, k].copy()
+                if warm is not None:
+                    s0 = warm.copy()
+                    s0.robot = dataclasses.replace(s0.robot, base=self.starts[kind, k].robot.base)
+                    s0.stations = None if self.starts[kind, k].stations is None else self.starts[kind, k].stations.copy()
+                else:
+                    s0 = self.starts[kind, k].copy()
                 _zero_layers(s0, [layer for layer in LAYERS if layer not in combo])
+                # the rows were judged on all data (reject): a fold refits the others by least squares
                 f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
                         outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
-                        exclude=self.reject[train], prior=prior)
+                        exclude=self.reject[train], prior=prior, robust=False)
                 out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
+                self.states[key, kind, k] = f.state
             result[kind] = out
         self.cache[key] = result
         return result
+
+    def residual_layer(self, combo: tuple, prior: np.ndarray | None, fit_layer, apply_layer) -> dict:
+        """Held-out errors (per kind of fold) of the fold fits of combo with a residual layer on top:
+        fit_layer(q, residuals, sigma) on each fold's training rows, apply_layer(layer, q) -> (M, 3) on its test rows."""
+        key = (combo, None if prior is None else tuple(np.round(prior, 12)))
+        data, result = self.data, {}
+        for kind, fold in self.splits.items():
+            out = np.full(len(data), np.nan)
+            for k in range(self.options.folds):
+                test, train = fold == k, fold != k
+                state = self.states[key, kind, k]
+                use = train & ~self.reject
+                R = state.robot.base[:3, :3]  # the layer works in the robot's base frame
+                layer = fit_layer(data.q[use], (data.p[use] - predict(state, data.subset(use))) @ R, self.sigma[use])
+                pred = predict(state, data.subset(test)) + apply_layer(layer, data.q[test]) @ R.T
+                out[test] = np.linalg.norm(data.p[test] - pred, axis=1)
+            result[kind] = out
+        return result
+
+
+PRIOR_GROUPS = ("joint", "gear", "backlash")  # pulled to nominal; frames are free, compliance is physical
+
+
+def prior_for(params: list[Param], strength: float | None, priors: ParameterPriors = DEFAULT_PRIORS
+              ) -> np.ndarray | None:
+    """(P,) prior 1-sigma of each parameter's deviation from nominal: strength x its a-priori size
+    (robots.priors) for the groups in PRIOR_GROUPS, none (inf) for the others; None without priors."""
+    if strength is None:
+        return None
+    return np.array([strength * priors.of_kind(p.kind) if p.group in PRIOR_GROUPS else np.inf for p in params])
+
+
+def significantly_better(errors_a: np.ndarray, errors_b: np.ndarray) -> bool:
+    """Whether held-out errors a (per row, m) are lower than b, paired by row, by more than one standard
+    error of the mean difference of their squares."""
+    d = errors_b ** 2 - errors_a ** 2
+    d = d[np.isfinite(d)]
+    if d.size < 2:
+        return bool(np.mean(d) > 0) if d.size else False
+    return bool(np.mean(d) > np.std(d, ddof=1) / np.sqrt(d.size))
 
 
 def heldout_score(held: dict, reject: np.ndarray) -> float:
@@ -1213,6 +1296,36 @@ def _zero_layers(state: ModelState, layers):
             state.terms.gear[:] = 0.0
         elif layer == "backlash":
             state.terms.backlash[:] = 0.0
+
+
+def _tilt_only_compliance(robot: Robot, q: np.ndarray) -> list[int]:
+    """Joints (0-based) whose gravity torque vanishes at every row when the base stands level
+    (its axis parallel to gravity): their torque, and so their compliance, is seen only through
+    the base's tilt."""
+    if not (robot.has_masses or robot.payload_mass > 0):
+        return []
+    level = dataclasses.replace(robot, base=np.eye(4))
+    tau = np.abs(gravity_torques(level, q))
+    top = tau.max()
+    if top <= 0:
+        return []
+    return [i for i in range(robot.n_joints) if tau[:, i].max() <= 1e-9 * top]
+
+
+def _implausible_compliance(f: Fit, tilt_only: list[int]) -> list[tuple[str, str]]:
+    """(name, why) of the fitted compliances that cannot be physical (see calibrate)."""
+    values = {p.index: f.state.terms.compliance[p.index] for p in f.params if p.group == "compliance"}
+    loaded = [v for i, v in values.items() if i not in tilt_only]
+    out = []
+    for i, v in values.items():
+        if v < 0:
+            out.append((f"c{i + 1}", f"a negative compliance ({v / DEG_PER_KNM:.3g} deg/kNm) is not physical"))
+        elif i in tilt_only and loaded and v > max(loaded):
+            out.append((f"c{i + 1}", f"joint {i + 1}'s axis is vertical on a level base (its gravity torque comes "
+                                     f"only from the base's tilt) and its fitted compliance {v / DEG_PER_KNM:.3g} "
+                                     "deg/kNm exceeds every weight-carrying joint's: it stands in for other errors "
+                                     f"periodic in q{i + 1}"))
+    return out
 
 
 def _unseparated_frames(state: ModelState, data: Measurements, frames: tuple[str, ...], six: bool,
@@ -1324,6 +1437,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     structural = structural_identifiability(start, candidates, len(data.target_names), options.rank_tolerance,
                                             orientation=six, n_stations=data.n_stations)
     keep = {candidates[j].name for j in structural.kept} - {d["name"] for d in fixed_frames}
+    tilt_only = _tilt_only_compliance(start.robot, data.q) if "compliance" in requested else []
     _say(options, f"model: {len(candidates)} candidate parameters, structural rank {structural.rank} from positions")
 
     def params_for(layers) -> list[Param]:
@@ -1369,7 +1483,12 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
 
     # the richest supported model on all data finds the outliers most reliably
     _say(options, f"fitting {combo_name(full)} ({len(params_for(full))} parameters)")
-    fit_full = fit(start, data, params_for(full), sigma, high_breakdown=True, **fit_kw)
+    # the trimmed (high-breakdown) start for calibrations; a re-registration of a calibrated model's frames
+    # (--only base,tool, often 10-20 rows) starts from the closed-form frames: with so few rows per frame
+    # parameter, a trimmed half can be fitted to fit unusually well and the model's own error in the
+    # other rows would be taken for gross errors
+    frames_only_refit = bool(options.only) and set(options.only) <= {"base", "tool"}
+    fit_full = fit(start, data, params_for(full), sigma, high_breakdown=not frames_only_refit, **fit_kw)
     reject = fit_full.outliers.copy()
     if reject.any():
         _say(options, f"{reject.sum()} measurements rejected as outliers (rows {_row_list(data.rows[reject])})")
@@ -1379,6 +1498,16 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         check["n_poses"] = int(len(np.unique(check["data"].pose_ids())))
         support_cache.clear()
         why = refusal(full)
+        if why and not full:
+            # frames only: each pose gives three equations, so fewer poses than frame parameters still
+            # determine them when the rank says so (a 10-row re-registration with 2 rows rejected)
+            ident_f, lost_f = _data_check(start, check["data"], params_for(()), check["sigma"],
+                                          options.rank_tolerance, robot)
+            if not lost_f:
+                notes.append(f"after rejecting {reject.sum()} outlier rows, {check['n_poses']} poses remain for the "
+                             f"{len(params_for(()))} frame parameters: they still determine them (three equations "
+                             "per pose)")
+                why = None
         if why:
             if explicit:
                 raise CalibrationError(f"after rejecting {reject.sum()} outlier rows: {why}")
@@ -1405,6 +1534,27 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                                    "(use --folds 0 to keep every requested layer)")
         cv = _CrossValidator(start, data, sigma, options, reject, frames)
         fits = {full: fit_full}
+        # how hard poorly identified parameters are pulled to their nominal values: chosen by the
+        # held-out error of the richest model (none, or PRIOR_SCALE times a strength)
+        prior_scores, prior_rows = {}, {}
+        for strength in ((None,) + tuple(options.prior_strengths) if options.prior_strength == "auto"
+                         else (options.prior_strength,)):
+            ps = params_for(full)
+            helds = cv.heldout(full, ps, prior_for(ps, strength, options.priors))
+            prior_scores[strength] = heldout_score(helds, reject) * 1e3
+            prior_rows[strength] = np.concatenate([v[~reject] for v in helds.values()])
+            _say(options, f"priors {'none' if strength is None else f'{strength:g} x a-priori sizes'}: held-out RMS "
+                          f"{prior_scores[strength]:.4f} mm ({combo_name(full)})")
+        # the strongest prior whose held-out error is within one standard error of the best one
+        best = min(prior_scores, key=prior_scores.get)
+        prior_strength = best
+        for strength in reversed(list(prior_scores)):
+            if strength == best or not significantly_better(prior_rows[best], prior_rows[strength]):
+                prior_strength = strength
+                break
+        if prior_strength is not None:
+            fits = {}
+        held_rows: dict[tuple, np.ndarray] = {}
 
         def evaluate(combo):
             if combo in layer_rows:
@@ -1412,13 +1562,14 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             ps = params_for(combo)
             _say(options, f"cross-validating {combo_name(combo)} ({len(ps)} parameters, {options.folds} folds"
                           + (", random and spatially blocked)" if options.blocked_folds else ")"))
-            helds = cv.heldout(combo, ps)
-            held = helds["random"]
             if combo not in fits:
                 s0 = start.copy()
                 _zero_layers(s0, [x for x in LAYERS if x not in combo])
-                fits[combo] = fit(s0, data, ps, sigma, exclude=reject, **fit_kw)
+                fits[combo] = fit(s0, data, ps, sigma, exclude=reject,
+                                  prior=prior_for(ps, prior_strength, options.priors), **fit_kw)
             f = fits[combo]
+            helds = cv.heldout(combo, ps, prior_for(ps, prior_strength, options.priors), warm=f.state)
+            held = helds["random"]
             inl = ~(f.outliers | reject)
             layer_rows[combo] = {
                 "layers": list(combo), "name": combo_name(combo), "n_parameters": len(ps),
@@ -1428,6 +1579,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             }
             if "blocked" in helds:
                 layer_rows[combo]["heldout_blocked"] = error_statistics(helds["blocked"][~reject])
+            held_rows[combo] = np.concatenate([v[~reject] for v in helds.values()])
             return layer_rows[combo]["score_mm"]
 
         # backward elimination: drop the layer whose removal lowers the held-out error most, until none does
@@ -1442,8 +1594,11 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             if not trials:
                 break
             layer, value = min(trials.items(), key=lambda kv: kv[1])
-            if value <= evaluate(current):
-                current = tuple(x for x in current if x != layer)
+            smaller = tuple(x for x in current if x != layer)
+            # keep the layer only if it lowers the held-out error by more than one standard error of the
+            # paired difference (the one-standard-error rule): a layer that helps by noise is left out
+            if not significantly_better(held_rows[current], held_rows[smaller]):
+                current = smaller
             else:
                 break
         chosen = current
@@ -1465,14 +1620,81 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                       f"{summary_line}; kept: {combo_name(chosen)}")
 
     final_params = params_for(chosen)
-    if chosen == full:
+    if not select:
+        prior_strength, prior_scores = None, {}
+    if chosen == full and prior_strength is None:
         final = fit_full
     elif select and chosen in fits:
         final = fits[chosen]
     else:
         s0 = start.copy()
         _zero_layers(s0, [x for x in LAYERS if x not in chosen and x in requested])
-        final = fit(s0, data, final_params, sigma, **fit_kw)
+        final = fit(s0, data, final_params, sigma, prior=prior_for(final_params, prior_strength, options.priors),
+                    **fit_kw)
+    # compliance kept only where physically plausible: no joint is negatively compliant, and a joint whose
+    # gravity torque comes only from the base's tilt (axis vertical on a level base) is not softer than
+    # every joint that carries the arm's weight; the others are fixed at zero and the model refitted
+    implausible = _implausible_compliance(final, tilt_only) if "compliance" in chosen else []
+    if implausible:
+        for name, why in implausible:
+            notes.append(f"{name} fixed at 0: {why}")
+            keep.discard(name)
+        final_params = params_for(chosen)
+        s0 = start.copy()
+        _zero_layers(s0, [x for x in LAYERS if x not in chosen and x in requested])
+        final = fit(s0, data, final_params, sigma, exclude=reject,
+                    prior=prior_for(final_params, prior_strength, options.priors),
+                    **fit_kw)
+    # a Gaussian-process residual layer over the joint angles, kept only when it lowers the held-out error
+    residual_gp, gp_report, gp_dropped = None, None, []
+    if select and options.residual_gp and n_poses_used >= 4 * options.folds:
+        from compensation.calibration.residual_gp import fit_residual_gp  # noqa: PLC0415
+        prior_c = prior_for(params_for(chosen), prior_strength, options.priors)
+        key = (chosen, None if prior_c is None else tuple(np.round(prior_c, 12)))
+        if key not in cv.cache:
+            cv.heldout(chosen, params_for(chosen), prior_c)
+        without = cv.cache[key]
+        seed = options.seed
+        inl = ~final.outliers
+        R = final.state.robot.base[:3, :3]
+        e_base = (data.p[inl] - predict(final.state, data.subset(inl))) @ R  # residuals in the base frame
+        b = np.concatenate([v[~reject] for v in without.values()])
+        gp_report = {"kept": None, "heldout_without": {k: error_statistics(v[~reject]) for k, v in without.items()},
+                     "kernels": {}}
+        best_kernel, best_rows = None, b
+        for kernel in options.gp_kernels:
+            _say(options, f"cross-validating a GP residual layer ({kernel} kernel) on {combo_name(chosen)}")
+            # hyperparameters from all rows (seeded restarts), re-optimised in each fold from there
+            full_gp = fit_residual_gp(data.q[inl], e_base, sigma[inl], seed=seed, kernel=kernel)
+            if float(np.max(full_gp.signal)) <= full_gp.noise:  # no structure above the noise: nothing to validate
+                gp_report["kernels"][kernel] = {"admissible": False, "signal_mm": [float(v) for v in
+                                                np.atleast_1d(full_gp.signal) * 1e3], "noise_mm": full_gp.noise * 1e3}
+                _say(options, f"GP residual layer ({kernel}): its signal is below its noise, not kept")
+                continue
+            with_gp = cv.residual_layer(chosen, prior_c, lambda q, e, sg, g0=full_gp: fit_residual_gp(
+                q, e, sg, seed=seed, start=g0), lambda g, q: g.predict(q))
+            a = np.concatenate([v[~reject] for v in with_gp.values()])
+            # kept when it found structure (its signal above its noise), lowers the pooled held-out error by
+            # more than one standard error, and makes neither kind of fold (random, blocked) worse
+            ok = float(np.max(full_gp.signal)) > full_gp.noise and significantly_better(a, b) and all(
+                np.sqrt(np.mean(with_gp[k][~reject] ** 2)) <= np.sqrt(np.mean(without[k][~reject] ** 2))
+                for k in with_gp)
+            gp_report["kernels"][kernel] = {
+                "heldout_with": {k: error_statistics(v[~reject]) for k, v in with_gp.items()}, "admissible": bool(ok),
+                "length_deg": [float(v) for v in np.rad2deg(full_gp.length)],
+                "signal_mm": [float(v) for v in np.atleast_1d(full_gp.signal) * 1e3],
+                "noise_mm": full_gp.noise * 1e3}
+            _say(options, f"GP residual layer ({kernel}): held-out RMS " + ", ".join(
+                f"{k} {np.sqrt(np.mean(with_gp[k][~reject] ** 2)) * 1e3:.4f} (without "
+                f"{np.sqrt(np.mean(without[k][~reject] ** 2)) * 1e3:.4f})" for k in with_gp) + " mm")
+            if ok and (best_kernel is None or significantly_better(a, best_rows) or
+                       np.mean(a ** 2) < np.mean(best_rows ** 2)):
+                best_kernel, best_rows, residual_gp = kernel, a, full_gp
+        gp_report["kept"] = best_kernel
+        _say(options, f"GP residual layer: {'kept, ' + best_kernel + ' kernel' if best_kernel else 'not kept'}")
+        if best_kernel is None:
+            gp_dropped.append({"name": "residual_gp", "absorbed_by": [], "coefficients": [], "kind": "layer",
+                               "reason": "GP residual layer not kept: it did not lower the held-out error"})
     ident, _ = _data_check(final.state, data, final_params, sigma, options.rank_tolerance, robot, options.priors)
     final.identifiability = ident
     training = error_statistics(np.linalg.norm(final.residuals[~final.outliers], axis=1))
@@ -1488,7 +1710,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
 
     # what was fixed, and why
     chosen_names = {p.name for p in final_params}
-    dropped = []
+    dropped = list(gp_dropped)
     for d in structural.dropped:
         p = next(c for c in candidates if c.name == d["name"])
         if p.layer == "frames" or p.layer in chosen:
@@ -1533,7 +1755,13 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         "training_rms_mm": round(training["rms_mm"], 5),
         "heldout_rms_mm": None if not heldout else round(heldout["rms_mm"], 5),
         "outliers": int(final.outliers.sum()),
+        "region": {"q_min_deg": [float(v) for v in np.rad2deg(data.q[~final.outliers].min(axis=0))],
+                   "q_max_deg": [float(v) for v in np.rad2deg(data.q[~final.outliers].max(axis=0))]},
     })
+    if residual_gp is not None:
+        result_robot.extras["residual_gp"] = residual_gp.to_dict()
+    elif not options.only:  # a refit of frames keeps the model's residual layer (it lives in joint space)
+        result_robot.extras.pop("residual_gp", None)
     if result_robot.extras["calibration"]["refit"] is None:
         del result_robot.extras["calibration"]["refit"]
     outlier_rows = [{"row": int(data.rows[i]), "target": data.target_names[data.target[i]],
@@ -1548,6 +1776,10 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                                                + (", combined with the robot's repeatability / 3"
                                                   if options.include_repeatability and robot.repeatability_mm else "")}},
         "terms": {"requested": list(requested), "kept": list(chosen), "only": list(options.only) if options.only else None},
+        "priors": {"strength": prior_strength, "groups": list(PRIOR_GROUPS),
+                   "heldout_rms_mm": {("none" if k is None else f"{k:g}"): v for k, v in prior_scores.items()},
+                   "definition": "prior 1-sigma of a parameter's deviation from nominal = strength x its a-priori "
+                                 "size; the strength with the lowest held-out RMS is used"},
         "layers": layer_report,
         "statistics": {"training": training, "heldout": heldout},
         "parameters": parameters,
@@ -1567,6 +1799,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
                    "jacobian_evaluations": final.jacobian_evaluations, "variance_factor": final.variance_factor,
                    "outlier_threshold_sigma": options.outlier_threshold},
         "outliers": outlier_rows,
+        "residual_gp": gp_report,
         "notes": notes,
     }
     return CalibrationResult(result_robot, final.state, final, chosen, layer_report, parameters, dropped, ident,

@@ -36,6 +36,9 @@ def load_model_and_controller(model_arg: str, nominal_arg: str | None):
 
     model = load_robot(model_arg)
     nominal, controller = nominal_and_controller(model, load_robot(nominal_arg) if nominal_arg else None, model_arg)
+    if "residual_gp" in model.extras:
+        click.echo("note: the model's GP residual layer is not used here (corrections and tables use its "
+                   "parametric terms; `compensate predict` applies the layer)", err=True)
     return model, nominal, controller
 
 

@@ -7,7 +7,8 @@ import click
 import numpy as np
 
 from robots.description import load_robot
-from robots.error_model import error_terms_of, last_move_directions, predict_poses
+from compensation.calibration.residual_gp import model_positions
+from robots.error_model import error_terms_of, last_move_directions
 from robots.io import approach_directions, atomic_write_csv, check_angle_units, check_writable, joint_angles, \
     limit_problems, poses_frame, read_table
 
@@ -50,7 +51,10 @@ def command(model_path, joints_path, out_path, target, backlash_mode):
     direction = None
     if has_backlash and backlash_mode == "order":
         direction = columns if columns is not None else last_move_directions(q)
-    poses = poses_frame(predict_poses(robot, q, target, direction))
+    T, outside_region = model_positions(robot, q, target, direction)
+    poses = poses_frame(T)
+    if outside_region is not None:
+        poses["outside_region"] = outside_region.astype(int)
     for keep in ("t_s", "id"):
         if keep in df.columns:
             poses.insert(0, keep, df[keep].to_numpy())
@@ -67,4 +71,9 @@ def command(model_path, joints_path, out_path, target, backlash_mode):
         used = "backlash from the dir1..dirN columns"
     else:
         used = "backlash from the row order"
+    if "residual_gp" in robot.extras and target is None:
+        used += "; GP residual layer applied inside its region"
     click.echo(f"wrote {len(poses)} poses to {out_path} ({used})")
+    if outside_region is not None and outside_region.any():
+        click.echo(f"warning: {int(outside_region.sum())} of {len(q)} rows lie outside the joint ranges the model was "
+                   f"calibrated on (column outside_region = 1; first: row {int(np.nonzero(outside_region)[0][0]) + 2})")

@@ -16,8 +16,8 @@ predict_poses with every term the model has). The protocols:
 Rows of the table, each predicted on the same held-out rows:
 - nominal: the bundled ur10 description with base and tool fitted on the same training rows
   (`--terms frames`);
-- plain LM: plain geometric calibration (DH + Hayati beta, linear loss, no layer selection:
-  `--terms geometry --folds 0 --loss linear`);
+- plain LM: plain geometric calibration (DH + Hayati beta, linear loss, no outlier rejection,
+  no layer selection: `--terms geometry --folds 0 --loss linear`, no row rejected);
 - product: `compensate calibrate --robot ur10` with its defaults.
 
 Errors are the distance between the measured T-Mac point and the model's prediction (mm),
@@ -67,8 +67,8 @@ def _roundtrip(robot, work: Path, name: str):
 
 
 def _errors(robot, data) -> np.ndarray:
-    from robots.error_model import predict_poses  # noqa: PLC0415
-    p = predict_poses(robot, data.q, direction=data.direction)[:, :3, 3]
+    from compensation.calibration.residual_gp import model_positions  # noqa: PLC0415  (what `compensate predict` uses)
+    p = model_positions(robot, data.q, direction=data.direction)[0][:, :3, 3]
     return np.linalg.norm(p - data.p, axis=1)
 
 
@@ -81,7 +81,7 @@ def _split(n: int, k: int, seed: int):
 
 MODELS = {
     "nominal": dict(terms=()),
-    "plain_lm": dict(terms=("geometry",), folds=0, loss="linear"),
+    "plain_lm": dict(terms=("geometry",), folds=0, loss="linear", outlier_threshold=float("inf")),
     "product": dict(),
 }
 
@@ -106,6 +106,9 @@ def run_study(data_dir: Path, seed: int = 0, n_train: int = 200, n_register: int
             calibrated = _roundtrip(result.robot, work, f"{model}_C")
             out["models"][model] = {"kept_layers": list(result.layers), "calibrate_s": round(seconds, 2),
                                     "cv_heldout": result.summary["statistics"]["heldout"],
+                                    "prior_strength": (result.summary.get("priors") or {}).get("strength"),
+                                    "residual_gp": (result.summary.get("residual_gp") or {}).get("kept"),
+                                    "outliers": int(result.fit.outliers.sum()),
                                     "notes": result.notes}
             rows = {"C": error_statistics(_errors(calibrated, series["C"].subset(test_c)))}
             for name in ("B", "D"):
