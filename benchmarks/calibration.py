@@ -43,7 +43,7 @@ if str(ROOT) not in sys.path:
 
 from scipy.optimize import least_squares  # noqa: E402
 
-from compensation.calibration.identification import (CalibrationOptions, Measurements, apply_step, calibrate,
+from compensation.calibration.identification import (CalibrationOptions, Measurements, apply_step, calibrate,  # noqa: E402
                                                      candidate_parameters, fit, initial_frames, initial_state,
                                                      measurement_sigma, predict, predict_and_jacobian,
                                                      structural_identifiability)  # noqa: E402

@@ -188,8 +188,8 @@ def main(argv=None) -> int:
              f"python {platform.python_version()}, OpenCV {cv2.__version__}, one thread)",
              f"# {CAMERA.width} x {CAMERA.height}, two 6 x 4 boards of 40 mm tags in view at 0.6-0.9 m, "
              f"{args.frames} frames; times are per frame (median of best-of-3)",
-             "# load average at the start: {:.1f} on {} cores (other work on the machine slows every figure)".format(
-                 os.getloadavg()[0], os.cpu_count()), ""]
+             f"# load average at the start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+             "(other work on the machine slows every figure)", ""]
 
     def say(s=""):
         print(s, flush=True)
@@ -197,7 +197,8 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     renderer.render_image(CAMERA, poses[0], boards, rng)
-    say(f"first frame (rays of every sub-pixel undistorted, texture pyramids): {time.perf_counter() - t0:.2f} s, once per process")
+    say(f"first frame (rays of every sub-pixel undistorted, texture pyramids): {time.perf_counter() - t0:.2f} s, "
+        "once per process")
     t_render, images = _timed(lambda T: renderer.render_image(CAMERA, T, boards, rng), poses, 3)
     t_clean, cleans = _timed(lambda T: renderer.render_clean(CAMERA, T, boards), poses, 3)
     t_noise, _ = _timed(lambda c: renderer.add_noise(CAMERA, c, rng), cleans[:10], 3)
@@ -214,7 +215,8 @@ def main(argv=None) -> int:
             vtk = _vtk_renderer(dataclasses.replace(CAMERA, k1=0.0, k2=0.0, p1=0.0, p2=0.0, k3=0.0), boards, settings, Path(tmp))
             if vtk is not None:
                 t_vtk, _ = _timed(vtk, poses[:10], 2)
-                say(f"  Drake RenderEngineVtk {t_vtk * 1e3:7.1f} ms   {1 / t_vtk:6.1f} images/s (baseline: no distortion, no noise)")
+                say(f"  Drake RenderEngineVtk {t_vtk * 1e3:7.1f} ms   {1 / t_vtk:6.1f} images/s "
+                    "(baseline: no distortion, no noise)")
                 say(f"  ratio ours / VTK: {t_vtk / t_render:.1f}x faster")
             else:
                 say("  Drake RenderEngineVtk: not available here (EGL)")

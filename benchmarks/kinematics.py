@@ -197,7 +197,8 @@ def main(argv=None) -> int:
     nominal = drake_ik(rp, targets[:K], seeds[:K], tight=False)
     say(f"Inverse kinematics (tolerance {TOLERANCE:g} m / {TOLERANCE:g} rad on the error norms; "
         f"seeds = solutions + N(0, {SEED_NOISE} rad), clamped to the limits)")
-    say(f"  numpy batched DLS             : {ik_rate:12,.0f} targets/s ({t_ik:.2f} s for {N}, best of 2; {res.iterations} iterations; "
+    say(f"  numpy batched DLS             : {ik_rate:12,.0f} targets/s ({t_ik:.2f} s for {N}, best of 2; "
+        f"{res.iterations} iterations; "
         f"{int((res.starts > 1).sum())} targets restarted)")
     say(f"      success {ok.mean() * 100:.3f} % ({int((~ok).sum())} failed, reported as such); "
         f"on the Drake sample {int(ok[:K].sum())}/{K}")

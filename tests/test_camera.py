@@ -238,6 +238,7 @@ def test_board_cut_by_the_image_border_returns_only_good_tags(board):
     truth = truth_corners(CAM, T, [board])
     det = detect_tags(CAM, render_image(CAM, T, [board], rng))
     _, e, _ = corner_errors(det, truth)
-    inside = [i for i, c in truth.items() if (c >= 0).all() and (c[:, 0] < CAM.width - 1).all() and (c[:, 1] < CAM.height - 1).all()]
+    inside = [i for i, c in truth.items()
+              if (c >= 0).all() and (c[:, 0] < CAM.width - 1).all() and (c[:, 1] < CAM.height - 1).all()]
     assert 4 <= len(det) < 24 and len(det) >= len(inside) - 3
     assert np.linalg.norm(e, axis=-1).max() < 0.3

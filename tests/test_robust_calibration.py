@@ -13,7 +13,7 @@ from compensation.calibration.identification import CalibrationError, Calibratio
 from compensation.calibration.pose_planning import PosePlanOptions, plan_poses
 from robots.kinematics import inverse_kinematics, tool_pose
 from compensation.cell.true_robot import ErrorSources, draw_true_robot
-from test_calibration import GEOMETRY_SOURCES, heldout_error, kr210, random_poses, visit
+from test_calibration import GEOMETRY_SOURCES, heldout_error, kr210, visit
 
 
 @pytest.fixture(scope="module")

@@ -327,7 +327,7 @@ def plan_transit(model: CollisionModel, q_from: np.ndarray, q_to: np.ndarray, op
             goal[i] = float(q_to[i])
         ss.setStartAndGoalStates(start, goal)
         ss.setPlanner(og.RRTConnect(si))
-        for attempt in range(3):
+        for _attempt in range(3):
             t0 = time.perf_counter()
             solved = ss.solve(options.planning_time_s)
             t_plan = time.perf_counter() - t0

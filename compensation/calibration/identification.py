@@ -51,7 +51,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 from dataclasses import dataclass, field
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import scipy.linalg
@@ -1349,7 +1349,7 @@ def _unseparated_frames(state: ModelState, data: Measurements, frames: tuple[str
                                f"useful can be calibrated ({_pose_summary(data)})")
     why = {d["name"]: d for d in ident.dropped}
     names = {params[j].name for j in lost}
-    for k, t in enumerate(data.target_names):
+    for k, _name in enumerate(data.target_names):
         axes = target_parameter_names(data.target_names)[3 * k:3 * k + 3]
         if names & set(axes):
             names |= set(axes)
@@ -1709,7 +1709,6 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     heldout = layer_rows[chosen]["heldout"] if chosen in layer_rows else None
 
     # what was fixed, and why
-    chosen_names = {p.name for p in final_params}
     dropped = list(gp_dropped)
     for d in structural.dropped:
         p = next(c for c in candidates if c.name == d["name"])

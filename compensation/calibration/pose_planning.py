@@ -23,7 +23,7 @@ move it, and two wrist parameters become nearly unobservable.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -316,7 +316,7 @@ def plan_poses(robot: Robot, options: PosePlanOptions | None = None) -> PosePlan
     warnings = []
     q_all, p_all, counts = [], [], {}
     draws = 0
-    for attempt in range(6):
+    for _attempt in range(6):
         q, p, c, tracker, reflector = feasible_candidates(robot, options, rng)
         q_all.append(q)
         p_all.append(p)

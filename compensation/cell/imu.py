@@ -23,7 +23,7 @@ caller stamps camera frames with t_true + t_offset (see ``compensation.io.euroc`
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -24,7 +24,8 @@ def command():
     """List the bundled robots: name, vendor, model, reach and repeatability.
 
     Reach is the data sheet's (max_reach_mm in the file) or, where a file has none, the
-    largest distance of the flange from axis 1 sampled over the joint limits. Any name listed here can be given to --robot or --model.
+    largest distance of the flange from axis 1 sampled over the joint limits. Any name listed here can be
+    given to --robot or --model.
 
     \b
     Example:

@@ -29,7 +29,7 @@ from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from collections.abc import Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -385,7 +385,8 @@ def read_camera_yaml(path: Path) -> tuple[CameraModel, np.ndarray, dict]:
         w, h = (int(x) for x in _need(path, d, "resolution"))
         dist = [float(x) for x in _need(path, d, "distortion_coefficients")]
     except (TypeError, ValueError):
-        raise TableError(f"{path}: intrinsics [fu, fv, cu, cv], resolution [w, h] and distortion_coefficients must be numbers") from None
+        raise TableError(f"{path}: intrinsics [fu, fv, cu, cv], resolution [w, h] and distortion_coefficients "
+                         "must be numbers") from None
     model = d.get("distortion_model", "radial-tangential")
     if model not in ("radial-tangential", "radtan", "plumb_bob"):
         raise TableError(f"{path}: distortion_model {model} is not supported (radial-tangential)")

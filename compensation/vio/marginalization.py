@@ -10,7 +10,8 @@ m and the kept block k and minimising over dx_m gives the prior on dx_k
     c' = c    - g_m^T H_mm^-1 g_m
 
 (``schur_complement``: by block Cholesky, backward stable; a singular H_mm is inverted on
-its range instead, eigenvalues below a relative threshold dropped, like VINS-Mono). The prior keeps its linearisation point x* fixed: later,
+its range instead, eigenvalues below a relative threshold dropped, like VINS-Mono). The prior keeps its
+linearisation point x* fixed: later,
 at a state x, it contributes
 
     cost(x) = c' + 2 g'^T d + d^T H' d,   gradient g' + H' d,   Hessian H'    (d = x boxminus x*)

@@ -243,7 +243,6 @@ def _fit_lines(pts: np.ndarray, w: np.ndarray):
 def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray):
     """One pass of the edge fit from corners ``out`` (n, 4, 2): (new corners, good, moved px)."""
     H, W = img.shape[:2]
-    n = out.shape[0]
     cn = undistort_pixels(camera, out)                        # (n, 4, 2) normalised
     side = np.linalg.norm(np.roll(out, -1, axis=1) - out, axis=-1)  # (n, 4) px
     # cell size across side i: the neighbouring sides' length / 8 (perspective-aware)
