@@ -23,6 +23,7 @@ distortion and puts pixel centres at +0.5 px); tag corners found by ``detect_tag
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass, field, fields
 
@@ -30,6 +31,7 @@ import cv2
 import numpy as np
 
 from robots.transforms import invert_transform
+from compensation.vision.boards import TagBoard
 from compensation.vision.camera import CameraModel, CornerBias, detect_tags, project
 
 _FRONT_EPS = 1e-4  # m: a board point closer than this to the camera plane forces the masked path
@@ -46,6 +48,132 @@ class RenderSettings:
     psf_sigma_px: float = 0.0        # optional Gaussian lens blur, pixels
     max_texels_per_quantum: int = 64  # finest texture level (texels per tag cell)
     texture_blur_texels: float = 1.0  # Gaussian band limit of each texture level (anti-aliasing)
+
+
+@dataclass(frozen=True)
+class Optics:
+    """The realistic cell's imaging (issue 13; docs/realistic_cell.md), every effect off by default.
+
+    defocus: thin lens of focal length fx x pixel_pitch at f_number, focused at focus_m; a
+    point at depth z is spread over a blur circle of diameter c = f^2 / N |1/z - 1/focus|,
+    rendered as a Gaussian of sigma = c / 2 (the circle's radius) added in quadrature to
+    blur_floor_px (diffraction and aberrations at focus). With the defaults the blur is
+    0.35 px at 0.49 m and 0.73 px at 0.35 and 0.8 m.
+    exposure_s: the frame integrates the scene over the exposure (centred on the frame's
+    time) when the caller gives the poses along it; one sample per motion_sample_px of image
+    motion, at most max_motion_samples (with 4 or more, each sample is one ray per pixel).
+    vignetting_corner: relative loss at the image corners, cos^4 law of the field angle scaled
+    to it; gradient: a linear illumination ramp, relative change across the image diagonal,
+    along gradient_angle_deg.
+    sensor: shot noise (Poisson, as a Gaussian of variance = signal) + read noise on a sensor
+    of full_well_e electrons (a render grey level g is g / 255 x full well), an adc_bits ADC,
+    and 8-bit output (the top 8 bits); otherwise the camera's additive Gaussian noise_sigma."""
+
+    defocus: bool = False
+    f_number: float = 4.0
+    focus_m: float = 0.487           # harmonic middle of 0.35-0.8 m: equal blur at both ends
+    pixel_pitch_um: float = 5.3
+    blur_floor_px: float = 0.35
+    exposure_s: float = 0.0
+    motion_sample_px: float = 0.5
+    max_motion_samples: int = 12
+    vignetting_corner: float = 0.0
+    gradient: float = 0.0
+    gradient_angle_deg: float = 30.0
+    sensor: bool = False
+    full_well_e: float = 10000.0
+    read_noise_e: float = 3.0
+    adc_bits: int = 10
+
+    def blur_sigma_px(self, fx: float, depth) -> np.ndarray:
+        """Defocus sigma (px) at depths (m) for a camera of focal length fx px."""
+        z = np.maximum(np.asarray(depth, dtype=float), 1e-3)
+        f = fx * self.pixel_pitch_um * 1e-6
+        c = f * f / self.f_number * np.abs(1.0 / z - 1.0 / self.focus_m)   # blur circle diameter, m
+        return np.sqrt(self.blur_floor_px ** 2 + (0.5 * c / (self.pixel_pitch_um * 1e-6)) ** 2)
+
+    @classmethod
+    def realistic(cls) -> "Optics":
+        return cls(defocus=True, exposure_s=2e-3, vignetting_corner=0.30, gradient=0.10, sensor=True)
+
+
+@dataclass(frozen=True)
+class TrueCamera:
+    """The cell's true camera: a CameraModel plus lens terms beyond the radial-tangential
+    model (k3 and OpenCV's thin-prism s1..s4). Quacks like a CameraModel for the renderer and
+    ``project`` (K, dist with 12 coefficients, width, height)."""
+
+    model: CameraModel
+    k3: float = 0.0
+    s1: float = 0.0
+    s2: float = 0.0
+    s3: float = 0.0
+    s4: float = 0.0
+
+    def __getattr__(self, name):
+        if name.startswith("__") or name == "model":
+            raise AttributeError(name)
+        return getattr(self.model, name)
+
+    @property
+    def K(self) -> np.ndarray:
+        return self.model.K
+
+    @property
+    def dist(self) -> np.ndarray:
+        m = self.model
+        return np.array([m.k1, m.k2, m.p1, m.p2, m.k3 + self.k3, 0.0, 0.0, 0.0, self.s1, self.s2, self.s3, self.s4])
+
+    def extra_px(self, uv: np.ndarray) -> np.ndarray:
+        """Displacement (..., 2) px of the extra terms at pixels uv of the model's lens."""
+        from compensation.vision.camera import undistort_pixels  # noqa: PLC0415
+        xy = undistort_pixels(self.model, np.asarray(uv, dtype=float))
+        P = np.concatenate([xy.reshape(-1, 2), np.ones((xy.size // 2, 1))], axis=1)
+        px, _ = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
+        return px.reshape(xy.shape) - np.asarray(uv, dtype=float)
+
+
+def true_lens(camera: CameraModel, corner_px: float, rng: np.random.Generator) -> TrueCamera:
+    """A true lens with a random k3 and thin-prism s1, s3 scaled so that the terms move the
+    image corners by at most corner_px pixels."""
+    if corner_px <= 0:
+        return TrueCamera(camera)
+    u = np.array([np.sign(rng.normal()) or 1.0, *rng.normal(scale=0.5, size=2)])
+    unit = TrueCamera(camera, k3=1e-3 * u[0], s1=1e-4 * u[1], s3=1e-4 * u[2])
+    W, H = camera.width - 1, camera.height - 1
+    corners = np.array([[0, 0], [W, 0], [W, H], [0, H], [W / 2, 0], [0, H / 2]], float)
+    worst = np.linalg.norm(unit.extra_px(corners), axis=1).max()
+    f = corner_px / max(worst, 1e-12)
+    return TrueCamera(camera, k3=unit.k3 * f, s1=unit.s1 * f, s3=unit.s3 * f)
+
+
+@dataclass
+class PrintedBoard(TagBoard):
+    """A tag board as printed and mounted: its tags are ``scale`` times the drawn size
+    (the fields here are the printed sizes) and the sheet bows smoothly: the surface sits
+    ``bow`` (m, + into the board, away from the camera) off its corners' plane at the
+    centre, paraboloid h = bow (1 - rho^2 / rho_corner^2) over the sheet."""
+
+    bow: float = 0.0
+    scale: float = 1.0
+
+    @classmethod
+    def from_board(cls, board: TagBoard, scale: float = 1.0, bow: float = 0.0) -> "PrintedBoard":
+        return cls(cols=board.cols, rows=board.rows, tag_size=board.tag_size * scale, spacing=board.spacing * scale,
+                   margin=board.margin * scale, first_id=board.first_id, T_world_board=board.T_world_board.copy(),
+                   name=board.name, bow=float(bow), scale=float(scale))
+
+    def surface_height(self, x, y) -> np.ndarray:
+        x0, y0, x1, y1 = self.extent_board()
+        xc, yc = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+        rho2 = 0.25 * ((x1 - x0) ** 2 + (y1 - y0) ** 2)
+        return self.bow * (1.0 - ((np.asarray(x) - xc) ** 2 + (np.asarray(y) - yc) ** 2) / rho2)
+
+    def corners_board(self) -> np.ndarray:
+        P = super().corners_board()
+        if self.bow:
+            P[..., 2] = self.surface_height(P[..., 0], P[..., 1])
+        return P
 
 
 _DEFAULT_TEXTURES: dict[RenderSettings, TextureCache] = {}
@@ -73,8 +201,16 @@ class TextureCache:
 
     @staticmethod
     def key(board) -> tuple:
-        return (type(board).__name__,) + tuple(
-            (f.name, getattr(board, f.name)) for f in fields(board) if f.name not in ("T_world_board", "name"))
+        """The printed pattern: lengths in texture quanta (a board printed to another scale or
+        bowed has the same texture)."""
+        q = board.texture_quantum
+        out = []
+        for f in fields(board):
+            if f.name in ("T_world_board", "name", "bow", "scale"):
+                continue
+            v = getattr(board, f.name)
+            out.append((f.name, round(v / q, 6) if isinstance(v, float) else v))
+        return ("TagBoard" if isinstance(board, TagBoard) else type(board).__name__,) + tuple(out)
 
     def _finish(self, level: np.ndarray, sigma: float) -> np.ndarray:
         if sigma > 0:
@@ -126,6 +262,11 @@ class _BoardView:
     level: int             # texels per quantum of M (the finest level)
     depth: float
     n_board: np.ndarray = field(default=None)  # row of R_board_cam giving the ray's z in the board frame
+    R: np.ndarray = field(default=None)        # R_board_cam
+    o: np.ndarray = field(default=None)        # camera origin in the board frame
+    ppm: float = 0.0                           # finest-level texels per metre
+    x0: float = 0.0
+    y0: float = 0.0
 
 
 def _clip_near(poly: np.ndarray, zmin: float) -> np.ndarray:
@@ -179,7 +320,8 @@ def _plan(camera: CameraModel, T_world_cam: np.ndarray, board, settings: RenderS
     # board point of a camera ray r = (x, y, 1): o + lambda R r with (o + lambda R r)_z = 0
     Hm = np.array([o[0] * R[2] - o[2] * R[0], o[1] * R[2] - o[2] * R[1], R[2]])
     A = np.array([[ppm, 0.0, -x0 * ppm - 0.5], [0.0, ppm, -y0 * ppm - 0.5], [0.0, 0.0, 1.0]])
-    return _BoardView(board, A @ Hm, roi, masked, settings.max_texels_per_quantum, depth, R[2].copy())
+    return _BoardView(board, A @ Hm, roi, masked, settings.max_texels_per_quantum, depth, R[2].copy(),
+                      R.copy(), o.copy(), ppm, x0, y0)
 
 
 _TILE = 256  # sub-samples (128 px at 2 x 2): the texture level is chosen per tile
@@ -236,17 +378,81 @@ def _merge_rois(views: list[_BoardView]) -> list[tuple[tuple[int, int, int, int]
     return groups
 
 
-def render_clean(camera: CameraModel, T_world_cam: np.ndarray, boards, textures: TextureCache | None = None,
-                 settings: RenderSettings | None = None) -> np.ndarray:
-    """The noise-free image (float32 grey levels, H x W) of the boards seen from T_world_cam."""
-    settings = settings or (textures.settings if textures is not None else RenderSettings())
-    textures = textures or _default_textures(settings)
+def _bow_correction(view: _BoardView, r: np.ndarray, k: int = 8) -> np.ndarray:
+    """Texel offsets (h, w, 2) that move the plane's ray hits onto the bowed sheet: a ray
+    meets the plane z = h at the plane hit + h (R0.r / R2.r, R1.r / R2.r); h is smooth, so it
+    is evaluated on a grid k sub-samples apart and interpolated."""
+    h, w = r.shape[:2]
+    hc, wc = max(2, -(-h // k)), max(2, -(-w // k))
+    rc = cv2.resize(r, (wc, hc), interpolation=cv2.INTER_LINEAR)
+    mc = cv2.perspectiveTransform(rc, view.M)
+    dc = cv2.perspectiveTransform(rc, view.R.astype(np.float64))
+    x = (mc[..., 0] + 0.5) / view.ppm + view.x0
+    y = (mc[..., 1] + 0.5) / view.ppm + view.y0
+    corr = (view.board.surface_height(x, y)[..., None] * view.ppm * dc).astype(np.float32)
+    corr = np.nan_to_num(corr, nan=0.0, posinf=0.0, neginf=0.0)
+    return cv2.resize(corr, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+@functools.lru_cache(maxsize=4)
+def _coarse_rays(camera, k: int) -> np.ndarray:
+    """(ceil(H/k), ceil(W/k), 2) normalised rays at the centres of k x k pixel blocks."""
+    u = np.arange(-(-camera.width // k)) * k + 0.5 * k - 0.5
+    v = np.arange(-(-camera.height // k)) * k + 0.5 * k - 0.5
+    uu, vv = np.meshgrid(u, v)
+    pts = np.stack([uu.ravel(), vv.ravel()], axis=-1).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-12)
+    n = cv2.undistortPoints(pts, camera.K, camera.dist, None, None, None, crit)
+    return n.reshape(len(v), len(u), 2).astype(np.float32)
+
+
+_DEPTH_BLOCK = 8  # px: the depth map of the defocus is evaluated on blocks of this size
+
+
+def depth_map(camera, views: list[_BoardView], k: int = _DEPTH_BLOCK) -> np.ndarray:
+    """Depth (m, along the optical axis) of the nearest board surface at the centre of each
+    k x k pixel block; inf where no board is seen."""
+    rc = _coarse_rays(camera, k)
+    out = np.full(rc.shape[:2], np.inf)
+    x = np.concatenate([rc.astype(float), np.ones(rc.shape[:2] + (1,))], axis=-1)
+    for v in views:
+        den = x @ v.R[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = -v.o[2] / den
+            bx = v.o[0] + lam * (x @ v.R[0])
+            by = v.o[1] + lam * (x @ v.R[1])
+        x0, y0, x1, y1 = v.board.extent_board()
+        hit = (den > 0) & (bx >= x0) & (bx <= x1) & (by >= y0) & (by <= y1)
+        out = np.where(hit & (lam < out), lam, out)
+    return out
+
+
+def _defocus(img: np.ndarray, sigma_blocks: np.ndarray, step: float = 0.2, max_levels: int = 6) -> np.ndarray:
+    """Blur img with a spatially varying Gaussian (sigma per k x k block): blends blurs at a
+    few levels linearly in sigma."""
+    smin, smax = float(sigma_blocks.min()), float(sigma_blocks.max())
+    if smax - smin < 0.05:
+        return cv2.GaussianBlur(img, (0, 0), 0.5 * (smin + smax)) if smax > 0 else img
+    n = int(min(max_levels, np.ceil((smax - smin) / step) + 1))
+    levels = np.linspace(smin, smax, n)
+    H, W = img.shape
+    sig = cv2.resize(sigma_blocks.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
+    idx = (sig - np.float32(smin)) * np.float32((n - 1) / (smax - smin))
+    out = np.zeros_like(img)
+    for i, s_ in enumerate(levels):
+        w = np.maximum(np.float32(0.0), np.float32(1.0) - np.abs(idx - np.float32(i)))
+        out += w * (cv2.GaussianBlur(img, (0, 0), float(s_)) if s_ > 0 else img)
+    return out
+
+
+def _render_geometry(camera, T_world_cam: np.ndarray, boards, textures: TextureCache,
+                     settings: RenderSettings) -> tuple[np.ndarray, list[_BoardView]]:
     s = int(settings.supersample)
     T_world_cam = np.asarray(T_world_cam, dtype=float)
     img = np.full((camera.height, camera.width), settings.background, np.float32)
     views = [v for v in (_plan(camera, T_world_cam, b, settings) for b in boards) if v is not None]
     if not views:
-        return img
+        return img, views
     rays = _rays(camera, s)
     bg = int(round(settings.background))
     for (u0, v0, u1, v1), group in _merge_rois(views):
@@ -255,6 +461,8 @@ def render_clean(camera: CameraModel, T_world_cam: np.ndarray, boards, textures:
             bu0, bv0, bu1, bv1 = view.roi
             r = rays[s * bv0:s * bv1, s * bu0:s * bu1]
             maps = cv2.perspectiveTransform(r, view.M)
+            if getattr(view.board, "bow", 0.0):
+                maps += _bow_correction(view, r)
             if view.masked:  # rays meeting the plane behind the camera see nothing of it
                 den = cv2.transform(r, view.n_board.reshape(1, 3))
                 np.copyto(maps, np.float32(-1e6), where=(den <= 0)[..., None])
@@ -275,9 +483,94 @@ def render_clean(camera: CameraModel, T_world_cam: np.ndarray, boards, textures:
         if s > 1:
             patch = cv2.resize(patch, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
         img[v0:v1, u0:u1] = patch
+    return img, views
+
+
+def render_clean(camera, T_world_cam: np.ndarray, boards, textures: TextureCache | None = None,
+                 settings: RenderSettings | None = None, optics: Optics | None = None,
+                 exposure_poses: np.ndarray | None = None) -> np.ndarray:
+    """The noise-free image (float32 grey levels, H x W) of the boards seen from T_world_cam.
+
+    optics (Optics): the defocus of the realistic cell. exposure_poses (S, 4, 4): camera
+    poses along the exposure; the image is their average (motion blur), T_world_cam the pose
+    whose depths set the defocus."""
+    settings = settings or (textures.settings if textures is not None else RenderSettings())
+    textures = textures or _default_textures(settings)
+    if exposure_poses is not None and len(exposure_poses) > 1:
+        sub_settings = settings if len(exposure_poses) < 4 else dataclasses.replace(settings, supersample=1)
+        img = np.zeros((camera.height, camera.width), np.float32)
+        for T in exposure_poses:
+            img += _render_geometry(camera, T, boards, textures, sub_settings)[0]
+        img *= np.float32(1.0 / len(exposure_poses))
+        views = [v for v in (_plan(camera, np.asarray(T_world_cam, float), b, settings) for b in boards) if v is not None]
+    else:
+        img, views = _render_geometry(camera, T_world_cam, boards, textures, settings)
+    if optics is not None and optics.defocus and views:
+        depth = depth_map(camera, views)
+        finite = np.isfinite(depth)
+        fill = depth[finite].max() if finite.any() else optics.focus_m
+        img = _defocus(img, optics.blur_sigma_px(camera.fx, np.where(finite, depth, fill)))
     if settings.psf_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), settings.psf_sigma_px)
     return img
+
+
+def exposure_samples(camera, T0: np.ndarray, T1: np.ndarray, optics: Optics, depth: float = 0.5) -> int:
+    """Number of poses to integrate an exposure from pose T0 to T1 with: one per
+    optics.motion_sample_px of the largest image motion of points at ``depth`` (m) seen
+    at the image's centre and corners."""
+    W, H = camera.width - 1, camera.height - 1
+    uv = np.array([[W / 2, H / 2], [0, 0], [W, 0], [W, H], [0, H]], float)
+    from compensation.vision.camera import undistort_pixels  # noqa: PLC0415
+    xy = undistort_pixels(camera, uv)
+    P = np.concatenate([xy * depth, np.full((len(xy), 1), depth)], axis=1)
+    Pw = P @ T0[:3, :3].T + T0[:3, 3]
+    px, front = project(camera, T1, Pw)
+    move = np.linalg.norm(px - uv, axis=1)
+    move = move[front & np.isfinite(move)]
+    m = float(move.max()) if move.size else 0.0
+    return int(np.clip(np.ceil(m / optics.motion_sample_px), 1, optics.max_motion_samples))
+
+
+@functools.lru_cache(maxsize=4)
+def _gain_map(camera, corner: float, gradient: float, angle_deg: float) -> np.ndarray:
+    """Relative irradiance (H, W) float32: cos^4 vignetting scaled to ``corner`` loss at the
+    farthest image corner, times a linear illumination ramp of ``gradient`` across the diagonal."""
+    r = _rays(camera, 1).astype(float)
+    cos4 = 1.0 / (1.0 + (r ** 2).sum(-1)) ** 2
+    loss = 1.0 - cos4
+    g = 1.0 - corner * loss / max(loss.max(), 1e-12) if corner > 0 else np.ones(loss.shape)
+    if gradient:
+        H, W = loss.shape
+        vv, uu = np.mgrid[0:H, 0:W].astype(float)
+        a = np.deg2rad(angle_deg)
+        half_diag = 0.5 * np.hypot(W - 1, H - 1)
+        g = g * (1.0 + 0.5 * gradient * ((uu - (W - 1) / 2) * np.cos(a) + (vv - (H - 1) / 2) * np.sin(a)) / half_diag)
+    return g.astype(np.float32)
+
+
+def expose(camera, clean: np.ndarray, rng: np.random.Generator, optics: Optics | None = None) -> np.ndarray:
+    """The 8-bit image a sensor makes of a clean render: with optics (Optics) vignetting, the
+    illumination gradient, shot + read noise, the ADC and 8-bit output; otherwise
+    ``add_noise`` (the camera's additive Gaussian noise)."""
+    if optics is None or not (optics.sensor or optics.vignetting_corner or optics.gradient):
+        return add_noise(camera, clean, rng)
+    img = clean
+    if optics.vignetting_corner or optics.gradient:
+        img = img * _gain_map(camera, float(optics.vignetting_corner), float(optics.gradient),
+                              float(optics.gradient_angle_deg))
+    if not optics.sensor:
+        return add_noise(camera, img, rng)
+    fw = np.float32(optics.full_well_e)
+    e = img * np.float32(fw / 255.0)                     # electrons
+    noise = np.empty(e.shape, np.float32)
+    cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
+    cv2.randn(noise, 0.0, 1.0)
+    sd = cv2.sqrt(np.maximum(e, 0) + np.float32(optics.read_noise_e ** 2))
+    full = 2 ** int(optics.adc_bits) - 1
+    dn = (e + noise * sd) * np.float32(full / fw)
+    dn = np.clip(np.rint(dn), 0, full)
+    return (dn.astype(np.uint16) >> (int(optics.adc_bits) - 8)).astype(np.uint8)
 
 
 def add_noise(camera: CameraModel, clean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -293,18 +586,34 @@ def add_noise(camera: CameraModel, clean: np.ndarray, rng: np.random.Generator) 
     return cv2.add(clean, noise, dtype=cv2.CV_8U)
 
 
-def render_image(camera: CameraModel, T_world_cam: np.ndarray, boards, rng: np.random.Generator,
-                 textures: TextureCache | None = None, settings: RenderSettings | None = None) -> np.ndarray:
-    """An 8-bit (H, W) camera image of the boards seen from T_world_cam, with image noise."""
-    return add_noise(camera, render_clean(camera, T_world_cam, boards, textures, settings), rng)
+def render_image(camera, T_world_cam: np.ndarray, boards, rng: np.random.Generator,
+                 textures: TextureCache | None = None, settings: RenderSettings | None = None,
+                 optics: Optics | None = None, exposure_poses: np.ndarray | None = None) -> np.ndarray:
+    """An 8-bit (H, W) camera image of the boards seen from T_world_cam, with image noise
+    (optics: the realistic cell's defocus, motion blur over exposure_poses, photometry)."""
+    return expose(camera, render_clean(camera, T_world_cam, boards, textures, settings, optics, exposure_poses),
+                  rng, optics)
 
 
-def render_frames(camera: CameraModel, T_world_cams, boards, rng: np.random.Generator,
-                  textures: TextureCache | None = None, settings: RenderSettings | None = None):
-    """Generator of rendered images, one per camera pose: stream it to a log writer."""
+def render_frames(camera, T_world_cams, boards, rng: np.random.Generator,
+                  textures: TextureCache | None = None, settings: RenderSettings | None = None,
+                  optics: Optics | None = None, times=None, pose_at=None):
+    """Generator of rendered images, one per camera pose: stream it to a log writer.
+
+    With optics.exposure_s > 0, times (the frames' true times, s) and pose_at (times (S,) ->
+    camera poses (S, 4, 4)), each frame integrates the poses over its exposure, centred on
+    its time (motion blur)."""
     textures = textures or _default_textures(settings or RenderSettings())
-    for T in T_world_cams:
-        yield render_image(camera, T, boards, rng, textures, settings)
+    blur = optics is not None and optics.exposure_s > 0 and pose_at is not None and times is not None
+    for k, T in enumerate(T_world_cams):
+        poses = None
+        if blur:
+            half = 0.5 * optics.exposure_s
+            ends = pose_at(np.array([times[k] - half, times[k] + half]))
+            n = exposure_samples(camera, ends[0], ends[1], optics)
+            if n > 1:
+                poses = pose_at(times[k] + optics.exposure_s * ((np.arange(n) + 0.5) / n - 0.5))
+        yield render_image(camera, T, boards, rng, textures, settings, optics, poses)
 
 
 def truth_corners(camera: CameraModel, T_world_cam: np.ndarray, boards) -> dict[int, np.ndarray]:

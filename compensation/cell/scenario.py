@@ -62,6 +62,7 @@ a body on the flange), continuous in time, the same truth the tracker measures a
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,6 +84,7 @@ from robots.error_model import backlash_state
 from trajectories.motion import ProgramMotion, plan_program
 
 from compensation.cell.clock import DEFAULT_MAX_OFFSET_S, CellClock, draw_clock
+from compensation.cell.realism import CellRealism, RealismError
 from compensation.cell.encoders import EncoderModel, simulate_encoders
 from compensation.io.joint_stream import write_joint_stream
 from compensation.io.measurements import Measurements, write_measurements
@@ -90,7 +92,7 @@ from compensation.cell.tracker import TrackerModel
 
 DEFAULT_REFLECTOR_MM = (60.0, 40.0, 100.0)
 TOP_KEYS = ("name", "description", "robot", "seed", "errors", "tool", "targets", "tracker", "poses",
-            "program", "encoders", "clock", "camera", "imu", "boards")
+            "program", "encoders", "clock", "camera", "imu", "boards", "cell")
 POSE_KINDS = ("random", "line", "file")
 POSE_KEYS = {
     "random": ("kind", "n", "seed", "joint_margin_deg", "joint_range_deg", "joint_abs_max_deg", "min_height_mm", "facing_tracker",
@@ -176,6 +178,7 @@ class Scenario:
     camera: Any = None
     imu: Any = None
     boards: Any = None
+    realism: CellRealism = field(default_factory=CellRealism)
     origin: str = "<memory>"
 
     def to_dict(self) -> dict:
@@ -191,6 +194,7 @@ class Scenario:
             "program": self.program.to_dict(),
             "encoders": self.encoders.to_dict(),
             "clock": {"max_offset_ms": self.max_clock_offset_s * 1e3},
+            "cell": self.realism.to_dict(),
         }
         for key in ("camera", "imu", "boards"):
             if getattr(self, key) is not None:
@@ -262,7 +266,16 @@ def parse_scenario(data: Any, origin: str = "<memory>", base_dir: Path | None = 
     errors = fail.mapping(data.get("errors"), "errors", ("seed", "sources"))
     sc.errors_seed = fail.number(errors.get("seed", sc.seed), "errors.seed", minimum=0, integer=True)
     try:
-        sc.sources = ErrorSources.from_dict(errors.get("sources"), "errors.sources")
+        sc.realism = CellRealism.from_dict(data.get("cell"))
+    except RealismError as exc:
+        raise ScenarioError(f"{origin}: {exc}") from None
+    sources = errors.get("sources")
+    sources = dict(sources) if isinstance(sources, dict) else ({} if sources is None else sources)
+    if sc.realism.robot and isinstance(sources, dict):  # the realistic cell: the robot beyond the fitted family
+        for key in ErrorSources.BEYOND_MODEL:
+            sources.setdefault(key, True)
+    try:
+        sc.sources = ErrorSources.from_dict(sources, "errors.sources")
     except ErrorSourcesError as exc:
         raise ScenarioError(f"{origin}: {exc}") from None
 
@@ -610,7 +623,12 @@ class CellRun:
     def visit_positions(self, target: str | None = None) -> np.ndarray:
         """Noise-free true tool (or target) positions at every visit, (M, 3) m."""
         return self.true.tool_position(self.q_visits, self.backlash_states, target=target,
-                                       displacement=self.displacements)
+                                       displacement=self.displacements, t=self.visit_times)
+
+    @property
+    def visit_times(self) -> np.ndarray:
+        """Middle of each visit's dwell (s from the run's start): when the tracker measures."""
+        return 0.5 * (self.motion.dwell_start + self.motion.dwell_end)
 
     def _backlash_at(self, t: np.ndarray, q_cmd: np.ndarray) -> np.ndarray:
         """Backlash state (N, n) along the continuous motion (compensation.cell.true_robot.backlash_state)."""
@@ -636,7 +654,7 @@ class CellRun:
         """
         t = np.atleast_1d(np.asarray(t, dtype=float))
         q, _, _ = self.motion.sample(t)
-        return self.true.tool_pose(q, self._backlash_at(t, q), target=target, displacement=self._displacement_at(t))
+        return self.true.tool_pose(q, self._backlash_at(t, q), target=target, displacement=self._displacement_at(t), t=t)
 
     def flange_pose_at(self, t) -> np.ndarray:
         """True world pose of the flange along the run, (N, 4, 4) (the camera / IMU mount)."""
@@ -685,6 +703,7 @@ def build_run(sc: Scenario, progress: Callable[[str], None] | None = None) -> Ce
     displacements = true.draw_displacements(len(q_visits), stream_rng(sc.seed, "run/repeatability")) \
         if true.repeatability_sigma > 0 else np.zeros((len(q_visits), 3))
     clock = draw_clock(sc.errors_seed, sc.max_clock_offset_s)
+    true.beyond.run_s = float(motion.duration)  # the thermal warm-up spans this run
     say(f"program: {len(q_visits)} stops, {motion.duration:.1f} s of motion")
     return CellRun(scenario=sc, nominal=nominal, true=true, poses=poses, pose_id=pose_id, motion=motion,
                    backlash_states=states, displacements=displacements, clock=clock)
@@ -892,21 +911,87 @@ def imu_readings(run: CellRun, setup: CameraSetup, t: np.ndarray | None = None):
     return truth, data
 
 
+@dataclass
+class CellTruth:
+    """What the cell's camera really sees, against what its log states (compensation.cell.realism)."""
+
+    camera: Any        # the true camera (renderer.TrueCamera with lens terms beyond the model, or the model)
+    boards: list       # the true boards in the world (renderer.PrintedBoard when printed imperfectly)
+    log_boards: list   # the boards the log states: drawn sizes, surveyed (or exact, or no) poses
+    optics: Any        # renderer.Optics
+    truth: dict        # for truth.yaml
+
+
+def cell_truth(run: CellRun, setup: CameraSetup | None = None) -> CellTruth:
+    """The scenario's true camera and boards and the log's view of them (seeded by the errors seed)."""
+    from compensation.cell.realism import surveyed_boards, true_boards  # noqa: PLC0415
+    from compensation.cell.renderer import true_lens  # noqa: PLC0415
+    sc = run.scenario
+    re = sc.realism
+    setup = setup or camera_setup(sc, run.nominal)
+    boards = setup.boards_world(run.true.robot.base)
+    camera = setup.camera
+    truth: dict = {"preset": re.preset, "settings": re.to_dict()}
+    if re.lens_extra_px > 0:
+        camera = true_lens(setup.camera, re.lens_extra_px, stream_rng(sc.errors_seed, "cell/lens"))
+        truth["lens"] = {"k3": float(camera.k3), "s1": float(camera.s1), "s2": float(camera.s2), "s3": float(camera.s3),
+                         "s4": float(camera.s4), "corner_px": float(re.lens_extra_px),
+                         "model": "OpenCV rational/thin-prism terms added to the camera's radial-tangential lens"}
+    tb, tb_truth = true_boards(boards, re, stream_rng(sc.errors_seed, "cell/boards"))
+    lb, survey_truth = surveyed_boards(boards, re, stream_rng(sc.errors_seed, "cell/survey"))
+    truth["true_camera"] = {k: float(v) for k, v in setup.camera.to_dict().items() if isinstance(v, (int, float))}
+    if tb_truth:
+        truth["boards_as_printed"] = tb_truth
+    truth["layout"] = {"mode": re.survey_mode, "stated_position_mm": re.survey_position_mm,
+                       "stated_angle_deg": re.survey_angle_deg, "errors": survey_truth}
+    optics = re.optics_model()
+    truth["optics"] = dataclasses.asdict(optics)
+    return CellTruth(camera=camera, boards=tb, log_boards=lb, optics=optics, truth=truth)
+
+
+def _add_cell_truth(out_dir: Path, cell: dict) -> None:
+    path = Path(out_dir) / "truth.yaml"
+    if not path.exists():
+        return
+    data = yaml.safe_load(path.read_text())
+    data.setdefault("calibration", {}).setdefault("truth", {})["cell"] = cell
+    atomic_write_text(path, yaml.safe_dump(data, sort_keys=False))
+
+
 def simulate_camera_log(run: CellRun, out_dir: str | Path, progress: Callable[[str], None] | None = None,
                         workers: int = 2) -> list[str]:
     """Write the EuRoC log of the run into out_dir: cam0 (rendered PNGs, camera clock),
     imu0, state_groundtruth_estimate0 (the IMU's true pose and velocity); joints/data.csv
-    is the encoder stream simulate_tracker_run writes. Returns the files written."""
+    is the encoder stream simulate_tracker_run writes. Returns the files written.
+
+    The images are of the true camera and boards (cell_truth); cam0/sensor.yaml states what
+    a user would know: with ``cell.intrinsics: calibrated`` the intrinsics of a ChArUco
+    calibration of rendered views (with its standard deviations), the boards as drawn at
+    their surveyed poses. The truth goes to truth.yaml (calibration.truth.cell)."""
     from compensation.vision.boards import boards_to_dict  # noqa: PLC0415
+    from compensation.cell.realism import calibrate_in_cell  # noqa: PLC0415
     from compensation.cell.renderer import render_frames  # noqa: PLC0415
     from compensation.io.euroc import GroundTruth, write_euroc  # noqa: PLC0415
     say = progress or (lambda _msg: None)
     sc = run.scenario
     setup = camera_setup(sc, run.nominal)
-    boards = setup.boards_world(run.true.robot.base)
+    cell = cell_truth(run, setup)
     t_cam = camera_times(run, setup)
     say(f"camera: {len(t_cam)} frames at {setup.camera.rate_hz:g} Hz ({setup.capture}), "
-        f"{len(boards)} boards; imu at {setup.imu.rate_hz:g} Hz")
+        f"{len(cell.boards)} boards; imu at {setup.imu.rate_hz:g} Hz; cell {sc.realism.preset}")
+    log_camera = setup.camera
+    extras: dict = {}
+    if sc.realism.intrinsics == "calibrated":
+        res = calibrate_in_cell(cell.camera, setup.camera, cell.optics, sc.realism.calibration_views,
+                                stream_rng(sc.seed, "cell/intrinsics"), say)
+        log_camera = res.camera(setup.camera)
+        calib = res.as_dict()
+        calib.pop("per_view_rms_px", None)
+        extras["intrinsics_calibration"] = {"method": "ChArUco 9 x 7, 30 mm squares (compensation.vision.intrinsics)",
+                                            **calib}
+        cell.truth["intrinsics_error"] = {k: float(v - setup.camera.to_dict()[k]) for k, v in res.values.items()}
+        say("intrinsics: ChArUco calibration rms {:.3f} px; fx {:+.3f}, cx {:+.3f}, cy {:+.3f} px from the truth".format(
+            res.rms_px, *(cell.truth["intrinsics_error"][k] for k in ("fx", "cx", "cy"))))
     truth, imu = imu_readings(run, setup)
     T_world_cam = run.flange_pose_at(t_cam) @ setup.T_flange_cam if len(t_cam) else np.zeros((0, 4, 4))
     T_imu_cam = invert_transform(setup.T_flange_imu) @ setup.T_flange_cam
@@ -918,17 +1003,27 @@ def simulate_camera_log(run: CellRun, out_dir: str | Path, progress: Callable[[s
             rate = n / max(time.perf_counter() - start, 1e-9)
             say(f"  camera: {n}/{len(t_cam)} frames ({rate:.0f} frames/s)")
 
-    extras = {"boards": boards_to_dict(boards), "boards_frame": "world (tracker)",
-              "T_flange_cam": {"data": [float(v) for v in setup.T_flange_cam.reshape(-1)], "rows": 4, "cols": 4},
-              "time_offset_truth": run.clock.to_dict(), "capture": setup.capture}
+    def pose_at(tt):
+        return run.flange_pose_at(np.clip(tt, 0.0, run.motion.duration)) @ setup.T_flange_cam
+
+    extras.update({"boards": boards_to_dict(cell.log_boards), "boards_frame": "world (tracker)",
+                   "T_flange_cam": {"data": [float(v) for v in setup.T_flange_cam.reshape(-1)], "rows": 4, "cols": 4},
+                   "time_offset_truth": run.clock.to_dict(), "capture": setup.capture})
+    if sc.realism.survey_mode == "survey":
+        extras["boards_layout"] = {"source": "survey", "position_mm_1sigma": sc.realism.survey_position_mm,
+                                   "angle_deg_1sigma": sc.realism.survey_angle_deg}
+    elif sc.realism.survey_mode == "none":
+        extras["boards_layout"] = {"source": "none"}
     imu_stamps = run.clock.stamp_ns(imu.t)
     groundtruth = GroundTruth(stamps_ns=imu_stamps, T_world_imu=truth.T_world_imu, v_world=truth.v_world)
-    write_euroc(Path(out_dir), setup.camera, run.clock.camera_stamp_ns(t_cam),
-                render_frames(setup.camera, T_world_cam, boards, stream_rng(sc.seed, "run/camera"), settings=setup.render),
+    write_euroc(Path(out_dir), log_camera, run.clock.camera_stamp_ns(t_cam),
+                render_frames(cell.camera, T_world_cam, cell.boards, stream_rng(sc.seed, "run/camera"),
+                              settings=setup.render, optics=cell.optics, times=t_cam, pose_at=pose_at),
                 imu, setup.imu, imu_stamps_ns=imu_stamps, T_imu_cam=T_imu_cam, groundtruth=groundtruth,
                 extras=extras, imu_extras={"T_flange_imu": {"data": [float(v) for v in setup.T_flange_imu.reshape(-1)],
                                                             "rows": 4, "cols": 4}},
                 workers=workers, progress=frame_progress)
+    _add_cell_truth(Path(out_dir), cell.truth)
     return ["cam0/data.csv", "cam0/sensor.yaml", f"cam0/data/ ({len(t_cam)} PNG)", "imu0/data.csv",
             "imu0/sensor.yaml", "state_groundtruth_estimate0/data.csv"]
 

@@ -100,9 +100,18 @@ class ErrorSources:
     backlash_joints: tuple[int, ...] = (1, 2, 3)  # 1-based
     repeatability: bool = True
     repeatability_mm: float | None = None  # 3 sigma; None: the robot's data-sheet figure
+    # beyond the fitted family (issue 13; off here, on in the realistic cell's scenarios)
+    gear_high: bool = False          # gear harmonics of orders 3-5 (the model fits 1 and 2)
+    gear_high_arcmin: tuple[float, float] = (0.1, 0.3)  # total amplitude per joint, uniform in [lo, hi]
+    bending: bool = False            # link bending under the arm's own weight
+    bending_mm: tuple[float, float] = (0.05, 0.2)  # largest tool-point sag over the workspace, uniform
+    thermal: bool = False            # links grow with temperature during the run
+    thermal_um_per_m_K: float = 12.0  # steel
+    thermal_delta_K: float = 1.0     # warm-up over a run (linear in time)
 
     SWITCHES = ("dh_lengths", "dh_angles", "hayati_beta", "base", "tool", "compliance", "gear",
-                "backlash", "repeatability")
+                "backlash", "repeatability", "gear_high", "bending", "thermal")
+    BEYOND_MODEL = ("gear_high", "bending", "thermal")
 
     @classmethod
     def none(cls) -> "ErrorSources":
@@ -155,7 +164,8 @@ class ErrorSources:
             elif isinstance(ref, tuple):
                 if not isinstance(value, (list, tuple)) or not all(_is_number(v) for v in value):
                     raise ErrorSourcesError(f"{where}: expected a list of numbers, got {value!r}")
-                if key in ("base_distance_m", "tracker_elevation_deg") and (len(value) != 2 or value[0] > value[1]):
+                if key in ("base_distance_m", "tracker_elevation_deg", "gear_high_arcmin", "bending_mm") and (
+                        len(value) != 2 or value[0] > value[1]):
                     raise ErrorSourcesError(f"{where}: expected [low, high], got {value!r}")
                 if key == "backlash_joints":
                     value = tuple(int(v) for v in value)
@@ -234,6 +244,79 @@ def place_base(rng: np.random.Generator, sources: ErrorSources, reach: float = 1
 
 
 @dataclass
+class BeyondModel:
+    """True-robot errors outside the family the calibrations fit (issue 13): applied by
+    :meth:`TrueRobot.tool_pose`, recorded in ``truth.yaml`` under ``calibration.truth.beyond_model``
+    (no calibrated model can represent them).
+
+    - gear harmonics of orders ``orders`` (3, 4, 5): joint error sum_k a_k cos(k theta) + b_k sin(k theta),
+      (n, K, 2) rad, on the model joint angle theta, like the fitted 1st and 2nd harmonics;
+    - link bending: each long link (more than 0.3 m between its frames) sags as a cantilever under
+      the weight it carries: its far end drops by ``bending_sag[k] x`` the component of gravity's unit
+      vector across the link, and tilts by 4/3 of that over the link's length (a uniformly loaded
+      cantilever's end slope); the sags are scaled so that the largest tool-point displacement over
+      256 random poses is the drawn size;
+    - thermal growth: every link length (DH a, d, and so the flange's position in the base frame)
+      grows by ``thermal_coeff x dT(t)``, dT rising linearly from 0 to ``thermal_delta_K`` over
+      the run (``run_s``, set by the cell's run; without it no growth)."""
+
+    orders: tuple = (3, 4, 5)
+    gear_high: np.ndarray | None = None     # (n, K, 2) rad
+    bending_sag: np.ndarray | None = None   # (n,) m
+    bending_max_mm: float = 0.0
+    thermal_coeff: float = 0.0              # 1/K
+    thermal_delta_K: float = 0.0
+    run_s: float | None = None
+
+    def delta_T(self, t) -> np.ndarray | None:
+        if self.thermal_coeff == 0.0 or self.run_s is None or t is None:
+            return None
+        return self.thermal_delta_K * np.clip(np.asarray(t, dtype=float) / max(self.run_s, 1e-9), 0.0, 1.0)
+
+    def to_dict(self) -> dict:
+        out = {}
+        if self.gear_high is not None:
+            amp = np.hypot(self.gear_high[..., 0], self.gear_high[..., 1])
+            out["gear_high"] = {"orders": [int(k) for k in self.orders],
+                                "amplitude_arcmin": (amp / ARCMIN).round(5).tolist(),
+                                "cos_sin_rad": self.gear_high.tolist()}
+        if self.bending_sag is not None:
+            out["bending"] = {"sag_mm_per_link": (self.bending_sag * 1e3).round(6).tolist(),
+                              "largest_tool_displacement_mm": float(self.bending_max_mm)}
+        if self.thermal_coeff:
+            out["thermal"] = {"um_per_m_K": self.thermal_coeff * 1e6, "delta_K_over_run": self.thermal_delta_K,
+                              "run_s": self.run_s, "profile": "linear from 0 at the run's start"}
+        return out
+
+
+def _bend_frames(frames: np.ndarray, sag: np.ndarray) -> np.ndarray:
+    """Link frames (N, n+1, 4, 4) with each link k (frame k-1 -> frame k) bent by sag[k-1] (m)."""
+    from robots.error_model import GRAVITY  # noqa: PLC0415
+    g = GRAVITY / np.linalg.norm(GRAVITY)
+    N, m = frames.shape[:2]
+    out = frames.copy()
+    for k in range(1, m):
+        A = invert_transform(frames[:, k - 1]) @ frames[:, k]  # the unbent local transform
+        if sag[k - 1] == 0.0:
+            out[:, k] = out[:, k - 1] @ A
+            continue
+        d = frames[:, k, :3, 3] - frames[:, k - 1, :3, 3]
+        L = np.linalg.norm(d, axis=1, keepdims=True)
+        ell = d / np.maximum(L, 1e-12)
+        gp = g[None] - (ell @ g)[:, None] * ell             # gravity across the link (world)
+        delta = sag[k - 1] * gp                              # sag of the far end (world)
+        w = (4.0 / 3.0) * np.cross(ell, delta) / np.maximum(L, 1e-12)  # end slope (world rotation vector)
+        R = frames[:, k, :3, :3]
+        B = np.zeros((N, 4, 4))
+        B[:, 3, 3] = 1.0
+        Rw = rotvec_to_matrix(w)
+        B[:, :3, :3] = np.swapaxes(R, 1, 2) @ Rw @ R
+        B[:, :3, 3] = np.einsum("nji,nj->ni", R, delta)
+        out[:, k] = out[:, k - 1] @ A @ B
+    return out
+
+
+@dataclass
 class TrueRobot:
     """The truth of a cell: perturbed geometry + error terms (in ``robot``; backlash among
     them) and repeatability. ``robot`` is a plain Robot in the identified-extras format."""
@@ -244,6 +327,7 @@ class TrueRobot:
     repeatability_sigma: float  # m, 1 sigma per world axis of the per-visit displacement
     seed: int
     sources: ErrorSources = field(default_factory=ErrorSources)
+    beyond: BeyondModel = field(default_factory=BeyondModel)
 
     @property
     def n_joints(self) -> int:
@@ -266,7 +350,14 @@ class TrueRobot:
         band (robots.error_model.backlash_offset); None: no backlash offset.
         """
         q = np.atleast_2d(np.asarray(q, dtype=float))
-        return effective_angles(self.robot, self.terms, q, last_direction)
+        out = effective_angles(self.robot, self.terms, q, last_direction)
+        if self.beyond.gear_high is not None:
+            theta = self.robot.model_angles(q)
+            k = np.asarray(self.beyond.orders, dtype=float)
+            a = self.beyond.gear_high
+            delta = (np.cos(theta[..., None] * k) * a[None, :, :, 0] + np.sin(theta[..., None] * k) * a[None, :, :, 1]).sum(-1)
+            out = out + self.robot.controller_angles(delta)
+        return out
 
     def deterministic_tool_pose(self, q: np.ndarray, target: str | None = None) -> np.ndarray:
         """Tool pose without backlash and repeatability: what ``truth.yaml`` predicts."""
@@ -278,16 +369,26 @@ class TrueRobot:
 
     def tool_pose(self, q: np.ndarray, last_direction: np.ndarray | None = None,
                   rng: np.random.Generator | None = None, *, target: str | None = None,
-                  displacement: np.ndarray | None = None) -> np.ndarray:
+                  displacement: np.ndarray | None = None, t=None) -> np.ndarray:
         """True world pose of the tool (or of a named target point), (N, 4, 4).
 
         q: commanded controller angles (N, n). last_direction: (N, n) signs of each joint's
         last motion, for backlash (None: no backlash offset). rng: draws a fresh
         repeatability displacement per row (None: none); ``displacement`` (N, 3) gives it
-        instead (several targets seen at one visit share it).
+        instead (several targets seen at one visit share it). t: times (N,) s from the run's
+        start, for the thermal growth (None: none).
         """
         q = np.atleast_2d(np.asarray(q, dtype=float))
         frames = link_frames(self.robot, self.actual_angles(q, last_direction))
+        if self.beyond.bending_sag is not None:
+            frames = _bend_frames(frames, self.beyond.bending_sag)
+        dT = self.beyond.delta_T(t)
+        if dT is not None:  # every link length scales: the flange's position in the base frame scales
+            base = self.robot.base
+            F = invert_transform(base) @ frames[:, -1]
+            F[:, :3, 3] *= (1.0 + self.beyond.thermal_coeff * np.broadcast_to(dT, (q.shape[0],)))[:, None]
+            frames = frames.copy()
+            frames[:, -1] = base @ F
         if target is None:
             T = frames[:, -1] @ self.robot.tool
         else:
@@ -303,8 +404,8 @@ class TrueRobot:
             T[:, :3, 3] += np.broadcast_to(displacement, (q.shape[0], 3))
         return T
 
-    def tool_position(self, q, last_direction=None, rng=None, *, target=None, displacement=None) -> np.ndarray:
-        return self.tool_pose(q, last_direction, rng, target=target, displacement=displacement)[:, :3, 3]
+    def tool_position(self, q, last_direction=None, rng=None, *, target=None, displacement=None, t=None) -> np.ndarray:
+        return self.tool_pose(q, last_direction, rng, target=target, displacement=displacement, t=t)[:, :3, 3]
 
     def to_truth_dict(self) -> dict:
         """The true description in the robot YAML schema (mm, deg; loadable by load_robot),
@@ -330,7 +431,8 @@ class TrueRobot:
                     "three_sigma_mm": float(3 * self.repeatability_sigma * 1e3),
                 },
                 "tracker_in_base_mm": [float(v) for v in base_from_world[:3, 3] * 1e3],
-                "not_in_model": "repeatability is not part of the model above; its backlash (top-level key) "
+                "beyond_model": self.beyond.to_dict(),
+                "not_in_model": "beyond_model (if any) and repeatability are not part of the model above; its backlash (top-level key) "
                                 "applies only given the direction each joint last moved",
             },
         }
@@ -411,8 +513,40 @@ def draw_true_robot(nominal: Robot, seed: int, sources: ErrorSources | None = No
     robot = with_tool(robot, tool)
     robot = with_error_terms(robot, terms)
     robot.path = f"<true robot of {nominal.name}, seed {seed}>"
-    return TrueRobot(nominal=nominal, robot=robot, terms=terms, repeatability_sigma=sigma, seed=int(seed),
+    true = TrueRobot(nominal=nominal, robot=robot, terms=terms, repeatability_sigma=sigma, seed=int(seed),
                      sources=sources)
+    true.beyond = _draw_beyond(true, sources, rng)
+    return true
+
+
+def _draw_beyond(true: TrueRobot, sources: ErrorSources, rng) -> BeyondModel:
+    n = true.n_joints
+    out = BeyondModel()
+    if sources.gear_high:
+        g = rng("gear_high")
+        K = len(out.orders)
+        amplitude = g.uniform(*sources.gear_high_arcmin, size=n) * ARCMIN
+        share = g.dirichlet(np.ones(K), size=n)                  # split between the orders
+        phase = g.uniform(-np.pi, np.pi, size=(n, K))
+        a = amplitude[:, None] * share
+        out.gear_high = np.stack([a * np.cos(phase), a * np.sin(phase)], axis=-1)
+    if sources.bending:
+        g = rng("bending")
+        size = g.uniform(*sources.bending_mm) * 1e-3
+        q = g.uniform(true.robot.q_min, true.robot.q_max, size=(256, n))
+        frames = link_frames(true.robot, q)
+        lengths = np.linalg.norm(frames[0, 1:, :3, 3] - frames[0, :-1, :3, 3], axis=1)
+        unit = np.where(lengths > 0.3, (lengths / max(lengths.max(), 1e-9)) ** 3, 0.0)  # a cantilever's L^3
+        if np.any(unit):
+            p0 = (frames[:, -1] @ true.robot.tool)[:, :3, 3]
+            p1 = (_bend_frames(frames, unit * 1e-3)[:, -1] @ true.robot.tool)[:, :3, 3]
+            worst = np.linalg.norm(p1 - p0, axis=1).max()
+            out.bending_sag = unit * 1e-3 * size / max(worst, 1e-12)
+            out.bending_max_mm = size * 1e3
+    if sources.thermal:
+        out.thermal_coeff = sources.thermal_um_per_m_K * 1e-6
+        out.thermal_delta_K = sources.thermal_delta_K
+    return out
 
 
 def with_tool(robot: Robot, tool: np.ndarray) -> Robot:

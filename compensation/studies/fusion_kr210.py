@@ -132,12 +132,13 @@ def write_scenarios(n_poses: int = 120, n_validation: int = 70, progress=print) 
            "poses": {"kind": "file", "path": cal_csv.name}, "program": dict(PROGRAM),
            "camera": {"model": {}, "mount": {"xyz_mm": MOUNT_MM, "rpy_deg": [0, 0, 0]}, "capture": "all"},
            "imu": {"model": {}, "mount": {"xyz_mm": [0, 60, 20], "rpy_deg": [0, 0, 0]}},
-           "boards": board_dicts}
+           "boards": board_dicts, "cell": {"preset": "realistic"}}
     val = {"name": "fusion_validation_kr210",
            "description": f"{len(qv)} held-out poses over the boards' work area, measured by the tracker.",
            "robot": "kuka_kr210_r2700", "seed": 22, "errors": {"seed": ERRORS_SEED, "sources": {}},
            "tool": {"xyz_mm": [60, 40, 100], "rpy_deg": [0, 0, 0]},
-           "poses": {"kind": "file", "path": val_csv.name}, "program": {"dwell_s": 1.0, "settle_s": 0.5, "speed": 0.5}}
+           "poses": {"kind": "file", "path": val_csv.name}, "program": {"dwell_s": 1.0, "settle_s": 0.5, "speed": 0.5},
+           "cell": {"preset": "realistic"}}
     head_cal = f"""# Camera + IMU calibration run of the KR 210 R2700 (issue 6, compensate fuse): the reference
 # cell of calibration_kr210.yaml (errors seed {ERRORS_SEED}: the same true robot), the tool camera and IMU,
 # and eight 6 x 4 boards of 40 mm AprilTags around the work area (robot base frame, m):

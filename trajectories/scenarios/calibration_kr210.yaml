@@ -20,3 +20,6 @@ program:
   dwell_s: 1.0
   settle_s: 0.5
   speed: 0.5
+# the realistic cell (issue 13, docs/realistic_cell.md): every effect of REFERENCE_CELL.md "What a real cell adds"
+cell:
+  preset: realistic

@@ -211,3 +211,6 @@ boards:
     - 90.0
     - 0.0
     - 90.0
+# the realistic cell (issue 13, docs/realistic_cell.md): every effect of REFERENCE_CELL.md "What a real cell adds"
+cell:
+  preset: realistic

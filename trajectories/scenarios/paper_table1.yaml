@@ -37,3 +37,6 @@ imu:
   model: {}                  # ADIS16448 class, 200 Hz
   mount: {xyz_mm: [0, 60, 20], rpy_deg: [0, 0, 0]}   # flange -> IMU
 boards: default              # two 6 x 4 grids of 40 mm tags face-up on the table, either side of the fixture
+# the realistic cell (issue 13, docs/realistic_cell.md): every effect of REFERENCE_CELL.md "What a real cell adds"
+cell:
+  preset: realistic
