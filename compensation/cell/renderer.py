@@ -427,12 +427,38 @@ def depth_map(camera, views: list[_BoardView], k: int = _DEPTH_BLOCK) -> np.ndar
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def _gauss_kernel(sigma: float) -> np.ndarray:
+    """A sampled Gaussian whose discrete variance is sigma^2 (OpenCV's sampled kernel of a
+    small sigma is narrower: its 3-tap kernel for sigma 0.35 has a variance of 0.18^2)."""
+    r = max(1, int(np.ceil(3.5 * sigma)))
+    i = np.arange(-r, r + 1, dtype=float)
+
+    def var(s):
+        k = np.exp(-0.5 * (i / s) ** 2)
+        return float((k * i * i).sum() / k.sum())
+
+    lo, hi = 1e-3, 3.0 * sigma + 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if var(mid) < sigma * sigma else (lo, mid)
+    k = np.exp(-0.5 * (i / (0.5 * (lo + hi))) ** 2)
+    return (k / k.sum()).astype(np.float32)
+
+
+def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    if sigma <= 0:
+        return img
+    k = _gauss_kernel(round(float(sigma), 4))
+    return cv2.sepFilter2D(img, -1, k, k, borderType=cv2.BORDER_REPLICATE)
+
+
 def _defocus(img: np.ndarray, sigma_blocks: np.ndarray, step: float = 0.2, max_levels: int = 6) -> np.ndarray:
     """Blur img with a spatially varying Gaussian (sigma per k x k block): blends blurs at a
     few levels linearly in sigma."""
     smin, smax = float(sigma_blocks.min()), float(sigma_blocks.max())
     if smax - smin < 0.05:
-        return cv2.GaussianBlur(img, (0, 0), 0.5 * (smin + smax)) if smax > 0 else img
+        return _blur(img, 0.5 * (smin + smax))
     n = int(min(max_levels, np.ceil((smax - smin) / step) + 1))
     levels = np.linspace(smin, smax, n)
     H, W = img.shape
@@ -441,7 +467,7 @@ def _defocus(img: np.ndarray, sigma_blocks: np.ndarray, step: float = 0.2, max_l
     out = np.zeros_like(img)
     for i, s_ in enumerate(levels):
         w = np.maximum(np.float32(0.0), np.float32(1.0) - np.abs(idx - np.float32(i)))
-        out += w * (cv2.GaussianBlur(img, (0, 0), float(s_)) if s_ > 0 else img)
+        out += w * _blur(img, float(s_))
     return out
 
 
