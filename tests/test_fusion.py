@@ -203,7 +203,12 @@ def short_log(tmp_path_factory):
     run's poses, 0.12 s dwells, frames captured at the dwells only (real rendering and
     detection; about 500 frames)."""
     from compensation.cell.scenario import load_scenario, scenarios_dir, simulate_run
+    from compensation.cell.realism import CellRealism
     sc = load_scenario(scenarios_dir() / "fusion_calibration_kr210.yaml")
+    # the ideal cell: these tests check the program's mechanics against the truth (the realistic
+    # cell's figures are docs/realistic_cell.md's)
+    sc.realism = CellRealism()
+    sc.sources = sc.sources.replace(gear_high=False, bending=False, thermal=False)
     sc.poses.n = 40
     sc.camera = dict(sc.camera, capture="dwell")
     sc.program.dwell_s = 0.12

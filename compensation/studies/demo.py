@@ -40,8 +40,17 @@ JOB = "plate_drilling"
 REGISTRATION_POSES = 10
 
 
-def _derived_scenario(name: str, out: Path, every: int, limit: int | None, capture: str | None) -> Path:
-    """A copy of a bundled scenario with a subset of its poses (and the camera capture mode)."""
+# The demo still runs the ideal cell (issue 13): with the realistic cell of the bundled scenarios
+# (cell: {preset: realistic}) the default fusion does not yet hold its 0.10 mm (item 4 of the
+# issue: board layout, print scale and intrinsics estimated by the program); docs/realistic_cell.md
+# has the realistic cell's figures. Set to "realistic" to run the demo there.
+DEMO_CELL = "ideal"
+
+
+def _derived_scenario(name: str, out: Path, every: int, limit: int | None, capture: str | None,
+                      cell: str | None = None) -> Path:
+    """A copy of a bundled scenario with a subset of its poses (and the camera capture mode);
+    cell: ideal drops the scenario's realistic-cell section, realistic keeps it (default DEMO_CELL)."""
     from compensation.cell.scenario import scenarios_dir  # noqa: PLC0415
     src = scenarios_dir() / f"{name}.yaml"
     data = yaml.safe_load(src.read_text())
@@ -54,6 +63,8 @@ def _derived_scenario(name: str, out: Path, every: int, limit: int | None, captu
     data["poses"]["path"] = f"{name}_poses.csv"
     if capture and "camera" in data:
         data["camera"]["capture"] = capture
+    if (cell or DEMO_CELL) == "ideal":
+        data.pop("cell", None)
     path = out / f"{name}.yaml"
     atomic_write_text(path, yaml.safe_dump(data, sort_keys=False))
     return path
@@ -191,6 +202,8 @@ def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str],
                             "camera_capture": "dwell"},
         "drilling": drilling,
         "metric": "held-out poses: distance between the true tool point and the model's prediction, mm",
+        "cell": DEMO_CELL + (" (the realistic cell's effects off: issue 13 item 4 pending; see docs/realistic_cell.md)"
+                             if DEMO_CELL == "ideal" else ""),
         "timings": timings,
     }
     summary["seconds"] = time.perf_counter() - started

@@ -307,13 +307,14 @@ def _corner_accuracy(log_dir: Path, run, n_frames: int = 24) -> dict:
     t_true = log.cam_times_s - run.clock.camera_offset_s
     idx = np.nonzero(run.motion.is_dwelling(t_true))[0]
     idx = idx[np.linspace(0, len(idx) - 1, min(n_frames, len(idx))).round().astype(int)]
-    from compensation.cell.scenario import camera_setup  # noqa: PLC0415
+    from compensation.cell.scenario import camera_setup, cell_truth  # noqa: PLC0415
     setup = camera_setup(run.scenario, run.nominal)
+    cell = cell_truth(run, setup)  # the true camera and boards (the log states a calibration and a survey)
     T_cam = run.flange_pose_at(t_true[idx]) @ setup.T_flange_cam
     errs, outs = [], []
     for k, T in zip(idx, T_cam):
         det = detect_tags(log.camera, log.image(int(k)))
-        _, e, u = corner_errors(det, truth_corners(log.camera, T, log.boards))
+        _, e, u = corner_errors(det, truth_corners(cell.camera, T, cell.boards))
         errs.append(e)
         outs.append(u)
     e, u = np.concatenate(errs), np.concatenate(outs)
