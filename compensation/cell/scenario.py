@@ -347,7 +347,7 @@ def _parse_poses(value, seed, fail, base_dir) -> PoseSpec:
         if k not in POSE_KEYS[kind]:
             fail(f"poses.{k}", f"unknown key for kind {kind} (allowed: {', '.join(POSE_KEYS[kind])})")
     spec = PoseSpec(kind=kind, seed=seed)
-    if "n" in value:
+    if value.get("n") is not None or ("n" in value and kind != "file"):  # file: null is every row
         spec.n = fail.number(value["n"], "poses.n", minimum=1, integer=True)
     elif kind == "line":
         spec.n = 10

@@ -432,7 +432,8 @@ class TrueRobot:
                 },
                 "tracker_in_base_mm": [float(v) for v in base_from_world[:3, 3] * 1e3],
                 "beyond_model": self.beyond.to_dict(),
-                "not_in_model": "beyond_model (if any) and repeatability are not part of the model above; its backlash (top-level key) "
+                "not_in_model": "beyond_model (if any) and repeatability are not part of the model above; "
+                                "its backlash (top-level key) "
                                 "applies only given the direction each joint last moved",
             },
         }
