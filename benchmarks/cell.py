@@ -207,6 +207,27 @@ def main(argv=None) -> int:
     say(f"  render_image          {t_render * 1e3:7.1f} ms   {1 / t_render:6.1f} images/s "
         f"(ray cast {t_clean * 1e3:.1f} ms + noise {t_noise * 1e3:.1f} ms)")
     say(f"  PNG (log writer)      {t_png * 1e3:7.1f} ms   {np.mean(sizes) / 1e6:.2f} MB a frame")
+    # the realistic cell (docs/realistic_cell.md): true lens, printed bowed boards, defocus, photometry;
+    # and motion blur over a 2 ms exposure along the benchmark's path (0.6-0.9 m, moving and turning)
+    optics = renderer.Optics.realistic()
+    lens = renderer.true_lens(CAMERA, 0.3, np.random.default_rng(0))
+    printed = [renderer.PrintedBoard.from_board(b, 1.0005, 1e-4) for b in boards]
+    renderer.render_image(lens, poses[0], printed, rng, optics=optics)
+    t_real, _ = _timed(lambda T: renderer.render_image(lens, T, printed, rng, optics=optics), poses, 2)
+    k_mid = len(poses) // 2
+    step = poses[k_mid + 1] @ np.linalg.inv(poses[k_mid])  # one frame's motion; 2 ms of a 10 ms frame period
+    from robots.transforms import matrix_to_rotvec, rotvec_to_matrix  # noqa: PLC0415
+
+    def along(T, f):
+        out = np.eye(4)
+        out[:3, :3] = rotvec_to_matrix(matrix_to_rotvec(step[:3, :3]) * f) @ T[:3, :3]
+        out[:3, 3] = T[:3, 3] + step[:3, 3] * f
+        return out
+    blur_poses = [np.stack([along(T, 0.2 * ((j + 0.5) / 6 - 0.5)) for j in range(6)]) for T in poses[:10]]
+    t_blur, _ = _timed(lambda P: renderer.render_image(lens, P[3], printed, rng, optics=optics, exposure_poses=P),
+                       blur_poses, 2)
+    say(f"  realistic cell        {t_real * 1e3:7.1f} ms   ({t_real / t_render:.1f}x the ideal frame; with motion blur, "
+        f"6 samples: {t_blur * 1e3:.1f} ms, {t_blur / t_render:.1f}x)")
     vtk = None
     if not args.no_vtk:
         with tempfile.TemporaryDirectory() as tmp:
