@@ -27,7 +27,7 @@ def command():
 @click.option("--seed", type=click.IntRange(min=0), default=None, metavar="S",
               help="Noise seed of the run (tracker, repeatability, camera, IMU); the true robot stays the "
                    "scenario's (default: the scenario's seed, 7).")
-@click.option("--quick", is_flag=True, help="A short run: 2 repetitions of 4 stops (checks, not figures).")
+@click.option("--quick", is_flag=True, help="A short run: 2 repetitions of 4 stops in the ideal cell (checks, not figures).")
 @click.option("--estimator", type=click.Choice(["vio", "pnp", "both"]), default="vio", show_default=True,
               help="vio: camera + IMU (compensation.vio.estimator); pnp: the camera-only baseline "
                    "(per-frame board PnP); both: each, the table of the first (vio).")

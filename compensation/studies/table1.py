@@ -68,7 +68,7 @@ SCENARIO = "paper_table1"
 ESTIMATORS = ("vio", "pnp")
 TARGET_MEAN_ABS_MM = 0.10
 PAPER_MEAN_ABS_MM = 0.53
-QUICK = {"repetitions": 2, "stops": 4}
+QUICK = {"repetitions": 2, "stops": 4, "cell": "ideal"}  # a check of the chain, not a figure: the ideal cell
 TABLE_COLUMNS = ("experiment", "real_distance_mm", "measured_distance_mm", "absolute_error_mm", "error_percent")
 
 
@@ -85,6 +85,7 @@ class Table1Options:
     keep_images: bool = False               # keep the rendered frames (about 0.6 MB each)
     quick: bool = False
     workers: int = 2
+    cell: str = "scenario"                  # scenario (paper_table1's: the realistic cell) | ideal (issue 13)
 
     @classmethod
     def quick_options(cls, **changes) -> "Table1Options":
@@ -107,6 +108,11 @@ def table1_scenario(options: Table1Options):
     camera = dict(sc.camera or {})
     camera["capture"] = _capture(options)
     sc.camera = camera
+    if options.cell == "ideal":  # every effect of the realistic cell off (docs/realistic_cell.md)
+        from compensation.cell.realism import CellRealism  # noqa: PLC0415
+        from compensation.cell.true_robot import ErrorSources  # noqa: PLC0415
+        sc.realism = CellRealism()
+        sc.sources = sc.sources.replace(**{k: False for k in ErrorSources.BEYOND_MODEL})
     return sc
 
 
