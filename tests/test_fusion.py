@@ -407,3 +407,28 @@ def test_free_boards_absorb_a_layout_error(views):
             shift = np.linalg.norm(res.state.boards[1:, :3, 3] - B[1:, :3, 3], axis=1)
             assert shift.max() < 0.1e-3  # m: back from the survey's 1 mm
     assert errors[True] < 0.02e-3 < errors[False], errors
+
+
+def test_refined_focal_length_takes_a_depth_scale_out_of_the_robot(views):
+    """A calibration's focal length 0.07 % off puts every board 0.07 % too far (issue 13: the
+    realistic cell's ChArUco calibration errs by about that): FusionOptions.estimate_focal finds
+    the depth scale and the camera poses come back; without it the error stays in the model."""
+    robot, obs, B, truth, params, _ = _synthetic(views, ("geometry",), seed=9, sigma=(5e-6, 5e-6))
+    e = 7e-4
+    T = obs.T_board_cam.copy()
+    z_axis = T[:, :3, 2]
+    t_z = -np.einsum("ni,ni->n", z_axis, T[:, :3, 3])
+    T[:, :3, 3] -= (e * t_z)[:, None] * z_axis  # every board e farther along the optical axis
+    assert np.allclose(-np.einsum("ni,ni->n", T[:, :3, 2], T[:, :3, 3]), t_z * (1 + e))
+    far = PoseObservations(obs.t, obs.board, T, obs.cov, obs.stop, obs.q, obs.direction)
+    q_new, d = views[2][::5] + 0.03, np.ones_like(views[2][::5])
+    errors = {}
+    for focal in (False, True):
+        res = calibrate_from_camera(robot, far, None, B, FusionOptions(layers=("geometry",), folds=0,
+                                                                       camera_floor=(0.0, 0.0), estimate_focal=focal))
+        e_pose = np.linalg.norm(camera_poses(res.state, q_new, d)[:, :3, 3] - camera_poses(truth, q_new, d)[:, :3, 3],
+                                axis=1)
+        errors[focal] = float(e_pose.max())
+        if focal:
+            assert res.state.focal == pytest.approx(-e / (1 + e), abs=3e-5)
+    assert errors[True] < 0.02e-3 < errors[False], errors

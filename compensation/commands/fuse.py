@@ -26,6 +26,9 @@ from compensation.io.results import write_fusion_outputs
 @click.option("--free-boards", is_flag=True,
               help="Estimate every board's pose but the first (the layout in the log is then a survey prior, "
                    "1 mm / 0.1 deg).")
+@click.option("--refine-focal", is_flag=True,
+              help="Refine the camera's focal length (relative, prior 0.1 %%): a calibration's focal-length error "
+                   "puts every board too far or too near.")
 @click.option("--no-time-offset", is_flag=True, help="Keep the encoder-camera time offset at 0.")
 @click.option("--frames-per-stop", default=20, show_default=True, type=click.IntRange(min=1),
               help="Frames averaged at each stop.")
@@ -40,8 +43,8 @@ from compensation.io.results import write_fusion_outputs
               type=click.Choice(["clarabel", "osqp", "ipopt", "snopt"]),
               help="Drake solver of each linearised step of the program.")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1), help="Processes for detection.")
-def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_offset, frames_per_stop, motion_rate_hz,
-            camera, use_vio, solver, workers):
+def command(robot_name, log_dir, out_dir, terms, folds, free_boards, refine_focal, no_time_offset, frames_per_stop,
+            motion_rate_hz, camera, use_vio, solver, workers):
     """Calibrate a robot from its tool camera, IMU and encoders, in one Drake MathematicalProgram.
 
     The tags of the boards give the camera's pose at every stop (the dwell's frames averaged)
@@ -86,7 +89,7 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
         from compensation.io.euroc import read_euroc  # noqa: PLC0415
         from compensation.vio.estimator import run_vio  # noqa: PLC0415
         vio = run_vio(read_euroc(log_dir), progress=say, cache_dir=out)
-    options = FusionOptions(layers=layers, folds=folds, free_boards=free_boards,
+    options = FusionOptions(layers=layers, folds=folds, free_boards=free_boards, estimate_focal=refine_focal,
                             estimate_time=False if no_time_offset else None, solver=solver, progress=say)
     result = fuse(robot, inputs, options, settings, vio=vio, camera=camera)
     files = write_fusion_outputs(result, out, inputs.t0_ns)

@@ -64,7 +64,7 @@ def table1(out_dir, repetitions, stops, seed, quick, estimator, capture, run_dir
     if quick:
         repetitions, stops = QUICK["repetitions"], QUICK["stops"]
     opts = Table1Options(repetitions=repetitions, stops=stops, seed=seed, estimators=est, capture=capture,
-                         keep_images=keep_images, quick=quick)
+                         keep_images=keep_images, quick=quick, cell=QUICK["cell"] if quick else "scenario")
     if "vio" in est:
         try:
             import compensation.vio.estimator  # noqa: F401, PLC0415

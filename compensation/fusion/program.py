@@ -90,6 +90,7 @@ PRIOR_SIGMA = {
     "time": 5e-3,              # camera clock offset (REFERENCE_CELL.md: up to +-5 ms)
     "board_length": 1e-3,      # survey of the board layout
     "board_angle": 0.1 * DEG,
+    "focal": 1e-3,             # relative focal length of a ChArUco calibration (issue 13: 0.07 % seen)
 }
 # physical bounds on the deviations from nominal (bounding-box constraints)
 BOUNDS = {
@@ -210,9 +211,11 @@ class FusionState:
     T_flange_cam: np.ndarray
     time_offset: float
     boards: np.ndarray  # (B, 4, 4) T_world_board
+    focal: float = 0.0  # relative depth correction of the camera's board poses (FusionOptions.estimate_focal)
 
     def copy(self) -> "FusionState":
-        return FusionState(self.model.copy(), self.T_flange_cam.copy(), float(self.time_offset), self.boards.copy())
+        return FusionState(self.model.copy(), self.T_flange_cam.copy(), float(self.time_offset), self.boards.copy(),
+                           float(self.focal))
 
 
 def nuisance_parameters(n_boards: int, free_boards=()) -> list[Param]:
@@ -238,6 +241,8 @@ def prior_sigma(p: Param) -> float:
         return PRIOR_SIGMA["time"]
     if p.group == "board":
         return PRIOR_SIGMA["board_" + p.kind]
+    if p.group == "focal":
+        return PRIOR_SIGMA["focal"]
     return np.inf  # the base: no prior (anywhere in the board frame)
 
 
@@ -254,7 +259,7 @@ def parameter_bounds(p: Param) -> tuple[float, float]:
 def apply_fusion_step(state: FusionState, params: list[Param], step: np.ndarray) -> FusionState:
     """The state with a step of the local chart applied (rotations composed, so they stay rotations)."""
     out = state.copy()
-    robot_idx = [k for k, p in enumerate(params) if p.group not in ("handeye", "time", "board")]
+    robot_idx = [k for k, p in enumerate(params) if p.group not in ("handeye", "time", "board", "focal")]
     if robot_idx:
         out.model = apply_step(state.model, [params[k] for k in robot_idx], step[robot_idx])
     X = out.T_flange_cam
@@ -264,6 +269,8 @@ def apply_fusion_step(state: FusionState, params: list[Param], step: np.ndarray)
                 X[p.index, 3] += d
         elif p.group == "time":
             out.time_offset += d
+        elif p.group == "focal":
+            out.focal += d
     rot = np.zeros(3)
     for p, d in zip(params, step):
         if p.group == "handeye" and p.index >= 3:
@@ -384,7 +391,15 @@ class FusionProblem:
         """The measured camera poses in the world through the (current) board poses, (N, 4, 4)."""
         obs = self.obs
         Tb = np.where((obs.board >= 0)[:, None, None], state.boards[np.clip(obs.board, 0, None)], np.eye(4))
-        return Tb @ obs.T_board_cam
+        if state.focal == 0.0:
+            return Tb @ obs.T_board_cam
+        # a focal length off by -focal (relative) puts every board that much too far or near along the
+        # optical axis: the board origin's depth t_z (camera frame) becomes t_z (1 + focal)
+        T = obs.T_board_cam.copy()
+        z_axis = T[:, :3, 2]
+        t_z = -np.einsum("ni,ni->n", z_axis, T[:, :3, 3])
+        T[:, :3, 3] -= (state.focal * t_z)[:, None] * z_axis
+        return Tb @ T
 
     def information(self, state: FusionState) -> np.ndarray:
         """(N, 6, 6) inverse covariance of each residual in the world frame (measurement + floor)."""
@@ -405,6 +420,12 @@ class FusionProblem:
         r = pose_residual(T_pred, T_meas)
         obs = self.obs
         for c, p in enumerate(self.params):
+            if p.group == "focal":  # d p_meas / d focal = -t_z x the camera's axis (world); r = pred - meas
+                z_axis = T_meas[:, :3, 2]
+                T_bc = obs.T_board_cam
+                t_z = -np.einsum("ni,ni->n", T_bc[:, :3, 2], T_bc[:, :3, 3])
+                J[:, :3, c] = t_z[:, None] * z_axis
+                continue
             if p.group != "board":
                 continue
             j, k = divmod(p.index, 6)
@@ -450,6 +471,8 @@ class FusionProblem:
                 dev[c] = he[p.index]
             elif p.group == "time":
                 dev[c] = s.time_offset - s0.time_offset
+            elif p.group == "focal":
+                dev[c] = s.focal - s0.focal
             elif p.group == "board":
                 j, k = divmod(p.index, 6)
                 Tb, Tb0 = s.boards[j], s0.boards[j]
@@ -706,7 +729,8 @@ def information_blocks(robot: Robot, T_flange_cam: np.ndarray, q: np.ndarray, la
 
 
 def camera_parameters(state: FusionState, obs: PoseObservations, layers: tuple[str, ...], free_boards=(),
-                      estimate_time: bool = True, tolerance: float = 1e-6) -> tuple[list[Param], list[dict], object]:
+                      estimate_time: bool = True, tolerance: float = 1e-6,
+                      focal: bool = False) -> tuple[list[Param], list[dict], object]:
     """The program's decision variables for these layers: the structurally identifiable robot
     parameters (random configurations, the current base so gravity loads the joints as in the
     cell), then the hand-eye, the time offset (when moving frames observe it) and the free
@@ -730,6 +754,8 @@ def camera_parameters(state: FusionState, obs: PoseObservations, layers: tuple[s
     if estimate_time:
         params += [p for p in nuisance_parameters(len(state.boards)) if p.group == "time"]
     params += [p for p in nuisance_parameters(len(state.boards), free_boards) if p.group == "board"]
+    if focal:  # issue 13: the calibration's focal length refined, under its prior
+        params.append(Param("focal_scale", "focal", "frames", 0, "focal", 1e6))
     return params, dropped, ident
 
 
@@ -771,6 +797,7 @@ class FusionOptions:
     folds: int = 5
     seed: int = 0
     free_boards: bool = False  # estimate every board's pose but the first (with the survey prior)
+    estimate_focal: bool = False  # refine the camera's focal length (relative, prior PRIOR_SIGMA["focal"])
     estimate_time: bool | None = None  # None: when frames taken while moving are given
     solver: str = "clarabel"
     max_iterations: int = 30
@@ -867,12 +894,13 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
                   f"hand-eye and board -> base first guesses: {init_method}")
 
     def params_for(layers):
-        return camera_parameters(start, obs, layers, free, estimate_time, options.rank_tolerance)
+        return camera_parameters(start, obs, layers, free, estimate_time, options.rank_tolerance,
+                                 options.estimate_focal)
 
     kw = dict(max_iterations=options.max_iterations, huber=options.huber,
               outlier_threshold=options.outlier_threshold, solver=options.solver)
     params, dropped, ident = params_for(requested)
-    n_robot = sum(p.group not in ("handeye", "time", "board") for p in params)
+    n_robot = sum(p.group not in ("handeye", "time", "board", "focal") for p in params)
     _say(options, f"program: {len(params)} decision variables ({n_robot} "
                   f"robot, {sum(p.group == 'handeye' for p in params)} hand-eye, {int(estimate_time)} time offset, "
                   f"{6 * len(free)} board); rank {ident.rank}, condition {ident.condition_number:.3g}")
@@ -1688,6 +1716,10 @@ def nuisance_report(calib: CameraCalibration) -> dict:
                               "std_arcsec": [std[f"board{j}_r{a}"] / ARCSEC for a in "xyz"]}
     if boards:
         out["boards"] = boards
+    if "focal_scale" in std:
+        out["focal_scale"] = {"value": float(state.focal), "std": float(std["focal_scale"]),
+                              "meaning": "relative correction of the camera's board distances (depth x (1 + value)): "
+                                         "the calibration's focal-length error seen by the robot's geometry"}
     del n
     return out
 
@@ -1790,7 +1822,7 @@ def fuse(robot: Robot, inputs: FusionInputs, options: FusionOptions | None = Non
         if np.any(bits):
             faults.append({"kind": "VIO flags", "frames_flagged": int(np.count_nonzero(bits))})
 
-    robot_rows = [k for k, p in enumerate(calib.params) if p.group not in ("handeye", "time", "board")]
+    robot_rows = [k for k, p in enumerate(calib.params) if p.group not in ("handeye", "time", "board", "focal")]
     fit_view = _FitView(state.model, [calib.params[k] for k in robot_rows], calib.solve.std[robot_rows])
     parameters = parameter_table(fit_view, calib.start.model)
     inl = ~calib.solve.outliers
