@@ -23,12 +23,14 @@ from compensation.io.results import write_fusion_outputs
                    "validation over the stops drops a layer that does not lower the held-out error.")
 @click.option("--folds", default=5, show_default=True, type=click.IntRange(min=0),
               help="k of the k-fold validation over the stops (0: keep every requested layer).")
-@click.option("--free-boards", is_flag=True,
+@click.option("--free-boards/--fixed-boards", default=None,
               help="Estimate every board's pose but the first (the layout in the log is then a survey prior, "
-                   "1 mm / 0.1 deg).")
-@click.option("--refine-focal", is_flag=True,
+                   "1 mm / 0.1 deg), or hold the log's layout. Default: free when cam0/sensor.yaml says the layout "
+                   "is a survey (boards_layout: {source: survey}), else fixed.")
+@click.option("--refine-focal/--fixed-focal", default=None,
               help="Refine the camera's focal length (relative, prior 0.1 %%): a calibration's focal-length error "
-                   "puts every board too far or too near.")
+                   "puts every board too far or too near. Default: refined when cam0/sensor.yaml carries the "
+                   "intrinsics' calibration (intrinsics_calibration), else fixed.")
 @click.option("--no-time-offset", is_flag=True, help="Keep the encoder-camera time offset at 0.")
 @click.option("--frames-per-stop", default=20, show_default=True, type=click.IntRange(min=1),
               help="Frames averaged at each stop.")
@@ -80,6 +82,15 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, refine_foca
     settings = FrontendSettings(frames_per_stop=frames_per_stop, motion_rate_hz=motion_rate_hz, workers=workers)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    from compensation.io.euroc import read_euroc  # noqa: PLC0415
+    extras = read_euroc(log_dir, check_images=False).cam_extras or {}
+    layout = extras.get("boards_layout") if isinstance(extras.get("boards_layout"), dict) else {}
+    if free_boards is None:
+        free_boards = layout.get("source") == "survey"
+        say(f"boards: {'free (the log states a survey of the layout)' if free_boards else 'fixed at the log layout'}")
+    if refine_focal is None:
+        refine_focal = "intrinsics_calibration" in extras
+        say(f"focal length: {'refined (the log states a calibration of the intrinsics)' if refine_focal else 'fixed'}")
     inputs = inputs_from_log(log_dir, settings, cache_dir=out, progress=say, detect=camera == "boards")
     if inputs.q_joints.shape[1] != robot.n_joints:
         raise click.UsageError(f"the log's joints stream has {inputs.q_joints.shape[1]} joints, {robot.name} has "
