@@ -220,8 +220,8 @@ class TextureCache:
                                      (0, 0), sigma)[pad:-pad, pad:-pad]
         return np.clip(np.rint(level), 0, 255).astype(np.uint8)
 
-    def level(self, board, c: int) -> np.ndarray:
-        k = self.key(board)
+    def level(self, board, c: int, key: tuple | None = None) -> np.ndarray:
+        k = self.key(board) if key is None else key
         stack = self._stacks.get(k)
         if stack is None:
             cmax = self.settings.max_texels_per_quantum
@@ -496,13 +496,15 @@ def _render_geometry(camera, T_world_cam: np.ndarray, boards, textures: TextureC
             levels = _tile_levels(maps, cmax)
             ys, xs = slice(s * (bv0 - v0), s * (bv1 - v0)), slice(s * (bu0 - u0), s * (bu1 - u0))
             dst = np.ascontiguousarray(sub[ys, xs])
+            key = textures.key(view.board)  # once per view, not per tile
             if (levels == levels.flat[0]).all():
-                _remap_level(textures.level(view.board, int(levels.flat[0])), maps, int(levels.flat[0]), cmax, dst)
+                _remap_level(textures.level(view.board, int(levels.flat[0]), key), maps, int(levels.flat[0]), cmax, dst)
             else:
                 for (iy, ix), c in np.ndenumerate(levels):
                     ty, tx = slice(iy * _TILE, (iy + 1) * _TILE), slice(ix * _TILE, (ix + 1) * _TILE)
                     part = np.ascontiguousarray(dst[ty, tx])
-                    _remap_level(textures.level(view.board, int(c)), np.ascontiguousarray(maps[ty, tx]), int(c), cmax, part)
+                    _remap_level(textures.level(view.board, int(c), key), np.ascontiguousarray(maps[ty, tx]), int(c),
+                                 cmax, part)
                     dst[ty, tx] = part
             sub[ys, xs] = dst
         patch = sub.astype(np.float32)
