@@ -252,3 +252,36 @@ def test_the_realistic_preset_switches_everything_on_and_each_effect_off():
     assert ideal.realism.intrinsics == "truth" and not ideal.sources.bending
     again = parse_scenario(sc.to_dict(), "<again>")
     assert again.realism == sc.realism and again.sources == sc.sources
+
+
+def test_the_realistic_log_states_what_a_user_knows(tmp_path):
+    """A short realistic run of the KR 210 fusion scenario (3 stops, frames at the dwells): the
+    log's intrinsics are a ChArUco calibration's with its std, its boards are surveyed and as
+    drawn, and truth.yaml holds what the log does not say."""
+    import yaml
+
+    from compensation.cell.scenario import load_scenario, scenarios_dir, simulate_run
+    from compensation.io.euroc import read_euroc
+    sc = load_scenario(scenarios_dir() / "fusion_calibration_kr210.yaml")
+    assert sc.realism.preset == "realistic" and sc.sources.bending  # the benchmark scenario is realistic
+    sc.realism.calibration_views = 8
+    sc.poses.n = 3
+    sc.camera = dict(sc.camera, capture="dwell")
+    sc.program.dwell_s = 0.05
+    simulate_run(sc, tmp_path)
+    log = read_euroc(tmp_path)
+    truth = yaml.safe_load((tmp_path / "truth.yaml").read_text())["calibration"]["truth"]
+    cell = truth["cell"]
+    calib = log.cam_extras["intrinsics_calibration"]
+    assert log.camera.fx == pytest.approx(calib["values"]["fx"]) and log.camera.fx != 1100.0
+    assert abs(cell["intrinsics_error"]["fx"]) < 3.0 and calib["std"]["fx"] > 0
+    assert log.cam_extras["boards_layout"]["source"] == "survey"
+    scen = {b["name"]: b for b in sc.boards}
+    for b, err in zip(log.boards, cell["layout"]["errors"]):
+        assert b.tag_size == pytest.approx(0.040)  # as drawn
+        assert err["name"] == b.name and 0 < np.linalg.norm(err["error_mm"]) < 5 * 0.5 * np.sqrt(3)
+        assert b.name in scen
+    assert len(cell["boards_as_printed"]) == len(log.boards)
+    assert {"gear_high", "bending", "thermal"} <= set(truth["beyond_model"])
+    img = log.image(0).astype(float)
+    assert img.shape == (1024, 1280)
