@@ -78,10 +78,12 @@ def detect_charuco(image: np.ndarray, target, refine: bool = True) -> tuple[np.n
     (ids index ``target.corners_board()``); empty arrays when the board is not found.
 
     refine: refine the corners again with ``cornerSubPix`` in a window sized to the view:
-    0.8 of the white margin between a square's corner and its marker, in pixels. OpenCV's
-    fixed window reaches into the markers when the board is small in the image (0.18 px
-    rms, outliers to 0.7 px, on the reference cell's renders at 0.3-0.55 m); the sized
-    window gives 0.028 px rms, max 0.07 px."""
+    half-size 0.5 of the white margin between a square's corner and its marker, in pixels.
+    OpenCV's fixed window reaches into the markers when the board is small in the image (0.18 px
+    rms, outliers to 0.7 px, on the reference cell's renders at 0.3-0.55 m). A larger window
+    (0.8 of the margin, this function until issue 13) is as precise per corner (0.05 px rms) but
+    biased with the perspective: 40 views at 0.35-0.8 m, up to 45 deg, gave fx and fy +0.7 px
+    (4 of their stated sigmas); at 0.5 of the margin +0.1 px (0.5 sigma), 0.055 px rms."""
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError("detect_charuco needs a single-channel uint8 image")
     corners, ids, _, _ = _charuco_detector(target).detectBoard(image)
@@ -94,7 +96,7 @@ def detect_charuco(image: np.ndarray, target, refine: bool = True) -> tuple[np.n
         np.fill_diagonal(d, np.inf)
         square_px = float(np.median(d.min(axis=1)))  # neighbouring corners are one square apart
         margin_px = square_px * (target.square_size - target.marker_size) / (2.0 * target.square_size)
-        win = int(np.clip(np.floor(0.8 * margin_px), 2, 15))
+        win = int(np.clip(np.floor(0.5 * margin_px), 2, 15))
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
         px = cv2.cornerSubPix(image, px, (win, win), (-1, -1), crit)
     return ids, np.asarray(px, dtype=float).reshape(-1, 2)
