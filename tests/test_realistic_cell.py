@@ -285,3 +285,26 @@ def test_the_realistic_log_states_what_a_user_knows(tmp_path):
     assert {"gear_high", "bending", "thermal"} <= set(truth["beyond_model"])
     img = log.image(0).astype(float)
     assert img.shape == (1024, 1280)
+
+
+def test_the_charuco_calibration_is_unbiased_within_its_stated_sigma():
+    """40 rendered ChArUco views (ideal lens and optics, noise 2 grey levels), 0.35-0.8 m, up to
+    45 deg: the product's calibration lands within 2 of its own sigmas of the truth (with the old
+    0.8-margin refinement window fx and fy were +0.7 px off, 4 sigmas)."""
+    from compensation.cell.realism import calibration_poses
+    from compensation.vision.boards import CharucoTarget
+    from compensation.vision.intrinsics import CalibrationViews, board_points, calibrate_intrinsics, detect_charuco
+    cam = CameraModel()
+    rng = np.random.default_rng(11)
+    target = CharucoTarget()
+    P = board_points(target)
+    views = CalibrationViews()
+    for k, T in enumerate(calibration_poses(cam, target, 120, rng)):
+        if len(views) >= 40:
+            break
+        target.T_world_board = T
+        ids, px = detect_charuco(render_image(cam, np.eye(4), [target], rng), target)
+        views.add(P[ids], px, k, ids)
+    r = calibrate_intrinsics(views, (cam.width, cam.height))
+    for k in ("fx", "fy", "cx", "cy"):
+        assert abs(r.values[k] - getattr(cam, k)) < 2 * r.std[k] + 0.05, (k, r.values[k], r.std[k])
