@@ -27,10 +27,10 @@ from compensation.io.results import write_fusion_outputs
               help="Estimate every board's pose but the first (the layout in the log is then a survey prior, "
                    "1 mm / 0.1 deg), or hold the log's layout. Default: free when cam0/sensor.yaml says the layout "
                    "is a survey (boards_layout: {source: survey}), else fixed.")
-@click.option("--refine-focal/--fixed-focal", default=None,
+@click.option("--refine-focal", is_flag=True,
               help="Refine the camera's focal length (relative, prior 0.1 %%): a calibration's focal-length error "
-                   "puts every board too far or too near. Default: refined when cam0/sensor.yaml carries the "
-                   "intrinsics' calibration (intrinsics_calibration), else fixed.")
+                   "puts every board too far or too near. Off by default: with an unbiased calibration it costs "
+                   "more than it gains (docs/realistic_cell.md).")
 @click.option("--no-time-offset", is_flag=True, help="Keep the encoder-camera time offset at 0.")
 @click.option("--frames-per-stop", default=20, show_default=True, type=click.IntRange(min=1),
               help="Frames averaged at each stop.")
@@ -88,9 +88,6 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, refine_foca
     if free_boards is None:
         free_boards = layout.get("source") == "survey"
         say(f"boards: {'free (the log states a survey of the layout)' if free_boards else 'fixed at the log layout'}")
-    if refine_focal is None:
-        refine_focal = "intrinsics_calibration" in extras
-        say(f"focal length: {'refined (the log states a calibration of the intrinsics)' if refine_focal else 'fixed'}")
     inputs = inputs_from_log(log_dir, settings, cache_dir=out, progress=say, detect=camera == "boards")
     if inputs.q_joints.shape[1] != robot.n_joints:
         raise click.UsageError(f"the log's joints stream has {inputs.q_joints.shape[1]} joints, {robot.name} has "
