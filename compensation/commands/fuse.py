@@ -82,11 +82,9 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, refine_foca
     settings = FrontendSettings(frames_per_stop=frames_per_stop, motion_rate_hz=motion_rate_hz, workers=workers)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    from compensation.io.euroc import read_euroc  # noqa: PLC0415
-    extras = read_euroc(log_dir, check_images=False).cam_extras or {}
-    layout = extras.get("boards_layout") if isinstance(extras.get("boards_layout"), dict) else {}
+    from compensation.io.euroc import boards_layout_source, read_euroc  # noqa: PLC0415
     if free_boards is None:
-        free_boards = layout.get("source") == "survey"
+        free_boards = boards_layout_source(read_euroc(log_dir, check_images=False).cam_extras) == "survey"
         say(f"boards: {'free (the log states a survey of the layout)' if free_boards else 'fixed at the log layout'}")
     inputs = inputs_from_log(log_dir, settings, cache_dir=out, progress=say, detect=camera == "boards")
     if inputs.q_joints.shape[1] != robot.n_joints:

@@ -107,6 +107,14 @@ class EurocLog:
 # writing
 
 
+def boards_layout_source(cam_extras: dict | None) -> str | None:
+    """Where a log's board layout comes from (cam0/sensor.yaml ``boards_layout: {source: ...}``):
+    "survey" (the poses carry a survey's error: estimate them, the survey a prior), "none", or None
+    (not stated: the layout is taken as known)."""
+    layout = (cam_extras or {}).get("boards_layout")
+    return str(layout.get("source")) if isinstance(layout, dict) and "source" in layout else None
+
+
 def _matrix_yaml(T: np.ndarray) -> dict:
     return {"cols": 4, "rows": 4, "data": [float(v) for v in np.asarray(T, dtype=float).reshape(-1)]}
 

@@ -156,7 +156,10 @@ def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str],
     settings = FrontendSettings()
     inputs = inputs_from_log(out / "calibration_run", settings, cache_dir=out / "fusion",
                              progress=lambda m: progress("  fuse: " + m))
-    fused = fuse(nominal, inputs, FusionOptions(folds=folds, progress=lambda m: progress("  fuse: " + m)), settings)
+    from compensation.io.euroc import boards_layout_source, read_euroc  # noqa: PLC0415
+    free = boards_layout_source(read_euroc(out / "calibration_run", check_images=False).cam_extras) == "survey"
+    fused = fuse(nominal, inputs, FusionOptions(folds=folds, free_boards=free, progress=lambda m: progress("  fuse: " + m)),
+                 settings)  # as compensate fuse does: the boards free when the log's layout is a survey
     write_fusion_outputs(fused, out / "fusion", inputs.t0_ns)
     timings["fusion_s"] = time.perf_counter() - t0
 
