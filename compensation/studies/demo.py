@@ -40,11 +40,9 @@ JOB = "plate_drilling"
 REGISTRATION_POSES = 10
 
 
-# The demo still runs the ideal cell (issue 13): with the realistic cell of the bundled scenarios
-# (cell: {preset: realistic}) the default fusion does not yet hold its 0.10 mm (item 4 of the
-# issue: board layout, print scale and intrinsics estimated by the program); docs/realistic_cell.md
-# has the realistic cell's figures. Set to "realistic" to run the demo there.
-DEMO_CELL = "ideal"
+# The demo runs the realistic cell of the bundled scenarios (issue 13, cell: {preset: realistic}:
+# docs/realistic_cell.md); "ideal" drops it (the cell's intrinsics, layout and robot family exact).
+DEMO_CELL = "realistic"
 
 
 def _derived_scenario(name: str, out: Path, every: int, limit: int | None, capture: str | None,
@@ -205,8 +203,8 @@ def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str],
                             "camera_capture": "dwell"},
         "drilling": drilling,
         "metric": "held-out poses: distance between the true tool point and the model's prediction, mm",
-        "cell": DEMO_CELL + (" (the realistic cell's effects off: issue 13 item 4 pending; see docs/realistic_cell.md)"
-                             if DEMO_CELL == "ideal" else ""),
+        "cell": DEMO_CELL + (" (the realistic cell's effects off; see docs/realistic_cell.md)"
+                             if DEMO_CELL == "ideal" else " (docs/realistic_cell.md)"),
         "timings": timings,
     }
     summary["seconds"] = time.perf_counter() - started
