@@ -48,6 +48,7 @@ class ParameterPriors:
     time: float = 5e-3                # camera clock offset
     board_length: float = 1e-3        # board survey
     board_angle: float = 0.1 * DEG
+    focal: float = 1e-3               # relative focal length of a ChArUco calibration (its stated std is 0.02-0.03 %)
 
     def __post_init__(self):
         for f in fields(self):

@@ -24,9 +24,14 @@ from compensation.io.results import write_fusion_outputs
                    "validation over the stops drops a layer that does not lower the held-out error.")
 @click.option("--folds", default=5, show_default=True, type=click.IntRange(min=0),
               help="k of the k-fold validation over the stops (0: keep every requested layer).")
-@click.option("--free-boards", is_flag=True,
+@click.option("--free-boards/--fixed-boards", default=None,
               help="Estimate every board's pose but the first (the layout in the log is then a survey prior, "
-                   "1 mm / 0.1 deg).")
+                   "1 mm / 0.1 deg), or hold the log's layout. Default: free when cam0/sensor.yaml says the layout "
+                   "is a survey (boards_layout: {source: survey}), else fixed.")
+@click.option("--refine-focal", is_flag=True,
+              help="Refine the camera's focal length (relative, prior 0.1 %%): a calibration's focal-length error "
+                   "puts every board too far or too near. Off by default: with an unbiased calibration it costs "
+                   "more than it gains (docs/realistic_cell.md).")
 @click.option("--no-time-offset", is_flag=True, help="Keep the encoder-camera time offset at 0.")
 @click.option("--frames-per-stop", default=20, show_default=True, type=click.IntRange(min=1),
               help="Frames averaged at each stop.")
@@ -41,8 +46,8 @@ from compensation.io.results import write_fusion_outputs
               type=click.Choice(["clarabel", "osqp", "ipopt", "snopt"]),
               help="Drake solver of each linearised step of the program.")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1), help="Processes for detection.")
-def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_offset, frames_per_stop, motion_rate_hz,
-            camera, use_vio, solver, workers):
+def command(robot_name, log_dir, out_dir, terms, folds, free_boards, refine_focal, no_time_offset, frames_per_stop,
+            motion_rate_hz, camera, use_vio, solver, workers):
     """Calibrate a robot from its tool camera, IMU and encoders, in one Drake MathematicalProgram.
 
     The tags of the boards give the camera's pose at every stop (the dwell's frames averaged)
@@ -79,6 +84,10 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
     out = Path(out_dir)
     check_writable(out, directory=True, command="compensate fuse")
     out.mkdir(parents=True, exist_ok=True)  # the detection cache lives here
+    from compensation.io.euroc import boards_layout_source, read_euroc  # noqa: PLC0415
+    if free_boards is None:
+        free_boards = boards_layout_source(read_euroc(log_dir, check_images=False).cam_extras) == "survey"
+        say(f"boards: {'free (the log states a survey of the layout)' if free_boards else 'fixed at the log layout'}")
     inputs = inputs_from_log(log_dir, settings, cache_dir=out, progress=say, detect=camera == "boards")
     if inputs.q_joints.shape[1] != robot.n_joints:
         raise click.UsageError(f"the log's joints stream has {inputs.q_joints.shape[1]} joints, {robot.name} has "
@@ -88,7 +97,7 @@ def command(robot_name, log_dir, out_dir, terms, folds, free_boards, no_time_off
         from compensation.io.euroc import read_euroc  # noqa: PLC0415
         from compensation.vio.estimator import run_vio  # noqa: PLC0415
         vio = run_vio(read_euroc(log_dir), progress=say, cache_dir=out)
-    options = FusionOptions(layers=layers, folds=folds, free_boards=free_boards,
+    options = FusionOptions(layers=layers, folds=folds, free_boards=free_boards, estimate_focal=refine_focal,
                             estimate_time=False if no_time_offset else None, solver=solver, progress=say)
     result = fuse(robot, inputs, options, settings, vio=vio, camera=camera)
     files = write_fusion_outputs(result, out, inputs.t0_ns)

@@ -42,8 +42,15 @@ JOB = "plate_drilling"
 REGISTRATION_POSES = 10
 
 
-def _derived_scenario(name: str, out: Path, every: int, limit: int | None, capture: str | None) -> Path:
-    """A copy of a bundled scenario with a subset of its poses (and the camera capture mode)."""
+# The demo runs the realistic cell of the bundled scenarios (issue 13, cell: {preset: realistic}:
+# docs/realistic_cell.md); "ideal" drops it (the cell's intrinsics, layout and robot family exact).
+DEMO_CELL = "realistic"
+
+
+def _derived_scenario(name: str, out: Path, every: int, limit: int | None, capture: str | None,
+                      cell: str | None = None) -> Path:
+    """A copy of a bundled scenario with a subset of its poses (and the camera capture mode);
+    cell: ideal drops the scenario's realistic-cell section, realistic keeps it (default DEMO_CELL)."""
     from compensation.cell.scenario import scenarios_dir  # noqa: PLC0415
     src = scenarios_dir() / f"{name}.yaml"
     data = yaml.safe_load(src.read_text())
@@ -56,6 +63,8 @@ def _derived_scenario(name: str, out: Path, every: int, limit: int | None, captu
     data["poses"]["path"] = f"{name}_poses.csv"
     if capture and "camera" in data:
         data["camera"]["capture"] = capture
+    if (cell or DEMO_CELL) == "ideal":
+        data.pop("cell", None)
     path = out / f"{name}.yaml"
     atomic_write_text(path, yaml.safe_dump(data, sort_keys=False))
     return path
@@ -143,7 +152,10 @@ def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str],
     settings = FrontendSettings()
     inputs = inputs_from_log(out / "calibration_run", settings, cache_dir=out / "fusion",
                              progress=lambda m: progress("  fuse: " + m))
-    fused = fuse(nominal, inputs, FusionOptions(folds=folds, progress=lambda m: progress("  fuse: " + m)), settings)
+    from compensation.io.euroc import boards_layout_source, read_euroc  # noqa: PLC0415
+    free = boards_layout_source(read_euroc(out / "calibration_run", check_images=False).cam_extras) == "survey"
+    fused = fuse(nominal, inputs, FusionOptions(folds=folds, free_boards=free, progress=lambda m: progress("  fuse: " + m)),
+                 settings)  # as compensate fuse does: the boards free when the log's layout is a survey
     write_fusion_outputs(fused, out / "fusion", inputs.t0_ns)
     timings["fusion_s"] = time.perf_counter() - t0
 
@@ -201,6 +213,8 @@ def run_demo(out_dir: str | Path, quick: bool = False, progress: Callable[[str],
                      f"against the true tool point; the camera-IMU model was registered to the tracker on "
                      f"{int(len(reg))} other poses (not counted); the floor is the true robot's own model"),
         "warnings": warnings,
+        "cell": DEMO_CELL + (" (the realistic cell's effects off; see docs/realistic_cell.md)"
+                             if DEMO_CELL == "ideal" else " (docs/realistic_cell.md)"),
         "timings": timings,
     }
     summary["seconds"] = time.perf_counter() - started

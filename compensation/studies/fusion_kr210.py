@@ -132,12 +132,13 @@ def write_scenarios(n_poses: int = 120, n_validation: int = 70, progress=print) 
            "poses": {"kind": "file", "path": cal_csv.name}, "program": dict(PROGRAM),
            "camera": {"model": {}, "mount": {"xyz_mm": MOUNT_MM, "rpy_deg": [0, 0, 0]}, "capture": "all"},
            "imu": {"model": {}, "mount": {"xyz_mm": [0, 60, 20], "rpy_deg": [0, 0, 0]}},
-           "boards": board_dicts}
+           "boards": board_dicts, "cell": {"preset": "realistic"}}
     val = {"name": "fusion_validation_kr210",
            "description": f"{len(qv)} held-out poses over the boards' work area, measured by the tracker.",
            "robot": "kuka_kr210_r2700", "seed": 22, "errors": {"seed": ERRORS_SEED, "sources": {}},
            "tool": {"xyz_mm": [60, 40, 100], "rpy_deg": [0, 0, 0]},
-           "poses": {"kind": "file", "path": val_csv.name}, "program": {"dwell_s": 1.0, "settle_s": 0.5, "speed": 0.5}}
+           "poses": {"kind": "file", "path": val_csv.name}, "program": {"dwell_s": 1.0, "settle_s": 0.5, "speed": 0.5},
+           "cell": {"preset": "realistic"}}
     head_cal = f"""# Camera + IMU calibration run of the KR 210 R2700 (issue 6, compensate fuse): the reference
 # cell of calibration_kr210.yaml (errors seed {ERRORS_SEED}: the same true robot), the tool camera and IMU,
 # and eight 6 x 4 boards of 40 mm AprilTags around the work area (robot base frame, m):
@@ -312,13 +313,14 @@ def _corner_accuracy(log_dir: Path, run, n_frames: int = 24) -> dict:
     t_true = log.cam_times_s - run.clock.camera_offset_s
     idx = np.nonzero(run.motion.is_dwelling(t_true))[0]
     idx = idx[np.linspace(0, len(idx) - 1, min(n_frames, len(idx))).round().astype(int)]
-    from compensation.cell.scenario import camera_setup  # noqa: PLC0415
+    from compensation.cell.scenario import camera_setup, cell_truth  # noqa: PLC0415
     setup = camera_setup(run.scenario, run.nominal)
+    cell = cell_truth(run, setup)  # the true camera and boards (the log states a calibration and a survey)
     T_cam = run.flange_pose_at(t_true[idx]) @ setup.T_flange_cam
     errs, outs = [], []
     for k, T in zip(idx, T_cam):
         det = detect_tags(log.camera, log.image(int(k)))
-        _, e, u = corner_errors(det, truth_corners(log.camera, T, log.boards))
+        _, e, u = corner_errors(det, truth_corners(cell.camera, T, cell.boards))
         errs.append(e)
         outs.append(u)
     e, u = np.concatenate(errs), np.concatenate(outs)
