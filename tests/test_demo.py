@@ -15,10 +15,12 @@ def test_quick_demo_runs_the_chain_and_writes_summary_and_report(tmp_path):
     for key in ("uncompensated", "tracker_calibrated", "vio_calibrated", "floor"):
         assert set(summary[key]) >= {"mean_mm", "rms_mm", "p95_mm", "max_mm"}
     assert summary["seconds"] > 0
-    # the camera-IMU model is several times better than the nominal and near the floor
+    # the camera-IMU model is several times better than the nominal and within issue 13's goal for
+    # the realistic cell (0.10 mm); the floor (the true robot's own model, errors beyond the fitted
+    # family included) is no longer within 3x of reach: a tracker calibration gets 0.11 mm there
     assert summary["uncompensated"]["mean_mm"] > 0.5
     assert summary["vio_calibrated"]["mean_mm"] < 0.10
-    assert summary["vio_calibrated"]["mean_mm"] < 3 * summary["floor"]["mean_mm"]
+    assert summary["vio_calibrated"]["mean_mm"] < 0.2 * summary["uncompensated"]["mean_mm"]
     assert summary["drilling"]["after"]["mean_mm"] < 0.5 * summary["drilling"]["before"]["mean_mm"]
     page = (out / "report.html").read_text()
     assert "vio_calibrated" in page and "data:image/png;base64," in page
