@@ -21,7 +21,7 @@ Rows of the table, each predicted on the same held-out rows:
 - product: `compensate calibrate --robot ur10` with its defaults.
 
 Errors are the distance between the measured T-Mac point and the model's prediction (mm),
-mean / RMS / P95 / max. Writes analysis/benchmarks/results/real_ur10.json.
+mean / RMS / P95 / max. Writes benchmarks/results/real_ur10.json.
 """
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
-RESULTS = ROOT / "analysis" / "benchmarks" / "results" / "real_ur10.json"
+RESULTS = ROOT / "benchmarks" / "results" / "real_ur10.json"
 MAPPING = ROOT / "docs" / "mappings" / "ipa_ur10.yaml"
 SERIES = {"B": "Series_B/measurements_joint_configurations.csv", "C": "Series_C/measurements_random_poses.csv",
           "D": "Series_D/measurements_iso_cubes.csv"}
