@@ -966,6 +966,14 @@ def meshcat_view(robot: Robot, q_controller=None, cell="reference_cell") -> str:
     Starts one Meshcat server per process (kept alive while the process runs), publishes
     the scene once and returns its URL without blocking.
     """
+    meshcat, rp, _ = _published_scene(robot, q_controller, cell)
+    _MESHCAT["view"] = rp  # keep the diagram alive with the server
+    return meshcat.web_url()
+
+
+def _published_scene(robot: Robot, q_controller, cell):
+    """(the process's Meshcat, the robot plant, the cell's objects) with the scene published once at controller
+    angles q_controller (zeros when None): one Meshcat server per process, cleared first."""
     from pydrake.geometry import StartMeshcat  # noqa: PLC0415
     if "meshcat" not in _MESHCAT:
         _MESHCAT["meshcat"] = StartMeshcat()
@@ -975,8 +983,7 @@ def meshcat_view(robot: Robot, q_controller=None, cell="reference_cell") -> str:
     rp = _make_robot_plant(robot, diagram, plant, scene_graph, model, objects, urdf)
     rp.set_configuration(np.zeros(robot.n_joints) if q_controller is None else np.asarray(q_controller, dtype=float))
     diagram.ForcedPublish(rp.context)
-    _MESHCAT["view"] = rp  # keep the diagram alive with the server
-    return meshcat.web_url()
+    return meshcat, rp, objects
 
 
 def meshcat_static_html(robot: Robot, q_controller=None, cell="reference_cell", *, arrows=(),
@@ -985,15 +992,8 @@ def meshcat_static_html(robot: Robot, q_controller=None, cell="reference_cell", 
     draws it (three.js inline: it opens offline), with optional error vectors: arrows is a
     list of (name, points (N, 3, world, m), vectors (N, 3, m), rgba); each vector is drawn
     from its point, scale times its length, with a dot at the point."""
-    from pydrake.geometry import Rgba, StartMeshcat  # noqa: PLC0415
-    if "meshcat" not in _MESHCAT:
-        _MESHCAT["meshcat"] = StartMeshcat()
-    meshcat = _MESHCAT["meshcat"]
-    meshcat.Delete()
-    diagram, plant, scene_graph, model, objects, urdf = _build(robot, cell, meshcat=meshcat)
-    rp = _make_robot_plant(robot, diagram, plant, scene_graph, model, objects, urdf)
-    rp.set_configuration(np.zeros(robot.n_joints) if q_controller is None else np.asarray(q_controller, dtype=float))
-    diagram.ForcedPublish(rp.context)
+    from pydrake.geometry import Rgba  # noqa: PLC0415
+    meshcat, rp, objects = _published_scene(robot, q_controller, cell)
     for name, points, vectors, rgba in arrows:
         p = np.asarray(points, dtype=float)
         if not len(p):
