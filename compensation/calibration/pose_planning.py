@@ -133,6 +133,21 @@ def _segment_distance(p0, p1, q0, q1) -> np.ndarray:
     return np.linalg.norm(p0 + d1 * s[..., None] - q0 - d2 * t_c[..., None], axis=-1)
 
 
+def cell_collisions(robot: Robot, q: np.ndarray, counts: dict) -> np.ndarray:
+    """(N,) bool: which controller configurations q (N, n) hit the cell (Drake's collision
+    check on the robot's plant); the count goes into counts. All False, with a note in counts,
+    when the plant cannot be built here."""
+    try:
+        from robots.plant import build_plant  # noqa: PLC0415
+        plant = build_plant(robot)
+    except ImportError:
+        counts["collision check"] = "skipped: robots.plant not available"
+        return np.zeros(len(q), dtype=bool)
+    hit = np.array([plant.in_collision(qi) for qi in q], dtype=bool)
+    counts["in collision with the cell"] = int(hit.sum())
+    return hit
+
+
 def feasible_candidates(robot: Robot, options: PosePlanOptions, rng: np.random.Generator):
     """Random configurations that pass every visibility and collision filter, and the counts."""
     reflector = robot.tool[:3, 3] if options.reflector is None else np.asarray(options.reflector, float)
@@ -179,17 +194,8 @@ def feasible_candidates(robot: Robot, options: PosePlanOptions, rng: np.random.G
         counts["beam blocked by the arm"] = int((~clear).sum())
         keep[idx[~clear]] = False
     if options.collision and keep.any():
-        try:
-            from robots.plant import build_plant  # noqa: PLC0415
-            plant = build_plant(robot)
-        except ImportError:
-            plant = None
-            counts["collision check"] = "skipped: robots.plant not available"
-        if plant is not None:
-            idx = np.nonzero(keep)[0]
-            hit = np.array([plant.in_collision(qi) for qi in q[idx]], dtype=bool)
-            counts["in collision with the cell"] = int(hit.sum())
-            keep[idx[hit]] = False
+        idx = np.nonzero(keep)[0]
+        keep[idx[cell_collisions(robot, q[idx], counts)]] = False
     counts["feasible"] = int(keep.sum())
     return q[keep], p[keep], counts, tracker, reflector
 

@@ -185,16 +185,9 @@ def view_poses(robot: Robot, T_flange_cam: np.ndarray, camera, boards, n: int, o
     counts[f"fewer than {options.min_tags} whole tags in view"] = int((~seen).sum())
     q, which, T_cam, n_tags = q[seen], which[seen], T_cam[seen], n_tags[seen]
     if options.collision and len(q):
-        try:
-            from robots.plant import build_plant  # noqa: PLC0415
-            plant = build_plant(robot)
-        except ImportError:
-            plant = None
-            counts["collision check"] = "skipped: robots.plant not available"
-        if plant is not None:
-            hit = np.array([plant.in_collision(qi) for qi in q], dtype=bool)
-            counts["in collision with the cell"] = int(hit.sum())
-            q, which, T_cam, n_tags = q[~hit], which[~hit], T_cam[~hit], n_tags[~hit]
+        from compensation.calibration.pose_planning import cell_collisions  # noqa: PLC0415
+        hit = cell_collisions(robot, q, counts)
+        q, which, T_cam, n_tags = q[~hit], which[~hit], T_cam[~hit], n_tags[~hit]
     aim_dist = np.array([np.linalg.norm(T[:3, 3] - board_centre(boards[j])[:3, 3]) for T, j in zip(T_cam, which)])
     counts["feasible"] = int(len(q))
     return q, which, n_tags, aim_dist, counts
