@@ -131,6 +131,11 @@ def _dump_yaml(path: Path, header: str, data: dict) -> None:
     atomic_write_text(path, header + yaml.dump(data, Dumper=_Flow, sort_keys=False, width=200))
 
 
+def write_sensor_yaml(path: Path, header: str, data: dict) -> None:
+    """A sensor.yaml (flow-style lists, keys in order), atomically."""
+    _dump_yaml(Path(path), header, data)
+
+
 def camera_sensor_yaml(camera: CameraModel, T_imu_cam: np.ndarray, extras: dict | None = None) -> dict:
     dist = [camera.k1, camera.k2, camera.p1, camera.p2] + ([camera.k3] if camera.k3 != 0.0 else [])
     out = {
@@ -182,14 +187,16 @@ def _check_stamps(stamps: np.ndarray, what: str) -> np.ndarray:
     return stamps
 
 
-def write_images(data_dir: Path, stamps_ns: np.ndarray, images: Iterable[np.ndarray],
+def write_images(data_dir: Path, stamps_ns: np.ndarray | None, images: Iterable[np.ndarray],
                  workers: int = 2, progress=None) -> list[str]:
     """Stream images to data_dir/<stamp>.png as they come (bounded memory: at most
-    2 x workers frames in flight, encoded on worker threads). Returns the file names."""
+    2 x workers frames in flight, encoded on worker threads). Returns the file names.
+    stamps_ns None: as many images as come, named 0.png, 1.png, ... (stamps not known yet)."""
     data_dir.mkdir(parents=True, exist_ok=True)
     for old in data_dir.glob("*.png"):
         old.unlink()
-    names = [f"{int(s)}.png" for s in stamps_ns]
+    running = stamps_ns is None
+    names = [] if running else [f"{int(s)}.png" for s in stamps_ns]
     pending: deque = deque()
 
     def _write(path: Path, img: np.ndarray) -> None:
@@ -199,6 +206,8 @@ def write_images(data_dir: Path, stamps_ns: np.ndarray, images: Iterable[np.ndar
     n = 0
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         for img in images:
+            if running:
+                names.append(f"{n}.png")
             if n >= len(names):
                 raise ValueError(f"write_euroc: more images than camera stamps ({len(names)})")
             img = np.asarray(img)
@@ -215,6 +224,19 @@ def write_images(data_dir: Path, stamps_ns: np.ndarray, images: Iterable[np.ndar
     if n != len(names):
         raise ValueError(f"write_euroc: {n} images for {len(names)} camera stamps")
     return names
+
+
+def write_imu_csv(path: Path, stamps_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> None:
+    """imu0/data.csv (stamps in ns, gyro rad/s, specific force m/s^2), atomically."""
+    data = {TIMESTAMP: _check_stamps(stamps_ns, "imu")}
+    for k, (name, unit) in enumerate(IMU_COLUMNS):
+        data[f"{name} [{unit}]"] = np.asarray(gyro if k < 3 else accel, dtype=float)[:, k % 3]
+    atomic_write_csv(pd.DataFrame(data), Path(path), float_format="%.12g")
+
+
+def write_camera_csv(path: Path, stamps_ns: np.ndarray, names: list[str]) -> None:
+    """cam0/data.csv (the image index: stamps in ns, file names under cam0/data/), atomically."""
+    atomic_write_csv(pd.DataFrame({TIMESTAMP: _check_stamps(stamps_ns, "camera"), "filename": names}), Path(path))
 
 
 def write_euroc(out_dir: str | Path, camera: CameraModel, cam_stamps_ns: np.ndarray, images: Iterable[np.ndarray],
@@ -240,10 +262,7 @@ def write_euroc(out_dir: str | Path, camera: CameraModel, cam_stamps_ns: np.ndar
     T_imu_cam = np.eye(4) if T_imu_cam is None else np.asarray(T_imu_cam, dtype=float)
 
     # imu0
-    data = {TIMESTAMP: imu_stamps}
-    for k, (name, unit) in enumerate(IMU_COLUMNS):
-        data[f"{name} [{unit}]"] = (imu.gyro if k < 3 else imu.accel)[:, k % 3]
-    atomic_write_csv(pd.DataFrame(data), out / "imu0" / "data.csv", float_format="%.12g")
+    write_imu_csv(out / "imu0" / "data.csv", imu_stamps, imu.gyro, imu.accel)
     _dump_yaml(out / "imu0" / "sensor.yaml", "# IMU of the reference cell (EuRoC / Kalibr fields)\n",
                imu_sensor_yaml(imu_model, imu_extras))
     # joints
@@ -273,7 +292,7 @@ def write_euroc(out_dir: str | Path, camera: CameraModel, cam_stamps_ns: np.ndar
     _dump_yaml(out / "cam0" / "sensor.yaml", "# Camera of the reference cell (EuRoC fields plus extras)\n",
                camera_sensor_yaml(camera, T_imu_cam, extras))
     names = write_images(out / "cam0" / "data", cam_stamps, images, workers, progress)
-    atomic_write_csv(pd.DataFrame({TIMESTAMP: cam_stamps, "filename": names}), out / "cam0" / "data.csv")
+    write_camera_csv(out / "cam0" / "data.csv", cam_stamps, names)
     return out
 
 
