@@ -104,7 +104,8 @@ FLAG_BITS = {name: 1 << k for k, name in enumerate(FLAGS)}
 UNSUPPORTED = FLAG_BITS["not_supported"] | FLAG_BITS["out_of_order"] | FLAG_BITS["not_initialised"]
 
 FRAME_DIM = 15
-GLOBAL_DIM = 7            # [d_pbc (3), d_phi (3), d_td]
+GLOBAL_DIM = 9            # [d_pbc (3), d_phi (3), d_td, d_gravity (2: the board's tilt)]
+GRAV = slice(7, 9)        # the gravity direction's block among the globals
 # column permutation: this module's frame order [p, theta, v, ba, bg] from imu_residual's [p, v, theta, ba, bg]
 PERM = np.array([0, 1, 2, 6, 7, 8, 3, 4, 5, 9, 10, 11, 12, 13, 14])
 
@@ -123,6 +124,9 @@ class VioOptions:
                                              # robust scale of per-board PnP residuals; vision.corner_noise)
     estimate_extrinsic: bool = True
     estimate_time_offset: bool = True
+    estimate_gravity: bool = True            # the gravity direction in the boards' frame (their tilt, 2 DoF),
+                                             # initialised from the accelerometer (False: the boards are level)
+    gravity_sigma_deg: float = 5.0           # prior on the tilt about that initial direction
     keyframes: str = "all"                   # all | motion
     keyframe_translation_m: float = 0.002    # motion policy: a keyframe moved this far ...
     keyframe_rotation_deg: float = 0.5       # ... or turned this much from the previous one
@@ -130,7 +134,8 @@ class VioOptions:
     T_imu_cam: np.ndarray | None = None      # extrinsic prior mean (None: the log's sensor.yaml T_BS)
     extrinsic_sigma_m: float = 0.005         # extrinsic prior, per axis
     extrinsic_sigma_deg: float = 1.0
-    time_offset_s: float = 0.0               # time offset prior mean (t_imu = t_cam + td)
+    time_offset_s: float | None = None       # time offset prior mean (t_imu = t_cam + td; None: cam0/sensor.yaml's
+                                             # timeshift_cam_imu, Kalibr's field, else 0)
     time_offset_sigma_s: float = 0.005       # prior: unsynchronised camera and IMU clocks are a few ms apart
     min_tags: int = 2                        # fewer known tags: few_tags
     min_init_tags: int = 4                   # known tags for PnP initialisation / re-seeding
@@ -155,6 +160,9 @@ class VioOptions:
     td_rechunk_s: float = 2e-4               # re-time the coming frames when td moved this much
     landmark_min_views: int = 5              # unknown tags: views before triangulation
     landmark_min_parallax_deg: float = 3.0   # ... and the ray angle they must span
+    inflate_covariance: bool = True          # scale the reported covariances by the residuals' variance factor
+                                             # and time correlation (estimation.correlation); False: the plain
+                                             # inverse information (white noise of the stated sizes)
     output: str = "smoothed"                 # smoothed (state as it leaves the window) | newest
     reanchor: bool = True                    # smoothed: body poses = camera poses x the final extrinsic
     frontend: FrontendOptions = field(default_factory=FrontendOptions)
@@ -208,6 +216,13 @@ class VioResult:
     landmarks: dict
     summary: dict
     options: VioOptions
+    gravity_world: np.ndarray | None = None    # unit gravity direction in the world (boards') frame
+    gravity_cov: np.ndarray | None = None      # its 3 x 3 covariance (rank 2; zeros when held level)
+
+    @property
+    def board_tilt_deg(self) -> float:
+        """The angle between the boards' -z and gravity."""
+        return float(np.rad2deg(np.arccos(np.clip(-self.gravity_world[2], -1.0, 1.0))))
 
     @property
     def flags(self) -> list[str]:
@@ -503,7 +518,10 @@ class _Window:
 
     def __init__(self, options: VioOptions, gravity: np.ndarray):
         self.o = options
-        self.gravity = gravity
+        # gravity in the boards' (world) frame: R_g (0, 0, -g); R_g <- R_g Exp([a, b, 0]) tilts it
+        # (a rotation about the level z leaves it as it is: 2 degrees of freedom)
+        self.g_level = np.array([0.0, 0.0, -float(np.linalg.norm(gravity))])
+        self.R_g = np.eye(3)
         self.frames: list[_Frame] = []
         cap = options.window + 3
         self.x = _Rows(cap, p=(3,), R=(3, 3), v=(3,), ba=(3,), bg=(3,))
@@ -514,7 +532,7 @@ class _Window:
         # IMU quadratic of each factor (k, k + 1) at its linearisation point
         self.factors: list[_ImuFactor] = []
         self.imu = _Rows(cap, valid=(), pi0=(3,), Ri0=(3, 3), vi0=(3,), bai0=(3,), bgi0=(3,), pj0=(3,), Rj0=(3, 3),
-                         vj0=(3,), baj0=(3,), bgj0=(3,), H=(30, 30), g=(30,), c=())
+                         vj0=(3,), baj0=(3,), bgj0=(3,), Rg0=(3, 3), H=(32, 32), g=(32,), c=())
         self.p_bc = np.zeros(3)
         self.R_bc = np.eye(3)
         self.td = 0.0
@@ -533,6 +551,22 @@ class _Window:
         self.fixed = np.zeros(GLOBAL_DIM, bool)
         self.fixed[:6] = not options.estimate_extrinsic
         self.fixed[6] = not options.estimate_time_offset
+        self.fixed[GRAV] = not options.estimate_gravity
+
+    @property
+    def gravity(self) -> np.ndarray:
+        return self.R_g @ self.g_level
+
+    def set_gravity(self, g_world: np.ndarray):
+        """R_g from a gravity direction in the boards' frame (the smallest rotation from level)."""
+        u = np.asarray(g_world, float) / np.linalg.norm(g_world)
+        axis = np.cross([0.0, 0.0, -1.0], u)
+        s_, c = np.linalg.norm(axis), -u[2]
+        self.R_g = np.eye(3) if s_ < 1e-12 else so3_exp(axis / s_ * np.arctan2(s_, c))
+
+    def gravity_jacobian(self) -> np.ndarray:
+        """d gravity / d [a, b] (3, 2) at the current tilt."""
+        return -(self.R_g @ skew(self.g_level))[:, :2]
 
     # --- layout ---------------------------------------------------------------------
     @property
@@ -570,6 +604,8 @@ class _Window:
             return self.g0, 6
         if key == "td":
             return self.g0 + 6, 1
+        if key == "grav":
+            return self.g0 + GRAV.start, 2
         kind, ident = key
         if kind == "f":
             return FRAME_DIM * self.slot_of(ident), FRAME_DIM
@@ -580,6 +616,8 @@ class _Window:
             return (self.p_bc.copy(), self.R_bc.copy())
         if key == "td":
             return self.td
+        if key == "grav":
+            return self.R_g.copy()
         kind, ident = key
         if kind == "f":
             s = self.slot_of(ident)
@@ -593,6 +631,8 @@ class _Window:
             return np.concatenate([x[0] - x0[0], _log_any(x0[1].T @ x[1])])
         if key == "td":
             return np.array([x - x0])
+        if key == "grav":
+            return _log_any(x0.T @ x)[:2]
         if key[0] == "f":
             return np.concatenate([x[0] - x0[0], _log_any(x0[1].T @ x[1]), x[2] - x0[2], x[3] - x0[3], x[4] - x0[4]])
         return x - x0
@@ -676,6 +716,16 @@ class _Window:
         return camera_residual(np.broadcast_to(x.p[s], (n, 3)), np.broadcast_to(x.R[s], (n, 3, 3)), self.p_bc,
                                self.R_bc, self.td, f.kP, f.kz, f.kvel, np.full(n, f.td_ref), f.kS)
 
+    def imu_residuals(self, fi: np.ndarray) -> np.ndarray:
+        """Whitened residuals (m, 15) of the IMU factors fi (frame fi to fi + 1) at the current state."""
+        x = self.x
+        pre = _stack_pre([self.factors[k].pre for k in fi])
+        L = np.stack([self.factors[k].sqrt_info for k in fi])
+        i, j = fi, fi + 1
+        r, _, _ = whitened(pre, ImuState(x.p[i], x.v[i], x.R[i], x.ba[i], x.bg[i]),
+                           ImuState(x.p[j], x.v[j], x.R[j], x.ba[j], x.bg[j]), self.gravity, L)
+        return r
+
     # --- linearisation --------------------------------------------------------------
     def camera_poses(self, slots) -> tuple[np.ndarray, np.ndarray]:
         """(p_wc (m, 3), R_wc (m, 3, 3)) of window frames under the current extrinsic."""
@@ -741,7 +791,8 @@ class _Window:
                       | (_rot_angle(q.Ri0[fi], x.R[i]) > 5 * r)                          # common rotation
                       | (np.linalg.norm((x.p[j] - x.p[i]) - (q.pj0[fi] - q.pi0[fi]), axis=1) > m)
                       | (np.linalg.norm(x.v[i] - q.vi0[fi], axis=1) > 100 * m)
-                      | (np.linalg.norm(x.bg[i] - q.bgi0[fi], axis=1) > 5 * r))
+                      | (np.linalg.norm(x.bg[i] - q.bgi0[fi], axis=1) > 5 * r)
+                      | (_rot_angle(q.Rg0[fi], np.broadcast_to(self.R_g, (len(fi), 3, 3))) > 5 * r))  # tilt
         return fi[stale]
 
     def exact_quadratic(self) -> bool:
@@ -797,13 +848,18 @@ class _Window:
         xi = ImuState(x.p[i], x.v[i], x.R[i], x.ba[i], x.bg[i])
         xj = ImuState(x.p[j], x.v[j], x.R[j], x.ba[j], x.bg[j])
         r, Ji, Jj = whitened(pre, xi, xj, self.gravity, L)
-        J = np.concatenate([Ji[..., PERM], Jj[..., PERM]], axis=2)        # (m, 15, 30)
+        # gravity enters r_p as -1/2 R_i^T g dt^2 and r_v as -R_i^T g dt (imu_residual)
+        dt = np.asarray(pre.dt, float)[:, None, None]
+        RiT_G = np.swapaxes(x.R[i], 1, 2) @ self.gravity_jacobian()
+        Jg = L[:, :, 0:3] @ (-0.5 * dt ** 2 * RiT_G) + L[:, :, 3:6] @ (-dt * RiT_G)       # (m, 15, 2)
+        J = np.concatenate([Ji[..., PERM], Jj[..., PERM], Jg], axis=2)        # (m, 15, 32)
         JT = np.swapaxes(J, 1, 2)
         q.H[todo] = JT @ J
         q.g[todo] = np.einsum("nij,nj->ni", JT, r)
         q.c[todo] = np.sum(r * r, axis=1)
         q.pi0[todo], q.Ri0[todo], q.vi0[todo], q.bai0[todo], q.bgi0[todo] = x.p[i], x.R[i], x.v[i], x.ba[i], x.bg[i]
         q.pj0[todo], q.Rj0[todo], q.vj0[todo], q.baj0[todo], q.bgj0[todo] = x.p[j], x.R[j], x.v[j], x.ba[j], x.bg[j]
+        q.Rg0[todo] = self.R_g
         q.valid[todo] = True
 
     def _visual_terms(self, sv: np.ndarray):
@@ -821,13 +877,15 @@ class _Window:
         return MT @ Hc @ M, np.einsum("nij,nj->ni", MT, vis.g[sv] + Hd), cost
 
     def _imu_terms(self, fi: np.ndarray):
-        """(Hq (m, 30, 30), gq (m, 30), cost) of the IMU quadratics fi at the current state."""
+        """(Hq (m, 32, 32), gq (m, 32), cost) of the IMU quadratics fi at the current state, over
+        [frame i (15), frame i + 1 (15), the gravity tilt (2)]."""
         x, q = self.x, self.imu
         i, j = fi, fi + 1
         d = np.concatenate([x.p[i] - q.pi0[fi], so3_log_small(np.swapaxes(q.Ri0[fi], 1, 2) @ x.R[i]), x.v[i] - q.vi0[fi],
                             x.ba[i] - q.bai0[fi], x.bg[i] - q.bgi0[fi],
                             x.p[j] - q.pj0[fi], so3_log_small(np.swapaxes(q.Rj0[fi], 1, 2) @ x.R[j]), x.v[j] - q.vj0[fi],
-                            x.ba[j] - q.baj0[fi], x.bg[j] - q.bgj0[fi]], axis=1)
+                            x.ba[j] - q.baj0[fi], x.bg[j] - q.bgj0[fi],
+                            so3_log_small(np.swapaxes(q.Rg0[fi], 1, 2) @ self.R_g)[:, :2]], axis=1)
         Hq = q.H[fi]
         Hd = np.einsum("nij,nj->ni", Hq, d)
         cost = float(np.sum(q.c[fi]) + np.sum(d * (2.0 * q.g[fi] + Hd)))
@@ -900,11 +958,20 @@ class _Window:
             cost += c
             i, j = fi, fi + 1
             Hb[i, :, i, :] += Hq[:, :15, :15]
-            Hb[i, :, j, :] += Hq[:, :15, 15:]
-            Hb[j, :, i, :] += Hq[:, 15:, :15]
-            Hb[j, :, j, :] += Hq[:, 15:, 15:]
+            Hb[i, :, j, :] += Hq[:, :15, 15:30]
+            Hb[j, :, i, :] += Hq[:, 15:30, :15]
+            Hb[j, :, j, :] += Hq[:, 15:30, 15:30]
             np.add.at(gb, i, gq[:, :15])
-            np.add.at(gb, j, gq[:, 15:])
+            np.add.at(gb, j, gq[:, 15:30])
+            # the gravity tilt: its cross terms with the frames, its own block
+            gg = g0 + np.arange(GRAV.start, GRAV.stop)
+            cross = np.zeros((W, FRAME_DIM, 2))
+            np.add.at(cross, i, Hq[:, :15, 30:])
+            np.add.at(cross, j, Hq[:, 15:30, 30:])
+            H[:F, gg] += cross.reshape(F, 2)
+            H[gg, :F] += cross.reshape(F, 2).T
+            H[np.ix_(gg, gg)] += Hq[:, 30:, 30:].sum(axis=0)
+            g[gg] += gq[:, 30:].sum(axis=0)
         # prior
         if prior and self.prior.keys:
             idx, d = self.prior_offsets()
@@ -926,11 +993,11 @@ class _Window:
     def snapshot(self):
         x = self.x
         return (x.p.copy(), x.v.copy(), x.R.copy(), x.ba.copy(), x.bg.copy(), self.p_bc.copy(), self.R_bc.copy(),
-                self.td, self.L.copy())
+                self.td, self.L.copy(), self.R_g.copy())
 
     def restore(self, snap):
         x = self.x
-        x.p, x.v, x.R, x.ba, x.bg, self.p_bc, self.R_bc, self.td, self.L = snap
+        x.p, x.v, x.R, x.ba, x.bg, self.p_bc, self.R_bc, self.td, self.L, self.R_g = snap
         self._epoch += 1
 
     def retract(self, dx: np.ndarray):
@@ -945,6 +1012,7 @@ class _Window:
         self.p_bc = self.p_bc + gx[:3]
         self.R_bc = self.R_bc @ so3_exp(gx[3:6])
         self.td = self.td + float(gx[6])
+        self.R_g = self.R_g @ so3_exp(np.array([gx[7], gx[8], 0.0]))
         if self.lm_keys:
             self.L = self.L + dx[self.g0 + GLOBAL_DIM:].reshape(-1, 3)
         self._epoch += 1
@@ -1026,7 +1094,7 @@ class _Window:
         n = min(n, self.W - 1)
         marg_keys = [("f", f.index) for f in self.frames[:n]]
         keep_keys = [k for k in self.prior.keys if k not in marg_keys]
-        for k in ("ext", "td"):
+        for k in ("ext", "td", "grav"):
             if k not in keep_keys:
                 keep_keys.append(k)
         if ("f", self.frames[n].index) not in keep_keys:
@@ -1062,8 +1130,9 @@ class _Window:
                 g[idx] += gv[k]
         Hq, gq, c = self._imu_terms(fi)
         cost += c
+        gg = self.g0 + np.arange(GRAV.start, GRAV.stop)
         for k in fi:
-            idx = to_local[FRAME_DIM * k + np.arange(2 * FRAME_DIM)]
+            idx = to_local[np.concatenate([FRAME_DIM * k + np.arange(2 * FRAME_DIM), gg])]
             H[np.ix_(idx, idx)] += Hq[k]
             g[idx] += gq[k]
         if len(self._landmark_obs()["slot"]):
@@ -1110,6 +1179,7 @@ class _Init:
     sigma_bg: float
     static: bool
     td: float | None = None   # a moving start's aligned time offset
+    gravity: np.ndarray | None = None   # the gravity vector in the world (boards') frame from the accelerometer
 
 
 def _initialise(frames: list[_Frame], start: int, imu: _ImuStream, T_imu_cam: np.ndarray, options: VioOptions,
@@ -1134,10 +1204,15 @@ def _initialise(frames: list[_Frame], start: int, imu: _ImuStream, T_imu_cam: np
     g = float(np.linalg.norm(gravity))
     if static:
         bg = gy.mean(0)
+        sigma_bg = float(max(3 * model.gyro_noise_density / np.sqrt(T_span), 1e-4))
+        if options.estimate_gravity:   # at rest the specific force is -R^T g (+ the bias, told apart later)
+            g_w = -R0 @ ac.mean(0)
+            return _Init(start, p0, np.zeros(3), R0, np.zeros(3), bg, sigma_v=0.005, sigma_ba=model.accel_bias_sigma,
+                         sigma_bg=sigma_bg, static=True, gravity=g_w / np.linalg.norm(g_w) * g)
         ba = ac.mean(0) - R0.T @ (-gravity)
         return _Init(start, p0, np.zeros(3), R0, ba, bg, sigma_v=0.005,
                      sigma_ba=float(np.hypot(g * ext_rot_sigma, 3 * model.accel_noise_density / np.sqrt(T_span))),
-                     sigma_bg=float(max(3 * model.gyro_noise_density / np.sqrt(T_span), 1e-4)), static=True)
+                     sigma_bg=sigma_bg, static=True)
     # moving: align PnP with the IMU over the next frames
     stamps, Rs, ps = [], [], []
     for f in frames[start:start + 4 * options.init_frames]:
@@ -1153,15 +1228,20 @@ def _initialise(frames: list[_Frame], start: int, imu: _ImuStream, T_imu_cam: np
         Rs.append(Tb[:3, :3])
         ps.append(Tb[:3, 3])
     bg, v, td = np.zeros(3), np.zeros(3), float(options.time_offset_s)
+    g_w = None
     if len(stamps) >= 3:
         bg, td = _align_rotations(np.asarray(stamps), Rs, imu, td, options)
         tt = np.asarray(stamps) + td
-        tt = tt - tt[0]
-        V = np.stack([np.ones_like(tt), tt, 0.5 * tt ** 2], axis=1)
-        v = np.linalg.lstsq(V, np.asarray(ps), rcond=None)[0][1]
+        V = np.stack([np.ones_like(tt), tt - tt[0], 0.5 * (tt - tt[0]) ** 2], axis=1)
+        coef = np.linalg.lstsq(V, np.asarray(ps), rcond=None)[0]
+        v = coef[1]
+        if options.estimate_gravity:   # a_world = R f + g over the span: g = a - mean(R f)
+            f = np.stack([np.interp(tt, imu.t, imu.accel[:, i]) for i in range(3)], axis=1)
+            g_w = coef[2] - np.mean(np.einsum("nij,nj->ni", np.asarray(Rs), f), axis=0)
+            g_w = g_w / np.linalg.norm(g_w) * g
     return _Init(start, p0, v, R0, np.zeros(3), bg, sigma_v=0.05 if len(stamps) >= 3 else 0.5,
                  sigma_ba=model.accel_bias_sigma * 2 + g * ext_rot_sigma,
-                 sigma_bg=max(model.gyro_bias_sigma * 2, 1e-3), static=False, td=td)
+                 sigma_bg=max(model.gyro_bias_sigma * 2, 1e-3), static=False, td=td, gravity=g_w)
 
 
 def _align_rotations(stamps: np.ndarray, Rs: list, imu: _ImuStream, td: float, options: VioOptions):
@@ -1258,6 +1338,16 @@ class _Run:
             raise ValueError(f"run_vio: {len(detections)} detections for {n} camera frames")
         self.n = n
         self._detections = detections
+        self.time_offset_source = "option"
+        if o.time_offset_s is None:   # what the sensor files state (a Kalibr calibration), or nothing known
+            stated = (log.cam_extras or {}).get("timeshift_cam_imu")
+            try:
+                td0 = 0.0 if stated is None else float(stated)
+            except (TypeError, ValueError):
+                raise ValueError(f"{log.root}/cam0/sensor.yaml: timeshift_cam_imu {stated!r} is not a number "
+                                 "(s)") from None
+            self.time_offset_source = "cam0/sensor.yaml timeshift_cam_imu" if stated is not None else "none (0)"
+            self.o = o = replace(o, time_offset_s=td0)
         self.corner_noise = None
         self.sigma_source = "option"
         if o.corner_sigma_px is None:   # from the data: a real camera is not our renderer
@@ -1293,6 +1383,8 @@ class _Run:
                           corners=np.zeros(n, int), sq_residual=0.0, n_residual=0, reseeded=0, norms=[])
         self.pending: dict[int, list] = {}
         self.landmarks: dict[int, dict] = {}
+        self.tracks: list = []      # (frame, corner keys, whitened residuals) of the emitted frames
+        self.imu_res: list = []     # (frames, whitened IMU residuals (m, 15)) of the factors from them
         self.win = _Window(o, self.gravity)
         self.win.p_bc, self.win.R_bc = self.T_ic0[:3, 3].copy(), self.T_ic0[:3, :3].copy()
         self.win.td = float(o.time_offset_s)
@@ -1340,7 +1432,15 @@ class _Run:
         Call = win.covariance(factor, idx)
         ext = np.arange(6 * m, 6 * m + 6)
         T_bc = make_transform(win.R_bc, win.p_bc)
-        r = [win.visual_residuals(sl) for sl in slots if win.frames[sl].n_known]   # at the emitted estimate
+        r = []
+        for sl in slots:   # at the emitted estimate; kept per corner for the time correlation
+            f = win.frames[sl]
+            if f.n_known:
+                r.append(win.visual_residuals(sl))
+                self.tracks.append((f.index, f.obs.keys()[f.obs.known], r[-1].astype(np.float32)))
+        fi = slots[slots < win.W - 1]
+        if len(fi):
+            self.imu_res.append((np.array([win.frames[k].index for k in fi]), win.imu_residuals(fi)))
         if r:
             r = np.concatenate(r)
             self.stats["sq_residual"] += float(np.sum(r * r))
@@ -1362,13 +1462,17 @@ class _Run:
             M = np.eye(6)
             M[3:, 3:] = x.R[slot]
             self.out_cov[i] = M @ C[:6, :6] @ M.T
-            # the camera pose's: d_p_wc = d_p - R [p_bc]x d_theta + R d_pbc, world rotation R_wc (R_bc^T d_theta + d_phi)
+            # the camera pose's: d_p_wc = d_p - R [p_bc]x d_theta + R d_pbc, world rotation R_wc (R_bc^T d_theta + d_phi),
+            # with the map the corners' information was built with (camera_map: first-estimate extrinsic), so that
+            # the body-extrinsic trade the data cannot tell (large when gravity is free: the body's roll and pitch
+            # are then known through the extrinsic only) cancels here as it does in the information
             R_wc = x.R[slot] @ win.R_bc
+            R_lin = R_wc @ win.R_bc_fej.T
             Jc = np.zeros((6, 12))
             Jc[:3, :3] = np.eye(3)
-            Jc[:3, 3:6] = -x.R[slot] @ skew(win.p_bc)
-            Jc[:3, 6:9] = x.R[slot]
-            Jc[3:, 3:6] = R_wc @ win.R_bc.T
+            Jc[:3, 3:6] = -R_lin @ skew(win.p_bc_fej)
+            Jc[:3, 6:9] = R_lin
+            Jc[3:, 3:6] = R_wc @ win.R_bc_fej.T
             Jc[3:, 9:12] = R_wc
             self.out_cov_cam[i] = Jc @ C @ Jc.T
             self.bits[i] |= f.flags
@@ -1476,16 +1580,19 @@ class _Run:
             f0.td_ref = init.td
         f0.prepare()
         f0.vision = f0.n_known > 0
+        if init.gravity is not None:
+            win.set_gravity(init.gravity)
         win.append(f0, init.p, init.v, init.R, init.ba, init.bg, None)
         sig = np.concatenate([np.full(3, o.extrinsic_sigma_m), np.full(3, np.deg2rad(o.extrinsic_sigma_deg))])
         H0 = np.zeros((GLOBAL_DIM + FRAME_DIM,) * 2)
         H0[np.arange(6), np.arange(6)] = 1.0 / sig ** 2
         H0[6, 6] = 1.0 / o.time_offset_sigma_s ** 2
+        H0[GRAV, GRAV] = np.eye(2) / np.deg2rad(o.gravity_sigma_deg) ** 2
         fs = np.concatenate([np.full(3, 1.0), np.full(3, 1.0), np.full(3, init.sigma_v),
                              np.full(3, init.sigma_ba), np.full(3, init.sigma_bg)])
         H0[GLOBAL_DIM + np.arange(15), GLOBAL_DIM + np.arange(15)] = 1.0 / fs ** 2
-        keys = ["ext", "td", ("f", f0.index)]
-        win.prior = MarginalPrior(keys, [6, 1, 15], H0, np.zeros(GLOBAL_DIM + FRAME_DIM), 0.0,
+        keys = ["ext", "td", "grav", ("f", f0.index)]
+        win.prior = MarginalPrior(keys, [6, 1, 2, 15], H0, np.zeros(GLOBAL_DIM + FRAME_DIM), 0.0,
                                   {k: win.value(k) for k in keys})
         win.set_fej()
         self.say(f"vio: initialised at frame {f0.index} (t = {f0.t:.3f} s, {'static' if init.static else 'moving'} "
@@ -1508,8 +1615,9 @@ class _Run:
         pre = fac.pre
         dt = float(pre.dt)
         Rn = x.R[s] @ pre.dR
-        vn = x.v[s] + self.gravity * dt + x.R[s] @ pre.dv
-        pn = x.p[s] + x.v[s] * dt + 0.5 * self.gravity * dt * dt + x.R[s] @ pre.dp
+        grav = win.gravity
+        vn = x.v[s] + grav * dt + x.R[s] @ pre.dv
+        pn = x.p[s] + x.v[s] * dt + 0.5 * grav * dt * dt + x.R[s] @ pre.dp
         # observations, with the image velocity predicted from the body's motion
         self.set_velocity(f, pn, Rn, vn, x.bg[s])
         f.prepare()
@@ -1716,6 +1824,11 @@ class _Run:
         bits[none & ((bits & (FLAG_BITS["out_of_order"] | FLAG_BITS["not_initialised"])) == 0)] |= \
             FLAG_BITS["not_supported"]
         C_glob = np.where(win.fixed[:, None] | win.fixed[None, :], 0.0, C_glob)
+        self.inflation = self._inflation()
+        if o.inflate_covariance:
+            C_glob = C_glob * self.inflation["factor"]
+            self.out_cov_cam *= self.inflation["frame_factor"]
+            self.out_cov *= self.inflation["frame_factor"]
         T_imu_cam = make_transform(win.R_bc, win.p_bc)
         if o.reanchor and o.output == "smoothed" and init is not None:
             self._reanchor(T_imu_cam, C_glob[:6, :6])
@@ -1727,7 +1840,17 @@ class _Run:
         finite = np.all(np.isfinite(C.reshape(self.n, -1)), axis=1)
         std = np.sqrt(np.clip(np.linalg.eigvalsh(np.where(finite[:, None, None], C, 0.0))[:, -1], 0, None))
         bits[est & (~finite | (std > o.max_position_std_m))] |= FLAG_BITS["not_supported"]
+        G = float(np.linalg.norm(win.g_level))
+        g_dir = win.gravity / G
+        Jg = win.gravity_jacobian() / G
+        g_cov = Jg @ C_glob[GRAV, GRAV] @ Jg.T
         summary = self._summary(accepted, backend, obs_seconds, T_imu_cam, C_glob)
+        summary["covariance_inflation"] = dict(self.inflation, applied=bool(o.inflate_covariance))
+        tilt_std = float(np.sqrt(max(np.linalg.eigvalsh(C_glob[GRAV, GRAV]).max(), 0.0)))
+        summary.update(gravity_estimated=bool(o.estimate_gravity), gravity_board=g_dir.tolist(),
+                       gravity_cov=g_cov.tolist(),
+                       board_tilt_deg=float(np.rad2deg(np.arccos(np.clip(-g_dir[2], -1.0, 1.0)))),
+                       board_tilt_std_deg=float(np.rad2deg(tilt_std)))
         self.say(f"vio: {summary['frames_estimated']}/{self.n} frames estimated, back end "
                  f"{summary['backend_real_time_factor']:.1f}x real time, reprojection rms "
                  f"{summary['reprojection_rms_px']:.3f} px")
@@ -1736,7 +1859,47 @@ class _Run:
                          gyro_bias=self.out_bg, accel_bias=self.out_ba, T_imu_cam=T_imu_cam,
                          T_imu_cam_cov=C_glob[:6, :6], time_offset_s=float(win.td),
                          time_offset_std_s=float(np.sqrt(max(C_glob[6, 6], 0.0))), flag_bits=bits.copy(),
-                         landmarks=self.landmarks, summary=summary, options=o)
+                         landmarks=self.landmarks, summary=summary, options=o, gravity_world=g_dir, gravity_cov=g_cov)
+
+    def _inflation(self) -> dict:
+        """How much less the run knows than its information matrix says (estimation.correlation):
+        the variance factors of the whitened corner and IMU residuals (1 when the stated noise
+        is right) and their integrated autocorrelation times, over consecutive frames per
+        corner and over consecutive IMU intervals (1 when the errors are white). The globals
+        (extrinsic, time offset, tilt), estimated from the whole run, are scaled by the larger
+        of the two sensors' products (a conservative choice: both sensors inform them); a
+        frame's pose, from the corners of the window's frames, by the corner variance factor
+        times min(tau, window)."""
+        from compensation.estimation.correlation import integrated_autocorrelation_time, variance_factor  # noqa: PLC0415
+        out = {"factor": 1.0, "visual_variance_factor": float("nan"), "visual_correlation_frames": 1.0,
+               "imu_variance_factor": float("nan"), "imu_correlation_intervals": 1.0,
+               "frame_factor": 1.0}
+        k = self.o.huber_threshold
+        if self.tracks:
+            frames = sorted({t[0] for t in self.tracks})
+            row = {f: i for i, f in enumerate(frames)}
+            keys = sorted({int(c) for t in self.tracks for c in t[1]})
+            col = {c: i for i, c in enumerate(keys)}
+            X = np.full((len(frames), len(keys), 2), np.nan)
+            for f, ks, r in self.tracks:
+                n = np.linalg.norm(r, axis=1, keepdims=True)
+                X[row[f], [col[int(c)] for c in ks]] = r * np.minimum(1.0, k / np.maximum(n, 1e-12))  # Huber-clipped
+            s2 = variance_factor(X[np.isfinite(X)])
+            tau = integrated_autocorrelation_time(X)
+            # a frame's smoothed pose averages the window's frames (tied by the IMU): min(tau, window)
+            # times fewer independent corners than the information counts
+            out.update(visual_variance_factor=s2, visual_correlation_frames=tau,
+                       frame_factor=max(1.0, s2) * min(tau, float(self.o.window)))
+            out["factor"] = max(out["factor"], max(1.0, s2) * tau)
+        if self.imu_res:
+            fr = np.concatenate([a for a, _ in self.imu_res])
+            R = np.concatenate([b for _, b in self.imu_res])[np.argsort(np.concatenate([a for a, _ in self.imu_res]))]
+            R = R[:, :9]   # the preintegrated [p, v, theta] (the bias walks are states' differences)
+            s2 = variance_factor(R)
+            tau = integrated_autocorrelation_time(R[:, None, :])
+            out.update(imu_variance_factor=s2, imu_correlation_intervals=tau, imu_factors=int(len(fr)))
+            out["factor"] = max(out["factor"], max(1.0, s2) * tau)
+        return out
 
     def _reanchor(self, T_imu_cam: np.ndarray, C_ext: np.ndarray):
         """Body poses from the camera poses (what the tags pin) and the final extrinsic.
@@ -1814,6 +1977,8 @@ class _Run:
             "time_offset_s": float(self.win.td),
             "time_offset_std_s": float(std[6]),
             "time_offset_estimated": bool(o.estimate_time_offset),
+            "time_offset_prior_s": float(o.time_offset_s),
+            "time_offset_prior_source": self.time_offset_source,
             "landmarks": int(len(self.landmarks)),
             "reseeded_frames": int(stats["reseeded"]),
         }
