@@ -115,8 +115,8 @@ def test_reported_covariance_covers_the_errors_on_seeded_logs(logs):
     """NEES of the extrinsic translation and rotation (3-vectors) against the cell's truth,
     on four seeded logs, with the covariance scaled by the residuals' variance factor and
     time correlation. Measured (benchmarks/vio_consistency.py, seeds 1-6): NEES of the
-    translation 0.55-2.5 with the scaling, 0.9-24 with the plain inverse information (the
-    corners of a still camera repeat their errors frame after frame: tau 4-8 frames here)."""
+    translation 0.55-2.5 with the scaling, 1.5-9.2 with the plain inverse information (the
+    corners of a still camera repeat their errors frame after frame: tau 3-8 frames here)."""
     plain_p, scaled_p, scaled_r = [], [], []
     for seed, log, det in logs:
         res = run_vio(log, VioOptions(T_imu_cam=_start(log, seed)), detections=det)

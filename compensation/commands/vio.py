@@ -18,7 +18,10 @@ import numpy as np
 @click.option("--window", type=click.IntRange(min=3), default=8, show_default=True,
               help="Frames in the sliding window.")
 @click.option("--no-extrinsic", is_flag=True, help="Hold the camera-IMU extrinsic at cam0/sensor.yaml's T_BS.")
-@click.option("--no-time-offset", is_flag=True, help="Hold the camera-IMU time offset at 0.")
+@click.option("--no-time-offset", is_flag=True,
+              help="Hold the camera-IMU time offset at cam0/sensor.yaml's timeshift_cam_imu (0 when not stated).")
+@click.option("--level-boards", is_flag=True,
+              help="Hold gravity along the boards' -z (boards levelled by hand); default: their tilt is estimated.")
 @click.option("--keyframes", type=click.Choice(["all", "motion"]), default="all", show_default=True,
               help="all: every frame stays a window state; motion: frames that barely moved are dropped "
                    "VINS-Mono style.")
@@ -29,8 +32,8 @@ import numpy as np
 @click.option("--no-cache", is_flag=True, help="Detect again even when DIR/detections.npz holds this log's tags.")
 @click.option("--corner-sigma-px", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="PX",
               help="Corner noise per axis, px (default: estimated from the log's per-board PnP residuals).")
-def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, output, workers, no_cache,
-            corner_sigma_px):
+def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, level_boards, keyframes, output, workers,
+            no_cache, corner_sigma_px):
     """Visual-inertial estimation of the tool pose (the seed paper's sliding-window estimator,
     after VINS-Mono): AprilTag corners of the log's boards and the IMU, fused with the
     camera-IMU extrinsic and time offset estimated online.
@@ -47,8 +50,9 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
                            imu_gap, imu_saturated, dropped_frame, out_of_order, reseeded,
                            not_supported, not_initialised), in poses.tum or not
       summary.json         tracking quality (tags per frame, reprojection rms, frames without tags),
-                           extrinsic and time offset with their std, back-end speed, and with ground
-                           truth in the log: ATE / RPE against it
+                           extrinsic, time offset and the boards' tilt with their std (scaled by the
+                           residuals' variance factor and time correlation: covariance_inflation),
+                           back-end speed, and with ground truth in the log: ATE / RPE against it
       detections.npz       the tag detections (a re-run skips detection)
 
     \b
@@ -81,6 +85,7 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
         (out / CACHE_NAME).unlink()
     detections, det = detect_log(log, FrontendOptions(workers=workers), cache_dir=out, progress=click.echo)
     options = VioOptions(window=window, estimate_extrinsic=not no_extrinsic, estimate_time_offset=not no_time_offset,
+                         estimate_gravity=not level_boards,
                          keyframes=keyframes, output=output, frames_per_solve=min(5, window - 1),
                          corner_sigma_px=corner_sigma_px)
     res = run_vio(log, options, progress=click.echo, detections=detections)
@@ -122,6 +127,14 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, keyframes, o
     click.echo(f"vio: extrinsic t = {np.round(res.T_imu_cam[:3, 3] * 1e3, 3).tolist()} mm "
                f"(std {np.round(p_std * 1e3, 3).tolist()} mm, rotation std {np.round(np.rad2deg(r_std), 4).tolist()} "
                f"deg); time offset {res.time_offset_s * 1e3:.3f} +- {res.time_offset_std_s * 1e3:.3f} ms")
+    if s["gravity_estimated"]:
+        click.echo(f"vio: boards tilted {s['board_tilt_deg']:.3f} +- {s['board_tilt_std_deg']:.3f} deg from level "
+                   f"(gravity in their frame {np.round(s['gravity_board'], 5).tolist()})")
+    ci = s["covariance_inflation"]
+    if ci["applied"]:
+        click.echo(f"vio: covariances scaled by what the residuals show: x{ci['factor']:.2f} for the extrinsic, time "
+                   f"offset and tilt, x{ci['frame_factor']:.2f} for the poses (corner variance factor "
+                   f"{ci['visual_variance_factor']:.2f}, correlated over {ci['visual_correlation_frames']:.1f} frames)")
     click.echo(f"vio: back end {s['backend_ms_per_frame']:.2f} ms a frame ({s['backend_real_time_factor']:.1f}x real "
                f"time); detection {det.get('seconds', 0.0):.1f} s")
     if gtm is not None:

@@ -2,13 +2,16 @@
 
 State (the paper's equation 1): per window frame k, x_k = (p, v, R, b_a, b_g) of the IMU
 (body) in the world frame; the camera-IMU extrinsic T_imu_cam = (p_bc, R_bc); the time
-offset td (t_imu = t_cam + td, Kalibr's timeshift_cam_imu); the 3-D corners of tags that
-are not on a known board (landmarks, world frame). Cost (equation 2):
+offset td (t_imu = t_cam + td, Kalibr's timeshift_cam_imu); the direction of gravity in
+the world (the boards') frame, g = R_g (0, 0, -g) with R_g <- R_g Exp([a, b, 0]) (the
+boards' tilt, 2 DoF: a board need not be levelled; ``estimate_gravity``); the 3-D corners
+of tags that are not on a known board (landmarks, world frame). Cost (equation 2):
 
     || prior ||^2 + sum_k || r_B(x_k, x_k+1) ||^2_P + sum_obs rho( || r_C(x_j, T_imu_cam, td, P) ||^2 )
 
 - prior: marginalisation of the states that left the window (``marginalization``), and
-  the initial priors (extrinsic and time offset from sensor.yaml / options, first state);
+  the initial priors (extrinsic from sensor.yaml's T_BS, time offset from its
+  timeshift_cam_imu or the options, the tilt about its accelerometer start, first state);
 - r_B: IMU preintegration between consecutive window frames (``preintegration``,
   ``imu_residual.whitened``), re-integrated when a bias moves far from its linearisation;
 - r_C: reprojection of every tag corner (``camera_residual``), Huber-robust, whitened by
@@ -44,6 +47,12 @@ Image velocity for td: predicted from the body's velocity and gyro rate
 corner in consecutive frames, which is correlated with the corner's own noise and pulls
 td towards half a frame period (measured: td drifting by 5 ms a frame at rest).
 
+Gravity: the IMU factors' residual is linear in g (r_p: -1/2 R_i^T g dt^2, r_v: -R_i^T g dt),
+so each IMU quadratic spans its two frames and the 2 tilt coordinates. At a static start
+the tilt comes from the mean specific force (g = -R f) and the accelerometer bias starts at
+zero with its turn-on sigma (the two are told apart as the body turns); a moving start
+takes g = a - mean(R f) from the PnP positions' quadratic fit.
+
 Initialisation (no hand-given pose): the first frame that sees enough tags of a known
 board gives the camera pose by PnP (vision.pnp.solve_pnp, SQPnP then iterative refinement, on the
 known world corners) and, through the extrinsic prior, the body pose in the board (world)
@@ -52,6 +61,18 @@ gyro, accelerometer bias = mean specific force minus gravity in the body frame, 
 Moving start: visual-inertial alignment over the next frames: gyro bias by least squares
 between the PnP rotations and the preintegrated ones, velocity from a quadratic fit of
 the PnP positions, accelerometer bias zero with its turn-on sigma.
+
+Covariance: the window's inverse information assumes white errors of the stated sizes.
+With ``inflate_covariance`` (default) it is scaled by what the residuals show
+(``_Run._inflation``, ``estimation.correlation``): the globals (extrinsic, td, tilt) by the
+larger of the corner and IMU products variance factor x integrated autocorrelation time
+(consecutive frames per corner, consecutive IMU intervals), a frame's pose by the corner
+variance factor x min(tau, window). Measured on seeded cell logs
+(benchmarks/vio_consistency.py): the corners of a still camera repeat their errors, tau 3-8
+frames; the extrinsic translation's NEES is 0.55-2.5 with the scaling, 1.5-9.2 without
+(0.9-24 before the tilt was estimated), all 6 logs under the 3-dof 99 % bound, mean 1.0: on
+the safe side, the IMU's part of the information is scaled as if it were the corners'.
+The summary's ``covariance_inflation`` holds the figures.
 
 Output: one entry per camera frame (in the log's order): the smoothed estimate (the state
 as it leaves the window, ``output="smoothed"``) or the newest-state estimate
