@@ -219,3 +219,35 @@ def test_topic_choice_and_bad_input(tmp_path, log, capsys):
     (tmp_path / "wrong.yaml").write_text(yaml.safe_dump(wrong))
     with pytest.raises(BagError, match="320 x 240 but the images on /cam0/image_raw/compressed"):
         import_bag(bag, tmp_path / "bad", image_topic="/cam0/image_raw/compressed", camera_yaml=tmp_path / "wrong.yaml")
+
+
+def test_image_encodings_to_grey():
+    """Image messages (rosbags' own classes) of each supported encoding come out as the grey
+    image OpenCV makes of the same pixels."""
+    from compensation.io.bag import image_to_grey
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    Image, Compressed = ts.types["sensor_msgs/msg/Image"], ts.types["sensor_msgs/msg/CompressedImage"]
+    rng = np.random.default_rng(3)
+    bgr = rng.integers(0, 256, (12, 16, 3), dtype=np.uint8)
+    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    hdr = _header(ts, 5)
+
+    def msg(enc, arr, big=0):
+        h, w = arr.shape[:2]
+        flat = np.ascontiguousarray(arr).view(np.uint8).reshape(h, -1)
+        return Image(header=hdr, height=h, width=w, encoding=enc, is_bigendian=big, step=flat.shape[1],
+                     data=flat.reshape(-1))
+    assert np.array_equal(image_to_grey(msg("bgr8", bgr), "x"), grey)
+    assert np.array_equal(image_to_grey(msg("rgb8", bgr[..., ::-1]), "x"), grey)
+    assert np.array_equal(image_to_grey(msg("bgra8", cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA)), "x"), grey)
+    assert np.array_equal(image_to_grey(msg("mono16", grey.astype("<u2") * 256 + 7), "x"), grey)
+    assert np.array_equal(image_to_grey(msg("mono16", (grey.astype(">u2") * 256 + 7).astype(">u2"), big=1), "x"), grey)
+    bayer = rng.integers(0, 256, (12, 16), dtype=np.uint8)
+    assert np.array_equal(image_to_grey(msg("bayer_rggb8", bayer), "x"), cv2.cvtColor(bayer, cv2.COLOR_BayerRG2GRAY))
+    ok, jpg = cv2.imencode(".png", bgr)
+    assert np.array_equal(image_to_grey(Compressed(header=hdr, format="bgr8; png compressed", data=jpg.reshape(-1)),
+                                        "x"), grey)
+    with pytest.raises(BagError, match="x: image encoding 32FC1 is not supported"):
+        image_to_grey(msg("32FC1", np.zeros((4, 4), np.float32)), "x")
+    with pytest.raises(BagError, match="does not decode"):
+        image_to_grey(Compressed(header=hdr, format="jpeg", data=np.zeros(10, np.uint8)), "x")

@@ -190,3 +190,43 @@ def test_time_offset_prior_comes_from_the_sensor_file(logs):
     bad = dataclasses.replace(log, cam_extras=dict(log.cam_extras, timeshift_cam_imu="soon"))
     with pytest.raises(ValueError, match="cam0/sensor.yaml: timeshift_cam_imu 'soon' is not a number"):
         run_vio(bad, VioOptions(), detections=det)
+
+
+def test_gravity_terms_match_finite_differences(rng):
+    """The tilt's Jacobians: d gravity / d [a, b] (R_g <- R_g Exp([a, b, 0])) and the IMU
+    residual's dependence on gravity that the window's quadratics use (r_p: -1/2 R_i^T g dt^2,
+    r_v: -R_i^T g dt), against central differences."""
+    from compensation.vio.estimator import _Window
+    from compensation.vio.imu_residual import ImuState, imu_residual
+    from compensation.vio.preintegration import ImuNoise, preintegrate_intervals
+    from robots.transforms import so3_exp
+    win = _Window(VioOptions(), np.array([0.0, 0.0, -9.81]))
+    win.set_gravity(np.array([0.3, -0.5, -9.7]))
+    assert np.allclose(win.gravity / 9.81, np.array([0.3, -0.5, -9.7]) / np.linalg.norm([0.3, -0.5, -9.7]))
+    J = win.gravity_jacobian()
+    h = 1e-6
+    R0 = win.R_g.copy()
+    for k in range(2):
+        e = np.zeros(3)
+        e[k] = h
+        win.R_g = R0 @ so3_exp(e)
+        gp = win.gravity
+        win.R_g = R0 @ so3_exp(-e)
+        gm = win.gravity
+        assert np.allclose((gp - gm) / (2 * h), J[:, k], atol=1e-6)
+    win.R_g = R0
+    # the residual's derivative in g
+    t = np.arange(0, 0.0501, 0.005)
+    pre = preintegrate_intervals(t, rng.normal(0, 0.3, (len(t), 3)), rng.normal(0, 1, (len(t), 3)) + [0, 0, 9.81],
+                                 np.array([0.0, 0.05]), np.zeros(3), np.zeros(3), ImuNoise(1e-4, 1e-3, 1e-5, 1e-4,
+                                                                                             sample_period=0.005))[0]
+    xi = ImuState(rng.normal(size=3), rng.normal(size=3), so3_exp(rng.normal(0, 0.5, 3)), np.zeros(3), np.zeros(3))
+    xj = ImuState(rng.normal(size=3), rng.normal(size=3), so3_exp(rng.normal(0, 0.5, 3)), np.zeros(3), np.zeros(3))
+    g = win.gravity
+    num = np.stack([(imu_residual(pre, xi, xj, g + e) - imu_residual(pre, xi, xj, g - e)) / (2 * h)
+                    for e in h * np.eye(3)], axis=1)
+    dt = float(pre.dt)
+    ana = np.zeros((15, 3))
+    ana[0:3] = -0.5 * dt ** 2 * xi.R.T
+    ana[3:6] = -dt * xi.R.T
+    assert np.allclose(num, ana, atol=1e-6)
