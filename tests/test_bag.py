@@ -251,3 +251,25 @@ def test_image_encodings_to_grey():
         image_to_grey(msg("32FC1", np.zeros((4, 4), np.float32)), "x")
     with pytest.raises(BagError, match="does not decode"):
         image_to_grey(Compressed(header=hdr, format="jpeg", data=np.zeros(10, np.uint8)), "x")
+
+
+def test_imported_bag_gives_the_same_vio_as_the_log(tmp_path, log):
+    """The whole path: the log into a ROS 1 bag, back with the log's own sensor files, and the
+    estimator on both: the same poses (the same bytes went in)."""
+    from compensation.vio.estimator import VioOptions, run_vio
+    from compensation.vision.frontend import FrontendOptions, detect_log
+    bag = _write_ros1(tmp_path / "log.bag", log)
+    import_bag(bag, tmp_path / "out", camera_yaml=log.root / "cam0" / "sensor.yaml",
+               imu_yaml=log.root / "imu0" / "sensor.yaml")
+    back = read_euroc(tmp_path / "out")
+    assert len(back.boards) == len(log.boards) and back.imu_extras["sample_delay_s"] == log.imu_extras["sample_delay_s"]
+    runs = []
+    for lg in (log, back):
+        det, _ = detect_log(lg, FrontendOptions(workers=1))
+        runs.append(run_vio(lg, VioOptions(), detections=det))
+    a, b = runs
+    assert a.supported.sum() > 0.9 * len(a.supported)
+    assert np.array_equal(a.supported, b.supported)
+    ok = a.supported
+    assert np.allclose(a.T_world_imu[ok], b.T_world_imu[ok], atol=1e-12)
+    assert np.allclose(a.T_imu_cam, b.T_imu_cam, atol=1e-12)
