@@ -24,7 +24,7 @@ import click
 @click.option("--stamps", type=click.Choice(["header", "bag"]), default="header", show_default=True,
               help="header: the messages' header stamps (the sensors' clocks); bag: the bag's receive times.")
 def command(bag, out_dir, image_topic, imu_topic, joints_topic, camera_info_topic, camera_yaml, imu_yaml, stamps):
-    """Convert a ROS 1 (.bag) or ROS 2 (folder with metadata.yaml, or .db3 / .mcap) bag into the
+    """Convert a ROS 1 (.bag file) or ROS 2 (its folder, with metadata.yaml) bag into the
     EuRoC layout that `compensate vio` and `fuse` read: cam0/data/*.png + cam0/data.csv (8-bit
     grey), imu0/data.csv, joints/data.csv, and the sensor.yaml files when their figures are
     known (a camera YAML or CameraInfo; an IMU YAML). A topic of each kind is found by its

@@ -197,6 +197,8 @@ class VioOptions:
             raise ValueError(f"VioOptions.output must be smoothed or newest, got {self.output!r}")
         if self.frames_per_solve < 1 or self.frames_per_solve >= self.window:
             raise ValueError("VioOptions.frames_per_solve must be between 1 and window - 1")
+        if not self.gravity_sigma_deg > 0:
+            raise ValueError("VioOptions.gravity_sigma_deg must be positive")
         if (self.corner_sigma_px is not None and not self.corner_sigma_px > 0) or self.max_iterations < 1:
             raise ValueError("VioOptions: corner_sigma_px must be positive and max_iterations >= 1")
 
