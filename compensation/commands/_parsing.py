@@ -55,3 +55,48 @@ def refuse(lines: list[str], total: int, what: str, force: bool) -> None:
         raise UserInputError(f"{len(lines)} of {total} {what} refused (first: {lines[0]}); nothing written "
                              "(--force writes them with status=refused)")
     click.echo(f"  --force: writing {len(lines)} refused {what} with status=refused", err=True)
+
+
+def camera_detections(images_dir: str, target, corners_path: str | None = None, camera=None,
+                      refine: str = "cornersubpix", progress=None):
+    """(image folder, per-image detections, source) for intrinsics and handeye: the
+    detections of another tool from corners.csv (``corners_path``, or DIR/corners.csv when
+    present), else the target detected in DIR's images (with ``camera`` for the edges
+    refiner). Stamps of the detections that are not an image of the folder are refused."""
+    from compensation.cli import UserInputError  # noqa: PLC0415
+    from compensation.io.camera_inputs import read_corners_csv, read_image_folder  # noqa: PLC0415
+    from compensation.vision.eye_in_hand import detect_images  # noqa: PLC0415
+    say = progress or (lambda _m: None)
+    folder = read_image_folder(images_dir, need_images=False)
+    path = corners_path or folder.corners_csv
+    if path is not None:
+        frames = read_corners_csv(path).frames(target)
+        stamps = set(int(s) for s in folder.stamps_ns)
+        extra = sorted(set(frames) - stamps)
+        if extra:
+            raise UserInputError(f"{path}: t_ns {extra[0]} is not the stamp of an image in {folder.root}")
+        say(f"detections: {sum(len(d) for d in frames.values())} tags or points in {len(frames)} images from {path}")
+        return folder, [frames.get(int(s), {}) for s in folder.stamps_ns], str(path)
+    if not folder.paths:
+        raise UserInputError(f"{folder.root}: no images and no corners.csv")
+    dets = []
+    for i in range(len(folder)):
+        dets += detect_images([folder.image(i)], target, camera, refine)
+        if (i + 1) % 10 == 0 or i + 1 == len(folder):
+            say(f"  detection: {i + 1}/{len(folder)} images")
+    return folder, dets, "images"
+
+
+def image_size(folder, option: str | None):
+    """(width, height) of the folder's first image, or of a 'W,H' option (detections only)."""
+    if option:
+        try:
+            w, h = (int(v) for v in option.split(","))
+        except ValueError:
+            raise click.BadParameter(f"'{option}' is not W,H in pixels", param_hint="--size") from None
+        return w, h
+    if not folder.paths:
+        from compensation.cli import UserInputError  # noqa: PLC0415
+        raise UserInputError(f"{folder.root}: no image to take the image size from: give --size W,H")
+    img = folder.image(0)
+    return img.shape[1], img.shape[0]

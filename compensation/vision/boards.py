@@ -15,14 +15,23 @@ rendered geometry is the true geometry, at every level of the renderer's texture
 
 Files carry their units: ``tag_size_mm``, ``xyz_mm``, ``rpy_deg`` (``_m`` and ``_rad``
 are accepted too).
+
+Printed calibration targets described the way Kalibr describes them (``target_from_dict``,
+a target YAML with ``target_type``: aprilgrid, checkerboard or charuco) are here too:
+``AprilGrid`` (Kalibr's grid: its own frame, 2-bit tag border and a gap that is any
+fraction of the tag), ``Checkerboard`` and the ChArUco board. Each target names its
+points in its own order (``target_order``): a tag corner ``corner`` 0-3 of a file of
+detections is the target's, the detector's (aruco's) is converted where files are read.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
+from robots.schema import Fields
 from robots.transforms import transform_to_xyz_rpy, xyz_rpy_to_transform
 
 FAMILY = "tag36h11"
@@ -127,6 +136,10 @@ class TagBoard:
         P = self.corners_world() if frame == "world" else self.corners_board()
         return {int(i): P[k] for k, i in enumerate(self.ids)}
 
+    border_bits = 1                  # the tags' black border, in cells (36h11 as OpenCV draws it)
+    # target corner c of a tag is the detector's (aruco's) corner TARGET_TO_DETECTOR[c]: the same here
+    target_to_detector = (0, 1, 2, 3)
+
     def opencv_board(self) -> cv2.aruco.GridBoard:
         """The same grid as an OpenCV GridBoard (same frame, corner order and ids)."""
         return cv2.aruco.GridBoard((self.cols, self.rows), self.tag_size, self.spacing,
@@ -216,6 +229,212 @@ class CharucoTarget:
         return cv2.copyMakeBorder(board_img, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
 
 
+class TargetError(ValueError):
+    """A target description that cannot be used: the message names the file and the field."""
+
+
+# Kalibr's AprilGrid, corner c of a tag in Kalibr's order (0 bottom-left, 1 bottom-right,
+# 2 top-right, 3 top-left, in the grid frame: x right, y up) is aruco's corner
+# _KALIBR_TO_ARUCO[c] of the detected tag (aruco: top-left, top-right, bottom-right,
+# bottom-left of the tag as its code is read). Found on the real images of
+# ../shared/data/yac-mocap by a homography per image: 1.1-1.6 px RMS for this mapping,
+# over 20 px for every other one (tests/test_real_images.py checks it).
+_KALIBR_TO_ARUCO = (1, 0, 3, 2)
+
+
+@dataclass
+class AprilGrid:
+    """Kalibr's AprilGrid: rows x cols tag36h11 tags with a 2-bit black border, tag k at
+    row k // cols, column k % cols counted from the bottom-left, the gap between tags
+    ``tag_spacing`` x ``tag_size`` (any fraction), so the pitch is tag_size (1 + tag_spacing).
+
+    Frame (Kalibr's): origin at the bottom-left outer corner of tag 0's black square, x to
+    the right along a row, y up the columns, z = x cross y out of the printed side (a camera
+    sees the grid from z > 0). ``corners_board`` gives each tag's corners in the detector's
+    (aruco) order, like TagBoard, so every estimator takes either; ``target_order`` are
+    Kalibr's (0 bottom-left, 1 bottom-right, 2 top-right, 3 top-left)."""
+
+    rows: int = 6
+    cols: int = 6
+    tag_size: float = 0.088          # m, side of the black square
+    tag_spacing: float = 0.3         # gap / tag size
+    border_bits: int = 2
+    first_id: int = 0
+    T_world_board: np.ndarray = field(default_factory=lambda: np.eye(4))
+    name: str = "aprilgrid"
+
+    target_to_detector = _KALIBR_TO_ARUCO
+
+    def __post_init__(self):
+        self.T_world_board = _pose(self.T_world_board)
+        if self.cols < 1 or self.rows < 1 or self.tag_size <= 0 or self.tag_spacing < 0:
+            raise ValueError(f"target {self.name}: needs rows, cols >= 1, a positive tag size and a spacing >= 0")
+        if self.border_bits < 1:
+            raise ValueError(f"target {self.name}: border_bits must be at least 1")
+        last = self.first_id + self.n_tags - 1
+        if self.first_id < 0 or last >= _n_tags_in_family():
+            raise ValueError(f"target {self.name}: tag ids {self.first_id}..{last} are outside "
+                             f"{FAMILY} (0..{_n_tags_in_family() - 1})")
+
+    @property
+    def n_tags(self) -> int:
+        return self.rows * self.cols
+
+    @property
+    def pitch(self) -> float:
+        return self.tag_size * (1.0 + self.tag_spacing)
+
+    @property
+    def ids(self) -> np.ndarray:
+        return np.arange(self.first_id, self.first_id + self.n_tags)
+
+    @property
+    def cells(self) -> int:
+        """Cells across a tag's black square: 6 data bits plus the border on both sides."""
+        return 6 + 2 * self.border_bits
+
+    def target_corners_board(self) -> np.ndarray:
+        """(n_tags, 4, 3) tag corners in Kalibr's order (bottom-left, bottom-right, top-right, top-left)."""
+        r, c = np.divmod(np.arange(self.n_tags), self.cols)
+        x0, y0 = c * self.pitch, r * self.pitch
+        s = self.tag_size
+        out = np.zeros((self.n_tags, 4, 3))
+        out[..., 0] = x0[:, None] + np.array([0.0, s, s, 0.0])
+        out[..., 1] = y0[:, None] + np.array([0.0, 0.0, s, s])
+        return out
+
+    def corners_board(self) -> np.ndarray:
+        """(n_tags, 4, 3) tag corners in the detector's (aruco) order, ids row by row."""
+        out = np.empty((self.n_tags, 4, 3))
+        out[:, list(self.target_to_detector)] = self.target_corners_board()
+        return out
+
+    def corners_world(self) -> np.ndarray:
+        P = self.corners_board()
+        return P @ self.T_world_board[:3, :3].T + self.T_world_board[:3, 3]
+
+    def corners_by_id(self, frame: str = "world") -> dict[int, np.ndarray]:
+        P = self.corners_world() if frame == "world" else self.corners_board()
+        return {int(i): P[k] for k, i in enumerate(self.ids)}
+
+
+@dataclass
+class Checkerboard:
+    """A chessboard of target_rows x target_cols inner corners (Kalibr's checkerboard),
+    rows ``row_spacing`` apart and columns ``col_spacing`` apart. Frame: origin at the
+    first inner corner OpenCV's findChessboardCornersSB returns, x along a row of corners,
+    y down the rows, z into the board; point r * cols + c is row r, column c. The pattern
+    is symmetric under a half turn when both counts are even or both odd: the detector
+    then picks one of the two numberings itself."""
+
+    target_rows: int = 6
+    target_cols: int = 7
+    row_spacing: float = 0.06        # m
+    col_spacing: float = 0.06        # m
+    T_world_board: np.ndarray = field(default_factory=lambda: np.eye(4))
+    name: str = "checkerboard"
+
+    def __post_init__(self):
+        self.T_world_board = _pose(self.T_world_board)
+        if self.target_rows < 2 or self.target_cols < 2 or self.row_spacing <= 0 or self.col_spacing <= 0:
+            raise ValueError(f"target {self.name}: needs at least 2 x 2 inner corners and positive spacings")
+
+    @property
+    def n_points(self) -> int:
+        return self.target_rows * self.target_cols
+
+    def corners_board(self) -> np.ndarray:
+        """(n, 3) inner corners in the board frame, row by row."""
+        r, c = np.divmod(np.arange(self.n_points), self.target_cols)
+        return np.stack([c * self.col_spacing, r * self.row_spacing, np.zeros(self.n_points)], axis=1)
+
+
+def target_kind(target) -> str:
+    """'tags' (four corners a tag: TagBoard, AprilGrid), 'charuco' or 'checkerboard'."""
+    if isinstance(target, CharucoTarget):
+        return "charuco"
+    if isinstance(target, Checkerboard):
+        return "checkerboard"
+    if isinstance(target, (TagBoard, AprilGrid)):
+        return "tags"
+    raise TypeError(f"not a target: {type(target).__name__}")
+
+
+# Kalibr's camelCase field names and the snake_case spelling some tools (yac) write
+_TARGET_FIELDS = {
+    "aprilgrid": {"tagRows": "rows", "tagCols": "cols", "tagSize": "tag_size", "tagSpacing": "tag_spacing"},
+    "checkerboard": {"targetRows": "target_rows", "targetCols": "target_cols",
+                     "rowSpacingMeters": "row_spacing", "colSpacingMeters": "col_spacing"},
+    "charuco": {"squaresX": "squares_x", "squaresY": "squares_y", "squareSize": "square_size",
+                "markerSize": "marker_size"},
+}
+_TARGET_OPTIONAL = {"aprilgrid": {"borderBits": "border_bits", "firstId": "first_id"},
+                    "checkerboard": {}, "charuco": {"firstId": "first_id"}}
+_INTEGER = {"rows", "cols", "border_bits", "first_id", "target_rows", "target_cols", "squares_x", "squares_y"}
+
+
+def _snake(name: str) -> str:
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower().replace("_meters", "")
+
+
+def target_from_dict(d, origin: str = "target"):
+    """A calibration target from Kalibr's target YAML fields (``target_type`` aprilgrid:
+    tagRows, tagCols, tagSize (m), tagSpacing (gap / tag size); checkerboard: targetRows,
+    targetCols (inner corners), rowSpacingMeters, colSpacingMeters; charuco: squaresX,
+    squaresY, squareSize, markerSize (m)), each also in snake_case (tag_rows, ...). A
+    document whose target sits under ``calib_target`` (yac's calibration files) is read
+    from there. Errors name ``origin`` and the field, in one line (TargetError)."""
+    f = Fields(origin, TargetError)
+    where = ""
+    if isinstance(d, dict) and "target_type" not in d and isinstance(d.get("calib_target"), dict):
+        d, where = d["calib_target"], "calib_target."
+    if not isinstance(d, dict):
+        f.fail(where.rstrip(".") or "document", "expected a mapping with a target_type")
+    kind = d.get("target_type")
+    if kind not in _TARGET_FIELDS:
+        f.fail(f"{where}target_type", f"expected one of {', '.join(_TARGET_FIELDS)}, got {kind!r}")
+    names = {**_TARGET_FIELDS[kind], **_TARGET_OPTIONAL[kind]}
+    aliases = {**names, **{_snake(k): v for k, v in names.items()},
+               **{re.sub(r"(?<!^)(?=[A-Z])", "_", k).lower(): v for k, v in names.items()}}
+    f.mapping(d, where.rstrip("."), list(aliases) + ["target_type", "name"])
+    values: dict = {}
+    for key, value in d.items():
+        if key in ("target_type", "name"):
+            continue
+        attr = aliases[key]
+        if attr in values:
+            f.fail(f"{where}{key}", f"given twice (as {key} and in the other spelling)")
+        values[attr] = f.number(value, f"{where}{key}", integer=attr in _INTEGER,
+                                positive=attr not in ("tag_spacing", "first_id"), minimum=0)
+    for key, attr in _TARGET_FIELDS[kind].items():
+        if attr not in values:
+            f.fail(f"{where}{key}", f"missing (or {_snake(key)})")
+    name = str(d.get("name", kind))
+    cls = {"aprilgrid": AprilGrid, "checkerboard": Checkerboard, "charuco": CharucoTarget}[kind]
+    if kind == "charuco":
+        values["margin"] = 0.0
+    try:
+        return cls(name=name, **values)
+    except ValueError as exc:
+        f.fail(where.rstrip(".") or "target", str(exc))
+
+
+def target_to_dict(target) -> dict:
+    """Kalibr's fields of a target (what ``target_from_dict`` reads)."""
+    if isinstance(target, AprilGrid):
+        return {"target_type": "aprilgrid", "tagRows": target.rows, "tagCols": target.cols,
+                "tagSize": target.tag_size, "tagSpacing": target.tag_spacing, "borderBits": target.border_bits,
+                "firstId": target.first_id, "name": target.name}
+    if isinstance(target, Checkerboard):
+        return {"target_type": "checkerboard", "targetRows": target.target_rows, "targetCols": target.target_cols,
+                "rowSpacingMeters": target.row_spacing, "colSpacingMeters": target.col_spacing, "name": target.name}
+    if isinstance(target, CharucoTarget):
+        return {"target_type": "charuco", "squaresX": target.squares_x, "squaresY": target.squares_y,
+                "squareSize": target.square_size, "markerSize": target.marker_size, "firstId": target.first_id,
+                "name": target.name}
+    raise TypeError(f"not a calibration target: {type(target).__name__}")
+
+
 def board_texture(board, px_per_m: float) -> np.ndarray:
     """Render a target's printed sheet at about ``px_per_m`` (rounded to whole texels per
     tag cell, or per square for ChArUco) as an 8-bit image: white paper, black tags."""
@@ -263,6 +482,9 @@ def board_to_dict(board) -> dict:
                 "squares_x": board.squares_x, "squares_y": board.squares_y, "first_id": board.first_id,
                 "square_size_mm": board.square_size * 1e3, "marker_size_mm": board.marker_size * 1e3,
                 "margin_mm": board.margin * 1e3, "pose": _pose_to_dict(board.T_world_board)}
+    if isinstance(board, AprilGrid):
+        d = {k: v for k, v in target_to_dict(board).items() if k not in ("target_type", "name")}
+        return {"type": "aprilgrid", "family": FAMILY, "name": board.name, **d, "pose": _pose_to_dict(board.T_world_board)}
     raise TypeError(f"not a board: {type(board).__name__}")
 
 
@@ -279,13 +501,18 @@ def board_from_dict(d: dict, where: str = "board"):
                         spacing=float(_get_unit(d, "spacing", _LENGTH, 0.010, where)),
                         margin=float(_get_unit(d, "margin", _LENGTH, 0.010, where)),
                         first_id=int(d.get("first_id", 0)), T_world_board=T, name=name)
+    if kind == "aprilgrid":  # Kalibr's fields plus a name and a pose (a grid in the cell)
+        grid = target_from_dict({k: v for k, v in d.items() if k not in ("type", "family", "name", "pose")}
+                                | {"target_type": "aprilgrid"}, where)
+        grid.name, grid.T_world_board = name, T
+        return grid
     if kind == "charuco":
         return CharucoTarget(squares_x=int(d.get("squares_x", 9)), squares_y=int(d.get("squares_y", 7)),
                              square_size=float(_get_unit(d, "square_size", _LENGTH, 0.030, where)),
                              marker_size=float(_get_unit(d, "marker_size", _LENGTH, 0.022, where)),
                              margin=float(_get_unit(d, "margin", _LENGTH, 0.030, where)),
                              first_id=int(d.get("first_id", 0)), T_world_board=T, name=name)
-    raise ValueError(f"{where}: unknown board type '{kind}' (apriltag_grid or charuco)")
+    raise ValueError(f"{where}: unknown board type '{kind}' (apriltag_grid, aprilgrid or charuco)")
 
 
 def boards_to_dict(boards) -> list[dict]:
@@ -297,7 +524,7 @@ def boards_from_dict(items) -> list:
     boards = [board_from_dict(d, where=f"boards[{i}]") for i, d in enumerate(items or [])]
     seen: dict[int, str] = {}
     for b in boards:
-        ids = b.ids if isinstance(b, TagBoard) else np.arange(b.first_id, b.first_id + b.n_markers)
+        ids = b.ids if hasattr(b, "ids") else np.arange(b.first_id, b.first_id + b.n_markers)
         for i in ids:
             if int(i) in seen:
                 raise ValueError(f"boards {seen[int(i)]} and {b.name} both use tag id {int(i)}")

@@ -119,9 +119,10 @@ def project(camera: CameraModel, T_world_cam: np.ndarray, points_world: np.ndarr
 # ------------------------------------------------------------------------------------
 # detection
 
-REFINERS = ("edges", "subpix", "apriltag", "contour", "none")
+REFINERS = ("edges", "cornersubpix", "subpix", "apriltag", "contour", "none")
 _OPENCV_REFINE = {
     "edges": cv2.aruco.CORNER_REFINE_NONE,  # aruco finds the quads, then our edge fit
+    "cornersubpix": cv2.aruco.CORNER_REFINE_NONE,  # aruco's quads, then cv2.cornerSubPix in a window sized to the border
     "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
     "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
     "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
@@ -154,19 +155,26 @@ CONTOUR_HALF_PIXEL = 0.5
 _EDGE_SEED = CornerBias((0.0, 0.0), -CONTOUR_HALF_PIXEL)
 
 
-def detector_parameters(refine: str = "edges") -> cv2.aruco.DetectorParameters:
+def detector_parameters(refine: str = "edges", border_bits: int = 1, thresholds: str = "one") -> cv2.aruco.DetectorParameters:
     """DetectorParameters tuned for 1280 x 1024 frames at 100 Hz.
 
     One adaptive-threshold pass instead of three (window 13 px: tag cells are 4-20 px
     here); the OpenCV sub-pixel refiner with a window relative to the tag; the AprilTag
     refiner with quad decimation 2 and a little quad blur (its default costs 0.35-0.5 s a
-    frame on noisy images, issue 5)."""
+    frame on noisy images, issue 5). border_bits: the tags' black border in cells (1 as
+    OpenCV prints them, 2 for Kalibr's AprilGrid). thresholds "all": OpenCV's three
+    adaptive-threshold windows (3, 13, 23 px), which find more tags on small, blurred real
+    images (on the yac-mocap images 10-40 % more than the one 13 px window)."""
     if refine not in REFINERS:
         raise ValueError(f"refine must be one of {REFINERS}, got '{refine}'")
+    if thresholds not in ("one", "all"):
+        raise ValueError(f"thresholds must be 'one' or 'all', got '{thresholds}'")
     p = cv2.aruco.DetectorParameters()
-    p.adaptiveThreshWinSizeMin = 13
-    p.adaptiveThreshWinSizeMax = 13
-    p.adaptiveThreshWinSizeStep = 10
+    p.markerBorderBits = int(border_bits)
+    if thresholds == "one":
+        p.adaptiveThreshWinSizeMin = 13
+        p.adaptiveThreshWinSizeMax = 13
+        p.adaptiveThreshWinSizeStep = 10
     p.cornerRefinementMethod = _OPENCV_REFINE[refine]
     p.cornerRefinementWinSize = 5
     p.relativeCornerRefinmentWinSize = 0.3
@@ -177,9 +185,9 @@ def detector_parameters(refine: str = "edges") -> cv2.aruco.DetectorParameters:
     return p
 
 
-@functools.lru_cache(maxsize=8)
-def _detector(refine: str) -> cv2.aruco.ArucoDetector:
-    return cv2.aruco.ArucoDetector(dictionary(), detector_parameters(refine))
+@functools.lru_cache(maxsize=16)
+def _detector(refine: str, border_bits: int = 1, thresholds: str = "one") -> cv2.aruco.ArucoDetector:
+    return cv2.aruco.ArucoDetector(dictionary(), detector_parameters(refine, border_bits, thresholds))
 
 
 def distort_normalized(camera: CameraModel, xy: np.ndarray) -> np.ndarray:
@@ -240,16 +248,17 @@ def _fit_lines(pts: np.ndarray, w: np.ndarray):
     return normal, normal[..., 0] * mx + normal[..., 1] * my
 
 
-def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray):
+def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border_bits: int = 1):
     """One pass of the edge fit from corners ``out`` (n, 4, 2): (new corners, good, moved px)."""
     H, W = img.shape[:2]
     cn = undistort_pixels(camera, out)                        # (n, 4, 2) normalised
     side = np.linalg.norm(np.roll(out, -1, axis=1) - out, axis=-1)  # (n, 4) px
-    # cell size across side i: the neighbouring sides' length / 8 (perspective-aware)
-    cell = 0.5 * (np.roll(side, 1, axis=1) + np.roll(side, -1, axis=1)) / 8.0   # (n, 4)
-    # profile half width: inside, the black border is one cell wide; stay ~1.2 px (the
-    # blur) short of the data bits beyond it
-    hw = np.clip(np.minimum(0.6 * cell, cell - 1.2), 1.2, 3.5)            # (n, 4) px
+    # cell size across side i: the neighbouring sides' length / (6 + 2 border) (perspective-aware)
+    cell = 0.5 * (np.roll(side, 1, axis=1) + np.roll(side, -1, axis=1)) / (6.0 + 2.0 * border_bits)   # (n, 4)
+    # profile half width: inside, the black border is border_bits cells wide; stay ~1.2 px
+    # (the blur) short of the data bits beyond it
+    border = border_bits * cell
+    hw = np.clip(np.minimum(0.6 * border, border - 1.2), 1.2, 3.5)            # (n, 4) px
     skip = np.clip(np.maximum(np.roll(cell, 1, axis=1), 2.0 + hw) / np.maximum(side, 1e-9), 0.0, 0.4)
     f = np.linspace(0.0, 1.0, _EDGE_SAMPLES)
     t = skip[..., None] + (1.0 - 2.0 * skip[..., None]) * f   # (n, 4, M)
@@ -305,7 +314,7 @@ def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray):
 
 
 def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.ndarray,
-                         iterations: int = 3, tol_px: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
+                         iterations: int = 3, tol_px: float = 0.8, border_bits: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Corners (n, 4, 2) refined by fitting the tags' four outer edges.
 
     Each side is sampled by intensity profiles across the edge; the sub-pixel edge position
@@ -314,7 +323,8 @@ def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.nda
     in normalised coordinates (robust to outliers), neighbouring lines are intersected and
     the corner is distorted back to pixels. A tag whose corners moved more than tol_px is
     fitted again from its new corners (the profiles were off-centre), up to ``iterations``
-    passes. Returns (corners, ok): ok is False for tags whose sides could not be fitted
+    passes. border_bits: the tags' black border in cells (the profiles stay inside it).
+    Returns (corners, ok): ok is False for tags whose sides could not be fitted
     (their input corners are returned)."""
     corners = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
     n = corners.shape[0]
@@ -325,7 +335,7 @@ def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.nda
     out = corners.copy()
     active = np.arange(n)
     for _ in range(iterations):
-        new, good, moved = _edge_fit_once(camera, img, out[active])
+        new, good, moved = _edge_fit_once(camera, img, out[active], border_bits)
         out[active[good]] = new[good]
         ok[active[~good]] = False
         active = active[good & (moved > tol_px)]
@@ -335,28 +345,47 @@ def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.nda
     return out, ok
 
 
+def _corner_subpix(image: np.ndarray, corners: np.ndarray, border_bits: int) -> np.ndarray:
+    """cv2.cornerSubPix on tag corners (n, 4, 2) with a half window of 0.6 x the black border's
+    width in pixels (2-10 px): it stays out of the data bits and the neighbouring tags."""
+    if len(corners) == 0:
+        return corners
+    side = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=-1).mean(axis=1)  # (n,)
+    win = np.clip(np.round(0.6 * border_bits * side / (6.0 + 2.0 * border_bits)), 2, 10).astype(int)
+    out = corners.copy()
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    for w in np.unique(win):
+        k = win == w
+        px = np.ascontiguousarray(corners[k].reshape(-1, 1, 2), dtype=np.float32)
+        out[k] = cv2.cornerSubPix(image, px, (int(w), int(w)), (-1, -1), crit).reshape(-1, 4, 2)
+    return out
+
+
 def detect_tags(camera: CameraModel, image: np.ndarray, refine: str = "edges",
-                bias: CornerBias | None = None) -> dict[int, np.ndarray]:
+                bias: CornerBias | None = None, border_bits: int = 1, thresholds: str = "one") -> dict[int, np.ndarray]:
     """AprilTag 36h11 tags in an 8-bit image: {tag id: (4, 2) corners in pixels}, aruco order.
 
     refine: "edges" (default: aruco quads, then ``refine_corners_edges``; a tag whose four
-    sides cannot all be fitted is left out), or one of OpenCV's refiners "subpix",
+    sides cannot all be fitted is left out), "cornersubpix" (aruco's quads, then
+    cv2.cornerSubPix in a window sized to the tag's border), or one of OpenCV's refiners "subpix",
     "apriltag", "contour", "none". No bias correction is applied by default: OpenCV's
     refiners are biased by a few tenths of a pixel (each its own way), and a bias measured
     on one camera's images is not another's. ``bias``: a CornerBias the user measured for
     this camera and refiner (e.g. against a calibration target), removed from every corner.
-    Tuned DetectorParameters: ``detector_parameters``. A repeated id (two tags of the same
-    id in view) is ambiguous and left out."""
+    Tuned DetectorParameters: ``detector_parameters`` (border_bits, thresholds: see there). A
+    repeated id (two tags of the same id in view) is ambiguous and left out."""
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError("detect_tags needs a single-channel uint8 image")
-    corners, ids, _ = _detector(refine).detectMarkers(image)
+    corners, ids, _ = _detector(refine, int(border_bits), thresholds).detectMarkers(image)
     if ids is None or len(ids) == 0:
         return {}
     ids = ids.ravel().astype(int)
     c = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
     if refine == "edges":  # tags whose sides cannot be fitted (cut by the image border, occluded) are dropped
-        c, ok = refine_corners_edges(camera, image, _EDGE_SEED.correct(c))
+        c, ok = refine_corners_edges(camera, image, _EDGE_SEED.correct(c), border_bits=int(border_bits))
         ids, c = ids[ok], c[ok]
+    elif refine == "cornersubpix":
+        c = _corner_subpix(image, c, border_bits)
     if bias is not None:
         c = bias.correct(c)
     out: dict[int, np.ndarray] = {}

@@ -112,42 +112,74 @@ def _charuco_detector(target) -> cv2.aruco.CharucoDetector:
     return _CHARUCO_DETECTORS[key]
 
 
-def detect_grid(image: np.ndarray, board, camera=None, refine: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Tag corners of an AprilTag grid (TagBoard): (point ids = 4 * tag index on the board +
-    corner, pixels (n, 2)). refine defaults to "edges" with a camera model, "subpix" (bias
-    corrected) without one."""
+def detect_grid(image: np.ndarray, board, camera=None, refine: str | None = None,
+                thresholds: str = "one") -> tuple[np.ndarray, np.ndarray]:
+    """Tag corners of an AprilTag grid (TagBoard or Kalibr's AprilGrid): (point ids = 4 * tag
+    index on the board + corner in the detector's order, pixels (n, 2)). refine defaults to
+    "edges" with a camera model, "subpix" without one; thresholds: camera.detector_parameters'."""
     from compensation.vision.camera import CameraModel, detect_tags  # noqa: PLC0415
     refine = refine or ("edges" if camera is not None else "subpix")
     if refine == "edges" and camera is None:
         raise ValueError("detect_grid: the edges refiner needs a camera model (a first calibration)")
     cam = camera if camera is not None else CameraModel(width=image.shape[1], height=image.shape[0])
-    det = detect_tags(cam, image, refine=refine)
+    det = detect_tags(cam, image, refine=refine, border_bits=int(getattr(board, "border_bits", 1)),
+                      thresholds=thresholds)
+    return grid_points(det, board)
+
+
+def grid_points(detections: dict, board) -> tuple[np.ndarray, np.ndarray]:
+    """Tag detections {tag id: (4, 2) px, detector order} of a tag grid as (point ids, pixels (n, 2))."""
     first = int(board.first_id)
     ids, px = [], []
-    for tag_id, c in sorted(det.items()):
-        k = tag_id - first
+    for tag_id, c in sorted(detections.items()):
+        k = int(tag_id) - first
         if 0 <= k < board.n_tags:
             ids.append(4 * k + np.arange(4))
-            px.append(c)
+            px.append(np.asarray(c, dtype=float).reshape(4, 2))
     if not ids:
         return np.zeros(0, int), np.zeros((0, 2))
     return np.concatenate(ids), np.concatenate(px)
 
 
+def detect_checkerboard(image: np.ndarray, board) -> tuple[np.ndarray, np.ndarray]:
+    """Inner corners of a Checkerboard by OpenCV's sector-based detector
+    (``findChessboardCornersSB``, sub-pixel by construction): (ids (n,), pixels (n, 2)), the
+    whole board or nothing."""
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError("detect_checkerboard needs a single-channel uint8 image")
+    ok, px = cv2.findChessboardCornersSB(image, (board.target_cols, board.target_rows),
+                                         flags=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
+    if not ok:
+        return np.zeros(0, int), np.zeros((0, 2))
+    return np.arange(board.n_points), np.asarray(px, dtype=float).reshape(-1, 2)
+
+
+def detect_target(image: np.ndarray, board, camera=None, refine: str | None = None,
+                  thresholds: str = "one") -> tuple[np.ndarray, np.ndarray]:
+    """The points of any calibration target in an image: (ids into ``board_points``, pixels (n, 2))."""
+    from compensation.vision.boards import target_kind  # noqa: PLC0415
+    kind = target_kind(board)
+    if kind == "charuco":
+        return detect_charuco(image, board)
+    if kind == "checkerboard":
+        return detect_checkerboard(image, board)
+    return detect_grid(image, board, camera, refine, thresholds)
+
+
 def board_points(board) -> np.ndarray:
-    """Board-frame points indexed by the ids of detect_charuco / detect_grid, (n, 3)."""
-    if hasattr(board, "squares_x"):
-        return board.corners_board()
-    return board.corners_board().reshape(-1, 3)
+    """Board-frame points indexed by the ids of detect_target (detect_charuco, detect_grid,
+    detect_checkerboard), (n, 3)."""
+    P = board.corners_board()
+    return P.reshape(-1, 3)
 
 
-def collect_views(images, board, camera=None, refine: str | None = None, frames=None) -> CalibrationViews:
+def collect_views(images, board, camera=None, refine: str | None = None, frames=None,
+                  thresholds: str = "one") -> CalibrationViews:
     """Detect the board in each image and keep the views with enough points."""
     P = board_points(board)
     views = CalibrationViews()
-    charuco = hasattr(board, "squares_x")
     for k, img in enumerate(images):
-        ids, px = detect_charuco(img, board) if charuco else detect_grid(img, board, camera, refine)
+        ids, px = detect_target(img, board, camera, refine, thresholds)
         views.add(P[ids], px, frames[k] if frames is not None else k, ids)
     return views
 
@@ -255,7 +287,7 @@ def calibrate_from_images(images, board, image_size: tuple[int, int] | None = No
     size = image_size or (images[0].shape[1], images[0].shape[0])
     views = collect_views(images, board)
     result = calibrate_intrinsics(views, size, **options)
-    if refine_with_edges and not hasattr(board, "squares_x"):
+    if refine_with_edges and hasattr(board, "n_tags"):
         cam = result.camera()
         views = collect_views(images, board, camera=cam, refine="edges")
         result = calibrate_intrinsics(views, size, guess=cam, **options)
@@ -278,11 +310,11 @@ def calibrate_from_log(log, board=None, max_views: int = 40, **options) -> Intri
         raise ValueError(f"{log.root}: the log has no frames")
     frames = np.unique(np.linspace(0, n - 1, min(n, 4 * max_views)).round().astype(int))
     P = board_points(board)
-    charuco = hasattr(board, "squares_x")
+    charuco = not hasattr(board, "n_tags")
     found = []
     for k in frames:
         img = log.image(int(k))
-        ids, px = detect_charuco(img, board) if charuco else detect_grid(img, board)
+        ids, px = detect_target(img, board)
         if len(ids) >= MIN_POINTS_PER_VIEW:
             found.append((int(k), ids, px))
     if len(found) > max_views:
@@ -316,3 +348,29 @@ def reprojection_errors(result: IntrinsicsResult, views: CalibrationViews) -> li
 def board_poses_world(result: IntrinsicsResult, T_world_board: np.ndarray) -> np.ndarray:
     """Camera poses T_world_cam (V, 4, 4) of the calibration views for a board at T_world_board."""
     return np.asarray(T_world_board, dtype=float) @ invert_transform(result.T_cam_board)
+
+
+def calibrate_robust(views: CalibrationViews, image_size, loss: str = "cauchy", k: float = 3.0, rounds: int = 3,
+                     **options) -> tuple[IntrinsicsResult, CalibrationViews, int]:
+    """calibrate_intrinsics, then corners whose residual's robust weight (a loss of
+    compensation.estimation.robust on the norm over the robust scale) falls below 0.5 are
+    dropped and the camera calibrated again (up to ``rounds`` times, until none drops).
+    Returns (result, the views kept, corners dropped)."""
+    from compensation.estimation.robust import robust_scale, robust_weight  # noqa: PLC0415
+    result = calibrate_intrinsics(views, image_size, **options)
+    kept, dropped = views, 0
+    for _ in range(rounds):
+        res = reprojection_errors(result, kept)
+        norms = np.linalg.norm(np.concatenate(res), axis=1)
+        w = robust_weight(norms / robust_scale(norms, 2), loss, k)
+        if (w >= 0.5).all():
+            break
+        new, start = CalibrationViews(), 0
+        for obj, img, fr, ids in zip(kept.object_points, kept.image_points, kept.frames, kept.point_ids):
+            keep = w[start:start + len(obj)] >= 0.5
+            start += len(obj)
+            dropped += int((~keep).sum())
+            new.add(obj[keep], img[keep], fr, ids[keep])
+        kept = new
+        result = calibrate_intrinsics(kept, image_size, guess=result.camera(), **options)
+    return result, kept, dropped
