@@ -132,25 +132,32 @@ class Corners:
 
     def frames(self, target=None) -> dict[int, dict[int, np.ndarray]]:
         """{stamp: {tag id: (4, 2) px in the detector's (aruco) order}} for tag targets (the
-        order the estimators take; ``target.target_to_detector`` maps the file's order to it),
-        or {stamp: {point id: (1, 2)}} for chessboard targets (corner always 0). A tag that
-        does not carry all four corners is left out."""
-        perm = getattr(target, "target_to_detector", (0, 1, 2, 3)) if target is not None else (0, 1, 2, 3)
-        tags = target is None or hasattr(target, "n_tags")
+        order the estimators take; each target's ``target_to_detector`` maps the file's order
+        to it), or {stamp: {point id: (1, 2)}} for a chessboard target (corner always 0).
+        target: one target or a list of boards (a log's). A tag that does not carry all four
+        corners is left out."""
+        targets = [] if target is None else list(target) if isinstance(target, (list, tuple)) else [target]
+        if len(targets) == 1 and not hasattr(targets[0], "n_tags"):
+            return {int(t): {int(i): self.px[(self.t_ns == t) & (self.tag_id == i)][:1]
+                             for i in np.unique(self.tag_id[self.t_ns == t])} for t in np.unique(self.t_ns)}
+        perm_of = {}
+        for b in targets:
+            if hasattr(b, "ids"):
+                perm_of.update({int(i): np.asarray(getattr(b, "target_to_detector", (0, 1, 2, 3))) for i in b.ids})
+        identity = np.arange(4)
         out: dict[int, dict[int, np.ndarray]] = {}
-        for t in np.unique(self.t_ns):
-            m = self.t_ns == t
-            frame: dict[int, np.ndarray] = {}
-            for tag in np.unique(self.tag_id[m]):
-                k = m & (self.tag_id == tag)
-                if not tags:
-                    frame[int(tag)] = self.px[k][:1]
-                    continue
-                c = np.full((4, 2), np.nan)
-                c[np.asarray(perm)[self.corner[k]]] = self.px[k]
-                if np.isfinite(c).all():
-                    frame[int(tag)] = c
-            out[int(t)] = frame
+        order = np.lexsort((self.corner, self.tag_id, self.t_ns))
+        t_all, tag_all, c_all, px_all = self.t_ns[order], self.tag_id[order], self.corner[order], self.px[order]
+        starts = np.flatnonzero(np.r_[True, (np.diff(t_all) != 0) | (np.diff(tag_all) != 0)])
+        ends = np.r_[starts[1:], len(t_all)]
+        for a, b in zip(starts, ends):
+            t, tag = int(t_all[a]), int(tag_all[a])
+            frame = out.setdefault(t, {})
+            if b - a != 4:
+                continue
+            c = np.empty((4, 2))
+            c[perm_of.get(tag, identity)[c_all[a:b]]] = px_all[a:b]
+            frame[tag] = c
         return out
 
 

@@ -447,7 +447,7 @@ def read_euroc(log_dir: str | Path, check_images: bool = True) -> EurocLog:
     cam_csv = root / "cam0" / "data.csv"
     cam_stamps, _, text = read_euroc_csv(cam_csv, [], ("filename",))
     paths = [root / "cam0" / "data" / name for name in text["filename"]]
-    if check_images:
+    if check_images and not (root / "cam0" / "corners.csv").exists():  # detections given: images optional
         for i, p in enumerate(paths):
             if not p.is_file():
                 raise TableError(f"{cam_csv}: row {i + 2}: image data/{p.name} does not exist")

@@ -184,7 +184,7 @@ def run_product(images, folder, target, body_at, train, test, size, variants=(),
         row = {"held_out": held_out(r.K, r.dist, r.T_body_cam, r.T_world_target, r.time_offset_s, vt, stt, body_at),
                "fit": r.as_dict(), "seconds": round(time.perf_counter() - started, 1)}
         if jackknife and name == "product":
-            r.jackknife_std = jack(v, st, body_at, r, per_view_errors=True)
+            r.jackknife_std = jack(v, st, body_at, r)
             row["fit"] = r.as_dict()
         out[name] = row
         progress(f"{name}: held-out {row['held_out']['rms_px']:.3f} px RMS, camera "

@@ -311,8 +311,12 @@ def subset_views(views: CalibrationViews, keep) -> CalibrationViews:
 
 def jackknife(views: CalibrationViews, stamps_ns, body_at, res: EyeInHandResult, **options) -> np.ndarray:
     """Leave-one-view-out standard deviation of every parameter (the jackknife's
-    sqrt((V - 1) / V sum (theta_i - mean)^2)), each refit started from ``res``."""
+    sqrt((V - 1) / V sum (theta_i - mean)^2)), each refit started from ``res`` (its model,
+    its pose sigmas, three re-weighting rounds)."""
     V = len(views)
+    options = {"iterations": 3, "per_view_errors": res.pose_sigma is not None, **options}
+    if res.pose_sigma is not None:
+        options.setdefault("pose_sigma0", res.pose_sigma)
     thetas = []
     for i in range(V):
         keep = [j for j in range(V) if j != i]

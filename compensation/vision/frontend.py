@@ -236,6 +236,31 @@ def load_detections(path: str | Path, key: str | None = None, with_stats: bool =
     return (out, stats) if with_stats else out
 
 
+CORNERS_CSV = "corners.csv"   # detections made by another tool, beside (or instead of) the images
+
+
+def detections_from_csv(log, path: Path, index: np.ndarray, say=lambda _m: None) -> tuple[list[dict], dict]:
+    """Detections of a log from its cam0/corners.csv (compensation.io.camera_inputs: t_ns,
+    tag_id, corner 0-3 in each board's own order, u_px, v_px), converted to the detector's
+    corner order of the log's boards; every t_ns must be a stamp of cam0/data.csv."""
+    from compensation.io.camera_inputs import read_corners_csv  # noqa: PLC0415
+    from robots.io import TableError  # noqa: PLC0415
+    start = time.perf_counter()
+    frames = read_corners_csv(path).frames(list(log.boards))
+    pos = {int(s): k for k, s in enumerate(np.asarray(log.cam_stamps_ns, dtype=np.int64))}
+    extra = [t for t in frames if t not in pos]
+    if extra:
+        raise TableError(f"{path}: t_ns {extra[0]} is not a stamp of {Path(log.root) / 'cam0' / 'data.csv'}")
+    out: list[dict] = [{} for _ in range(len(log.cam_stamps_ns))]
+    wanted = set(int(k) for k in index)
+    for t, det in frames.items():
+        if pos[t] in wanted:
+            out[pos[t]] = det
+    say(f"detection: {len(frames)} frames, {sum(len(d) for d in frames.values())} tags from {path} (not detected here)")
+    return out, {"seconds": time.perf_counter() - start, "seconds_per_frame": float("nan"), "workers": 0,
+                 "cached": False, "source": str(path), "unreadable_frames": [], "unreadable": [], "converted": []}
+
+
 def detect_log(log, options: FrontendOptions | None = None, cache_dir: str | Path | None = None,
                progress: Callable[[str], None] | None = None, frames: np.ndarray | None = None,
                cache_name: str = CACHE_NAME) -> tuple[list[dict], dict]:
@@ -247,11 +272,16 @@ def detect_log(log, options: FrontendOptions | None = None, cache_dir: str | Pat
     A frame that cannot be read (missing, empty, truncated, corrupt, of another size) is
     skipped, listed and named in the progress; colour and 16-bit frames are converted. With
     ``cache_dir``, detections are read from / written to cache_dir/cache_name, keyed by the
-    images' names, sizes and modification times; a whole-log cache serves any frame subset."""
+    images' names, sizes and modification times; a whole-log cache serves any frame subset.
+    A log with ``cam0/corners.csv`` (another tool's detections) is not detected: its
+    corners are read instead (``detections_from_csv``)."""
     options = options or FrontendOptions()
     say = progress or (lambda _m: None)
     n_all = len(log.image_paths)
     index = np.arange(n_all) if frames is None else np.asarray(frames, dtype=int)
+    given = Path(log.root) / "cam0" / CORNERS_CSV
+    if given.exists():
+        return detections_from_csv(log, given, index, say)
     cache = Path(cache_dir) / cache_name if cache_dir is not None else None
     full_cache = Path(cache_dir) / CACHE_NAME if cache_dir is not None else None
     key = _cache_key(log, options, None if frames is None else index)

@@ -1,0 +1,192 @@
+"""Real camera inputs (issue 14): Kalibr targets from YAML, image folders, corners.csv
+written and read back, tracked-body poses, the one-line errors, and a log's front end
+taking another tool's detections instead of detecting."""
+from __future__ import annotations
+
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from compensation.io.camera_inputs import (corners_from_frames, read_body_poses, read_corners_csv, read_image_folder,
+                                           read_target, write_corners_csv)
+from compensation.io.euroc import read_euroc, write_euroc
+from compensation.vio.imu_model import ImuData, ImuModel, imu_times
+from compensation.vision.boards import (AprilGrid, Checkerboard, CharucoTarget, TargetError, board_from_dict,
+                                        board_to_dict, boards_to_dict, target_from_dict)
+from compensation.vision.camera import CameraModel
+from compensation.vision.eye_in_hand import PoseTrack
+from compensation.vision.frontend import detect_log
+from robots.io import TableError
+from robots.transforms import xyz_rpy_to_transform
+
+KALIBR = {"target_type": "aprilgrid", "tagRows": 6, "tagCols": 6, "tagSize": 0.088, "tagSpacing": 0.3}
+
+
+def test_aprilgrid_geometry_follows_kalibr():
+    g = target_from_dict(KALIBR, "t.yaml")
+    assert isinstance(g, AprilGrid) and g.border_bits == 2 and g.cells == 10
+    assert g.pitch == pytest.approx(0.088 * 1.3)
+    P = g.target_corners_board()
+    # tag 7: row 1, column 1 from the bottom-left; Kalibr's corners: BL, BR, TR, TL; x right, y up
+    np.testing.assert_allclose(P[7, 0], [0.1144, 0.1144, 0.0])
+    np.testing.assert_allclose(P[7, 2], [0.1144 + 0.088, 0.1144 + 0.088, 0.0])
+    np.testing.assert_allclose(P[11, 3], [5 * 0.1144, 1 * 0.1144 + 0.088, 0.0])   # tag 11: row 1, column 5
+    np.testing.assert_allclose(P[35, 2, :2], [5 * 0.1144 + 0.088] * 2)             # last tag's top-right
+    # the gap is 0.3 of a tag: not a whole number of tag cells (TagBoard could not describe it)
+    assert P[1, 0, 0] - P[0, 1, 0] == pytest.approx(0.3 * 0.088)
+    # the detector's order is a permutation of Kalibr's
+    D = g.corners_board()
+    np.testing.assert_allclose(D[:, list(g.target_to_detector)], P)
+    # the snake_case spelling of yac's calibration files, under calib_target
+    yac = {"settings": {"fix_intrinsics": True}, "calib_target": {"target_type": "aprilgrid", "tag_rows": 6,
+                                                                    "tag_cols": 6, "tag_size": 0.088, "tag_spacing": 0.3}}
+    assert target_from_dict(yac, "y.yaml").pitch == pytest.approx(g.pitch)
+    # a grid placed in a cell (cam0/sensor.yaml boards) round-trips with its pose
+    g.T_world_board = xyz_rpy_to_transform([0.1, 0.2, 0.3], [0.1, 0.0, 0.2])
+    back = board_from_dict(board_to_dict(g))
+    assert isinstance(back, AprilGrid)
+    np.testing.assert_allclose(back.corners_world(), g.corners_world(), atol=1e-12)
+
+
+def test_checkerboard_and_charuco_from_kalibr_fields():
+    c = target_from_dict({"target_type": "checkerboard", "targetRows": 6, "targetCols": 7, "rowSpacingMeters": 0.03,
+                          "colSpacingMeters": 0.04}, "c.yaml")
+    assert isinstance(c, Checkerboard) and c.n_points == 42
+    np.testing.assert_allclose(c.corners_board()[8], [0.04, 0.03, 0.0])    # row 1, column 1
+    ch = target_from_dict({"target_type": "charuco", "squaresX": 5, "squaresY": 7, "squareSize": 0.04,
+                           "markerSize": 0.03}, "ch.yaml")
+    assert isinstance(ch, CharucoTarget) and len(ch.corners_board()) == 4 * 6
+
+
+@pytest.mark.parametrize("doc, message", [
+    ({**KALIBR, "tagSpacing": None}, "t.yaml: tagSpacing: expected a number, got None"),
+    ({k: v for k, v in KALIBR.items() if k != "tagSize"}, "t.yaml: tagSize: missing (or tag_size)"),
+    ({**KALIBR, "tagRows": 6.5}, "t.yaml: tagRows: expected a whole number, got 6.5"),
+    ({**KALIBR, "tag_rows": 6}, "t.yaml: tag_rows: given twice"),
+    ({**KALIBR, "tagSize": -1}, "t.yaml: tagSize: must be positive, got -1"),
+    ({**KALIBR, "colour": "red"}, "t.yaml: colour: unknown key"),
+    ({**KALIBR, "target_type": "dots"}, "t.yaml: target_type: expected one of aprilgrid, checkerboard, charuco"),
+    ({**KALIBR, "tagRows": 20, "tagCols": 30}, "t.yaml: target: target aprilgrid: tag ids 0..599 are outside"),
+])
+def test_target_errors_are_one_line_naming_the_field(doc, message):
+    with pytest.raises(TargetError) as e:
+        target_from_dict(doc, "t.yaml")
+    assert str(e.value).startswith(message) and "\n" not in str(e.value)
+
+
+def test_read_target_file(tmp_path):
+    p = tmp_path / "aprilgrid.yaml"
+    p.write_text(yaml.safe_dump(KALIBR))
+    assert read_target(p).n_tags == 36
+    p.write_text("target_type: [")
+    with pytest.raises(TableError, match=r"aprilgrid.yaml: not valid YAML"):
+        read_target(p)
+
+
+def test_corners_csv_round_trip_in_the_targets_order(tmp_path):
+    g = AprilGrid()
+    rng = np.random.default_rng(3)
+    stamps = np.array([1_606_153_907_495_166_540, 1_606_153_915_653_051_138], dtype=np.int64)
+    dets = [{1: rng.uniform(0, 640, (4, 2)), 7: rng.uniform(0, 640, (4, 2))}, {35: rng.uniform(0, 640, (4, 2))}]
+    rows = corners_from_frames(stamps, dets, g)
+    # the file carries Kalibr's order: its corner c is the detector's corner target_to_detector[c]
+    k = np.nonzero((rows.tag_id == 1) & (rows.t_ns == stamps[0]))[0]
+    np.testing.assert_allclose(rows.px[k], dets[0][1][list(g.target_to_detector)])
+    path = tmp_path / "corners.csv"
+    write_corners_csv(path, rows)
+    assert path.read_text().splitlines()[0] == "t_ns,tag_id,corner,u_px,v_px"
+    back = read_corners_csv(path).frames(g)
+    assert sorted(back) == stamps.tolist()
+    for s, d in zip(stamps, dets):
+        assert sorted(back[int(s)]) == sorted(d)
+        for i in d:
+            np.testing.assert_allclose(back[int(s)][i], d[i], atol=6e-5)   # written to 1e-4 px
+
+
+@pytest.mark.parametrize("text, message", [
+    ("t_ns,tag_id,corner,u_px\n1,0,0,1.0\n", "corners.csv: column 'v_px' is missing"),
+    ("t_ns,tag_id,corner,u_px,v_px\n1,0,4,1.0,2.0\n", "corners.csv: row 2, column corner: 4 is not 0-3"),
+    ("t_ns,tag_id,corner,u_px,v_px\n1,0,0,1.0,2.0\n1.5,0,1,1.0,2.0\n",
+     "corners.csv: row 3, column t_ns: '1.5' is not an integer"),
+    ("t_ns,tag_id,corner,u_px,v_px\n1,0,0,1.0,nan\n", "corners.csv: row 2, column v_px: 'nan' is not a finite number"),
+    ("t_ns,tag_id,corner,u_px,v_px\n1,0,0,1.0,2.0\n1,0,0,3.0,4.0\n",
+     "corners.csv: row 3: corner 0 of tag 0 at 1 is listed twice"),
+])
+def test_corners_csv_errors_name_the_row(tmp_path, text, message):
+    p = tmp_path / "corners.csv"
+    p.write_text(text)
+    with pytest.raises(TableError) as e:
+        read_corners_csv(p)
+    assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_image_folder_resolves_a_listed_extension_by_its_stem_and_reads_colour_as_grey(tmp_path):
+    cam0 = tmp_path / "cam0"
+    (cam0 / "data").mkdir(parents=True)
+    img = np.zeros((48, 64, 3), np.uint8)
+    img[10:20, 10:30] = (255, 128, 0)
+    for s in (100, 250):
+        cv2.imwrite(str(cam0 / "data" / f"{s}.jpg"), img)
+    (cam0 / "data.csv").write_text("timestamp [ns],filename\n100,100.png\n250,250.png\n")
+    f = read_image_folder(tmp_path)            # a folder holding cam0 is read as that cam0
+    assert f.stamps_ns.tolist() == [100, 250] and [p.name for p in f.paths] == ["100.jpg", "250.jpg"]
+    grey = f.image(1)
+    assert grey.ndim == 2 and grey.dtype == np.uint8 and grey[15, 20] > 60
+    (cam0 / "data.csv").unlink()               # without data.csv: stamps from the ns file names
+    assert read_image_folder(cam0).stamps_ns.tolist() == [100, 250]
+    (cam0 / "data.csv").write_text("timestamp [ns],filename\n100,100.png\n300,300.png\n")
+    with pytest.raises(TableError, match=r"data.csv: row 3: image 300.png is not in .*data \(nor a file of that stem\)"):
+        read_image_folder(cam0)
+    (cam0 / "data.csv").unlink()
+    cv2.imwrite(str(cam0 / "data" / "frame_a.png"), img)
+    with pytest.raises(TableError, match=r"frame_a.png is not named by its stamp in ns and there is no data.csv"):
+        read_image_folder(cam0)
+
+
+def test_body_poses_are_read_and_interpolated_with_slerp(tmp_path):
+    p = tmp_path / "body.csv"
+    # 90 deg about z between the two samples, 20 ms apart; a quaternion written to 6 digits
+    p.write_text("timestamp [ns],x,y,z,qx,qy,qz,qw\n"
+                 "1606153863362296104,0,0,0,0,0,0,1\n"
+                 "1606153863382296104,0.02,0,0,0,0,0.707107,0.707107\n")
+    t, T = read_body_poses(p)
+    track = PoseTrack(t, T)
+    mid = track(np.array([1606153863362296104 + 5_000_000]), 0.005)[0]       # 10 ms: half way
+    np.testing.assert_allclose(mid[:3, 3], [0.01, 0, 0], atol=1e-12)
+    assert np.rad2deg(np.arctan2(mid[1, 0], mid[0, 0])) == pytest.approx(45.0, abs=1e-3)
+    with pytest.raises(ValueError, match="no pose at"):
+        track(np.array([1606153863382296104]), 0.001)
+    p.write_text("timestamp [ns],x,y,z,qx,qy,qz,qw\n1,0,0,0,0,0,0,1\n2,0,0,0,0,0,0.5,0.5\n")
+    with pytest.raises(TableError, match=r"body.csv: row 3: quaternion norm 0.7071 is not 1"):
+        read_body_poses(p)
+
+
+def test_a_logs_front_end_takes_corners_csv_instead_of_detecting(tmp_path):
+    """vio and fuse detect through frontend.detect_log: with cam0/corners.csv it reads those
+    corners (in each board's own order) and the images need not exist."""
+    epoch = 1_700_000_000_000_000_000
+    cam = CameraModel(width=160, height=128, fx=140.0, fy=141.0, cx=79.5, cy=63.5, rate_hz=50.0)
+    t = imu_times(0.0, 0.2)
+    imu = ImuData(t, np.zeros((len(t), 3)), np.tile([0.0, 0.0, 9.81], (len(t), 1)), None, None,
+                  np.zeros(len(t), bool))
+    stamps = epoch + np.arange(3, dtype=np.int64) * 20_000_000
+    grid = AprilGrid(T_world_board=xyz_rpy_to_transform([1, 0, 0], [0, 0, 0.5]))
+    frames = (np.zeros((cam.height, cam.width), np.uint8) for _ in stamps)
+    log_dir = write_euroc(tmp_path / "log", cam, stamps, frames, imu, ImuModel(), epoch + np.round(t * 1e9).astype(np.int64),
+                          extras={"boards": boards_to_dict([grid])})
+    rng = np.random.default_rng(1)
+    dets = [{3: rng.uniform(0, 100, (4, 2))}, {}, {3: rng.uniform(0, 100, (4, 2)), 20: rng.uniform(0, 100, (4, 2))}]
+    write_corners_csv(log_dir / "cam0" / "corners.csv", corners_from_frames(stamps, dets, grid))
+    for p in (log_dir / "cam0" / "data").iterdir():
+        p.unlink()
+    log = read_euroc(log_dir)
+    got, stats = detect_log(log)
+    assert stats["source"].endswith("corners.csv")
+    assert [sorted(d) for d in got] == [[3], [], [3, 20]]
+    np.testing.assert_allclose(got[2][20], dets[2][20], atol=6e-5)
+    (log_dir / "cam0" / "corners.csv").write_text("t_ns,tag_id,corner,u_px,v_px\n" + "\n".join(
+        f"{epoch + 5},1,{c},1.0,2.0" for c in range(4)) + "\n")
+    with pytest.raises(TableError, match=r"corners.csv: t_ns 1700000000000000005 is not a stamp of .*cam0/data.csv"):
+        detect_log(read_euroc(log_dir))
