@@ -22,7 +22,8 @@ from robots.io import TableError  # noqa: E402
 
 # The order of `compensate --help`; a module in compensation/commands/ not listed here is
 # still found and listed after these.
-COMMAND_ORDER = ("demo", "robots", "show", "simulate", "poses", "calibrate", "vio", "fuse", "predict", "plan",
+COMMAND_ORDER = ("demo", "robots", "show", "simulate", "poses", "calibrate", "intrinsics", "handeye", "vio", "fuse",
+                 "predict", "plan",
                  "correct", "table", "export", "export-model", "attribute", "report", "study")
 
 

@@ -177,7 +177,7 @@ def run_product(images, folder, target, body_at, train, test, size, variants=(),
     detect = lambda im: detect_grid(im, target, intr.camera(), "cornersubpix", thresholds="all")  # noqa: E731
     v, st = _views(images, train, folder.stamps_ns, target, detect)
     vt, stt = _views(images, test, folder.stamps_ns, target, detect)
-    out = {}
+    out, results = {}, {}
     for name, opts in [("product", {})] + [(k, VARIANTS[k]) for k in variants]:
         started = time.perf_counter()
         r = fit_eye_in_hand(v, st, body_at, size, intr.K, intr.dist, X0, Z0, **{**PRODUCT, **opts})
@@ -186,12 +186,12 @@ def run_product(images, folder, target, body_at, train, test, size, variants=(),
         if jackknife and name == "product":
             r.jackknife_std = jack(v, st, body_at, r)
             row["fit"] = r.as_dict()
-        out[name] = row
+        out[name], results[name] = row, r
         progress(f"{name}: held-out {row['held_out']['rms_px']:.3f} px RMS, camera "
                  f"{row['held_out']['camera_position_mm']['mean']:.1f} mm mean; train {r.rms_px:.3f} px (inliers), "
                  f"{r.n_outliers} corners down-weighted, t_body_cam {np.round(r.T_body_cam[:3, 3] * 1e3, 1).tolist()} mm "
                  f"({row['seconds']} s)")
-    return out, (v, st, vt, stt)
+    return out, (v, st, vt, stt), results
 
 
 def run_study(data_dir: Path, variants=tuple(VARIANTS), jackknife=False, progress=print) -> dict:
@@ -206,7 +206,7 @@ def run_study(data_dir: Path, variants=tuple(VARIANTS), jackknife=False, progres
     progress(f"baseline: held-out {base['rms_px']:.3f} px RMS, camera {base['camera_position_mm']['mean']:.1f} mm mean "
              f"({base['camera_position_mm']['max']:.1f} max), t_body_cam {np.round(X[:3, 3] * 1e3, 1).tolist()} mm "
              f"({time.perf_counter() - started:.1f} s)")
-    product, _ = run_product(images, folder, target, body_at, train, test, size, variants, jackknife, progress)
+    product, _, _ = run_product(images, folder, target, body_at, train, test, size, variants, jackknife, progress)
     return {"data": str(data_dir), "train_images": train, "test_images": test,
             "baseline": {"held_out": base, "t_body_cam_mm": (X[:3, 3] * 1e3).tolist()}, "product": product}
 
