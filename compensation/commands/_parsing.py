@@ -100,3 +100,22 @@ def image_size(folder, option: str | None):
         raise UserInputError(f"{folder.root}: no image to take the image size from: give --size W,H")
     img = folder.image(0)
     return img.shape[1], img.shape[0]
+
+
+def camera_input_options(command):
+    """The options of the commands that read a target's images or detections: --images,
+    --target, --corners, --size (intrinsics, handeye)."""
+    options = [
+        click.option("--images", "images_dir", required=True, type=click.Path(exists=True, file_okay=False),
+                     metavar="DIR", help="Image folder: DIR/data.csv + DIR/data/, images named by their ns stamp, or a "
+                     "EuRoC cam0; PNG/JPEG, colour or grey. DIR/corners.csv, when present, is used instead of detecting."),
+        click.option("--target", "target_path", required=True, type=click.Path(exists=True, dir_okay=False),
+                     metavar="T", help="Target YAML with Kalibr's fields (aprilgrid, checkerboard, charuco)."),
+        click.option("--corners", "corners_path", default=None, type=click.Path(exists=True, dir_okay=False),
+                     metavar="CSV", help="Detections of another tool (t_ns, tag_id, corner, u_px, v_px; corner in the "
+                     "target's order) instead of DIR/corners.csv."),
+        click.option("--size", default=None, metavar="W,H", help="Image size when only detections are given."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command

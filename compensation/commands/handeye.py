@@ -5,30 +5,26 @@ from pathlib import Path
 
 import click
 
+from compensation.commands._parsing import camera_input_options
+
 
 @click.command(name="handeye")
+@camera_input_options
 @click.option("--poses", "poses_path", required=True, type=click.Path(exists=True, dir_okay=False), metavar="P",
               help="The body's poses: a tracked body 'timestamp [ns], x, y, z, qx, qy, qz, qw' (m, scalar-last), or "
                    "a joint stream '#timestamp [ns], q1_rad...' (or _deg) with --model.")
-@click.option("--images", "images_dir", required=True, type=click.Path(exists=True, file_okay=False), metavar="DIR",
-              help="Image folder (DIR/data.csv + DIR/data/, ns-named images, or a EuRoC cam0); DIR/corners.csv, when "
-                   "present, is used instead of detecting.")
-@click.option("--target", "target_path", required=True, type=click.Path(exists=True, dir_okay=False), metavar="T",
-              help="Target YAML with Kalibr's fields (aprilgrid, checkerboard, charuco).")
 @click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False), metavar="F",
               help="Output hand-eye YAML.")
 @click.option("--model", "model_arg", default=None, metavar="M",
               help="Robot description (bundled name or YAML) for a joint stream: flange poses by its nominal FK.")
-@click.option("--corners", "corners_path", default=None, type=click.Path(exists=True, dir_okay=False), metavar="CSV",
-              help="Detections of another tool (t_ns, tag_id, corner, u_px, v_px) instead of DIR/corners.csv.")
-@click.option("--lens", type=click.Choice(["radtan4", "radtan5", "rational"]), default="radtan4", show_default=True,
-              help="Lens model of the joint fit.")
+@click.option("--lens", type=click.Choice(["radtan4", "radtan5", "rational", "auto"]), default="radtan4",
+              show_default=True, help="Lens model of the joint fit; auto: the one with the least error on images held "
+                                      "out of the fit (4 folds; 12 more fits).")
 @click.option("--estimate-time-offset", is_flag=True,
               help="Estimate the image-to-pose time offset in the fit (on the yac-mocap images it raised the held-out "
                    "error: off by default).")
 @click.option("--jackknife/--no-jackknife", default=True, show_default=True,
               help="Leave-one-image-out spread of every parameter (the honest uncertainty; one refit per image).")
-@click.option("--size", default=None, metavar="W,H", help="Image size when only detections are given.")
 def command(poses_path, images_dir, target_path, out_path, model_arg, corners_path, lens, estimate_time_offset,
             jackknife, size):
     """Eye-in-hand calibration: the camera's pose on the body (a robot flange or any tracked
@@ -57,7 +53,7 @@ def command(poses_path, images_dir, target_path, out_path, model_arg, corners_pa
     from compensation.commands._parsing import camera_detections, image_size  # noqa: PLC0415
     from compensation.io.camera_inputs import read_target  # noqa: PLC0415
     from compensation.vision.eye_in_hand import (detect_images, fit_eye_in_hand, initial_guess,  # noqa: PLC0415
-                                                 jackknife as jack, target_views)
+                                                 jackknife as jack, select_lens_model, target_views)
     from robots.io import atomic_write_text, check_writable, json_ready  # noqa: PLC0415
 
     check_writable(Path(out_path), command="compensate handeye")
@@ -80,6 +76,10 @@ def command(poses_path, images_dir, target_path, out_path, model_arg, corners_pa
     if source == "images" and hasattr(target, "n_tags"):  # detect again with the first camera model
         dets2 = detect_images([folder.image(int(i)) for i in views.frames], target, intr.camera())
         views, stamps = target_views(dets2, stamps, target, frames=views.frames)
+    if lens == "auto":
+        lens, scores = select_lens_model(views, stamps, track, wh, intr.K, intr.dist, X0, Z0,
+                                         estimate_time_offset=estimate_time_offset, progress=click.echo)
+        click.echo(f"handeye: lens {lens} (held-out folds: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + " px)")
     res = fit_eye_in_hand(views, stamps, track, wh, intr.K, intr.dist, X0, Z0, lens=lens,
                           estimate_time_offset=estimate_time_offset)
     click.echo(f"handeye: joint fit: {res.rms_px:.3f} px RMS over the inliers ({res.n_outliers} of {res.n_points} "

@@ -5,22 +5,17 @@ from pathlib import Path
 
 import click
 
+from compensation.commands._parsing import camera_input_options
+
 
 @click.command(name="intrinsics")
-@click.option("--images", "images_dir", required=True, type=click.Path(exists=True, file_okay=False), metavar="DIR",
-              help="Image folder: DIR/data.csv + DIR/data/, images named by their ns stamp, or a EuRoC cam0; "
-                   "PNG/JPEG, colour or grey. DIR/corners.csv, when present, is used instead of detecting.")
-@click.option("--target", "target_path", required=True, type=click.Path(exists=True, dir_okay=False), metavar="T",
-              help="Target YAML with Kalibr's fields (aprilgrid, checkerboard, charuco).")
+@camera_input_options
 @click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False), metavar="F",
               help="Output intrinsics YAML.")
-@click.option("--corners", "corners_path", default=None, type=click.Path(exists=True, dir_okay=False), metavar="CSV",
-              help="Detections of another tool (t_ns, tag_id, corner, u_px, v_px) instead of DIR/corners.csv.")
 @click.option("--lens", type=click.Choice(["radtan4", "radtan5"]), default="radtan4", show_default=True,
               help="Radial-tangential distortion with k3 held at 0 (radtan4) or estimated (radtan5).")
 @click.option("--write-corners", "corners_out", default=None, type=click.Path(dir_okay=False), metavar="CSV",
               help="Also write the detections used as corners.csv (the target's corner order).")
-@click.option("--size", default=None, metavar="W,H", help="Image size when only detections are given.")
 def command(images_dir, target_path, out_path, corners_path, lens, corners_out, size):
     """Calibrate a camera's intrinsics (pinhole, radial-tangential) from views of a
     printed target. Tags are found by OpenCV's aruco (a Kalibr AprilGrid's 2-bit border

@@ -121,6 +121,16 @@ def read_target(path: str | Path):
 # detections
 
 
+def _text_table(path: Path) -> pd.DataFrame:
+    """A CSV file as strings (each reader checks its own columns), or a one-line error."""
+    if not path.is_file():
+        raise TableError(f"{path}: no such file")
+    try:
+        return pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise TableError(f"{path}: not a readable CSV table ({str(exc).splitlines()[0]})") from None
+
+
 @dataclass
 class Corners:
     """Detections as rows: stamp (ns), tag id, corner (target order), pixel."""
@@ -189,12 +199,7 @@ def read_corners_csv(path: str | Path) -> Corners:
     """corners.csv, validated: the five columns, integer stamps, ids and corners 0-3, finite
     pixels, no corner twice."""
     path = Path(path)
-    if not path.is_file():
-        raise TableError(f"{path}: no such file")
-    try:
-        df = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise TableError(f"{path}: not a readable CSV table ({str(exc).splitlines()[0]})") from None
+    df = _text_table(path)
     df.columns = [str(c).strip().lstrip("#").strip() for c in df.columns]
     for c in CORNER_COLUMNS:
         if c not in df.columns:
@@ -244,12 +249,7 @@ def read_body_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     from robots.transforms import make_transform  # noqa: PLC0415
     from scipy.spatial.transform import Rotation  # noqa: PLC0415
     path = Path(path)
-    if not path.is_file():
-        raise TableError(f"{path}: no such file")
-    try:
-        df = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise TableError(f"{path}: not a readable CSV table ({str(exc).splitlines()[0]})") from None
+    df = _text_table(path)
     names = {}
     for c in df.columns:
         m = re.match(r"^\s*#?\s*([A-Za-z_]+)\s*(?:\[(.*)\])?\s*$", str(c))

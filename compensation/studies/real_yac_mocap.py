@@ -164,10 +164,12 @@ VARIANTS = {
     "lens radtan5": dict(lens="radtan5"),
     "lens rational": dict(lens="rational"),
     "no random effects (corners independent)": dict(per_view_errors=False),
+    "edge-fit corners (camera.refine_corners_edges)": dict(refine="edges"),
 }
 
 
-def run_product(images, folder, target, body_at, train, test, size, variants=(), jackknife=False, progress=print):
+def run_product(images, folder, target, body_at, train, test, size, variants=(), jackknife=False, progress=print,
+                select_lens=False):
     from compensation.vision.eye_in_hand import fit_eye_in_hand, initial_guess  # noqa: PLC0415
     from compensation.vision.eye_in_hand import jackknife as jack  # noqa: PLC0415
     from compensation.vision.intrinsics import detect_grid  # noqa: PLC0415
@@ -178,13 +180,26 @@ def run_product(images, folder, target, body_at, train, test, size, variants=(),
     v, st = _views(images, train, folder.stamps_ns, target, detect)
     vt, stt = _views(images, test, folder.stamps_ns, target, detect)
     out, results = {}, {}
+    if select_lens:   # the choice made on the 20 training images alone (4 interleaved folds)
+        from compensation.vision.eye_in_hand import select_lens_model  # noqa: PLC0415
+        best, scores = select_lens_model(v, st, body_at, size, intr.K, intr.dist, X0, Z0,
+                                         estimate_time_offset=False, progress=progress)
+        out["lens_selection"] = {"chosen": best, "cv_rms_px": scores}
+        progress(f"lens chosen on the training folds: {best}")
     for name, opts in [("product", {})] + [(k, VARIANTS[k]) for k in variants]:
         started = time.perf_counter()
-        r = fit_eye_in_hand(v, st, body_at, size, intr.K, intr.dist, X0, Z0, **{**PRODUCT, **opts})
-        row = {"held_out": held_out(r.K, r.dist, r.T_body_cam, r.T_world_target, r.time_offset_s, vt, stt, body_at),
+        opts = dict(opts)
+        fv, fst, tv, tst = v, st, vt, stt
+        if "refine" in opts:   # the same fit on corners from another refiner
+            refine = opts.pop("refine")
+            d = lambda im: detect_grid(im, target, intr.camera(), refine, thresholds="all")  # noqa: E731
+            fv, fst = _views(images, train, folder.stamps_ns, target, d)
+            tv, tst = _views(images, test, folder.stamps_ns, target, d)
+        r = fit_eye_in_hand(fv, fst, body_at, size, intr.K, intr.dist, X0, Z0, **{**PRODUCT, **opts})
+        row = {"held_out": held_out(r.K, r.dist, r.T_body_cam, r.T_world_target, r.time_offset_s, tv, tst, body_at),
                "fit": r.as_dict(), "seconds": round(time.perf_counter() - started, 1)}
         if jackknife and name == "product":
-            r.jackknife_std = jack(v, st, body_at, r)
+            r.jackknife_std = jack(fv, fst, body_at, r)
             row["fit"] = r.as_dict()
         out[name], results[name] = row, r
         progress(f"{name}: held-out {row['held_out']['rms_px']:.3f} px RMS, camera "
@@ -194,7 +209,7 @@ def run_product(images, folder, target, body_at, train, test, size, variants=(),
     return out, (v, st, vt, stt), results
 
 
-def run_study(data_dir: Path, variants=tuple(VARIANTS), jackknife=False, progress=print) -> dict:
+def run_study(data_dir: Path, variants=tuple(VARIANTS), jackknife=False, progress=print, select_lens=False) -> dict:
     folder, target, body_at, images = load(data_dir)
     size = (images[0].shape[1], images[0].shape[0])
     train, test = split(len(images))
@@ -206,7 +221,8 @@ def run_study(data_dir: Path, variants=tuple(VARIANTS), jackknife=False, progres
     progress(f"baseline: held-out {base['rms_px']:.3f} px RMS, camera {base['camera_position_mm']['mean']:.1f} mm mean "
              f"({base['camera_position_mm']['max']:.1f} max), t_body_cam {np.round(X[:3, 3] * 1e3, 1).tolist()} mm "
              f"({time.perf_counter() - started:.1f} s)")
-    product, _, _ = run_product(images, folder, target, body_at, train, test, size, variants, jackknife, progress)
+    product, _, _ = run_product(images, folder, target, body_at, train, test, size, variants, jackknife, progress,
+                                select_lens)
     return {"data": str(data_dir), "train_images": train, "test_images": test,
             "baseline": {"held_out": base, "t_body_cam_mm": (X[:3, 3] * 1e3).tolist()}, "product": product}
 
@@ -217,13 +233,14 @@ def main(argv=None) -> int:
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "yac-mocap")
     parser.add_argument("--jackknife", action="store_true", help="leave-one-view-out std of the product's fit")
     parser.add_argument("--no-variants", action="store_true", help="only the baseline and the product")
+    parser.add_argument("--select-lens", action="store_true", help="choose the lens by 4 folds of the training images")
     parser.add_argument("--out", type=Path, default=RESULTS, help="results JSON")
     args = parser.parse_args(argv)
     if not (args.data / "cam0").exists():
         print(f"real_yac_mocap: no data at {args.data}", file=sys.stderr)
         return 2
     started = time.perf_counter()
-    result = run_study(args.data, () if args.no_variants else tuple(VARIANTS), args.jackknife)
+    result = run_study(args.data, () if args.no_variants else tuple(VARIANTS), args.jackknife, select_lens=args.select_lens)
     result["seconds"] = round(time.perf_counter() - started, 1)
     atomic_write_text(args.out, json.dumps(json_ready(result), indent=2) + "\n")
     print(f"wrote {args.out}")

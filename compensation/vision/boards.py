@@ -63,8 +63,30 @@ def _pose(T) -> np.ndarray:
     return T
 
 
+class _TagGrid:
+    """What every grid of tags shares: ids row by row from first_id, corners in the world
+    frame and by id (``corners_board`` is each grid's own)."""
+
+    @property
+    def n_tags(self) -> int:
+        return self.cols * self.rows
+
+    @property
+    def ids(self) -> np.ndarray:
+        return np.arange(self.first_id, self.first_id + self.n_tags)
+
+    def corners_world(self) -> np.ndarray:
+        """(n_tags, 4, 3) tag corners in the world frame."""
+        P = self.corners_board()
+        return P @ self.T_world_board[:3, :3].T + self.T_world_board[:3, 3]
+
+    def corners_by_id(self, frame: str = "world") -> dict[int, np.ndarray]:
+        P = self.corners_world() if frame == "world" else self.corners_board()
+        return {int(i): P[k] for k, i in enumerate(self.ids)}
+
+
 @dataclass
-class TagBoard:
+class TagBoard(_TagGrid):
     """A grid of AprilTag 36h11 tags (default 6 x 4 tags of 40 mm, 10 mm apart)."""
 
     cols: int = 6
@@ -89,20 +111,12 @@ class TagBoard:
 
     # geometry -----------------------------------------------------------------------
     @property
-    def n_tags(self) -> int:
-        return self.cols * self.rows
-
-    @property
     def cell_size(self) -> float:
         return self.tag_size / _CELLS
 
     @property
     def pitch(self) -> float:
         return self.tag_size + self.spacing
-
-    @property
-    def ids(self) -> np.ndarray:
-        return np.arange(self.first_id, self.first_id + self.n_tags)
 
     @property
     def grid_size(self) -> tuple[float, float]:
@@ -126,15 +140,6 @@ class TagBoard:
         out[..., 0] = x0[:, None] + dx
         out[..., 1] = y0[:, None] + dy
         return out
-
-    def corners_world(self) -> np.ndarray:
-        """(n_tags, 4, 3) tag corners in the world frame."""
-        P = self.corners_board()
-        return P @ self.T_world_board[:3, :3].T + self.T_world_board[:3, 3]
-
-    def corners_by_id(self, frame: str = "world") -> dict[int, np.ndarray]:
-        P = self.corners_world() if frame == "world" else self.corners_board()
-        return {int(i): P[k] for k, i in enumerate(self.ids)}
 
     border_bits = 1                  # the tags' black border, in cells (36h11 as OpenCV draws it)
     # target corner c of a tag is the detector's (aruco's) corner TARGET_TO_DETECTOR[c]: the same here
@@ -243,7 +248,7 @@ _KALIBR_TO_ARUCO = (1, 0, 3, 2)
 
 
 @dataclass
-class AprilGrid:
+class AprilGrid(_TagGrid):
     """Kalibr's AprilGrid: rows x cols tag36h11 tags with a 2-bit black border, tag k at
     row k // cols, column k % cols counted from the bottom-left, the gap between tags
     ``tag_spacing`` x ``tag_size`` (any fraction), so the pitch is tag_size (1 + tag_spacing).
@@ -277,16 +282,8 @@ class AprilGrid:
                              f"{FAMILY} (0..{_n_tags_in_family() - 1})")
 
     @property
-    def n_tags(self) -> int:
-        return self.rows * self.cols
-
-    @property
     def pitch(self) -> float:
         return self.tag_size * (1.0 + self.tag_spacing)
-
-    @property
-    def ids(self) -> np.ndarray:
-        return np.arange(self.first_id, self.first_id + self.n_tags)
 
     @property
     def cells(self) -> int:
@@ -308,14 +305,6 @@ class AprilGrid:
         out = np.empty((self.n_tags, 4, 3))
         out[:, list(self.target_to_detector)] = self.target_corners_board()
         return out
-
-    def corners_world(self) -> np.ndarray:
-        P = self.corners_board()
-        return P @ self.T_world_board[:3, :3].T + self.T_world_board[:3, 3]
-
-    def corners_by_id(self, frame: str = "world") -> dict[int, np.ndarray]:
-        P = self.corners_world() if frame == "world" else self.corners_board()
-        return {int(i): P[k] for k, i in enumerate(self.ids)}
 
 
 @dataclass

@@ -15,13 +15,16 @@ with X = T_body_cam, Z = T_world_target. The stages (intrinsics by
 once, with a robust loss on the corners (``compensation.estimation.robust``, iteratively
 re-weighted: corners covered by markers or mis-detected get small weights by their residual)
 and the lens model given by name (``LENS_MODELS``; ``select_lens_model`` picks one by the
-error on views held out of the fit).
+error on views held out of the fit). The pose source's own error at each image (mocap
+noise, encoder and model error, what is left of the asynchrony) is a random effect: one
+6-vector per view with a zero-mean prior whose size is estimated from the data.
 
 Uncertainty: the formal covariance (J^T W J)^-1 scaled by the robust residual variance
 assumes independent corners; the errors of one view are not (the pose source's error at that
 instant moves every corner of the view together), so it is far too small along the optical
-axis. ``jackknife`` refits with each view left out and gives the spread the views really
-carry; ``EyeInHandResult.std`` is the larger of the two per parameter.
+axis. With the random effects the formal covariance accounts for most of that; ``jackknife``
+refits with each view left out and gives the spread the views really carry;
+``EyeInHandResult.std`` is the larger of the two per parameter.
 """
 from __future__ import annotations
 
@@ -342,12 +345,6 @@ def initial_guess(views: CalibrationViews, stamps_ns, body_at, image_size, time_
     return intr, he.T_flange_cam, invert_transform(he.T_world_base)
 
 
-def pose_errors(T_est: np.ndarray, T_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Position (m) and rotation (rad) distances between pose sets (V, 4, 4)."""
-    d = boxminus(T_est, T_ref)
-    return np.linalg.norm(T_est[:, :3, 3] - T_ref[:, :3, 3], axis=1), np.linalg.norm(d[:, :3], axis=1)
-
-
 class PoseTrack:
     """A sampled pose source (a tracked body, flange poses at the encoders' stamps) as the
     ``body_at(stamps_ns, offset_s)`` of ``fit_eye_in_hand``: positions linearly, rotations by
@@ -418,3 +415,28 @@ def detect_images(images, target, camera=None, refine: str = "cornersubpix", thr
             ids, px = detect_target(img, target)
             out.append({int(i): p.reshape(1, 2) for i, p in zip(ids, px)})
     return out
+
+
+def select_lens_model(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist0, X0, Z0,
+                      lenses=tuple(LENS_MODELS), folds: int = 4, progress=None, **options) -> tuple[str, dict]:
+    """The lens model of LENS_MODELS with the least error on views held out of the fit:
+    ``folds`` interleaved folds of the views (view k in fold k % folds), each predicted from
+    the pose source alone by a fit on the others. Returns (best, {lens: held-out RMS px})."""
+    V = len(views)
+    if V < 2 * folds:
+        raise ValueError(f"eye-in-hand: {V} views are too few for {folds} folds of lens selection")
+    stamps_ns = np.asarray(stamps_ns)
+    scores = {}
+    for lens in lenses:
+        err = []
+        for f in range(folds):
+            fit_idx = [k for k in range(V) if k % folds != f]
+            test_idx = [k for k in range(V) if k % folds == f]
+            r = fit_eye_in_hand(subset_views(views, fit_idx), stamps_ns[fit_idx], body_at, image_size, K0, dist0,
+                                X0, Z0, lens=lens, **options)
+            pred = r.predict(body_at, stamps_ns[test_idx], [views.object_points[k] for k in test_idx])
+            err += [np.sum((views.image_points[k] - p) ** 2, axis=1) for k, p in zip(test_idx, pred)]
+        scores[lens] = float(np.sqrt(np.mean(np.concatenate(err))))
+        if progress:
+            progress(f"  lens {lens}: {scores[lens]:.3f} px RMS on held-out folds")
+    return min(scores, key=scores.get), scores
