@@ -139,3 +139,25 @@ def test_intrinsics_and_handeye_commands_on_real_images(tmp_path, data):
     assert r4.returncode == 2
     assert r4.stderr.strip() == (f"compensate: error: {bad}: not a tracked body (timestamp [ns], x, y, z, qx, qy, qz, "
                                  "qw): a joint stream needs --model")
+
+
+def test_a_logs_front_end_finds_a_kalibr_grid_in_real_frames(tmp_path, data):
+    """vio and fuse detect through frontend.detect_log: a log whose cam0/sensor.yaml lists a
+    Kalibr AprilGrid is detected with its 2-bit border (none is found with OpenCV's 1-bit one)."""
+    from compensation.io.euroc import read_euroc, write_euroc  # noqa: PLC0415
+    from compensation.vio.imu_model import ImuData, ImuModel, imu_times  # noqa: PLC0415
+    from compensation.vision.boards import boards_to_dict  # noqa: PLC0415
+    from compensation.vision.frontend import FrontendOptions, detect_log  # noqa: PLC0415
+    folder, grid, _, images = data
+    cam = CameraModel(width=640, height=480, fx=600.0, fy=600.0, cx=320.0, cy=240.0, k1=0.0, k2=0.0, p1=0.0,
+                      p2=0.0, rate_hz=20.0)
+    t = imu_times(0.0, 0.2)
+    imu = ImuData(t, np.zeros((len(t), 3)), np.tile([0.0, 0.0, 9.81], (len(t), 1)), None, None, np.zeros(len(t), bool))
+    stamps = folder.stamps_ns[0] + np.arange(3, dtype=np.int64) * 50_000_000
+    log_dir = write_euroc(tmp_path / "log", cam, stamps, iter(images[:3]), imu, ImuModel(),
+                          stamps[0] + np.round(t * 1e9).astype(np.int64), extras={"boards": boards_to_dict([grid])})
+    got, _ = detect_log(read_euroc(log_dir), FrontendOptions(workers=1, refine="none"))
+    for k in range(3):
+        want = detect_tags(cam, images[k], refine="none", border_bits=2)
+        assert sorted(got[k]) == sorted(want) and len(want) >= 9
+        assert not detect_tags(cam, images[k], refine="none", border_bits=1)

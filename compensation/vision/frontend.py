@@ -163,7 +163,8 @@ def read_grey(path: str | Path, camera: CameraModel | None = None) -> tuple[np.n
     return img, note
 
 
-def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, corner_bias: CornerBias | None):
+def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, corner_bias: CornerBias | None,
+                  border_bits: tuple = (1,)):
     import cv2  # noqa: PLC0415
     cv2.setNumThreads(1)
     out = []
@@ -172,8 +173,16 @@ def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, corner_bia
         if img is None:
             out.append((None, note))
             continue
-        out.append((detect_tags(camera, img, refine=refine, bias=corner_bias), note))
+        det: dict = {}
+        for bits in border_bits:   # one pass per tag border the log's boards carry (Kalibr's grids: 2)
+            det.update(detect_tags(camera, img, refine=refine, bias=corner_bias, border_bits=bits))
+        out.append((det, note))
     return out
+
+
+def _border_bits(log) -> tuple:
+    bits = sorted({int(getattr(b, "border_bits", 1)) for b in getattr(log, "boards", []) if hasattr(b, "ids")})
+    return tuple(bits) or (1,)
 
 
 def _cache_key(log, options: FrontendOptions, frames: np.ndarray | None = None) -> str:
@@ -184,6 +193,8 @@ def _cache_key(log, options: FrontendOptions, frames: np.ndarray | None = None) 
     h.update(np.asarray(log.cam_stamps_ns, dtype=np.int64).tobytes())
     h.update(repr(log.camera).encode())
     h.update(f"{options.refine}/{options.corner_bias}/{_CACHE_VERSION}".encode())
+    if _border_bits(log) != (1,):
+        h.update(f"border_bits{_border_bits(log)}".encode())
     paths = log.image_paths if frames is None else [log.image_paths[int(k)] for k in frames]
     if frames is not None:
         h.update(b"frames" + np.asarray(frames, dtype=np.int64).tobytes())
@@ -293,6 +304,7 @@ def detect_log(log, options: FrontendOptions | None = None, cache_dir: str | Pat
                 return hit[0], {"seconds": 0.0, "seconds_per_frame": float("nan"), "workers": 0, "cached": True,
                                 **hit[1]}
     paths = [str(log.image_paths[int(k)]) for k in index]
+    bits = _border_bits(log)
     n = len(paths)
     start = time.perf_counter()
     chunks = [paths[i:i + options.chunk] for i in range(0, n, options.chunk)]
@@ -302,14 +314,14 @@ def detect_log(log, options: FrontendOptions | None = None, cache_dir: str | Pat
         from joblib import Parallel, delayed  # noqa: PLC0415
         par = Parallel(n_jobs=workers, backend="loky", return_as="generator")
         done = 0
-        for part in par(delayed(_detect_chunk)(log.camera, c, options.refine, options.corner_bias) for c in chunks):
+        for part in par(delayed(_detect_chunk)(log.camera, c, options.refine, options.corner_bias, bits) for c in chunks):
             results.extend(part)
             done += len(part)
             if len(chunks) >= 10 and (done // options.chunk) % max(1, len(chunks) // 10) == 0:
                 say(f"  detection: {done}/{n} frames ({done / (time.perf_counter() - start):.0f} frames/s)")
     else:
         for c in chunks:
-            results.extend(_detect_chunk(log.camera, c, options.refine, options.corner_bias))
+            results.extend(_detect_chunk(log.camera, c, options.refine, options.corner_bias, bits))
     out: list[dict] = [{} for _ in range(n_all)]
     unreadable, converted = [], []
     for k, p, (det, note) in zip(index.tolist(), paths, results):
