@@ -190,3 +190,26 @@ def test_a_logs_front_end_takes_corners_csv_instead_of_detecting(tmp_path):
         f"{epoch + 5},1,{c},1.0,2.0" for c in range(4)) + "\n")
     with pytest.raises(TableError, match=r"corners.csv: t_ns 1700000000000000005 is not a stamp of .*cam0/data.csv"):
         detect_log(read_euroc(log_dir))
+
+
+def test_handeye_takes_a_joint_stream_through_a_model(tmp_path):
+    """compensate handeye --poses joints.csv --model R: the pose source is the model's nominal
+    flange pose of the encoder angles, interpolated between the samples."""
+    from compensation.commands.handeye import _pose_source
+    from compensation.io.joint_stream import JointStream, write_joint_stream
+    from compensation.vision.handeye import flange_poses
+    from robots.description import load_robot
+    robot = load_robot("kuka_kr6_r900")
+    rng = np.random.default_rng(5)
+    stamps = 1_700_000_000_000_000_000 + np.arange(5, dtype=np.int64) * 4_000_000
+    q = np.deg2rad([10, -90, 100, 0, 70, 0]) + rng.normal(0, 0.05, (5, 6))
+    path = tmp_path / "joints.csv"
+    write_joint_stream(path, JointStream(stamps, q))
+    track, kind = _pose_source(str(path), "kuka_kr6_r900")
+    assert kind == "joints"
+    np.testing.assert_allclose(track(stamps), flange_poses(robot, q), atol=1e-9)
+    mid = track(stamps[:1], 0.002)[0][:3, 3]                     # half way to the next sample
+    np.testing.assert_allclose(mid, 0.5 * (flange_poses(robot, q[:2])[:, :3, 3].sum(axis=0)), atol=1e-9)
+    from compensation.cli import UserInputError
+    with pytest.raises(UserInputError, match=r"joints.csv: not a tracked body .*: a joint stream needs --model"):
+        _pose_source(str(path), None)
