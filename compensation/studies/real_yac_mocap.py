@@ -186,6 +186,14 @@ def run_product(images, folder, target, body_at, train, test, size, variants=(),
                                          estimate_time_offset=False, progress=progress)
         out["lens_selection"] = {"chosen": best, "cv_rms_px": scores}
         progress(f"lens chosen on the training folds: {best}")
+        # the other choices on the same folds (reported, not applied: see the report)
+        cv = {}
+        for name, opts in (("random effects off", dict(per_view_errors=False)),
+                           ("time offset estimated", dict(estimate_time_offset=True))):
+            cv[name] = select_lens_model(v, st, body_at, size, intr.K, intr.dist, X0, Z0, lenses=(best,),
+                                         **{"estimate_time_offset": False, **opts})[1][best]
+            progress(f"  {name}: {cv[name]:.3f} px RMS on the training folds")
+        out["lens_selection"]["cv_rms_px_other_choices"] = cv
     for name, opts in [("product", {})] + [(k, VARIANTS[k]) for k in variants]:
         started = time.perf_counter()
         opts = dict(opts)
