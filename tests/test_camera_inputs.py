@@ -213,3 +213,56 @@ def test_handeye_takes_a_joint_stream_through_a_model(tmp_path):
     from compensation.cli import UserInputError
     with pytest.raises(UserInputError, match=r"joints.csv: not a tracked body .*: a joint stream needs --model"):
         _pose_source(str(path), None)
+
+
+def test_joint_eye_in_hand_fit_recovers_a_known_time_offset_and_hand_eye():
+    """fit_eye_in_hand on synthetic corners of a moving body with a known 15 ms offset
+    between image stamps and the pose source (a body time = stamp + offset): the offset,
+    X and the intrinsics come back within 3 of their stated sigmas, and the sign is right."""
+    from compensation.vision.eye_in_hand import fit_eye_in_hand
+    from compensation.vision.intrinsics import CalibrationViews
+    from robots.transforms import boxminus, boxplus, invert_transform
+    rng = np.random.default_rng(11)
+    grid = AprilGrid()
+    P = grid.corners_board().reshape(-1, 3)
+    K = np.array([[600.0, 0, 322.0], [0, 605.0, 243.0], [0, 0, 1]])
+    dist = np.array([0.1, -0.2, 0.001, -0.002])
+    X = xyz_rpy_to_transform([0.10, 0.016, -0.086], np.deg2rad([-115.0, 1.0, -89.0]))
+    Z = xyz_rpy_to_transform([1.3, -0.4, 0.03], [0.0, 0.0, 0.0])                    # world -> grid
+    # the body: 100 Hz samples of a smooth motion in front of the grid (up to ~0.1 m/s, 20 deg/s)
+    t_s = np.arange(0, 20.0, 0.01)
+    stamps_body = 1_606_153_863_000_000_000 + np.round(t_s * 1e9).astype(np.int64)
+    cam_world = np.stack([1.6 + 0.3 * np.sin(0.3 * t_s), -0.1 + 0.4 * np.sin(0.2 * t_s + 1), 1.9 + 0.2 * np.cos(0.25 * t_s)], 1)
+    T_body = []
+    for k, c in enumerate(cam_world):
+        look = Z[:3, 3] + [0.3, 0.3, 0.0] - c
+        zc = look / np.linalg.norm(look)
+        xc = np.cross(zc, [0, 0, 1.0]); xc /= np.linalg.norm(xc)
+        R = np.stack([xc, np.cross(zc, xc), zc], 1)
+        wobble = xyz_rpy_to_transform([0, 0, 0], [0.1 * np.sin(t_s[k]), 0, 0.2 * np.cos(0.5 * t_s[k])])
+        T_wc = np.eye(4); T_wc[:3, :3] = R @ wobble[:3, :3]
+        T_wc[:3, 3] = c
+        T_body.append(T_wc @ invert_transform(X))
+    track = PoseTrack(stamps_body, np.stack(T_body))
+    offset = 0.015
+    img_stamps = stamps_body[100:1900:90] + 3_000_000                   # 20 images between body samples
+    views = CalibrationViews()
+    for s in img_stamps:
+        T_cg = invert_transform(track(np.array([s]), offset)[0] @ X) @ Z
+        px = cv2.projectPoints(P.reshape(-1, 1, 3), cv2.Rodrigues(T_cg[:3, :3])[0], T_cg[:3, 3], K, dist)[0].reshape(-1, 2)
+        assert views.add(P, px + rng.normal(0, 0.2, px.shape), int(s))
+    X0 = boxplus(X, np.r_[np.deg2rad([1.0, -1.0, 0.5]), 0.01, -0.01, 0.02])
+    Z0 = boxplus(Z, np.r_[np.deg2rad([0.5, 0.5, -1.0]), -0.02, 0.01, 0.01])
+    r = fit_eye_in_hand(views, img_stamps, track, (640, 480), K + [[5, 0, 3], [0, -4, 2], [0, 0, 0]], dist * 0.5, X0, Z0,
+                        estimate_time_offset=True, per_view_errors=False)
+    std = dict(zip(r.names, r.std))
+    assert abs(r.time_offset_s - offset) < 3 * std["dt"] and std["dt"] < 2e-3, (r.time_offset_s, std["dt"])
+    assert abs(r.K[0, 0] - 600.0) < 3 * std["fx"] and abs(r.K[1, 2] - 243.0) < 3 * std["cy"]
+    err = boxminus(X, r.T_body_cam)          # xi of the truth about the estimate, the sigmas' convention
+    sig = np.array([std[f"X_{k}{a}"] for k in "rt" for a in "xyz"])
+    assert np.all(np.abs(err) < 3 * sig), (err, sig)
+    assert r.sigma_px == pytest.approx(0.2, rel=0.15)
+    # held at zero, the offset shows as a larger residual
+    r0 = fit_eye_in_hand(views, img_stamps, track, (640, 480), K, dist, X0, Z0, estimate_time_offset=False,
+                         per_view_errors=False)
+    assert r0.rms_all_px > 1.5 * r.rms_all_px
