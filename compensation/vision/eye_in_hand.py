@@ -335,14 +335,24 @@ def jackknife(views: CalibrationViews, stamps_ns, body_at, res: EyeInHandResult,
 def initial_guess(views: CalibrationViews, stamps_ns, body_at, image_size, time_offset_s: float = 0.0):
     """Stages for a first guess: intrinsics by cv2.calibrateCamera (radial-tangential, k3 = 0),
     the per-view target poses it returns, then X and Z by handeye.calibrate_hand_eye
-    (OpenCV's closed forms, refined on the pose residuals). Returns (IntrinsicsResult, X, Z)."""
+    (OpenCV's closed forms, and their refinement on the pose residuals). The pose residuals
+    weigh the PnP poses' poorly known depth like any other direction, so of these candidates
+    the one with the least corner reprojection error is returned: (IntrinsicsResult, X, Z)."""
     from compensation.vision.handeye import calibrate_hand_eye  # noqa: PLC0415
     from compensation.vision.intrinsics import calibrate_intrinsics  # noqa: PLC0415
     intr = calibrate_intrinsics(views, image_size)
     A = body_at(np.asarray(stamps_ns, dtype=np.int64), time_offset_s)           # T_world_body
     B = invert_transform(intr.T_cam_board)                                       # T_target_cam
     he = calibrate_hand_eye(A, B)                                                # B = Z' A X, Z' = T_target_world
-    return intr, he.T_flange_cam, invert_transform(he.T_world_base)
+    candidates = [(he.T_flange_cam, he.T_world_base)] + [(v["T_flange_cam"], v["T_world_base"])
+                                                          for v in he.initial.values()]
+
+    def cost(X, Z_tw):
+        T = invert_transform(A @ X) @ invert_transform(Z_tw)
+        r = [px - _project(T_i, P, intr.K, intr.dist) for T_i, P, px in zip(T, views.object_points, views.image_points)]
+        return float(np.median(np.linalg.norm(np.concatenate(r), axis=1)))
+    X, Z_tw = min(candidates, key=lambda c: cost(*c))
+    return intr, X, invert_transform(Z_tw)
 
 
 class PoseTrack:
