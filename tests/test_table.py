@@ -59,8 +59,8 @@ def test_joint_table_and_parallel_chunks_agree(robots):
     q_job = np.deg2rad([[0, -60, 100, 0, 50, 0], [6, -55, 95, 3, 45, 4]])
     one = joint_table(model, nominal, q_job, np.deg2rad(3.0), np.deg2rad(1.0), chunk=500, jobs=1, holdout=50)
     two = joint_table(model, nominal, q_job, np.deg2rad(3.0), np.deg2rad(1.0), chunk=500, jobs=2, holdout=0)
-    assert one.chunks > 1 and two.workers == "joblib x 2"
-    assert np.allclose(one.frame.drop(columns="status").to_numpy(), two.frame.drop(columns="status").to_numpy())
+    assert one.chunks > 1 and two.workers == "2 forked processes"
+    pd.testing.assert_frame_equal(one.frame, two.frame)  # the same arithmetic, whichever process runs a chunk
     assert one.holdout["position_error_mm"]["max"] < 0.01
     # the joint correction keeps the nominal pose: nominal FK of (q + dq) equals nominal FK of q? no:
     # the calibrated model at q + dq reaches the nominal pose of q
@@ -68,6 +68,34 @@ def test_joint_table_and_parallel_chunks_agree(robots):
     q = np.deg2rad(one.frame[[f"q{i}_deg" for i in range(1, 7)]].to_numpy()[:20])
     dq = np.deg2rad(one.frame[[f"dq{i}_deg" for i in range(1, 7)]].to_numpy()[:20])
     assert np.allclose(CalibratedModel(model).pose(q + dq)[:, :3, 3], tool_pose(nominal, q)[:, :3, 3], atol=1e-6)
+
+
+def test_cartesian_table_is_the_same_on_forked_and_spawned_workers(robots, monkeypatch):
+    """Two forked workers (the models and arrays inherited, seeding in the chunks), and, where
+    the platform cannot fork, joblib's spawned workers: the table of one process, exactly."""
+    import multiprocessing
+
+    model, nominal = robots
+    rpy = np.deg2rad([180, 0, 0])
+    one = cartesian_table(model, nominal, BOX, 0.025, rpy, chunk=100, holdout=0)
+    forked = cartesian_table(model, nominal, BOX, 0.025, rpy, chunk=100, jobs=2, holdout=0)
+    assert one.chunks == 5 and one.workers == "1 process" and forked.workers == "2 forked processes"
+    pd.testing.assert_frame_equal(one.frame, forked.frame)
+    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
+    spawned = cartesian_table(model, nominal, BOX, 0.025, rpy, chunk=100, jobs=2, holdout=0)
+    assert spawned.workers == "joblib x 2"
+    pd.testing.assert_frame_equal(one.frame, spawned.frame)
+
+
+def test_a_failing_chunk_fails_the_table_with_its_own_error():
+    def boom(x):  # a local function: the forked workers inherit it, nothing is pickled
+        if x == 2:
+            raise ValueError(f"chunk {x} is bad")
+        return x
+
+    assert run_chunks(boom, [(1,), (3,)], jobs=2) == ([1, 3], "2 forked processes")
+    with pytest.raises(ValueError, match="chunk 2 is bad"):
+        run_chunks(boom, [(1,), (2,), (3,)], jobs=2)
 
 
 def test_table_on_a_dask_local_cluster_is_identical(robots):

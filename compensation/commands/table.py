@@ -35,7 +35,7 @@ def _numbers(text: str, count: int, hint: str) -> list[float]:
               help="Margin around the job's joint range.")
 @click.option("--out", "out_path", required=True, type=click.Path(dir_okay=False), metavar="T.csv|T.parquet")
 @click.option("--jobs", "n_jobs", type=click.IntRange(min=1), default=2, show_default=True,
-              help="Parallel joblib workers (chunks).")
+              help="Parallel worker processes for the chunks (forked; joblib where the platform cannot fork).")
 @click.option("--chunk", type=click.IntRange(min=100), default=20000, show_default=True, help="Grid nodes per chunk.")
 @click.option("--scheduler", default=None, metavar="ADDRESS",
               help="Run the chunks on this Dask cluster (tcp://host:8786); needs dask[distributed].")

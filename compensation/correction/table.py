@@ -44,7 +44,7 @@ class TableResult:
     kind: str  # cartesian | joint
     seconds: float
     chunks: int
-    workers: str  # "joblib x N" or "dask <address>"
+    workers: str  # "1 process", "N forked processes", "joblib x N" (no fork) or "dask <address> (N workers)"
     holdout: dict = field(default_factory=dict)
 
 
@@ -54,6 +54,16 @@ def _chunk_cartesian(model: Robot, controller: Robot, targets: np.ndarray, seeds
             "dxyz": corr.virtual_target[:, :3, 3] - targets[:, :3, 3], "ok": corr.ok}
 
 
+def _chunk_cartesian_seeded(model: Robot, controller: Robot, targets: np.ndarray, seed_q: np.ndarray) -> dict:
+    """_chunk_cartesian() from one seed (n,) for every node: the nominal solution from it,
+    where it converges, seeds the node (each node's solve is its own, so the chunks give the
+    seeds of one solve over the whole grid, and the seeding runs in the chunks' processes)."""
+    q_seed = np.broadcast_to(seed_q, (len(targets), controller.n_joints)).copy()
+    q0, ok0, _, _ = solve_nominal(controller, targets, q_seed)
+    q_seed[ok0] = q0[ok0]
+    return _chunk_cartesian(model, controller, targets, q_seed)
+
+
 def _chunk_joint(model: Robot, controller: Robot, q: np.ndarray) -> dict:
     targets = tool_pose(controller, q)
     corr = correct_targets(model, controller, targets, q, q_nominal=q)
@@ -61,11 +71,34 @@ def _chunk_joint(model: Robot, controller: Robot, q: np.ndarray) -> dict:
     return {"q_nom": q, "q_cor": corr.q_corrected, "dxyz": targets[:, :3, 3] - actual, "ok": corr.ok}
 
 
+# what the forked workers of run_chunks() read: (function, shared, chunks), set in the parent
+# just before the fork and inherited by the children (no pickling); None outside a run
+_FORKED: tuple | None = None
+
+
+def _forked_chunk(i: int):
+    function, shared, chunks = _FORKED
+    return function(*shared, *chunks[i])
+
+
 def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | None = None, shared: tuple = ()):
     """[function(*shared, *args) for args in chunks], on a Dask cluster (``scheduler``: the
-    address of a dask.distributed scheduler), with joblib worker processes, or in this
+    address of a dask.distributed scheduler), in ``jobs`` worker processes, or in this
     process. ``shared`` (the models) goes to each Dask worker once (scattered, broadcast)
-    instead of with every chunk; joblib memory-maps the chunks' large arrays."""
+    instead of with every chunk.
+
+    Worker processes are forked from this one where the platform can fork (Linux): they start
+    in milliseconds with every module already imported, and read the models and the chunks'
+    arrays from the parent's memory (copy on write, nothing pickled on the way in; only the
+    results come back); the chunks are handed out one at a time, so a worker that finishes
+    early takes the next. Each worker keeps BLAS to one thread (threadpoolctl), so that
+    jobs processes do not run jobs x cores BLAS threads. Without fork (Windows, macOS'
+    default), joblib's loky workers (spawned, the arguments pickled) take the chunks.
+
+    Why not loky everywhere: a spawned worker imports numpy, scipy, pandas and this package
+    again (about a second on the reference machine, the same order as a whole 100 000-node
+    table), which is why the chunks ran no faster on two processes than on one."""
+    global _FORKED
     if scheduler:
         try:
             from dask.distributed import Client  # noqa: PLC0415
@@ -81,11 +114,26 @@ def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | No
             futures = [client.submit(function, *shared_futures, *args, pure=False) for args in chunks]
             n_workers = len(client.scheduler_info().get("workers", {}))
             return client.gather(futures), f"dask {scheduler} ({n_workers} workers)"
-    if jobs == 1 or len(chunks) == 1:
+    jobs = min(int(jobs), len(chunks))
+    if jobs <= 1:
         return [function(*shared, *args) for args in chunks], "1 process"
-    from joblib import Parallel, delayed  # noqa: PLC0415
-    out = Parallel(n_jobs=jobs, backend="loky")(delayed(function)(*shared, *args) for args in chunks)
-    return out, f"joblib x {jobs}"
+    import multiprocessing  # noqa: PLC0415
+
+    from threadpoolctl import threadpool_limits  # noqa: PLC0415
+    if "fork" not in multiprocessing.get_all_start_methods():
+        from joblib import Parallel, delayed  # noqa: PLC0415
+        out = Parallel(n_jobs=jobs, backend="loky")(delayed(function)(*shared, *args) for args in chunks)
+        return out, f"joblib x {jobs}"
+    if _FORKED is not None:
+        raise RuntimeError("run_chunks: called again from inside one of its own workers")
+    _FORKED = (function, shared, chunks)
+    try:
+        # the limit is set before the fork, so that the children inherit one BLAS thread
+        with threadpool_limits(limits=1), multiprocessing.get_context("fork").Pool(jobs) as pool:
+            out = pool.map(_forked_chunk, range(len(chunks)), chunksize=1)
+    finally:
+        _FORKED = None
+    return out, f"{jobs} forked processes"
 
 
 BYTES_PER_NODE = 1200  # an estimate of the working arrays (targets, seeds, solutions) and columns per node
@@ -136,14 +184,12 @@ def cartesian_table(model: Robot, controller: Robot, box: tuple, step: float, rp
             seed_q = choose_configuration(controller, centre)
         except PlanningError as exc:
             raise TableFileError(f"the box centre is out of reach with this orientation: {exc}") from None
-    # seeds: the centre's configuration, refined outwards along the grid (chunks keep it)
-    q_seed = np.broadcast_to(seed_q, (len(p), controller.n_joints)).copy()
-    q0, ok0, _, _ = solve_nominal(controller, targets, q_seed)
-    q_seed[ok0] = q0[ok0]
     say(f"grid {len(axes[0])} x {len(axes[1])} x {len(axes[2])} = {len(p)} nodes, chunks of {chunk}")
-    chunks = [(targets[i:i + chunk], q_seed[i:i + chunk]) for i in range(0, len(p), chunk)]
+    # seeds: the centre's configuration, refined node by node in the chunks (_chunk_cartesian_seeded)
+    seed_q = np.asarray(seed_q, dtype=float)
+    chunks = [(targets[i:i + chunk], seed_q) for i in range(0, len(p), chunk)]
     t0 = time.perf_counter()
-    parts, workers = run_chunks(_chunk_cartesian, chunks, jobs, scheduler, shared=(model, controller))
+    parts, workers = run_chunks(_chunk_cartesian_seeded, chunks, jobs, scheduler, shared=(model, controller))
     seconds = time.perf_counter() - t0
     res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
     quat = matrix_to_quaternion_wxyz(R)

@@ -1,0 +1,123 @@
+"""Compensation table: two worker processes against one, in the same run.
+
+    python benchmarks/table_parallel.py [--nodes 250000] [--repeats 3] [--jobs 2]
+
+On the calibrated-style KR 210 model of benchmarks/correction.py, a Cartesian table
+(compensation.correction.table.cartesian_table, seeding and correction in the chunks) in one
+process and in ``jobs`` forked worker processes (run_chunks), in turn (A B B A ...), and, once,
+with joblib's spawned loky workers (the pre-fork path, which the table still takes where the
+platform cannot fork). For each run: the seconds of the chunks, the whole call, and the CPU
+seconds of this process and of its children, so that a slow parallel run can be told apart
+from a busy machine (other users' load takes the second core: the CPU seconds stay the same,
+the wall seconds do not). Prints the speedup of each pair, their median, the parallel
+efficiency from the CPU seconds (1-process CPU / parallel CPU), and whether every table
+equals the one-process table exactly. Results go to benchmarks/results/table_parallel.txt.
+"""
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import multiprocessing  # noqa: E402
+import platform  # noqa: E402
+import resource  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+for p in (str(ROOT), str(ROOT / "benchmarks")):
+    if p not in sys.path:
+        sys.path.insert(0, p)
+
+from correction import calibrated_style_model  # noqa: E402
+
+from compensation.correction.joint_space import controller_model  # noqa: E402
+from compensation.correction.table import cartesian_table  # noqa: E402
+
+
+def _cpu() -> tuple[float, float]:
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime, kids.ru_utime + kids.ru_stime
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--nodes", type=int, default=250_000)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "table_parallel.txt"))
+    args = ap.parse_args(argv)
+
+    model, nominal = calibrated_style_model()
+    controller = controller_model(model, nominal)
+    side = max(2, int(round(args.nodes ** (1 / 3))))
+    step = 0.4 / (side - 1)
+    box = (1.4, 1.8, -0.2, 0.2, 0.2, 0.6)
+    rpy = np.deg2rad([180, 0, 0])
+    nodes = side ** 3
+    chunk = -(-nodes // (2 * args.jobs))  # two chunks a worker, equal sizes: chunks sized to the cores
+
+    def run(jobs: int):
+        cpu0, kids0 = _cpu()
+        t0 = time.perf_counter()
+        res = cartesian_table(model, controller, box, step, rpy, chunk=chunk, jobs=jobs, holdout=0, frame=controller.base)
+        whole = time.perf_counter() - t0
+        cpu1, kids1 = _cpu()
+        return res, whole, (cpu1 - cpu0) + (kids1 - kids0)
+
+    lines = [f"# compensation table, {args.jobs} processes against 1 ({platform.node()}, {os.cpu_count()} cores, "
+             f"Python {platform.python_version()}, numpy {np.__version__}, BLAS 1 thread)",
+             f"{nodes} nodes ({side}^3, step {step * 1e3:.2f} mm), chunks of {chunk}; load average at the start "
+             f"{os.getloadavg()[0]:.2f} (other users' work takes cores too)"]
+    print("\n".join(lines), flush=True)
+    reference, _, _ = run(1)  # warm-up, and the table every run is compared with
+    ratios, ratios_whole, eff, identical = [], [], [], True
+    for r in range(args.repeats):
+        order = (1, args.jobs) if r % 2 == 0 else (args.jobs, 1)
+        got = {}
+        for jobs in order:
+            res, whole, cpu = run(jobs)
+            got[jobs] = (res, whole, cpu)
+            identical &= res.frame.equals(reference.frame)
+        (r1, w1, c1), (r2, w2, c2) = got[1], got[args.jobs]
+        ratios.append(r1.seconds / r2.seconds)
+        ratios_whole.append(w1 / w2)
+        eff.append(c1 / c2)
+        line = (f"pair {r + 1}: 1 process {r1.seconds:.2f} s (whole call {w1:.2f} s, CPU {c1:.2f} s); "
+                f"{r2.workers} {r2.seconds:.2f} s (whole call {w2:.2f} s, CPU {c2:.2f} s): "
+                f"speedup {ratios[-1]:.2f} x (whole call {ratios_whole[-1]:.2f} x); load average {os.getloadavg()[0]:.2f}")
+        print(line, flush=True)
+        lines.append(line)
+    # the pre-fork path, once: joblib's spawned workers (imports and pickled arguments in every worker)
+    forkable = multiprocessing.get_all_start_methods
+    multiprocessing.get_all_start_methods = lambda: ["spawn"]
+    try:
+        res, whole, _ = run(args.jobs)
+    finally:
+        multiprocessing.get_all_start_methods = forkable
+    identical &= res.frame.equals(reference.frame)
+    line = (f"{res.workers} (spawned, as before; once): {res.seconds:.2f} s (whole call {whole:.2f} s; "
+            "its workers stay alive after the call, so their CPU seconds are not counted)")
+    print(line, flush=True)
+    lines.append(line)
+    lines.append(f"median speedup {args.jobs} processes / 1: chunks {np.median(ratios):.2f} x, whole call "
+                 f"{np.median(ratios_whole):.2f} x (min {min(ratios):.2f}, max {max(ratios):.2f}); parallel efficiency "
+                 f"from CPU seconds {np.median(eff):.2f} (1 = no parallel overhead; the speedup with {args.jobs} free "
+                 f"cores is at most {args.jobs} x that: {args.jobs * np.median(eff):.2f} x)")
+    lines.append(f"every table identical to the one-process table: {identical}")
+    lines.append(f"goal >= 1.8 x: {'met' if np.median(ratios) >= 1.8 else 'NOT met'} (median of the pairs, chunks)")
+    print("\n".join(lines[-3:]))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
