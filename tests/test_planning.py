@@ -89,3 +89,25 @@ def test_unreachable_job_point_is_reported_with_its_row(kr6):
         plan_job(kr6, job, PlanOptions(collision=False))
     message = str(info.value)
     assert "far.yaml" in message and "row" in message and "unreachable" in message and "\n" not in message
+
+
+def test_reachable_from_candidate_seeds_is_choose_configuration_batched(kr6):
+    """The batched test gives, pose by pose, what choose_configuration finds: reachable poses
+    in the workspace, and poses beyond the arm's reach or past a joint limit refused."""
+    from trajectories.planning import choose_configuration, reachable_from_candidate_seeds
+
+    rng = np.random.default_rng(7)
+    q = rng.uniform(kr6.q_min * 0.8, kr6.q_max * 0.8, (6, 6))
+    poses = tool_pose(kr6, q)
+    poses[4, :3, 3] += [2.0, 0.0, 0.0]  # 2 m out: beyond the reach
+    poses[5, :3, 3] = kr6.base[:3, 3] + [0.0, 0.0, -0.3]  # below the base, inside the arm's sphere
+    expected = []
+    for T in poses:
+        try:
+            choose_configuration(kr6, T)
+            expected.append(True)
+        except PlanningError:
+            expected.append(False)
+    got = reachable_from_candidate_seeds(kr6, poses)
+    assert got.tolist() == expected and expected[4] is False and sum(expected) >= 3
+    assert reachable_from_candidate_seeds(kr6, np.zeros((0, 4, 4))).shape == (0,)

@@ -252,6 +252,28 @@ def candidate_seeds(robot: Robot) -> np.ndarray:
     return np.clip(np.deg2rad(np.array(seeds, dtype=float))[:, :robot.n_joints], robot.q_min, robot.q_max)
 
 
+def _from_candidate_seeds(robot: Robot, poses: np.ndarray):
+    """IK of each pose (N, 4, 4) from every candidate seed, axis 1 turned towards the pose, in
+    one batch (each pose-seed pair converges on its own): an IKResult of N x S rows, pose-major."""
+    seeds = candidate_seeds(robot)
+    N, S = len(poses), len(seeds)
+    p = np.linalg.solve(robot.base, np.concatenate([poses[:, :3, 3], np.ones((N, 1))], axis=1).T)[:3]
+    a1 = np.clip(np.arctan2(p[1], p[0]) * np.sign(robot.joint_map[0, 0]), robot.q_min[0], robot.q_max[0])
+    seeds = np.broadcast_to(seeds, (N, S, robot.n_joints)).copy()
+    seeds[:, :, 0] = a1[:, None]
+    return inverse_kinematics(robot, np.repeat(poses, S, axis=0), seeds.reshape(N * S, -1), restarts=0,
+                              position_tolerance=1e-7, max_iterations=200)
+
+
+def reachable_from_candidate_seeds(robot: Robot, poses: np.ndarray) -> np.ndarray:
+    """(N,) bool: the pose is reached from one of the candidate seeds, as choose_configuration
+    finds it (its test, batched over the poses)."""
+    poses = np.asarray(poses, dtype=float).reshape(-1, 4, 4)
+    if len(poses) == 0:
+        return np.zeros(0, dtype=bool)
+    return _from_candidate_seeds(robot, poses).success.reshape(len(poses), -1).any(axis=1)
+
+
 def choose_configuration(robot: Robot, pose: np.ndarray, seed: np.ndarray | None = None) -> np.ndarray:
     """The joint solution of the job's first pose: from the seed if given, else the best of
     the candidate seeds (converged, furthest from the joint limits, nearest the seed pose)."""
@@ -261,13 +283,7 @@ def choose_configuration(robot: Robot, pose: np.ndarray, seed: np.ndarray | None
             return res.q[0]
         raise PlanningError(f"the job's seed configuration does not reach its first point "
                             f"(IK error {res.position_error[0] * 1e3:.2f} mm)")
-    seeds = candidate_seeds(robot)
-    # turn axis 1 towards the target
-    p = np.linalg.solve(robot.base, np.append(pose[:3, 3], 1.0))[:3]
-    a1 = np.arctan2(p[1], p[0])
-    seeds[:, 0] = np.clip(a1 * np.sign(robot.joint_map[0, 0]), robot.q_min[0], robot.q_max[0])
-    res = inverse_kinematics(robot, np.broadcast_to(pose, (len(seeds), 4, 4)), seeds, restarts=0,
-                             position_tolerance=1e-7, max_iterations=200)
+    res = _from_candidate_seeds(robot, pose[None])
     if not np.any(res.success):
         raise PlanningError(f"the job's first point is out of reach of {robot.name} "
                             f"(best IK error {res.position_error.min() * 1e3:.1f} mm)")

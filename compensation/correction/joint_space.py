@@ -415,15 +415,9 @@ def _reachable_elsewhere(nominal: Robot, targets: np.ndarray, rows: np.ndarray) 
     """The rows (of those given) whose target the nominal model reaches from the standard
     candidate seeds (trajectories.planning.choose_configuration): a bad seed, not a target
     outside the workspace."""
-    from trajectories.planning import PlanningError, choose_configuration  # noqa: PLC0415
-    found = set()
-    for k in rows[:200].tolist():  # a whole table far off is outside the workspace; 200 tell
-        try:
-            choose_configuration(nominal, targets[k])
-        except PlanningError:
-            continue
-        found.add(k)
-    return found
+    from trajectories.planning import reachable_from_candidate_seeds  # noqa: PLC0415
+    rows = rows[:200]  # a whole table far off is outside the workspace; 200 tell
+    return set(rows[reachable_from_candidate_seeds(nominal, targets[rows])].tolist())
 
 
 def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np.ndarray, *,
