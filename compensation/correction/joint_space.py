@@ -36,6 +36,7 @@ the band).
 """
 from __future__ import annotations
 
+import gc
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -230,19 +231,26 @@ def _inverse(J: np.ndarray) -> np.ndarray:
         return np.linalg.pinv(J)
 
 
-def _smallest_singular_values(Jinv: np.ndarray, iterations: int = 12) -> np.ndarray:
+def _smallest_singular_values(Jinv: np.ndarray, iterations: int = 12, block: int = 8192) -> np.ndarray:
     """smallest_singular_values() from the inverses (N, n, n), the power iteration held as
-    structure of arrays (A[i, j] a contiguous (N,) row)."""
+    structure of arrays (A[i, j] a contiguous row), block by block of ``block`` rows so that
+    a block's A stays in the cache over the iterations (the rows are independent: the same
+    numbers as one pass over all of them, 1.5x faster at 100 000 rows)."""
     N, n = Jinv.shape[0], Jinv.shape[1]
-    A = np.ascontiguousarray((Jinv.transpose(0, 2, 1) @ Jinv).transpose(1, 2, 0))  # (n, n, N)
-    v = np.full((n, N), 1.0 / np.sqrt(n))
-    lam = np.ones(N)
-    for _ in range(iterations):
-        w = np.einsum("ijn,jn->in", A, v)
-        lam = np.sqrt(np.einsum("ij,ij->j", w, w))
-        np.divide(w, np.maximum(lam, 1e-300), out=v)
-    with np.errstate(divide="ignore"):
-        return np.where(np.isfinite(lam) & (lam > 0), 1.0 / np.sqrt(lam), 0.0)
+    out = np.empty(N)
+    for start in range(0, N, block):
+        Jb = Jinv[start:start + block]
+        m = Jb.shape[0]
+        A = np.ascontiguousarray((Jb.transpose(0, 2, 1) @ Jb).transpose(1, 2, 0))  # (n, n, m)
+        v = np.full((n, m), 1.0 / np.sqrt(n))
+        lam = np.ones(m)
+        for _ in range(iterations):
+            w = np.einsum("ijn,jn->in", A, v)
+            lam = np.sqrt(np.einsum("ij,ij->j", w, w))
+            np.divide(w, np.maximum(lam, 1e-300), out=v)
+        with np.errstate(divide="ignore"):
+            out[start:start + m] = np.where(np.isfinite(lam) & (lam > 0), 1.0 / np.sqrt(lam), 0.0)
+    return out
 
 
 def _scaled(J: np.ndarray, length: float) -> np.ndarray:
@@ -420,6 +428,19 @@ def _reachable_elsewhere(nominal: Robot, targets: np.ndarray, rows: np.ndarray) 
     return set(rows[reachable_from_candidate_seeds(nominal, targets[rows])].tolist())
 
 
+def _empty_lists(N: int) -> list[list]:
+    """N separate empty lists, with the cyclic garbage collector paused: 100 000 new lists
+    would otherwise trigger a hundred collections that walk every live object (90 ms of a
+    100 000-target correction; lists of nothing hold no cycles)."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return [[] for _ in range(N)]
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
 def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np.ndarray, *,
                     limits: CorrectionLimits | None = None, collision_check=None,
                     orientation: bool = True, tolerance_m: float = 1e-7,
@@ -497,7 +518,7 @@ def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np
     unreachable = ~nom_ok & (nom_pos > 1e-4)
     seed_only = _reachable_elsewhere(nominal, targets, np.nonzero(unreachable)[0])  # the seed, not the target
     unreachable[list(seed_only)] = False
-    problems: list[list[str]] = [[] for _ in range(N)]
+    problems = _empty_lists(N)
     flagged = (~nom_ok | ~cor_ok | (margin < limits.joint_margin_rad) | (sv < limits.min_singular_value)
                | (pos_corr > limits.max_position_correction_m) | (joint_corr > limits.max_joint_correction_rad)
                | collides)
