@@ -1,0 +1,94 @@
+"""The batched correction against straightforward reference paths, on seeded workspace targets
+of a model with every error term (DH, base, tool, compliance, gear, backlash): the reference
+forward model (robots.error_model.predict_poses: gear_basis, gravity_torques, link_frames)
+at the corrected joints, and the same targets corrected one row at a time."""
+import numpy as np
+import pytest
+
+from compensation.cell.true_robot import draw_true_robot
+from compensation.correction.joint_space import CalibratedModel, controller_model, correct_targets
+from robots.description import load_robot
+from robots.error_model import backlash_sequence, error_terms_of, predict_poses
+from robots.kinematics import tool_pose
+from robots.transforms import make_transform, rotation_error
+
+
+@pytest.fixture(scope="module")
+def setup():
+    nominal = load_robot("kuka_kr210_r2700").replace(tool=make_transform(np.eye(3), [0.03, 0.02, 0.25]))
+    true = draw_true_robot(nominal, 210)
+    model = true.robot.copy()
+    model.extras["backlash"] = {"unit": "deg", "width": [float(v) for v in np.rad2deg(true.backlash)]}
+    controller = controller_model(model, nominal)
+    rng = np.random.default_rng(5)
+    N = 400
+    q = rng.uniform(controller.q_min + np.deg2rad(10), controller.q_max - np.deg2rad(10), (N, 6))
+    q[:, 3] = rng.uniform(-2.5, 2.5, N)
+    q[:, 4] = rng.choice([-1, 1], N) * rng.uniform(0.3, 2.0, N)
+    q[:, 5] = rng.uniform(-3.0, 3.0, N)
+    targets = CalibratedModel(model).pose(q)
+    directions = rng.choice([-1.0, 1.0], (N, 6))
+    return model, controller, targets, q, directions
+
+
+def _errors(model, q, targets, direction=None):
+    T = predict_poses(model, q, direction=direction)
+    return (np.linalg.norm(T[:, :3, 3] - targets[:, :3, 3], axis=1),
+            np.linalg.norm(rotation_error(targets[:, :3, :3], T[:, :3, :3]), axis=1))
+
+
+def test_every_term_is_in_the_model_and_the_correction_is_not_small(setup):
+    model, controller, targets, q, _ = setup
+    terms = error_terms_of(model)
+    assert np.any(terms.backlash > 0) and np.any(terms.gear) and np.any(terms.compliance)
+    corr = correct_targets(model, controller, targets, q)
+    assert corr.reached.mean() > 0.95
+    assert np.median(corr.joint_correction_rad[corr.reached]) > 1e-4  # a no-op correction fails below
+
+
+@pytest.mark.parametrize("backlash", [False, True])
+def test_batched_correction_puts_the_reference_model_on_target(setup, backlash):
+    """Converged tightly (tolerance 1e-11 m), the corrected joints put the reference model
+    (with the given backlash states) on every reached target to 2e-8 m and 1e-8 rad, and the
+    virtual target is the controller model's pose of them. (Not to 1e-11 m: the solver's last
+    pass keeps the gravity torques of its start, where the command is ~1e-6 rad from the end,
+    which leaves up to 9e-9 m with the torques at the corrected command.)"""
+    model, controller, targets, q, directions = setup
+    d = directions if backlash else None
+    corr = correct_targets(model, controller, targets, q, tolerance_m=1e-11, approach_direction=d)
+    ok = corr.reached
+    assert ok.mean() > 0.95
+    pos, rot = _errors(model, corr.q_corrected[ok], targets[ok], None if d is None else d[ok])
+    assert pos.max() < 2e-8 and rot.max() < 1e-8
+    # the nominal command misses by the model's error, millimetres
+    pos_nom, _ = _errors(model, corr.q_nominal[ok], targets[ok], None if d is None else d[ok])
+    assert np.median(pos_nom) > 1e-4
+    assert np.allclose(corr.virtual_target, tool_pose(controller, corr.q_corrected), atol=1e-15, rtol=0)
+
+
+def test_batched_correction_is_the_row_by_row_correction(setup):
+    """Every row corrected alone (no batch, no active sets, no blocks) gives the batch's
+    joints to 1e-9 rad, with and without backlash states."""
+    model, controller, targets, q, directions = setup
+    rows = np.arange(0, len(q), 25)
+    for d in (None, directions):
+        batch = correct_targets(model, controller, targets, q, approach_direction=d)
+        for k in rows:
+            one = correct_targets(model, controller, targets[k:k + 1], q[k:k + 1],
+                                  approach_direction=None if d is None else d[k:k + 1])
+            assert one.reached[0] == batch.reached[k]
+            assert np.max(np.abs(one.q_corrected[0] - batch.q_corrected[k])) < 1e-9
+            assert np.max(np.abs(one.q_nominal[0] - batch.q_nominal[k])) < 1e-9
+
+
+def test_sequence_correction_is_consistent_with_its_own_play_states(setup):
+    """approach_direction='sequence': the backlash states are those of the corrected commands
+    run in order, and with them the reference model is on target (default tolerance)."""
+    model, controller, targets, q, _ = setup
+    corr = correct_targets(model, controller, targets, q, approach_direction="sequence", tolerance_m=1e-11)
+    states = backlash_sequence(corr.q_corrected, error_terms_of(model).backlash)
+    ok = corr.reached
+    pos, _ = _errors(model, corr.q_corrected[ok], targets[ok], states[ok])
+    assert np.percentile(pos, 99) < 1e-7
+    plain = correct_targets(model, controller, targets, q)
+    assert np.median(np.abs(corr.q_corrected - plain.q_corrected).max(axis=1)[ok]) > 1e-5  # backlash counted
