@@ -8,16 +8,23 @@ In one run, on the KUKA KR 210 R2700 of the reference cell with a calibrated-sty
 
 - batched correction (compensation.correction.joint_space.correct_targets: nominal solve, calibrated
   solve with every error term, virtual targets and the per-row checks, no collision check,
-  backlash not compensated; a separate line times it with backlash along the row order)
-  of N random reachable targets, in targets per second, for two kinds of seeds: the
-  nominal program's joints (the usual case: the targets come from the controller's
-  program) and seeds 0.6 deg off on every joint;
+  backlash not compensated) of N random reachable targets, in targets per second, for two
+  kinds of seeds: the nominal program's joints (the usual case: the targets come from the
+  controller's program) and seeds 0.6 deg off on every joint; and the estimates (mean and
+  largest corrections, rows refused), to be seen unchanged from run to run;
+- the same with backlash compensated along the row order (approach_direction="sequence":
+  robots.error_model.backlash_sequence, vectorised), on the first 10 000 targets (the figure
+  of earlier runs) and on all N, each against the same targets without backlash;
+- the bad-seed diagnostic of the refused rows (trajectories.planning.reachable_from_candidate_seeds,
+  one batch) against the rows one at a time (choose_configuration, as correct_targets did
+  before), on the same rows, with the verdicts compared;
 - Drake's InverseKinematics (SNOPT, position box +-1e-6 m, orientation 1e-6 rad, joint
   limits) point by point on a sample of the same targets from the off seeds. It solves the
   rigid nominal model only, half of what a correction needs (Drake's kinematics carry no
   compliance or gear terms), so the ratio flatters Drake;
 - table generation (compensation.correction.table.cartesian_table) of a Cartesian grid with one
-  process and with joblib chunks on every core, and the speedup.
+  process and with chunks in forked worker processes on every core, and the speedup
+  (benchmarks/table_parallel.py measures it in repeated pairs, with CPU seconds).
 
 The figures are printed and written to benchmarks/results/correction.txt.
 Timings pin BLAS to one thread (set before numpy is imported), so the parallel chunks,
@@ -44,6 +51,7 @@ if str(ROOT) not in sys.path:
 
 from compensation.correction.joint_space import CalibratedModel, controller_model, correct_targets  # noqa: E402
 from compensation.correction.table import cartesian_table  # noqa: E402
+from trajectories.planning import candidate_seeds  # noqa: E402
 from robots.description import load_robot  # noqa: E402
 from robots.transforms import make_transform  # noqa: E402
 from compensation.cell.true_robot import draw_true_robot  # noqa: E402
@@ -135,21 +143,55 @@ def main(argv=None) -> int:
             rate_off = rate
         else:
             rate_nominal = rate
-    m = min(10_000, args.targets)
-    t_b, _ = best_of(lambda: correct_targets(model, controller, targets[:m], q_nominal[:m],
-                                             approach_direction="sequence"), 1)
-    lines.append(f"with backlash compensated along the row order (play model, a Python loop over the rows): "
-                 f"{m} targets in {t_b:.3f} s = {m / t_b:,.0f} targets/s")
+    widths = CalibratedModel(model).backlash
+    for m in sorted({min(10_000, args.targets), args.targets}):
+        t_plain, plain = best_of(lambda: correct_targets(model, controller, targets[:m], q_nominal[:m]), 1)
+        t_b, seq = best_of(lambda: correct_targets(model, controller, targets[:m], q_nominal[:m],
+                                                   approach_direction="sequence"), 1)
+        lines.append(f"with backlash compensated along the row order (play model, robots.error_model.backlash_sequence, "
+                     f"vectorised), {m} targets: {t_b:.3f} s = {m / t_b:,.0f} targets/s; the same targets without "
+                     f"backlash {m / t_plain:,.0f} targets/s ({t_plain / t_b:.2f} x of it); {seq.unreachable.sum()} "
+                     f"unreachable rows checked against the candidate seeds in each call")
+        rate_seq = m / t_b
+    d_seq = np.abs(seq.q_corrected - plain.q_corrected).max(axis=1)[seq.reached & plain.reached]
+    lines.append(f"  backlash changes the corrected joints by {np.rad2deg(np.median(d_seq)) * 3600:.2f} arcsec median, "
+                 f"{np.rad2deg(d_seq.max()) * 3600:.2f} max "
+                 f"(widths {np.array2string(np.rad2deg(widths) * 3600, precision=1)} arcsec)")
+    # the estimates, to be seen unchanged from run to run
+    jc = corr.joint_correction_rad[corr.ok]
+    lines.append(f"estimates (off seeds, rows passing every check): joint correction {np.rad2deg(jc.mean()):.6f} deg "
+                 f"mean, {np.rad2deg(jc.max()):.6f} max; position correction "
+                 f"{corr.position_correction_m[corr.ok].mean() * 1e3:.6f} mm mean; "
+                 f"{int((~corr.ok).sum())} rows refused, {int(corr.unreachable.sum())} unreachable")
+    # the bad-seed diagnostic, batched against the rows one at a time (choose_configuration, as before)
+    from trajectories.planning import PlanningError, choose_configuration, reachable_from_candidate_seeds  # noqa: PLC0415
+    rows = np.nonzero(exact.unreachable | ~exact.reached)[0][:40]
+    t_rows, batched = best_of(lambda: reachable_from_candidate_seeds(controller, targets[rows]), 1)
+
+    def one_by_one():
+        found = []
+        for k in rows:
+            try:
+                choose_configuration(controller, targets[k])
+                found.append(True)
+            except PlanningError:
+                found.append(False)
+        return np.array(found)
+    t_one, single = best_of(one_by_one, 1)
+    lines.append(f"bad-seed diagnostic on {len(rows)} refused rows x {len(candidate_seeds(controller))} candidate seeds: "
+                 f"batched {t_rows:.3f} s, row by row (as before) {t_one:.3f} s: {t_one / t_rows:.1f} x; "
+                 f"same verdicts: {bool(np.array_equal(batched, single))} ({int(batched.sum())} reachable elsewhere)")
     sample = rng.choice(args.targets, size=min(args.drake_points, args.targets), replace=False)
     t_drake, ok = drake_ik(controller, targets[sample], off[sample])
     lines.append(f"Drake InverseKinematics + SNOPT, point by point, {len(sample)} of the targets from the off seeds "
                  f"(nominal model only): {t_drake * 1e3:.2f} ms per target = {1 / t_drake:,.0f} targets/s "
                  f"({100 * ok.mean():.0f} % solved)")
     lines.append(f"ratio batched correction / Drake IK: {rate_nominal * t_drake:,.0f} x (nominal seeds), "
-                 f"{rate_off * t_drake:,.0f} x (off seeds)")
-    target_rate = 100_000
-    lines.append(f"target >= {target_rate:,} targets/s: {'met' if rate_nominal >= target_rate else 'NOT met'} with "
-                 f"nominal seeds, {'met' if rate_off >= target_rate else 'NOT met'} with off seeds")
+                 f"{rate_off * t_drake:,.0f} x (off seeds); with backlash along the rows {rate_seq * t_drake:,.0f} x")
+    lines.append(f"goal >= 200 x Drake IK (nominal seeds): {'met' if rate_nominal * t_drake >= 200 else 'NOT met'}; "
+                 f"goal >= 100,000 targets/s with backlash along the rows: {'met' if rate_seq >= 100_000 else 'NOT met'}")
+    lines.append(f"load average after the correction runs: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
+                 "(other users' work slows both sides of each ratio)")
 
     # tables: a Cartesian box in front of the robot, tool pointing down
     side = max(2, int(round(args.table_nodes ** (1 / 3))))
@@ -160,10 +202,10 @@ def main(argv=None) -> int:
     t1, r1 = best_of(lambda: cartesian_table(model, controller, box, step, np.deg2rad([180, 0, 0]), jobs=1,
                                              chunk=max(1000, side ** 3 // (2 * cores)), holdout=0, frame=base), 1)
     t2, r2 = best_of(lambda: cartesian_table(model, controller, box, step, np.deg2rad([180, 0, 0]), jobs=cores,
-                                             chunk=max(1000, side ** 3 // (2 * cores)), holdout=200, frame=base), 1)
+                                             chunk=max(1000, -(-side ** 3 // (2 * cores))), holdout=200, frame=base), 1)
     nodes = len(r1.frame)
     lines.append(f"table, {nodes} nodes ({side}^3, step {step * 1e3:.1f} mm), {r1.chunks} chunks: 1 process "
-                 f"{r1.seconds:.2f} s ({nodes / r1.seconds:,.0f} nodes/s), joblib x {cores} {r2.seconds:.2f} s "
+                 f"{r1.seconds:.2f} s ({nodes / r1.seconds:,.0f} nodes/s), {r2.workers} {r2.seconds:.2f} s "
                  f"({nodes / r2.seconds:,.0f} nodes/s): speedup {r1.seconds / r2.seconds:.2f} x "
                  f"(whole command incl. seeding: {t1:.2f} s / {t2:.2f} s)")
     h = r2.holdout
