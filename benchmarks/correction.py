@@ -153,7 +153,7 @@ def main(argv=None) -> int:
                      f"backlash {m / t_plain:,.0f} targets/s ({t_plain / t_b:.2f} x of it); {seq.unreachable.sum()} "
                      f"unreachable rows checked against the candidate seeds in each call")
         rate_seq = m / t_b
-    d_seq = np.abs(seq.q_corrected - plain.q_corrected).max(axis=1)[seq.reached & plain.reached]
+    d_seq = np.abs(seq.q_corrected - plain.q_corrected).max(axis=1)[seq.ok & plain.ok]
     lines.append(f"  backlash changes the corrected joints by {np.rad2deg(np.median(d_seq)) * 3600:.2f} arcsec median, "
                  f"{np.rad2deg(d_seq.max()) * 3600:.2f} max "
                  f"(widths {np.array2string(np.rad2deg(widths) * 3600, precision=1)} arcsec)")
@@ -200,7 +200,7 @@ def main(argv=None) -> int:
     base = controller.base
     cores = os.cpu_count() or 1
     t1, r1 = best_of(lambda: cartesian_table(model, controller, box, step, np.deg2rad([180, 0, 0]), jobs=1,
-                                             chunk=max(1000, side ** 3 // (2 * cores)), holdout=0, frame=base), 1)
+                                             chunk=max(1000, -(-side ** 3 // (2 * cores))), holdout=0, frame=base), 1)
     t2, r2 = best_of(lambda: cartesian_table(model, controller, box, step, np.deg2rad([180, 0, 0]), jobs=cores,
                                              chunk=max(1000, -(-side ** 3 // (2 * cores))), holdout=200, frame=base), 1)
     nodes = len(r1.frame)
