@@ -83,8 +83,8 @@ def _forked_chunk(i: int):
 
 def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | None = None, shared: tuple = ()):
     """[function(*shared, *args) for args in chunks], on a Dask cluster (``scheduler``: the
-    address of a dask.distributed scheduler), in ``jobs`` worker processes, or in this
-    process. ``shared`` (the models) goes to each Dask worker once (scattered, broadcast)
+    address of a dask.distributed scheduler), in ``jobs`` worker processes (negative: joblib's
+    convention, -1 one a core), or in this process. ``shared`` (the models) goes to each Dask worker once (scattered, broadcast)
     instead of with every chunk.
 
     Worker processes are forked from this one where the platform can fork (Linux): they start
@@ -114,6 +114,9 @@ def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | No
             futures = [client.submit(function, *shared_futures, *args, pure=False) for args in chunks]
             n_workers = len(client.scheduler_info().get("workers", {}))
             return client.gather(futures), f"dask {scheduler} ({n_workers} workers)"
+    if jobs < 0:  # joblib's convention: -1 every core, -2 all but one, ...
+        import os  # noqa: PLC0415
+        jobs = max(1, (os.cpu_count() or 1) + 1 + int(jobs))
     jobs = min(int(jobs), len(chunks))
     if jobs <= 1:
         return [function(*shared, *args) for args in chunks], "1 process"
