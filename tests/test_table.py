@@ -94,6 +94,7 @@ def test_a_failing_chunk_fails_the_table_with_its_own_error():
         return x
 
     assert run_chunks(boom, [(1,), (3,)], jobs=2) == ([1, 3], "2 forked processes")
+    assert run_chunks(boom, [(1,), (3,)], jobs=-1)[0] == [1, 3]  # joblib's -1: one a core
     with pytest.raises(ValueError, match="chunk 2 is bad"):
         run_chunks(boom, [(1,), (2,), (3,)], jobs=2)
 
