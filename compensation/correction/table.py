@@ -84,8 +84,8 @@ def _forked_chunk(i: int):
 def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | None = None, shared: tuple = ()):
     """[function(*shared, *args) for args in chunks], on a Dask cluster (``scheduler``: the
     address of a dask.distributed scheduler), in ``jobs`` worker processes (negative: joblib's
-    convention, -1 one a core), or in this process. ``shared`` (the models) goes to each Dask worker once (scattered, broadcast)
-    instead of with every chunk.
+    convention, -1 one a core), or in this process. ``shared`` (the models) goes to each Dask
+    worker once (scattered, broadcast) instead of with every chunk.
 
     Worker processes are forked from this one where the platform can fork (Linux): they start
     in milliseconds with every module already imported, and read the models and the chunks'
@@ -96,8 +96,8 @@ def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | No
     default), joblib's loky workers (spawned, the arguments pickled) take the chunks.
 
     Why not loky everywhere: a spawned worker imports numpy, scipy, pandas and this package
-    again (about a second on the reference machine, the same order as a whole 100 000-node
-    table), which is why the chunks ran no faster on two processes than on one."""
+    again (0.7-0.9 s measured on the 2-core reference machine, the order of a whole
+    100 000-node table), which is why the chunks ran no faster on two processes than on one."""
     global _FORKED
     if scheduler:
         try:
