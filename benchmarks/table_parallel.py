@@ -96,15 +96,19 @@ def main(argv=None) -> int:
         print(line, flush=True)
         lines.append(line)
     # the pre-fork path, once: joblib's spawned workers (imports and pickled arguments in every worker)
+    from joblib.externals.loky import get_reusable_executor  # noqa: PLC0415
     forkable = multiprocessing.get_all_start_methods
     multiprocessing.get_all_start_methods = lambda: ["spawn"]
+    cpu0, kids0 = _cpu()
     try:
         res, whole, _ = run(args.jobs)
     finally:
         multiprocessing.get_all_start_methods = forkable
+    get_reusable_executor().shutdown(wait=True)  # the workers exit and are reaped: their CPU seconds count
+    cpu1, kids1 = _cpu()
     identical &= res.frame.equals(reference.frame)
-    line = (f"{res.workers} (spawned, as before; once): {res.seconds:.2f} s (whole call {whole:.2f} s; "
-            "its workers stay alive after the call, so their CPU seconds are not counted)")
+    line = (f"{res.workers} (spawned, as before; once): {res.seconds:.2f} s (whole call {whole:.2f} s, "
+            f"CPU {(cpu1 - cpu0) + (kids1 - kids0):.2f} s with the workers' start and imports)")
     print(line, flush=True)
     lines.append(line)
     lines.append(f"median speedup {args.jobs} processes / 1: chunks {np.median(ratios):.2f} x, whole call "
