@@ -9,9 +9,12 @@ with joblib's spawned loky workers (the pre-fork path, which the table still tak
 platform cannot fork). For each run: the seconds of the chunks, the whole call, and the CPU
 seconds of this process and of its children, so that a slow parallel run can be told apart
 from a busy machine (other users' load takes the second core: the CPU seconds stay the same,
-the wall seconds do not). Prints the speedup of each pair, their median, the parallel
-efficiency from the CPU seconds (1-process CPU / parallel CPU), and whether every table
-equals the one-process table exactly. Results go to benchmarks/results/table_parallel.txt.
+the wall seconds do not). Prints the speedup of each pair, their median, the ratio of the CPU
+seconds (1-process CPU / parallel CPU: near 1 when the parallel runs add no work of their
+own, no imports or pickling), and whether every table equals the one-process table exactly.
+With k other busy processes on 2 cores, a fair scheduler gives one process min(1, 2/(k+1))
+of a core and two min(2, 4/(k+2)): the speedup is bounded by 1.5 x at k = 2, 2 x at k = 0.
+Results go to benchmarks/results/table_parallel.txt.
 """
 from __future__ import annotations
 
@@ -112,9 +115,9 @@ def main(argv=None) -> int:
     print(line, flush=True)
     lines.append(line)
     lines.append(f"median speedup {args.jobs} processes / 1: chunks {np.median(ratios):.2f} x, whole call "
-                 f"{np.median(ratios_whole):.2f} x (min {min(ratios):.2f}, max {max(ratios):.2f}); parallel efficiency "
-                 f"from CPU seconds {np.median(eff):.2f} (1 = no parallel overhead; the speedup with {args.jobs} free "
-                 f"cores is at most {args.jobs} x that: {args.jobs * np.median(eff):.2f} x)")
+                 f"{np.median(ratios_whole):.2f} x (min {min(ratios):.2f}, max {max(ratios):.2f}); CPU seconds 1 process / "
+                 f"{args.jobs} processes {np.median(eff):.2f} (near 1: the parallel runs add no work of their own; on "
+                 "a shared machine the CPU seconds of one run also move with the neighbours' load)")
     lines.append(f"every table identical to the one-process table: {identical}")
     lines.append(f"goal >= 1.8 x: {'met' if np.median(ratios) >= 1.8 else 'NOT met'} (median of the pairs, chunks)")
     print("\n".join(lines[-3:]))
