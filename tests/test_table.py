@@ -114,3 +114,33 @@ def test_table_command(robots, tmp_path):
     assert result.exit_code == 0, result.output
     assert "interpolation error on 20 held-out points" in result.output
     assert load(out).kind == "cartesian"
+
+
+def test_table_flags_nodes_outside_the_models_calibrated_joint_ranges(robots, tmp_path):
+    """Like predict and correct: a node whose corrected command leaves the calibration data's joint
+    ranges is flagged (outside_region = 1), the others not; a model without a region gets no column."""
+    model, nominal = robots
+    q_job = np.deg2rad([[0, -60, 100, 0, 50, 0], [6, -55, 95, 3, 45, 4]])
+    plain = joint_table(model, nominal, q_job, np.deg2rad(3.0), np.deg2rad(1.0), chunk=500, holdout=0)
+    assert "outside_region" not in plain.frame.columns
+    calibrated = model.copy()
+    # calibrated on q1 in [0, 3] deg only: the grid spans q1 -1 .. 7 deg
+    calibrated.extras["calibration"] = {"region": {"q_min_deg": [0.0, -90, 0, -180, -180, -180],
+                                                   "q_max_deg": [3.0, 0, 180, 180, 180, 180]}}
+    res = joint_table(calibrated, nominal, q_job, np.deg2rad(3.0), np.deg2rad(1.0), chunk=500, holdout=0)
+    q1 = res.frame["q1_deg"].to_numpy() + res.frame["dq1_deg"].to_numpy()  # the corrected command's q1
+    expected = ((q1 < 0.0) | (q1 > 3.0)).astype(int)
+    assert 0 < expected.sum() < len(expected)
+    np.testing.assert_array_equal(res.frame["outside_region"].to_numpy(), expected)
+    save_robot(calibrated, tmp_path / "m.yaml")
+    save_robot(nominal, tmp_path / "n.yaml")
+    result = CliRunner().invoke(cli, ["table", "--model", str(tmp_path / "m.yaml"), "--nominal", str(tmp_path / "n.yaml"),
+                                      "--box", "450,600,-100,100,250,400", "--step", "50", "--out", str(tmp_path / "t.csv"),
+                                      "--jobs", "1", "--holdout", "0"])
+    assert result.exit_code == 0, result.output
+    df = pd.read_csv(tmp_path / "t.csv")
+    q = df[[f"qnom{i}_deg" for i in range(1, 7)]].to_numpy() + df[[f"dq{i}_deg" for i in range(1, 7)]].to_numpy()
+    region = calibrated.extras["calibration"]["region"]
+    outside = np.any((q < region["q_min_deg"]) | (q > region["q_max_deg"]), axis=1)
+    np.testing.assert_array_equal(df["outside_region"].to_numpy(), outside.astype(int))
+    assert df["outside_region"].any() and "grid nodes lie outside the joint ranges" in result.output

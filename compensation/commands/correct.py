@@ -86,6 +86,7 @@ def _correct_targets(model, controller, targets_path, out: Path, force, no_colli
     from robots.transforms import make_transform, quaternion_wxyz_to_matrix  # noqa: PLC0415
     from trajectories.planning import CollisionModel, PlanningError, choose_configuration  # noqa: PLC0415
 
+    from compensation.calibration.region import outside_region  # noqa: PLC0415
     from compensation.correction.joint_space import correct_targets  # noqa: PLC0415
 
     df = read_table(targets_path)
@@ -130,19 +131,6 @@ def _correct_targets(model, controller, targets_path, out: Path, force, no_colli
     if outside is not None and outside.any():
         click.echo(f"warning: {int(outside.sum())} corrected rows lie outside the joint ranges the model was "
                    f"calibrated on (column outside_region = 1; first: row {int(np.nonzero(outside)[0][0]) + 2})")
-
-
-def outside_region(model, q: np.ndarray):
-    """(N,) bool: rows outside the joint ranges of the model's calibration data, or None if it records none."""
-    region = (model.extras.get("calibration") or {}).get("region") if isinstance(model.extras.get("calibration"),
-                                                                               dict) else None
-    if not isinstance(region, dict) or "q_min_deg" not in region or "q_max_deg" not in region:
-        return None
-    lo, hi = np.deg2rad(region["q_min_deg"]), np.deg2rad(region["q_max_deg"])
-    q = np.atleast_2d(q)
-    if len(lo) != q.shape[1]:
-        return None
-    return np.any((q < lo) | (q > hi), axis=1)
 
 
 def _correct_job(model, controller, job_path, out: Path, tolerance_m, force, no_collision):

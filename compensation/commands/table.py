@@ -84,6 +84,10 @@ def command(model_arg, nominal_arg, job_path, box_text, in_base, step, rpy_text,
     ok = (res.frame["status"] == "ok").mean() * 100
     click.echo(f"wrote {len(res.frame)} {res.kind} grid nodes ({ok:.1f} % ok) to {out_path} in {res.seconds:.2f} s "
                f"({res.chunks} chunks, {res.workers}, {len(res.frame) / max(res.seconds, 1e-9):.0f} nodes/s)")
+    if "outside_region" in res.frame.columns and res.frame["outside_region"].any():
+        flagged = res.frame["outside_region"].to_numpy().astype(bool)
+        click.echo(f"warning: {int(flagged.sum())} of {len(flagged)} grid nodes lie outside the joint ranges the model "
+                   f"was calibrated on (column outside_region = 1; first: row {int(np.nonzero(flagged)[0][0]) + 2})")
     h = res.holdout
     if h.get("points"):
         click.echo(f"interpolation error on {h['points']} held-out points: joint {h['joint_error_deg']['max']:.5f} deg max, "

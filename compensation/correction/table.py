@@ -12,6 +12,9 @@ Two kinds of grid:
   pose of that command (what a controller's joint-space compensation adds) and the
   Cartesian error of the uncorrected command. Columns: q*_deg, dq*_deg, dx_mm..dz_mm, status.
 
+Both add outside_region (1: the node's corrected command lies outside the joint ranges of the
+model's calibration data, as predict and correct flag it) when the model records its region.
+
 ``load(T)(x)`` interpolates a table (scipy's RegularGridInterpolator, linear) at
 positions (N, 3) or poses (N, 4, 4) for a Cartesian table, at controller angles (N, n)
 for a joint table. The work is cut in chunks that run in parallel with joblib, or on a
@@ -31,6 +34,7 @@ from robots.description import Robot
 from robots.kinematics import tool_pose
 from robots.transforms import make_transform, matrix_to_quaternion_wxyz, quaternion_wxyz_to_matrix, rpy_to_matrix
 
+from compensation.calibration.region import outside_region
 from compensation.correction.joint_space import CalibratedModel, correct_targets, solve_nominal
 
 
@@ -150,6 +154,7 @@ def cartesian_table(model: Robot, controller: Robot, box: tuple, step: float, rp
     df = pd.DataFrame({"x_mm": p[:, 0] * 1e3, "y_mm": p[:, 1] * 1e3, "z_mm": p[:, 2] * 1e3,
                        "qw": quat[0], "qx": quat[1], "qy": quat[2], "qz": quat[3]})
     _fill(df, res, controller.n_joints)
+    _flag_region(df, model, res["q_cor"])
     out = TableResult(frame=df, kind="cartesian", seconds=seconds, chunks=len(chunks), workers=workers)
     if holdout:
         rng = np.random.default_rng(seed)
@@ -181,6 +186,7 @@ def joint_table(model: Robot, controller: Robot, q_job: np.ndarray, step: float,
     res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
     df = pd.DataFrame({f"q{i + 1}_deg": np.rad2deg(q[:, i]) for i in range(q.shape[1])})
     _fill(df, res, controller.n_joints, nominal_columns=False)
+    _flag_region(df, model, res["q_cor"])
     out = TableResult(frame=df, kind="joint", seconds=seconds, chunks=len(chunks), workers=workers)
     if holdout:
         rng = np.random.default_rng(seed)
@@ -199,6 +205,14 @@ def _fill(df: pd.DataFrame, res: dict, n: int, nominal_columns: bool = True) -> 
     for k, a in enumerate("xyz"):
         df[f"d{a}_mm"] = res["dxyz"][:, k] * 1e3
     df["status"] = np.where(res["ok"], "ok", "refused")
+
+
+def _flag_region(df: pd.DataFrame, model: Robot, q_corrected: np.ndarray) -> None:
+    """Column outside_region (1: the node's corrected command lies outside the joint ranges the model was
+    calibrated on, compensation.calibration.region), as predict and correct write it; none without a region."""
+    outside = outside_region(model, q_corrected)
+    if outside is not None:
+        df["outside_region"] = outside.astype(int)
 
 
 def _holdout(model, controller, table, targets, seeds, joint: bool = False) -> dict:
