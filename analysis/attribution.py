@@ -309,9 +309,9 @@ def attribute(model: Robot, reference: Robot, q: np.ndarray, *, register_base: b
     else:
         x_can = x_geo
     dc = t_model.compliance - t_ref.compliance
-    dg = t_model.gear - t_ref.gear
+    dg = np.concatenate([t_model.gear - t_ref.gear, t_model.gear_high - t_ref.gear_high], axis=1)  # orders 1..4
     A_mech, mech_cols = sensitivity_columns(ref, q, geometry="none", compliance=bool(np.any(dc)),
-                                            orders=(1, 2) if np.any(dg) else (),
+                                            orders=((1, 2, 3, 4) if np.any(dg[:, 4:]) else (1, 2)) if np.any(dg) else (),
                                             torques=gravity_torques(torque_robot, q) if np.any(dc) else None)
     dw = t_model.backlash - t_ref.backlash
     if directions is not None and np.any(dw):

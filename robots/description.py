@@ -37,10 +37,11 @@ OPTIONAL_TOP = (
     "vendor", "model", "payload", "joint_map", "base", "tool", "hand_eye", "repeatability_mm",
     "source", "notes", "max_reach_mm",
     # identified extras written by calibration; each has its own reader in the error model
-    "compliance", "gear", "targets", "backlash", "calibration", "residual_gp",
+    "compliance", "gear", "gear_high", "thermal", "targets", "backlash", "calibration", "residual_gp",
 )
 # carried through load and save unchanged; the error model reads the identified ones
-EXTRA_KEYS = ("compliance", "gear", "targets", "backlash", "calibration", "notes", "max_reach_mm", "residual_gp")
+EXTRA_KEYS = ("compliance", "gear", "gear_high", "thermal", "targets", "backlash", "calibration", "notes", "max_reach_mm",
+              "residual_gp")
 JOINT_REQUIRED = ("a", "alpha", "d", "theta_offset", "min", "max")
 JOINT_OPTIONAL = ("beta", "max_velocity", "max_acceleration", "mass", "com", "radius")
 FRAME_KEYS = ("xyz", "rpy")
@@ -346,7 +347,8 @@ def with_nominal(model: Robot, nominal: Robot) -> Robot:
     model hands on its own nominal."""
     source = embedded_nominal(nominal) or nominal
     plain = source.replace(hand_eye=None, extras={k: v for k, v in source.extras.items()
-                                                  if k not in ("calibration", "compliance", "gear", "backlash", "targets")})
+                                                  if k not in ("calibration", "compliance", "gear", "gear_high", "thermal",
+                                                                "backlash", "targets")})
     spec = model.extras.setdefault("calibration", {})
     spec[NOMINAL_KEY] = robot_to_dict(plain)
     spec.setdefault("nominal", plain.name)

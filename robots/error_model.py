@@ -6,7 +6,12 @@ identified from measurements predicts with exactly the mechanism that made them:
 - joint compliance: the joint deflects by compliance_i * tau_i, tau the gravity torque
   on joint i (link masses and payload; Drake's generalized gravity force convention);
 - gear transmission error: delta_i = c1 cos(theta) + s1 sin(theta) + c2 cos(2 theta)
-  + s2 sin(2 theta), theta the model joint angle;
+  + s2 sin(2 theta), theta the model joint angle; optionally higher harmonics
+  (``gear_high``: c3 cos(3 theta) + s3 sin(3 theta) + c4 cos(4 theta) + s4 sin(4 theta));
+- thermal growth: every length of the arm (DH a, d and the tool point) grows by
+  cte (T - T_ref), T the row's temperature, so the tool point moves away from the base
+  origin by that fraction (one expansion coefficient for the arm); applied only where a
+  temperature is given;
 - backlash: a dead band of width w_i per controller axis; at rest the joint sits half a
   band behind the direction s_i = +-1 it last moved: q_actual = q_cmd - w_i s_i / 2
   (:func:`backlash_offset`; s_i from the order the poses are visited in,
@@ -31,9 +36,12 @@ from robots.kinematics import (_BLOCK, _as_configurations, _blocks, _chain, _cos
 GRAVITY = np.array([0.0, 0.0, -9.81])
 ARCSEC = np.pi / (180.0 * 3600.0)
 GEAR_TERMS = ("cos1", "sin1", "cos2", "sin2")
+GEAR_HIGH_TERMS = ("cos3", "sin3", "cos4", "sin4")
+GEAR_ORDERS, GEAR_HIGH_ORDERS = (1, 2), (3, 4)
+PPM = 1e-6
 
 
-ERROR_KEYS = ("compliance", "gear", "targets", "backlash")  # the description extras ErrorTerms reads and writes
+ERROR_KEYS = ("compliance", "gear", "gear_high", "thermal", "targets", "backlash")  # extras ErrorTerms reads and writes
 
 
 @dataclass
@@ -44,21 +52,35 @@ class ErrorTerms:
     gear: np.ndarray  # (n, 4): cos1, sin1, cos2, sin2
     targets: dict[str, np.ndarray] = field(default_factory=dict)  # extra tool points, flange frame, m
     backlash: np.ndarray | None = None  # (n,) dead-band width per controller axis, rad (None: zeros)
+    gear_high: np.ndarray | None = None  # (n, 4): cos3, sin3, cos4, sin4, rad (None: zeros)
+    cte: float = 0.0  # thermal expansion of the arm's lengths, 1/K (0: not modelled)
+    reference_c: float = 20.0  # temperature (deg C) at which the lengths are the model's
 
     def __post_init__(self):
         if self.backlash is None:
             self.backlash = np.zeros(len(self.compliance))
+        if self.gear_high is None:
+            self.gear_high = np.zeros((len(self.compliance), len(GEAR_HIGH_TERMS)))
 
     @classmethod
     def zeros(cls, n_joints: int) -> "ErrorTerms":
         return cls(np.zeros(n_joints), np.zeros((n_joints, 4)))
 
     def copy(self) -> "ErrorTerms":
-        return ErrorTerms(self.compliance.copy(), self.gear.copy(), dict(self.targets), self.backlash.copy())
+        return ErrorTerms(self.compliance.copy(), self.gear.copy(), dict(self.targets), self.backlash.copy(),
+                          self.gear_high.copy(), self.cte, self.reference_c)
 
     @property
     def is_zero(self) -> bool:
-        return not (np.any(self.compliance) or np.any(self.gear) or np.any(self.backlash))
+        return not (np.any(self.compliance) or np.any(self.gear) or np.any(self.backlash) or np.any(self.gear_high)
+                    or self.cte != 0.0)
+
+    def thermal_scale(self, temperature: np.ndarray | None) -> np.ndarray | None:
+        """(N,) growth factor - 1 of the arm's lengths at these temperatures (deg C), or None (no thermal term
+        or no temperature)."""
+        if temperature is None or self.cte == 0.0:
+            return None
+        return self.cte * (np.asarray(temperature, dtype=float) - self.reference_c)
 
     def to_extras(self) -> dict:
         out = {}
@@ -67,6 +89,11 @@ class ErrorTerms:
         if np.any(self.gear):
             out["gear"] = {"unit": "arcsec", "terms": list(GEAR_TERMS),
                            "values": [[float(v) for v in row] for row in self.gear / ARCSEC]}
+        if np.any(self.gear_high):
+            out["gear_high"] = {"unit": "arcsec", "terms": list(GEAR_HIGH_TERMS),
+                                "values": [[float(v) for v in row] for row in self.gear_high / ARCSEC]}
+        if self.cte != 0.0:
+            out["thermal"] = {"cte_ppm_per_k": float(self.cte / PPM), "reference_c": float(self.reference_c)}
         if self.targets:
             out["targets"] = {name: {"xyz_mm": [float(v) for v in 1e3 * np.asarray(p)]} for name, p in self.targets.items()}
         if np.any(self.backlash):
@@ -90,6 +117,22 @@ def error_terms_of(robot: Robot) -> ErrorTerms:
         if gear.get("unit") != "arcsec" or values.shape != (n, 4):
             raise ValueError(f"{robot.path}: gear: expected {{unit: arcsec, values: {n} rows of [cos1, sin1, cos2, sin2]}}")
         terms.gear = values * ARCSEC
+    high = robot.extras.get("gear_high")
+    if high is not None:
+        values = np.asarray(high.get("values", []) if isinstance(high, dict) else [], dtype=float)
+        if not isinstance(high, dict) or high.get("unit") != "arcsec" or values.shape != (n, 4):
+            raise ValueError(f"{robot.path}: gear_high: expected {{unit: arcsec, values: {n} rows of "
+                             "[cos3, sin3, cos4, sin4]}")
+        terms.gear_high = values * ARCSEC
+    thermal = robot.extras.get("thermal")
+    if thermal is not None:
+        try:
+            terms.cte = float(thermal["cte_ppm_per_k"]) * PPM
+            terms.reference_c = float(thermal["reference_c"])
+        except (TypeError, KeyError, ValueError):
+            raise ValueError(f"{robot.path}: thermal: expected {{cte_ppm_per_k: number, reference_c: number}}") from None
+        if not (np.isfinite(terms.cte) and np.isfinite(terms.reference_c)):
+            raise ValueError(f"{robot.path}: thermal: cte_ppm_per_k and reference_c must be finite numbers")
     targets = robot.extras.get("targets")
     if targets is not None:
         if not isinstance(targets, dict):
@@ -244,14 +287,39 @@ def joint_deflection(robot: Robot, terms: ErrorTerms, q: np.ndarray) -> np.ndarr
     if np.any(terms.gear):
         theta = robot.model_angles(q)
         delta += np.einsum("nik,ik->ni", gear_basis(theta), terms.gear)
+    if np.any(terms.gear_high):
+        delta += np.einsum("nik,ik->ni", gear_basis(robot.model_angles(q), GEAR_HIGH_ORDERS), terms.gear_high)
     if np.any(terms.compliance):
         delta += terms.compliance * gravity_torques(robot, q)
     return delta
 
 
-def gear_basis(theta: np.ndarray) -> np.ndarray:
-    """(N, n, 4) harmonic basis cos, sin of theta and 2 theta."""
-    return np.stack([np.cos(theta), np.sin(theta), np.cos(2 * theta), np.sin(2 * theta)], axis=-1)
+def gear_basis(theta: np.ndarray, orders=GEAR_ORDERS) -> np.ndarray:
+    """(N, n, 2 k) harmonic basis cos, sin of each order times theta (default: theta and 2 theta).
+
+    One cos and sin of theta; the orders by the angle-addition recurrence."""
+    if list(orders) != sorted(orders) or min(orders) < 1:
+        raise ValueError("gear_basis: orders must be increasing positive integers")
+    theta = np.asarray(theta, dtype=float)
+    c1, s1 = np.cos(theta), np.sin(theta)
+    out = np.empty(theta.shape + (2 * len(orders),))
+    c, s = c1, s1
+    k = 1
+    for j, o in enumerate(orders):
+        while k < o:
+            c, s = c * c1 - s * s1, s * c1 + c * s1
+            k += 1
+        out[..., 2 * j], out[..., 2 * j + 1] = c, s
+    return out
+
+
+def thermal_positions(robot: Robot, p: np.ndarray, scale: np.ndarray | None) -> np.ndarray:
+    """World positions (N, 3) of points of the arm after its lengths grew by the fractions scale (N,)
+    (ErrorTerms.thermal_scale): they move away from the robot's base origin by that fraction."""
+    if scale is None:
+        return p
+    origin = robot.base[:3, 3]
+    return origin + (1.0 + np.asarray(scale, dtype=float))[:, None] * (p - origin)
 
 
 def effective_angles(robot: Robot, terms: ErrorTerms, q: np.ndarray, direction: np.ndarray | None = None) -> np.ndarray:
@@ -265,25 +333,32 @@ def effective_angles(robot: Robot, terms: ErrorTerms, q: np.ndarray, direction: 
 
 
 def tool_pose_with_errors(robot: Robot, terms: ErrorTerms, q: np.ndarray, target: str | None = None,
-                          direction: np.ndarray | None = None) -> np.ndarray:
+                          direction: np.ndarray | None = None, temperature: np.ndarray | None = None) -> np.ndarray:
     """World pose of the tool (or of a named target point) with all error terms, (N, 4, 4);
-    backlash only where the direction (N, n) each joint last moved is given."""
+    backlash only where the direction (N, n) each joint last moved is given, thermal growth only
+    where the temperature (N,) deg C of each row is given."""
     q_eff = effective_angles(robot, terms, q, direction)
     frames = link_frames(robot, q_eff)
     if target is None:
-        return frames[:, -1] @ robot.tool
-    if target not in terms.targets:
-        raise KeyError(f"unknown target '{target}' (model has: {', '.join(terms.targets) or 'none'})")
-    T = np.eye(4)
-    T[:3, 3] = terms.targets[target]
-    return frames[:, -1] @ T
+        out = frames[:, -1] @ robot.tool
+    else:
+        if target not in terms.targets:
+            raise KeyError(f"unknown target '{target}' (model has: {', '.join(terms.targets) or 'none'})")
+        T = np.eye(4)
+        T[:3, 3] = terms.targets[target]
+        out = frames[:, -1] @ T
+    scale = terms.thermal_scale(temperature)
+    if scale is not None:
+        out[:, :3, 3] = thermal_positions(robot, out[:, :3, 3], np.broadcast_to(scale, (len(out),)))
+    return out
 
 
 def predict_poses(robot: Robot, q: np.ndarray, target: str | None = None,
-                  direction: np.ndarray | None = None) -> np.ndarray:
+                  direction: np.ndarray | None = None, temperature: np.ndarray | None = None) -> np.ndarray:
     """The model's prediction of the tool pose at controller angles q, using every term it has
-    (its backlash given the direction (N, n) each joint last moved, e.g. last_move_directions(q))."""
-    return tool_pose_with_errors(robot, error_terms_of(robot), q, target, direction)
+    (its backlash given the direction (N, n) each joint last moved, e.g. last_move_directions(q);
+    its thermal growth given each row's temperature, deg C)."""
+    return tool_pose_with_errors(robot, error_terms_of(robot), q, target, direction, temperature)
 
 
 BACKLASH_TAKE_UP = 3.0  # the band is taken up over this many times its own travel (soft play)

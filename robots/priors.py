@@ -16,6 +16,7 @@ their own ``ParameterPriors``:
 - gear transmission error: 30 arcsec for each harmonic term (cycloidal and harmonic-drive
   reducer data sheets: angular transmission error at most about 1 arcmin);
 - backlash (lost motion): 0.005 deg (reducer data sheets: lost motion below 1 arcmin);
+- thermal expansion of the arm's lengths: 25e-6 /K (aluminium 23e-6, steel 12e-6 /K);
 - the camera mount: 5 mm and 1 deg (what a mount drawing leaves unknown);
 - the camera clock offset: 5 ms (unsynchronised camera, IMU and encoder streams);
 - a board survey: 1 mm and 0.1 deg per board.
@@ -30,7 +31,7 @@ DEG = np.pi / 180.0
 ARCSEC = DEG / 3600.0
 
 # the kinds of parameter the calibrations name (Param.kind) and the fields they read
-ROBOT_KINDS = ("length", "angle", "compliance", "gear", "backlash")
+ROBOT_KINDS = ("length", "angle", "compliance", "gear", "backlash", "thermal")
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,7 @@ class ParameterPriors:
     compliance: float = 1e-6          # rad/(N m)
     gear: float = 30 * ARCSEC         # each harmonic term
     backlash: float = 0.005 * DEG     # dead band width
+    thermal: float = 25e-6            # 1/K, expansion coefficient of the arm's lengths
     handeye_length: float = 5e-3      # camera mount
     handeye_angle: float = 1.0 * DEG
     time: float = 5e-3                # camera clock offset
@@ -57,7 +59,7 @@ class ParameterPriors:
                 raise ValueError(f"priors: {f.name} must be a positive number, got {v!r}")
 
     def of_kind(self, kind: str) -> float:
-        """The size of a robot parameter kind (length, angle, compliance, gear, backlash)."""
+        """The size of a robot parameter kind (length, angle, compliance, gear, backlash, thermal)."""
         if kind not in ROBOT_KINDS:
             raise ValueError(f"priors: unknown parameter kind {kind!r} (one of {ROBOT_KINDS})")
         return float(getattr(self, kind))

@@ -17,13 +17,14 @@ tracker (world) frame. The steps, each a function of its own:
    parameters are fixed and which kept parameters absorb them; condition number and the
    Borm-Menq observability index O1. The structural deficiency is that of the model on
    random poses; data that loses more rank than that is refused with the numbers.
-4. `fit`: Levenberg-Marquardt / Gauss-Newton with the analytic Jacobian, weighted by the
-   tracker's error model (sigma = 0.5 (15 um + 6 um/m * distance) per axis, combined with
-   the robot's repeatability), IRLS with a Huber (or Cauchy) loss on each point's
+4. `fit`: Levenberg-Marquardt / Gauss-Newton with the analytic Jacobian, weighted by each
+   row's own standard deviations where the table has them (x_std_mm ...), else by the
+   tracker's error model (sigma = 0.5 (15 um + 6 um/m * distance) per axis), combined with
+   the robot's repeatability (position_sigma, measurement_sigma), IRLS with a Huber (or Cauchy) loss on each point's
    normalised residual, then rows above `outlier_threshold` robust sigmas are rejected
    and listed, and the covariance s^2 (J^T W J)^-1 of the inlier fit gives the
    parameter standard deviations.
-5. `calibrate`: k-fold cross-validation over the layers (geometry, compliance, gear):
+5. `calibrate`: k-fold cross-validation over the layers (geometry, compliance, gear, and the others of LAYERS):
    a layer that does not lower the held-out error is not kept; the report holds
    training and held-out statistics per layer combination.
 
@@ -39,6 +40,10 @@ Real data (issue 12) added, each chosen by held-out data, nothing set per datase
 - layers are judged on random folds and on spatially blocked folds (k-means regions of the
   joint space), kept only when they lower the held-out error by more than one standard error,
   and never in place of a nominal model that predicts better;
+- two extension layers, judged first by the same backward elimination: higher gear harmonics
+  (gear_high: 3 and 4 per revolution, per joint) and thermal growth (one expansion coefficient of
+  the arm's lengths relative to the calibration data's mean temperature, a candidate only when the
+  rows carry a temperature that varies; kept only with a coefficient in 0 .. max_cte);
 - a GP residual layer over the joint angles (compensation.calibration.residual_gp, ARD or additive
   kernel) is kept when it lowers the held-out error; the model records its region of validity;
 - frame parameters that the poses cannot separate are fixed at nominal and reported.
@@ -56,10 +61,11 @@ from collections.abc import Callable
 import numpy as np
 import scipy.linalg
 
+from compensation.calibration.region import region_record
 from compensation.estimation.robust import CHI_MEDIAN, robust_scale, robust_weight
 from robots.description import Robot, with_nominal
-from robots.error_model import ARCSEC, GEAR_TERMS, ErrorTerms, backlash_offset, error_terms_of, gear_basis, \
-    gravity_torques, with_error_terms
+from robots.error_model import ARCSEC, GEAR_HIGH_ORDERS, GEAR_HIGH_TERMS, GEAR_TERMS, PPM, ErrorTerms, \
+    backlash_offset, error_terms_of, gear_basis, gravity_torques, thermal_positions, with_error_terms
 from robots.error_model import last_move_directions
 from robots.identifiability import absorption, kept_spectrum, pivoted_columns
 from robots.error_model import last_move_directions as directions_from_sequence  # noqa: F401  (the old name)
@@ -67,7 +73,11 @@ from robots.priors import DEFAULT_PRIORS, ParameterPriors
 from robots.kinematics import JOINT_PARAMETERS, identification_jacobian, link_frames
 from robots.transforms import fit_rigid_transform, matrix_to_rotvec, rotvec_to_matrix, transform_to_xyz_rpy
 
-LAYERS = ("geometry", "compliance", "gear", "backlash")
+LAYERS = ("geometry", "compliance", "gear", "gear_high", "backlash", "thermal")
+# layers that extend others (gear_high: gear; thermal: the lengths): the layer selection judges them first
+EXTENSION_LAYERS = ("gear_high", "thermal")
+# layers let go first when the data cannot support the whole requested model
+REDUCTION_ORDER = ("thermal", "backlash", "gear_high", "gear", "compliance", "geometry")
 GROUPS = ("base", "tool") + LAYERS  # what --only may name
 DEG = np.pi / 180.0
 DEG_PER_KNM = DEG * 1e-3  # compliance unit of the model files: deg/kNm in rad/(N m)
@@ -77,11 +87,12 @@ DEG_PER_KNM = DEG * 1e-3  # compliance unit of the model files: deg/kNm in rad/(
 # "poorly determined" flags and the pose planner's information matrix, nothing else
 
 # generous upper sizes: a column whose effect at this size stays below 1e-3 of the noise is "no effect"
-PLAUSIBLE_SCALE = {"length": 1e-3, "angle": 1e-3, "compliance": 1e-6, "gear": 3e-4, "backlash": 1e-4}
+PLAUSIBLE_SCALE = {"length": 1e-3, "angle": 1e-3, "compliance": 1e-6, "gear": 3e-4, "backlash": 1e-4, "thermal": 1e-4}
 TYPICAL_SIGMA = 20e-6  # m: weights of the structural analysis on random poses
 
 # priority of the pivoted QR: where columns cannot be separated, the higher one is kept
-_PRIORITY = {"frame": 1e6, "joint": 1e3, "joint_low": 1.0, "compliance": 1e-3, "gear": 1e-3, "backlash": 1e-3}
+_PRIORITY = {"frame": 1e6, "joint": 1e3, "joint_low": 1.0, "compliance": 1e-3, "gear": 1e-3, "backlash": 1e-3,
+             "gear_high": 1e-4, "thermal": 1e-3}
 
 
 class CalibrationError(ValueError):
@@ -189,7 +200,8 @@ class Measurements:
 
 @dataclass
 class CalibrationOptions:
-    terms: tuple[str, ...] | None = None  # layers to consider; None: all that the data supports
+    terms: tuple[str, ...] | None = None  # layers to consider; None: all that the data supports (without
+    # selection, folds < 2: all but the EXTENSION_LAYERS)
     only: tuple[str, ...] | None = None  # refit only these groups (base, tool, geometry, compliance, gear)
     folds: int = 5  # k-fold cross-validation of the layers; 0 keeps every requested layer
     seed: int = 0
@@ -205,6 +217,9 @@ class CalibrationOptions:
     prior_strengths: tuple[float, ...] = (1.0,)  # candidate prior widths (x PRIOR_SCALE), chosen by held-out error
     prior_strength: float | None | str = "auto"  # "auto": chosen among None and prior_strengths; else this one
     blocked_folds: bool = True  # judge layers on spatially blocked folds too (extrapolation), beside random ones
+    # the largest thermal expansion coefficient of an arm's structure, 1/K (aluminium 23e-6, magnesium 26e-6,
+    # steel 12e-6): a thermal layer fitted above it (or below 0) is not kept
+    max_cte: float = 30e-6
     priors: ParameterPriors = DEFAULT_PRIORS  # a-priori sizes (robots.priors: data-sheet-style defaults)
     progress: Callable[[str], None] | None = None
 
@@ -216,8 +231,21 @@ def tracker_sigma(p: np.ndarray, tracker_position=np.zeros(3), constant: float =
     return 0.5 * (constant + per_metre * distance)
 
 
+def position_sigma(data: Measurements, tracker_position=np.zeros(3)) -> np.ndarray:
+    """(N,) 1-sigma per axis of each measured position, m: the row's own standard deviations (the RMS of
+    its x, y, z std, as the tracker reported them) where the table has them, the tracker's data-sheet
+    model (tracker_sigma) for rows without (no std columns, or a NaN / non-positive std)."""
+    sigma = tracker_sigma(data.p, tracker_position)
+    if data.position_std is not None:
+        std = np.sqrt(np.mean(np.asarray(data.position_std, dtype=float) ** 2, axis=1))
+        given = np.isfinite(std) & np.all(np.asarray(data.position_std) > 0, axis=1)
+        sigma = np.where(given, std, sigma)
+    return sigma
+
+
 def measurement_sigma(robot: Robot, data: Measurements, options: CalibrationOptions) -> np.ndarray:
-    sigma = tracker_sigma(data.p, options.tracker_position)
+    """(N,) 1-sigma per axis of each row's position, m: position_sigma combined with the robot's repeatability."""
+    sigma = position_sigma(data, options.tracker_position)
     if options.include_repeatability and robot.repeatability_mm > 0:
         sigma = np.sqrt(sigma ** 2 + (robot.repeatability_mm * 1e-3 / 3.0) ** 2)
     return sigma
@@ -231,10 +259,11 @@ class Param:
     """One identification parameter: its name, group and where it lives in the model."""
 
     name: str
-    group: str  # joint, base, target, compliance, gear
-    layer: str  # frames, geometry, compliance, gear
-    index: int  # joint/base: column of the kinematic chart; target: 3 k + axis; compliance: joint; gear: 4 i + term
-    kind: str  # length, angle, compliance, gear
+    group: str  # joint, base, target, compliance, gear, gear_high, backlash, thermal
+    layer: str  # frames, geometry, compliance, gear, gear_high, backlash, thermal
+    index: int  # joint/base: column of the kinematic chart; target: 3 k + axis; compliance: joint; gear, gear_high:
+    # 4 i + term; thermal: 0
+    kind: str  # length, angle, compliance, gear, backlash, thermal
     priority: float = 1.0
 
 
@@ -296,9 +325,16 @@ def candidate_parameters(robot: Robot, target_names: tuple[str, ...], layers: tu
         for i in range(n):
             for k, t in enumerate(GEAR_TERMS):
                 params.append(Param(f"gear{i + 1}_{t}", "gear", "gear", 4 * i + k, "gear", _PRIORITY["gear"]))
+    if "gear_high" in layers:
+        for i in range(n):
+            for k, t in enumerate(GEAR_HIGH_TERMS):
+                params.append(Param(f"gear{i + 1}_{t}", "gear_high", "gear_high", 4 * i + k, "gear",
+                                    _PRIORITY["gear_high"]))
     if "backlash" in layers:
         for i in range(n):
             params.append(Param(f"backlash{i + 1}", "backlash", "backlash", i, "backlash", _PRIORITY["backlash"]))
+    if "thermal" in layers:
+        params.append(Param("cte", "thermal", "thermal", 0, "thermal", _PRIORITY["thermal"]))
     return params
 
 
@@ -336,9 +372,10 @@ class ModelState:
             raise CalibrationError(f"unknown target '{missing[0]}' (the model has: {', '.join(self.target_names)})")
         return np.array([known[t] for t in data.target_names], dtype=int)[data.target]
 
-    def effective_angles(self, data: "Measurements", tau: np.ndarray | None):
-        """Controller angles the rigid chain sees: deflection (gear, compliance) and backlash applied."""
-        delta, basis = _deflection(self, data.q, tau)
+    def effective_angles(self, data: "Measurements", tau: np.ndarray | None, high: bool = False):
+        """Controller angles the rigid chain sees: deflection (gear, compliance) and backlash applied;
+        the gear basis (high: with the higher harmonics)."""
+        delta, basis = _deflection(self, data.q, tau, high)
         q_eff = data.q + self.robot.controller_angles(delta)
         if np.any(self.terms.backlash):
             q_eff = q_eff + backlash_offset(self.terms.backlash, data.direction)
@@ -354,10 +391,16 @@ def _with_tool(robot: Robot, offset: np.ndarray) -> Robot:
     return dataclasses.replace(robot, tool=T, payload_com=com)
 
 
-def _deflection(state: ModelState, q: np.ndarray, tau: np.ndarray | None):
-    """Model-space joint deflection (N, n) and the gear basis (N, n, 4) at commanded angles q."""
-    basis = gear_basis(state.robot.model_angles(q))
+def _deflection(state: ModelState, q: np.ndarray, tau: np.ndarray | None, high: bool = False):
+    """Model-space joint deflection (N, n) and the gear basis (N, n, 4) at commanded angles q, or
+    (N, n, 8) with the higher harmonics (orders 3 and 4) when the model has them or high is set."""
+    theta = state.robot.model_angles(q)
+    basis = gear_basis(theta)
     delta = np.einsum("nik,ik->ni", basis, state.terms.gear)
+    if high or np.any(state.terms.gear_high):
+        high = gear_basis(theta, GEAR_HIGH_ORDERS)
+        delta = delta + np.einsum("nik,ik->ni", high, state.terms.gear_high)
+        basis = np.concatenate([basis, high], axis=-1)
     if tau is not None:
         delta = delta + state.terms.compliance * tau
     return delta, basis
@@ -384,6 +427,7 @@ def predict_pose(state: ModelState, data: Measurements, tau: np.ndarray | None =
     q_eff, _ = state.effective_angles(data, tau)
     F = link_frames(robot, q_eff)[:, -1]
     p = np.einsum("nij,nj->ni", F[:, :3, :3], state.offsets[state.target_index(data)]) + F[:, :3, 3]
+    p = thermal_positions(robot, p, state.terms.thermal_scale(data.temperature))
     R = F[:, :3, :3] @ robot.tool[:3, :3]
     S = state.station_frames(data)
     if S is not None:
@@ -432,7 +476,7 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
     if tau is None:
         need_tau = any(p.group == "compliance" for p in params) or bool(np.any(state.terms.compliance))
         tau = _torques(state, data.q, need_tau)
-    q_eff, basis = state.effective_angles(data, tau)
+    q_eff, basis = state.effective_angles(data, tau, high=any(p.group == "gear_high" for p in params))
     N = len(data)
     m = 6 if orientation else 3
     J_chart = np.empty((N, m, 5 * n + 12))
@@ -449,6 +493,10 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
             k, axis = divmod(p.index, 3)
             rows = target == k
             J[rows, :3, c] = F[rows, :3, axis]
+        elif p.group == "thermal":  # the point moves away from the base origin by cte (T - T_ref)
+            J[:, :3, c] = (data.temperature - state.terms.reference_c)[:, None] * (positions - robot.base[:3, 3])
+    # thermal growth (the other columns' own factor 1 + cte dT, a few 1e-5, is left out)
+    positions = thermal_positions(robot, positions, state.terms.thermal_scale(data.temperature))
     R = F[:, :3, :3] @ robot.tool[:3, :3]
     S = state.station_frames(data)
     if S is not None:  # rows of other stations: everything seen through that station's frame
@@ -475,7 +523,7 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
     return positions, J
 
 
-MODEL_GROUPS = ("joint", "base", "compliance", "gear", "backlash")  # the robot model's parameters
+MODEL_GROUPS = ("joint", "base", "compliance", "gear", "gear_high", "backlash", "thermal")  # the robot model's parameters
 
 
 def model_parameter_columns(J_chart: np.ndarray, params: list[Param], robot: Robot, tau: np.ndarray | None,
@@ -498,6 +546,9 @@ def model_parameter_columns(J_chart: np.ndarray, params: list[Param], robot: Rob
         elif p.group == "gear":
             i, term = divmod(p.index, 4)
             J[:, :, c] = J_chart[:, :, 5 * i + 3] * basis[:, i, term, None]
+        elif p.group == "gear_high":  # basis columns 4..7: orders 3 and 4
+            i, term = divmod(p.index, 4)
+            J[:, :, c] = J_chart[:, :, 5 * i + 3] * basis[:, i, 4 + term, None]
         elif p.group == "backlash":
             if J_ctrl is None:
                 J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map  # d (pose) / d controller angle
@@ -529,6 +580,10 @@ def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> Mode
             out.terms.backlash[p.index] += d
         elif p.group == "gear":
             out.terms.gear.flat[p.index] += d
+        elif p.group == "gear_high":
+            out.terms.gear_high.flat[p.index] += d
+        elif p.group == "thermal":
+            out.terms.cte += d
         else:
             raise ValueError(f"apply_step: parameter {p.name} of group '{p.group}' is not one of the model's "
                              f"({', '.join(MODEL_GROUPS + ('target',))})")
@@ -548,7 +603,8 @@ def initial_state(robot: Robot, data: Measurements) -> ModelState:
     offsets = np.array([terms.targets.get(name, robot.tool[:3, 3]) for name in data.target_names],
                        dtype=float).reshape(-1, 3)
     return ModelState(_with_tool(robot, offsets[0]), offsets,
-                      ErrorTerms(terms.compliance, terms.gear, backlash=terms.backlash), tuple(data.target_names))
+                      ErrorTerms(terms.compliance, terms.gear, backlash=terms.backlash, gear_high=terms.gear_high,
+                                 cte=terms.cte, reference_c=terms.reference_c), tuple(data.target_names))
 
 
 # --------------------------------------------------------------------------- initialisation and checks
@@ -749,6 +805,8 @@ def structural_identifiability(state: ModelState, params: list[Param], n_targets
     q = rng.uniform(robot.q_min, robot.q_max, size=(n_samples, robot.n_joints))
     target = np.arange(n_samples) % max(1, n_targets)
     fake = Measurements(q, np.zeros((n_samples, 3)), target, tuple(f"t{k}" for k in range(max(1, n_targets))))
+    if any(p.group == "thermal" for p in params):  # temperatures spread about the reference
+        fake.temperature = state.terms.reference_c + rng.uniform(-1.0, 1.0, n_samples)
     if orientation:
         fake.orientation = np.broadcast_to(np.eye(3), (n_samples, 3, 3)).copy()
     if n_stations > 1:
@@ -810,9 +868,12 @@ def orientation_sigma(data: Measurements) -> np.ndarray | None:
     """(N,) 1-sigma per axis of the measured orientation, rad (the file's std, or the data-sheet default)."""
     if not uses_orientation(data):
         return None
-    if data.orientation_std is not None:
-        return np.sqrt(np.mean(data.orientation_std ** 2, axis=1))
-    return np.full(len(data), ORIENTATION_SIGMA)
+    sigma = np.full(len(data), ORIENTATION_SIGMA)
+    if data.orientation_std is not None:  # the row's own std where given, the data-sheet value for the others
+        std = np.sqrt(np.mean(np.asarray(data.orientation_std, dtype=float) ** 2, axis=1))
+        given = np.isfinite(std) & np.all(np.asarray(data.orientation_std) > 0, axis=1)
+        sigma = np.where(given, std, sigma)
+    return sigma
 
 
 def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray, *,
@@ -1073,8 +1134,11 @@ def _readable(p: Param, state: ModelState, nominal: ModelState):
     if p.group == "backlash":
         return (state.terms.backlash[p.index] / DEG, nominal.terms.backlash[p.index] / DEG, "deg", 3600.0, "arcsec",
                 1 / ARCSEC)
-    return (state.terms.gear.flat[p.index] / ARCSEC, nominal.terms.gear.flat[p.index] / ARCSEC,
-            "arcsec", 1.0, "arcsec", 1 / ARCSEC)
+    if p.group == "thermal":
+        return state.terms.cte / PPM, nominal.terms.cte / PPM, "ppm/K", 1.0, "ppm/K", 1 / PPM
+    gear, gear0 = (state.terms.gear_high, nominal.terms.gear_high) if p.group == "gear_high" else \
+        (state.terms.gear, nominal.terms.gear)
+    return gear.flat[p.index] / ARCSEC, gear0.flat[p.index] / ARCSEC, "arcsec", 1.0, "arcsec", 1 / ARCSEC
 
 
 def parameter_table(fit_: Fit, nominal: ModelState) -> list[dict]:
@@ -1294,8 +1358,12 @@ def _zero_layers(state: ModelState, layers):
             state.terms.compliance[:] = 0.0
         elif layer == "gear":
             state.terms.gear[:] = 0.0
+        elif layer == "gear_high":
+            state.terms.gear_high[:] = 0.0
         elif layer == "backlash":
             state.terms.backlash[:] = 0.0
+        elif layer == "thermal":
+            state.terms.cte = 0.0
 
 
 def _tilt_only_compliance(robot: Robot, q: np.ndarray) -> list[int]:
@@ -1395,6 +1463,20 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             raise CalibrationError(f"--terms: unknown layer '{bad[0]}' (use {', '.join(LAYERS)})")
         requested = tuple(layer for layer in LAYERS if layer in requested)
     explicit = options.terms is not None or bool(options.only)
+    if not explicit and options.folds < 2:
+        # no layer selection to judge them: the extensions only when asked for (--terms)
+        requested = tuple(layer for layer in requested if layer not in EXTENSION_LAYERS)
+    if "thermal" in requested:
+        temperature = data.temperature
+        if temperature is None or not np.all(np.isfinite(temperature)) or np.ptp(temperature) <= 0:
+            why = ("the measurements have no temperature_c column" if temperature is None else
+                   "the temperature_c column has missing values" if not np.all(np.isfinite(temperature)) else
+                   "the temperature did not vary")
+            if explicit:
+                raise CalibrationError(f"the thermal layer needs the temperature of each row: {why}")
+            requested = tuple(layer for layer in requested if layer != "thermal")
+            if temperature is not None:
+                notes.append(f"thermal layer not considered: {why}")
     if "compliance" in requested and not (robot.has_masses or robot.payload_mass > 0):
         if explicit:
             raise CalibrationError(f"{robot.name} has no link masses or payload in its description: the compliance "
@@ -1406,6 +1488,8 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     nominal = start.copy()
     if not options.only:
         _zero_layers(start, requested)  # a calibration identifies its layers afresh
+    if "thermal" in requested and not options.only:  # lengths at the data's mean temperature; growth relative to it
+        start.terms.reference_c = float(np.mean(data.temperature))
     six = uses_orientation(data)
     # frame parameters these poses cannot separate (one tool orientation: the tool offset goes with the
     # base translation) are fixed at their nominal values and reported; refused only if none is left
@@ -1473,7 +1557,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         if explicit:
             raise CalibrationError(refusal(full))
         reduced = full
-        for layer in ("backlash", "gear", "compliance", "geometry"):
+        for layer in REDUCTION_ORDER:
             if layer in reduced and refusal(reduced):
                 notes.append(f"layer {layer} not considered: {refusal(reduced)}")
                 reduced = tuple(x for x in reduced if x != layer)
@@ -1512,7 +1596,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             if explicit:
                 raise CalibrationError(f"after rejecting {reject.sum()} outlier rows: {why}")
             reduced = full
-            for layer in ("backlash", "gear", "compliance", "geometry"):
+            for layer in REDUCTION_ORDER:
                 if layer in reduced and refusal(reduced):
                     notes.append(f"layer {layer} not considered after rejecting {reject.sum()} outlier rows: "
                                  f"{refusal(reduced)}")
@@ -1582,16 +1666,23 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             held_rows[combo] = np.concatenate([v[~reject] for v in helds.values()])
             return layer_rows[combo]["score_mm"]
 
-        # backward elimination: drop the layer whose removal lowers the held-out error most, until none does
+        # backward elimination: drop the layer whose removal lowers the held-out error most, until none does;
+        # the extensions (EXTENSION_LAYERS: higher gear harmonics, thermal growth) are judged first, each on top
+        # of everything else, and once they have shown their worth the other layers are judged as before
         current = full
         evaluate(current)
+        settled: set[str] = set()
         while current:
+            pending = [x for x in current if x in EXTENSION_LAYERS and x not in settled]
             trials = {}
-            for layer in current:
+            for layer in pending or current:
                 smaller = tuple(x for x in current if x != layer)
                 if refusal(smaller) is None:
                     trials[layer] = evaluate(smaller)
             if not trials:
+                if pending:
+                    settled.update(pending)
+                    continue
                 break
             layer, value = min(trials.items(), key=lambda kv: kv[1])
             smaller = tuple(x for x in current if x != layer)
@@ -1599,6 +1690,8 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             # paired difference (the one-standard-error rule): a layer that helps by noise is left out
             if not significantly_better(held_rows[current], held_rows[smaller]):
                 current = smaller
+            elif pending:
+                settled.update(pending)  # even the least useful extension pays its way: keep them all
             else:
                 break
         chosen = current
@@ -1631,6 +1724,24 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         _zero_layers(s0, [x for x in LAYERS if x not in chosen and x in requested])
         final = fit(s0, data, final_params, sigma, prior=prior_for(final_params, prior_strength, options.priors),
                     **fit_kw)
+    # thermal growth kept only with a coefficient a structure can have (0 .. options.max_cte): a larger one
+    # stands in for something else that drifted with the temperature (time, the tracker's air model)
+    layer_vetoes: dict[str, str] = {}
+    if "thermal" in chosen and not 0.0 <= final.state.terms.cte <= options.max_cte:
+        layer_vetoes["thermal"] = (f"layer thermal not kept: its fitted expansion coefficient "
+                                   f"{final.state.terms.cte / PPM:.3g} ppm/K is outside 0 .. {options.max_cte / PPM:.3g} "
+                                   "ppm/K (CalibrationOptions.max_cte), what an arm's structure can have: it stands in for "
+                                   "other errors that drifted with the temperature")
+        notes.append(layer_vetoes["thermal"])
+        chosen = tuple(x for x in chosen if x != "thermal")
+        final_params = params_for(chosen)
+        if select and chosen in fits:
+            final = fits[chosen]
+        else:
+            s0 = start.copy()
+            _zero_layers(s0, [x for x in LAYERS if x not in chosen and x in requested])
+            final = fit(s0, data, final_params, sigma, prior=prior_for(final_params, prior_strength, options.priors),
+                        **fit_kw)
     # compliance kept only where physically plausible: no joint is negatively compliant, and a joint whose
     # gravity torque comes only from the base's tilt (axis vertical on a level base) is not softer than
     # every joint that carries the arm's weight; the others are fixed at zero and the model refitted
@@ -1717,7 +1828,10 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     dropped += [{**d, "reason": f"{d['reason']}: fixed at its nominal value, the poses cannot separate it"}
                 for d in fixed_frames]
     for layer in requested:
-        if layer not in chosen:
+        if layer in layer_vetoes:
+            dropped.append({"name": layer, "absorbed_by": [], "coefficients": [], "reason": layer_vetoes[layer],
+                            "kind": "layer"})
+        elif layer not in chosen:
             with_ = [r for c, r in layer_rows.items() if layer in c]
             text = f"layer {layer} not kept: it did not lower the held-out error"
             if with_ and layer_rows.get(chosen):
@@ -1740,9 +1854,11 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     if ident.condition_number > 1e4:
         notes.append(f"condition number {ident.condition_number:.3g}: the poses barely separate some parameters")
 
+    t_final = final.state.terms
     result_layers = chosen if not options.only else tuple(
-        x for x in LAYERS if (x == "compliance" and np.any(final.state.terms.compliance)) or
-        (x == "gear" and np.any(final.state.terms.gear)) or (x == "backlash" and np.any(final.state.terms.backlash)))
+        x for x in LAYERS if (x == "compliance" and np.any(t_final.compliance)) or
+        (x == "gear" and np.any(t_final.gear)) or (x == "backlash" and np.any(t_final.backlash)) or
+        (x == "gear_high" and np.any(t_final.gear_high)) or (x == "thermal" and t_final.cte != 0.0))
     result_robot = calibrated_robot(final.state, data, result_layers)
     with_nominal(result_robot, robot)
     result_robot.extras.setdefault("calibration", {})
@@ -1754,8 +1870,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         "training_rms_mm": round(training["rms_mm"], 5),
         "heldout_rms_mm": None if not heldout else round(heldout["rms_mm"], 5),
         "outliers": int(final.outliers.sum()),
-        "region": {"q_min_deg": [float(v) for v in np.rad2deg(data.q[~final.outliers].min(axis=0))],
-                   "q_max_deg": [float(v) for v in np.rad2deg(data.q[~final.outliers].max(axis=0))]},
+        "region": region_record(data.q[~final.outliers]),
     })
     if residual_gp is not None:
         result_robot.extras["residual_gp"] = residual_gp.to_dict()
@@ -1771,7 +1886,8 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         "measurements": {"rows": int(len(data)), "distinct_poses": n_poses, "repeated_rows": int(repeats),
                          "targets": list(data.target_names),
                          "sigma_mm": {"min": float(sigma.min() * 1e3), "max": float(sigma.max() * 1e3),
-                                      "model": "0.5 (15 um + 6 um/m x distance to the tracker) per axis"
+                                      "model": ("the rows' own std (x_std_mm ...)" if data.position_std is not None
+                                                else "0.5 (15 um + 6 um/m x distance to the tracker) per axis")
                                                + (", combined with the robot's repeatability / 3"
                                                   if options.include_repeatability and robot.repeatability_mm else "")}},
         "terms": {"requested": list(requested), "kept": list(chosen), "only": list(options.only) if options.only else None},
@@ -1810,7 +1926,10 @@ def calibrated_robot(state: ModelState, data: Measurements, layers: tuple[str, .
     (compliance, gear, targets, backlash) under their keys (robots.error_model)."""
     terms = ErrorTerms(state.terms.compliance.copy() if "compliance" in layers else np.zeros_like(state.terms.compliance),
                        state.terms.gear.copy() if "gear" in layers else np.zeros_like(state.terms.gear),
-                       backlash=state.terms.backlash.copy() if "backlash" in layers else None)
+                       backlash=state.terms.backlash.copy() if "backlash" in layers else None,
+                       gear_high=state.terms.gear_high.copy() if "gear_high" in layers else None,
+                       cte=state.terms.cte if "thermal" in layers else 0.0,
+                       reference_c=state.terms.reference_c if "thermal" in layers else 20.0)
     if data.named_targets:
         terms.targets = {name: state.offsets[k].copy() for k, name in enumerate(data.target_names)}
     robot = _with_tool(state.robot, state.offsets[0]).copy()

@@ -203,21 +203,17 @@ def base_rotation(robot) -> np.ndarray:
     return np.asarray(robot.base)[:3, :3]
 
 
-def model_positions(robot, q: np.ndarray, target: str | None = None, direction: np.ndarray | None = None):
+def model_positions(robot, q: np.ndarray, target: str | None = None, direction: np.ndarray | None = None,
+                    temperature: np.ndarray | None = None):
     """A model's tool poses (N, 4, 4) at controller angles q with every term it has, its GP residual
-    layer included (positions only; the parametric model's outside the layer's region), and the rows
-    outside the model's region of validity (the joint ranges of its calibration data; None if it
-    records none)."""
+    layer included (positions only; the parametric model's outside the layer's region), its thermal
+    growth where the rows' temperatures (N,) deg C are given, and the rows outside the model's region
+    of validity (compensation.calibration.region; None if it records none)."""
     from robots.error_model import predict_poses  # noqa: PLC0415
-    T = predict_poses(robot, q, target, direction)
+    T = predict_poses(robot, q, target, direction, temperature)
     spec = robot.extras.get("residual_gp")
     if spec is not None and target is None:
         gp = ResidualGP.from_dict(spec, f"{robot.path}: residual_gp")
         T[:, :3, 3] += gp.predict(q) @ base_rotation(robot).T
-    region = (robot.extras.get("calibration") or {}).get("region")
-    outside = None
-    if isinstance(region, dict) and "q_min_deg" in region and "q_max_deg" in region:
-        lo, hi = np.deg2rad(region["q_min_deg"]), np.deg2rad(region["q_max_deg"])
-        if len(lo) == np.atleast_2d(q).shape[1]:
-            outside = np.any((np.atleast_2d(q) < lo) | (np.atleast_2d(q) > hi), axis=1)
-    return T, outside
+    from compensation.calibration.region import outside_region  # noqa: PLC0415
+    return T, outside_region(robot, q)

@@ -12,7 +12,8 @@ from compensation.commands._parsing import split_list, vector_mm
 from compensation.calibration.inputs import read_calibration_measurements
 from compensation.io.results import write_calibration_outputs
 
-LAYER_HELP = "geometry,compliance,gear,backlash"
+LAYER_HELP = ("geometry,compliance,gear,gear_high,backlash,thermal (gear_high: gear harmonics 3 and 4 per revolution; "
+              "thermal: length growth with the temperature_c column, only when the file has one)")
 
 
 @click.command(name="calibrate")
@@ -30,7 +31,7 @@ LAYER_HELP = "geometry,compliance,gear,backlash"
                    "Default: every layer the data supports; cross-validation drops a layer that does not lower "
                    "the held-out error.")
 @click.option("--only", default=None, metavar="GROUPS",
-              help="Refit only these groups (base, tool, geometry, compliance, gear, backlash), e.g. "
+              help="Refit only these groups (base, tool, geometry, compliance, gear, gear_high, backlash, thermal), e.g. "
                    "--only base,tool to re-register after the tracker or the tool moved (10 poses suffice).")
 @click.option("--folds", default=5, show_default=True, type=click.IntRange(min=0),
               help="k of the k-fold cross-validation that selects the layers (0: keep every requested layer).")

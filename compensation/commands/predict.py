@@ -5,6 +5,7 @@ from pathlib import Path
 
 import click
 import numpy as np
+import pandas as pd
 
 from robots.description import load_robot
 from compensation.calibration.residual_gp import model_positions
@@ -31,8 +32,9 @@ from robots.io import approach_directions, atomic_write_csv, check_angle_units, 
                    "the backlash.")
 def command(model_path, joints_path, out_path, target, backlash_mode):
     """Predict tool poses for each row of joint angles, with every term the model has
-    (DH geometry, base and tool, calibrated compliance and gear terms, and backlash from
-    the row order unless --backlash none).
+    (DH geometry, base and tool, calibrated compliance and gear terms, backlash from the
+    row order unless --backlash none, and a thermal model's growth from the file's
+    temperature_c column when it has one).
 
     \b
     Example:
@@ -51,7 +53,14 @@ def command(model_path, joints_path, out_path, target, backlash_mode):
     direction = None
     if has_backlash and backlash_mode == "order":
         direction = columns if columns is not None else last_move_directions(q)
-    T, outside_region = model_positions(robot, q, target, direction)
+    thermal = error_terms_of(robot).cte != 0.0
+    temperature = None
+    if thermal and "temperature_c" in df.columns:
+        temperature = pd.to_numeric(df["temperature_c"], errors="coerce").to_numpy(dtype=float)
+        bad = np.nonzero(~np.isfinite(temperature))[0]
+        if bad.size:
+            raise click.UsageError(f"{joints_path}: row {int(bad[0]) + 2}: temperature_c is not a number")
+    T, outside_region = model_positions(robot, q, target, direction, temperature)
     poses = poses_frame(T)
     if outside_region is not None:
         poses["outside_region"] = outside_region.astype(int)
@@ -73,6 +82,9 @@ def command(model_path, joints_path, out_path, target, backlash_mode):
         used = "backlash from the row order"
     if "residual_gp" in robot.extras and target is None:
         used += "; GP residual layer applied inside its region"
+    if thermal:
+        used += ("; thermal growth from the temperature_c column" if temperature is not None else
+                 "; no temperature_c column: lengths at the model's reference temperature")
     click.echo(f"wrote {len(poses)} poses to {out_path} ({used})")
     if outside_region is not None and outside_region.any():
         click.echo(f"warning: {int(outside_region.sum())} of {len(q)} rows lie outside the joint ranges the model was "

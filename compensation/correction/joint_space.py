@@ -41,7 +41,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from robots.description import Robot
-from robots.error_model import _gravity_torques, effective_angles, error_terms_of, gravity_torques, \
+from robots.error_model import GEAR_HIGH_ORDERS, _gravity_torques, effective_angles, error_terms_of, gear_basis, \
+    gravity_torques, \
     backlash_sequence, last_move_directions, tool_pose_with_errors
 from robots.kinematics import _cos_sin, _pose_and_jacobian, _pose_residual, _residual_and_jacobian, _soa_poses, \
     _tool_residual, geometric_jacobian, inverse_kinematics, tool_pose
@@ -145,6 +146,7 @@ class CalibratedModel:
             self.rigid = model.replace(tool=tool)
         self.compliant = bool(np.any(self.terms.compliance)) and (model.has_masses or model.payload_mass > 0)
         self.geared = bool(np.any(self.terms.gear))
+        self.geared_high = bool(np.any(self.terms.gear_high))
         M = np.asarray(model.joint_map, dtype=float)
         self._diagonal = bool(np.allclose(M, np.diag(np.diag(M))))
         self._map = np.diag(M).copy() if self._diagonal else M.T.copy()
@@ -185,9 +187,11 @@ class CalibratedModel:
             delta += c
         else:
             delta = np.zeros_like(q)
+        if self.geared_high:  # orders 3 and 4 (robots.error_model.GEAR_HIGH_TERMS)
+            delta += np.einsum("nik,ik->ni", gear_basis(self._to_model(q), GEAR_HIGH_ORDERS), self.terms.gear_high)
         if tau is not None:
             delta += self.terms.compliance * tau
-        q_eff = q + self._to_controller(delta) if (self.geared or tau is not None) else q.copy()
+        q_eff = q + self._to_controller(delta) if (self.geared or self.geared_high or tau is not None) else q.copy()
         if direction is not None and np.any(self.backlash):
             q_eff -= 0.5 * self.backlash * direction
         return q_eff

@@ -95,6 +95,13 @@ def uncarried_terms(robot: Robot) -> list[str]:
         amp = np.rad2deg(np.abs(terms.gear).max(axis=1)) * 3600.0
         out.append("gear transmission errors (harmonics of the joint angle; largest amplitude per joint, arcsec: "
                    + ", ".join(f"{v:.3g}" for v in amp) + ")")
+    if np.any(terms.gear_high):
+        amp = np.rad2deg(np.abs(terms.gear_high).max(axis=1)) * 3600.0
+        out.append("higher gear harmonics (3 and 4 per revolution; largest amplitude per joint, arcsec: "
+                   + ", ".join(f"{v:.3g}" for v in amp) + ")")
+    if terms.cte != 0.0:
+        out.append(f"thermal growth of the lengths ({terms.cte * 1e6:.3g} ppm/K from {terms.reference_c:.2f} deg C); "
+                   f"the file holds the lengths at {terms.reference_c:.2f} deg C")
     if np.any(terms.backlash):
         out.append("backlash (dead band per joint, arcsec: "
                    + ", ".join(f"{v:.3g}" for v in np.rad2deg(terms.backlash) * 3600.0) + ")")

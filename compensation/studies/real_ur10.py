@@ -68,7 +68,7 @@ def _roundtrip(robot, work: Path, name: str):
 
 def _errors(robot, data) -> np.ndarray:
     from compensation.calibration.residual_gp import model_positions  # noqa: PLC0415  (what `compensate predict` uses)
-    p = model_positions(robot, data.q, direction=data.direction)[0][:, :3, 3]
+    p = model_positions(robot, data.q, direction=data.direction, temperature=data.temperature)[0][:, :3, 3]
     return np.linalg.norm(p - data.p, axis=1)
 
 
