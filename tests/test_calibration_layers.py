@@ -169,3 +169,40 @@ def test_thermal_layer_with_an_expansion_no_structure_has_is_not_kept():
     loose = calibrate(nominal, data, CalibrationOptions(terms=("geometry", "thermal"), residual_gp=False, max_cte=300e-6))
     assert "thermal" in loose.layers
     assert error_terms_of(loose.robot).cte == pytest.approx(150e-6, rel=0.05)
+
+
+def test_a_model_with_both_extensions_round_trips_and_every_command_predicts_with_them(tmp_path):
+    """model.yaml carries gear_high and thermal; correct's forward model (CalibratedModel) has the
+    harmonics; predict applies the growth from a temperature_c column and says so."""
+    import pandas as pd  # noqa: PLC0415
+    from click.testing import CliRunner  # noqa: PLC0415
+
+    from compensation.cli import cli  # noqa: PLC0415
+    from compensation.correction.joint_space import CalibratedModel  # noqa: PLC0415
+    from robots.description import save_robot  # noqa: PLC0415
+    nominal = ur10_with_tool()
+    model = true_robot(nominal, 8, gear_high=_gear_high(6), cte=20e-6, reference_c=21.5)
+    save_robot(model, tmp_path / "m.yaml")
+    back = load_robot(tmp_path / "m.yaml")
+    terms = error_terms_of(back)
+    np.testing.assert_allclose(terms.gear_high, _gear_high(6), atol=1e-12)
+    assert terms.cte == pytest.approx(20e-6) and terms.reference_c == pytest.approx(21.5)
+    rng = np.random.default_rng(9)
+    q = rng.uniform(-2.5, 2.5, (5, 6))
+    np.testing.assert_allclose(CalibratedModel(back).pose(q), predict_poses(back, q), atol=1e-12)
+    rigid = with_error_terms(back, ErrorTerms.zeros(6))
+    assert np.max(np.linalg.norm(predict_poses(back, q)[:, :3, 3] - predict_poses(rigid, q)[:, :3, 3], axis=1)) > 1e-5
+    t = np.array([18.0, 21.5, 25.0, 30.0, 21.0])
+    joints = pd.DataFrame({f"q{i + 1}_deg": np.rad2deg(q[:, i]) for i in range(6)})
+    joints["temperature_c"] = t
+    joints.to_csv(tmp_path / "j.csv", index=False)
+    res = CliRunner().invoke(cli, ["predict", "--model", str(tmp_path / "m.yaml"), "--joints", str(tmp_path / "j.csv"),
+                                   "--out", str(tmp_path / "p.csv")])
+    assert res.exit_code == 0, res.output
+    assert "thermal growth from the temperature_c column" in res.output
+    p = pd.read_csv(tmp_path / "p.csv")[["x_mm", "y_mm", "z_mm"]].to_numpy() * 1e-3
+    np.testing.assert_allclose(p, predict_poses(back, q, temperature=t)[:, :3, 3], atol=1e-8)
+    # 30 deg C against the reference: the point 8.5 K x 20 ppm/K further from the base origin
+    o = back.base[:3, 3]
+    cold = predict_poses(back, q)[:, :3, 3]
+    np.testing.assert_allclose(p[3] - o, (1 + 20e-6 * 8.5) * (cold[3] - o), atol=1e-9)

@@ -74,6 +74,7 @@ from robots.kinematics import JOINT_PARAMETERS, identification_jacobian, link_fr
 from robots.transforms import fit_rigid_transform, matrix_to_rotvec, rotvec_to_matrix, transform_to_xyz_rpy
 
 LAYERS = ("geometry", "compliance", "gear", "gear_high", "backlash", "thermal")
+CORE_LAYERS = ("geometry", "compliance", "gear", "backlash")  # the camera + IMU fusion's (compensation.fusion)
 # layers that extend others (gear_high: gear; thermal: the lengths): the layer selection judges them first
 EXTENSION_LAYERS = ("gear_high", "thermal")
 # layers let go first when the data cannot support the whole requested model
