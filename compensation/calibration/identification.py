@@ -880,7 +880,8 @@ def orientation_sigma(data: Measurements) -> np.ndarray | None:
 def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray, *,
         loss: str = "huber", loss_scale: float = 3.0, outlier_threshold: float = 5.0,
         max_iterations: int = 60, exclude: np.ndarray | None = None, robust: bool = True,
-        prior: np.ndarray | None = None, high_breakdown: bool = False) -> Fit:
+        prior: np.ndarray | None = None, high_breakdown: bool = False, tolerance: float = 1e-9,
+        final_jacobian: bool = True) -> Fit:
     """Robust weighted Levenberg-Marquardt with analytic Jacobians, then an inlier fit with covariance.
 
     Rows are positions (sigma per axis) and, where measured, orientations (their own sigma,
@@ -894,6 +895,9 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     damped Gauss-Newton step on the column-scaled weighted normal equations. Stage 2: rows
     above outlier_threshold robust sigmas are rejected, the rest refitted with weights
     1/sigma^2 until the rejected set is stable; the covariance is s^2 (J^T W J + prior)^-1 of that fit.
+    tolerance: the least-squares stage stops when a step lowers the cost by less than this fraction.
+    final_jacobian: False when only the fitted state is wanted (a fold's fit): the Jacobian is not
+    evaluated again at the last step, so the covariance is that of the step before (residuals are the last).
     exclude: rows known to be bad (not used; reported as outliers). prior: (P,) 1-sigma of each
     parameter's deviation from its starting value (np.inf: none); poorly identified parameters
     stay near their start instead of wandering.
@@ -972,15 +976,18 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
                 break
             state, deviation = trial, dev_trial
             lam = max(lam / 10, 1e-9)
+            converged = np.max(np.abs(step_s)) < 1e-4 or \
+                (not robust_on and cost - cost_trial < tolerance * cost) or \
+                (robust_on and abs(previous_cost - cost_trial) < 1e-6 * cost_trial)
+            previous_cost = cost_trial
+            if converged and not final_jacobian:  # the caller wants the state alone: no Jacobian at the end
+                e = e_trial
+                break
             if tau is not None:  # the torques follow the geometry and base (gravity direction)
                 tau = _torques(state, data.q, True)
             e, J = pose_rows(state, data, params, tau)
             counters["jacobians"] += 1
             r, Jw = whiten(e), whiten_jacobian(J)
-            converged = np.max(np.abs(step_s)) < 1e-4 or \
-                (not robust_on and cost - cost_trial < 1e-9 * cost) or \
-                (robust_on and abs(previous_cost - cost_trial) < 1e-6 * cost_trial)
-            previous_cost = cost_trial
             if converged:
                 break
         return state, e, J, deviation
@@ -1246,6 +1253,11 @@ def spatial_blocks(robot: Robot, q: np.ndarray, k: int, seed: int = 0) -> np.nda
     return best
 
 
+# a fold's fit starts at the all-rows optimum and stops once a step gains less than this fraction of the cost:
+# its held-out errors then differ from the converged ones by a few parts per million
+FOLD_TOLERANCE = 1e-6
+
+
 class _CrossValidator:
     """Held-out errors of layer combinations; folds are whole poses, seeded, computed on demand.
 
@@ -1299,7 +1311,8 @@ class _CrossValidator:
                 # the rows were judged on all data (reject): a fold refits the others by least squares
                 f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
                         outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
-                        exclude=self.reject[train], prior=prior, robust=False)
+                        exclude=self.reject[train], prior=prior, robust=False, tolerance=FOLD_TOLERANCE,
+                        final_jacobian=False)
                 out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
                 self.states[key, kind, k] = f.state
             result[kind] = out
@@ -1325,7 +1338,7 @@ class _CrossValidator:
         return result
 
 
-PRIOR_GROUPS = ("joint", "gear", "backlash")  # pulled to nominal; frames are free, compliance is physical
+PRIOR_GROUPS = ("joint", "gear", "gear_high", "backlash")  # pulled to nominal; frames free, compliance and thermal physical
 
 
 def prior_for(params: list[Param], strength: float | None, priors: ParameterPriors = DEFAULT_PRIORS
@@ -1625,7 +1638,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         for strength in ((None,) + tuple(options.prior_strengths) if options.prior_strength == "auto"
                          else (options.prior_strength,)):
             ps = params_for(full)
-            helds = cv.heldout(full, ps, prior_for(ps, strength, options.priors))
+            helds = cv.heldout(full, ps, prior_for(ps, strength, options.priors), warm=fit_full.state)
             prior_scores[strength] = heldout_score(helds, reject) * 1e3
             prior_rows[strength] = np.concatenate([v[~reject] for v in helds.values()])
             _say(options, f"priors {'none' if strength is None else f'{strength:g} x a-priori sizes'}: held-out RMS "
@@ -1640,6 +1653,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         if prior_strength is not None:
             fits = {}
         held_rows: dict[tuple, np.ndarray] = {}
+        held_kinds: dict[tuple, dict] = {}
 
         def evaluate(combo):
             if combo in layer_rows:
@@ -1665,6 +1679,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             if "blocked" in helds:
                 layer_rows[combo]["heldout_blocked"] = error_statistics(helds["blocked"][~reject])
             held_rows[combo] = np.concatenate([v[~reject] for v in helds.values()])
+            held_kinds[combo] = {kind: v[~reject] for kind, v in helds.items()}
             return layer_rows[combo]["score_mm"]
 
         # backward elimination: drop the layer whose removal lowers the held-out error most, until none does;
@@ -1688,8 +1703,15 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             layer, value = min(trials.items(), key=lambda kv: kv[1])
             smaller = tuple(x for x in current if x != layer)
             # keep the layer only if it lowers the held-out error by more than one standard error of the
-            # paired difference (the one-standard-error rule): a layer that helps by noise is left out
-            if not significantly_better(held_rows[current], held_rows[smaller]):
+            # paired difference (the one-standard-error rule): a layer that helps by noise is left out; an
+            # extension must do so on each kind of fold on its own (random and blocked: the pooled rows hold
+            # every row twice, which makes the pooled standard error too small)
+            if pending:
+                better = all(significantly_better(held_kinds[current][k], held_kinds[smaller][k])
+                             for k in held_kinds[current])
+            else:
+                better = significantly_better(held_rows[current], held_rows[smaller])
+            if not better:
                 current = smaller
             elif pending:
                 settled.update(pending)  # even the least useful extension pays its way: keep them all
@@ -1713,18 +1735,22 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         _say(options, f"held-out RMS (mm{', random/blocked folds' if options.blocked_folds else ''}): "
                       f"{summary_line}; kept: {combo_name(chosen)}")
 
-    final_params = params_for(chosen)
     if not select:
         prior_strength, prior_scores = None, {}
-    if chosen == full and prior_strength is None:
-        final = fit_full
-    elif select and chosen in fits:
-        final = fits[chosen]
-    else:
+
+    def fit_of(combo) -> Fit:
+        """The fit of a combination on all rows: the one made already, else a new one."""
+        if combo == full and prior_strength is None:
+            return fit_full
+        if select and combo in fits:
+            return fits[combo]
         s0 = start.copy()
-        _zero_layers(s0, [x for x in LAYERS if x not in chosen and x in requested])
-        final = fit(s0, data, final_params, sigma, prior=prior_for(final_params, prior_strength, options.priors),
-                    **fit_kw)
+        _zero_layers(s0, [x for x in LAYERS if x not in combo and x in requested])
+        ps = params_for(combo)
+        return fit(s0, data, ps, sigma, prior=prior_for(ps, prior_strength, options.priors), **fit_kw)
+
+    final_params = params_for(chosen)
+    final = fit_of(chosen)
     # thermal growth kept only with a coefficient a structure can have (0 .. options.max_cte): a larger one
     # stands in for something else that drifted with the temperature (time, the tracker's air model)
     layer_vetoes: dict[str, str] = {}
@@ -1736,13 +1762,7 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
         notes.append(layer_vetoes["thermal"])
         chosen = tuple(x for x in chosen if x != "thermal")
         final_params = params_for(chosen)
-        if select and chosen in fits:
-            final = fits[chosen]
-        else:
-            s0 = start.copy()
-            _zero_layers(s0, [x for x in LAYERS if x not in chosen and x in requested])
-            final = fit(s0, data, final_params, sigma, prior=prior_for(final_params, prior_strength, options.priors),
-                        **fit_kw)
+        final = fit_of(chosen)
     # compliance kept only where physically plausible: no joint is negatively compliant, and a joint whose
     # gravity torque comes only from the base's tilt (axis vertical on a level base) is not softer than
     # every joint that carries the arm's weight; the others are fixed at zero and the model refitted

@@ -87,20 +87,28 @@ MODELS = {
 
 
 def run_study(data_dir: Path, seed: int = 0, n_train: int = 200, n_register: int = 20, progress=print,
-              models=tuple(MODELS)) -> dict:
+              models=tuple(MODELS), row_std: bool = True, terms: tuple[str, ...] | None = None) -> dict:
+    """row_std False: the series' std columns are dropped (every row weighted by the data-sheet tracker
+    model), an ablation; terms: the product's candidate layers (default: all)."""
     from compensation.calibration.identification import (CalibrationOptions, calibrate, error_statistics)  # noqa: PLC0415
     from robots.description import load_robot  # noqa: PLC0415
 
     nominal = load_robot("ur10")
     out: dict = {"data": str(data_dir), "seed": seed, "n_train": n_train, "n_register": n_register,
+                 "row_std": row_std, "product_terms": None if terms is None else list(terms),
                  "goals_mean_mm": GOALS, "protocols": {}, "models": {}}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         series = {name: load_series(data_dir, name, work) for name in ("C", "B", "D")}
+        if not row_std:
+            for data in series.values():
+                data.position_std = data.orientation_std = None
         train_c, test_c = _split(len(series["C"]), n_train, seed)
         for model in models:
             started = time.perf_counter()
             options = CalibrationOptions(seed=seed, **MODELS[model])
+            if model == "product" and terms is not None:
+                options.terms = terms
             result = calibrate(nominal, series["C"].subset(train_c), options)
             seconds = time.perf_counter() - started
             calibrated = _roundtrip(result.robot, work, f"{model}_C")
@@ -140,12 +148,17 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=RESULTS, help="results JSON")
     parser.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(MODELS))
+    parser.add_argument("--datasheet-weights", action="store_true",
+                        help="ablation: drop the series' std columns (data-sheet tracker weights for every row)")
+    parser.add_argument("--terms", default=None, help="ablation: the product's candidate layers, comma-separated")
     args = parser.parse_args(argv)
     if not (args.data / SERIES["C"]).exists():
         print(f"real_ur10: no data at {args.data}", file=sys.stderr)
         return 2
     started = time.perf_counter()
-    result = run_study(args.data, args.seed, models=tuple(m for m in args.models.split(",") if m))
+    result = run_study(args.data, args.seed, models=tuple(m for m in args.models.split(",") if m),
+                       row_std=not args.datasheet_weights,
+                       terms=None if args.terms is None else tuple(t for t in args.terms.split(",") if t))
     result["seconds"] = round(time.perf_counter() - started, 1)
     print(table(result))
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
