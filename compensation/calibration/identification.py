@@ -64,7 +64,7 @@ import scipy.linalg
 from compensation.calibration.region import region_record
 from compensation.estimation.robust import CHI_MEDIAN, robust_scale, robust_weight
 from robots.description import Robot, with_nominal
-from robots.error_model import ARCSEC, GEAR_HIGH_ORDERS, GEAR_HIGH_TERMS, GEAR_TERMS, PPM, ErrorTerms, \
+from robots.error_model import ARCSEC, GEAR_HIGH_ORDERS, GEAR_HIGH_TERMS, GEAR_ORDERS, GEAR_TERMS, PPM, ErrorTerms, \
     backlash_offset, error_terms_of, gear_basis, gravity_torques, thermal_positions, with_error_terms
 from robots.error_model import last_move_directions
 from robots.identifiability import absorption, kept_spectrum, pivoted_columns
@@ -396,12 +396,13 @@ def _deflection(state: ModelState, q: np.ndarray, tau: np.ndarray | None, high: 
     """Model-space joint deflection (N, n) and the gear basis (N, n, 4) at commanded angles q, or
     (N, n, 8) with the higher harmonics (orders 3 and 4) when the model has them or high is set."""
     theta = state.robot.model_angles(q)
-    basis = gear_basis(theta)
-    delta = np.einsum("nik,ik->ni", basis, state.terms.gear)
     if high or np.any(state.terms.gear_high):
-        high = gear_basis(theta, GEAR_HIGH_ORDERS)
-        delta = delta + np.einsum("nik,ik->ni", high, state.terms.gear_high)
-        basis = np.concatenate([basis, high], axis=-1)
+        basis = gear_basis(theta, GEAR_ORDERS + GEAR_HIGH_ORDERS)
+        delta = np.einsum("nik,ik->ni", basis[..., :4], state.terms.gear) + \
+            np.einsum("nik,ik->ni", basis[..., 4:], state.terms.gear_high)
+    else:
+        basis = gear_basis(theta)
+        delta = np.einsum("nik,ik->ni", basis, state.terms.gear)
     if tau is not None:
         delta = delta + state.terms.compliance * tau
     return delta, basis
