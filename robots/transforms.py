@@ -56,12 +56,17 @@ def quaternion_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
-    v = np.asarray(v, dtype=float)
-    return Rotation.from_rotvec(v.reshape(-1, 3)).as_matrix().reshape(v.shape[:-1] + (3, 3))
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3) (``so3_exp``: plain numpy)."""
+    return so3_exp(v)
 
 
 def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
-    R = np.asarray(R, dtype=float)
+    """Rotation vectors (..., 3) of rotation matrices (..., 3, 3) (``so3_log``: plain numpy,
+    scipy near pi)."""
+    return so3_log(R)
+
+
+def _scipy_log(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
 
 
@@ -199,7 +204,7 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     out = w * f[..., None]
     far = c < -0.9
     if np.any(far):
-        out[far] = matrix_to_rotvec(R[far])
+        out[far] = _scipy_log(R[far])
     return out
 
 

@@ -27,15 +27,21 @@ def lag_correlations(series: np.ndarray, max_lag: int) -> np.ndarray:
         X = X[:, :, None]
     T = X.shape[0]
     out = np.zeros(max(0, min(max_lag, T - 1)))
+    # each lag's sums as dot products of contiguous row blocks (no per-lag masks or copies):
+    # with A the series, 0 where missing, and M its presence, sum a b = A[:-k] . A[k:],
+    # sum a^2 = A^2[:-k] . M[k:], sum b^2 = M[:-k] . A^2[k:], pairs = M[:-k] . M[k:]
+    M = np.isfinite(X).reshape(T, -1).astype(float)
+    A = np.where(M > 0, X.reshape(T, -1), 0.0)
+    A2 = A * A
+    width = A.shape[1]
+    a, a2, m = A.ravel(), A2.ravel(), M.ravel()
     for k in range(1, len(out) + 1):
-        a, b = X[:-k], X[k:]
-        ok = np.isfinite(a) & np.isfinite(b)
-        if ok.sum() < 10:
+        h = (T - k) * width           # the first T - k rows; rows k.. start at k * width
+        if m[:h] @ m[k * width:] < 10:
             out = out[:k - 1]
             break
-        a, b = np.where(ok, a, 0.0), np.where(ok, b, 0.0)
-        den = np.sqrt(np.sum(a * a) * np.sum(b * b))
-        out[k - 1] = float(np.sum(a * b) / den) if den > 0 else 0.0
+        den = np.sqrt((a2[:h] @ m[k * width:]) * (m[:h] @ a2[k * width:]))
+        out[k - 1] = float((a[:h] @ a[k * width:]) / den) if den > 0 else 0.0
     return out
 
 

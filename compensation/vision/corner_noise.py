@@ -51,7 +51,8 @@ def reprojection_scale(camera, detections: list[dict], boards, min_tags: int = 4
     not matter, each board is fitted alone). Up to ``max_frames`` frames with a board of at
     least ``min_tags`` tags in view, spread evenly over the log, are used. None when no
     frame has one."""
-    from compensation.vision.handeye import _project, board_pose, tag_correspondences  # noqa: PLC0415
+    from compensation.vision.handeye import _project, tag_correspondences  # noqa: PLC0415
+    from compensation.vision.pnp import solve_pnp  # noqa: PLC0415
 
     ids = [{int(j) for j in b.ids} for b in boards]
     usable = [k for k, det in enumerate(detections)
@@ -61,12 +62,14 @@ def reprojection_scale(camera, detections: list[dict], boards, min_tags: int = 4
     pick = np.unique(np.linspace(0, len(usable) - 1, min(max_frames, len(usable))).round().astype(int))
     res, views = [], 0
     for k in (usable[i] for i in pick):
-        for b in boards:
-            bp = board_pose(camera, detections[k], [b], min_tags=min_tags)
-            if bp is None:
+        for b in boards:   # the pose of handeye.board_pose, without its covariance (not needed here)
+            P, px, n_tags = tag_correspondences(detections[k], [b])
+            if n_tags < max(1, min_tags) or len(P) < 4:
                 continue
-            P, px, _ = tag_correspondences(detections[k], [b])
-            r = (px - _project(camera, bp.T_world_cam, P)).ravel()
+            T = solve_pnp(P, px, camera.K, camera.dist)
+            if T is None:
+                continue
+            r = (px - _project(camera, T, P)).ravel()
             if len(r) <= 12:
                 continue
             res.append(r * np.sqrt(len(r) / (len(r) - 6)))   # the pose took 6 degrees of freedom
