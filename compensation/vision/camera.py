@@ -200,25 +200,50 @@ def distort_normalized(camera: CameraModel, xy: np.ndarray) -> np.ndarray:
     return np.stack([camera.fx * xd + camera.cx, camera.fy * yd + camera.cy], axis=-1)
 
 
-def _undistort_near(camera: CameraModel, px: np.ndarray, guess: np.ndarray, iterations: int = 3) -> np.ndarray:
-    """Normalised coordinates of pixels px (..., 2) by Newton's method from a nearby guess
-    (a few pixels off: converges to ~1e-12 in 2-3 steps; much cheaper than undistortPoints)."""
-    x = np.array(guess, dtype=float)
-    fx, fy = camera.fx, camera.fy
+def distortion_jacobian(camera: CameraModel, z: np.ndarray) -> np.ndarray:
+    """d pixel / d z (..., 2, 2) of the radial-tangential model at normalised points z (..., 2)."""
+    return _distort_and_jacobian(camera, z)[1]
+
+
+def _distort_and_jacobian(camera: CameraModel, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (..., 2) of normalised points z (..., 2) and d pixel / d z (..., 2, 2), sharing the terms."""
+    x, y = z[..., 0], z[..., 1]
     k1, k2, k3, p1, p2 = camera.k1, camera.k2, camera.k3, camera.p1, camera.p2
-    for _ in range(iterations):
-        X, Y = x[..., 0], x[..., 1]
-        r2 = X * X + Y * Y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        D = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
-        res = distort_normalized(camera, x) - px
-        a = fx * (radial + D * X * X + 2.0 * p1 * Y + 6.0 * p2 * X)
-        b = fx * (D * X * Y + 2.0 * p1 * X + 2.0 * p2 * Y)
-        c = fy * (D * X * Y + 2.0 * p1 * X + 2.0 * p2 * Y)
-        d = fy * (radial + D * Y * Y + 6.0 * p1 * Y + 2.0 * p2 * X)
-        det = a * d - b * c
-        x[..., 0] -= (d * res[..., 0] - b * res[..., 1]) / det
-        x[..., 1] -= (a * res[..., 1] - c * res[..., 0]) / det
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    dr2 = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))     # 2 d radial / d r2
+    px = np.empty(z.shape)
+    px[..., 0] = camera.fx * (x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + camera.cx
+    px[..., 1] = camera.fy * (y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy) + camera.cy
+    J = np.empty(z.shape[:-1] + (2, 2))
+    off = xy * dr2 + 2.0 * p1 * x + 2.0 * p2 * y
+    J[..., 0, 0] = camera.fx * (radial + xx * dr2 + 2.0 * p1 * y + 6.0 * p2 * x)
+    J[..., 0, 1] = camera.fx * off
+    J[..., 1, 0] = camera.fy * off
+    J[..., 1, 1] = camera.fy * (radial + yy * dr2 + 6.0 * p1 * y + 2.0 * p2 * x)
+    return px, J
+
+
+def _newton_step(x: np.ndarray, residual: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """x - J^-1 residual for (..., 2) points and (..., 2, 2) Jacobians (closed-form 2 x 2)."""
+    a, b, c, d = J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty(x.shape)
+    out[..., 0] = x[..., 0] - (d * residual[..., 0] - b * residual[..., 1]) / det
+    out[..., 1] = x[..., 1] - (a * residual[..., 1] - c * residual[..., 0]) / det
+    return out
+
+
+def _undistort_near(camera: CameraModel, px: np.ndarray, guess: np.ndarray, iterations: int = 3,
+                    at_guess: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Normalised coordinates of pixels px (..., 2) by Newton's method from a nearby guess
+    (a few pixels off: converges to ~1e-12 in 2-3 steps; much cheaper than undistortPoints).
+    at_guess: the guess's (pixels, Jacobian) when the caller has them (saves the first evaluation)."""
+    x = np.asarray(guess, dtype=float)
+    for k in range(iterations):
+        p, J = at_guess if (k == 0 and at_guess is not None) else _distort_and_jacobian(camera, x)
+        x = _newton_step(x, p - px, J)
     return x
 
 
@@ -264,11 +289,10 @@ def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border
     t = skip[..., None] + (1.0 - 2.0 * skip[..., None]) * f   # (n, 4, M)
     a, b = cn, np.roll(cn, -1, axis=1)
     pn = a[:, :, None, :] + t[..., None] * (b - a)[:, :, None, :]      # (n, 4, M, 2)
-    eps = 1e-4 * np.linalg.norm(b - a, axis=-1)[..., None, None]
-    tang = distort_normalized(camera, pn + eps * (b - a)[:, :, None, :]) - \
-        distort_normalized(camera, pn - eps * (b - a)[:, :, None, :])
+    p, Jp = _distort_and_jacobian(camera, pn)                           # (n, 4, M, 2), (n, 4, M, 2, 2)
+    d = (b - a)[:, :, None, :]
+    tang = Jp[..., 0] * d[..., 0, None] + Jp[..., 1] * d[..., 1, None]   # the side's direction in pixels
     tang /= np.maximum(np.linalg.norm(tang, axis=-1, keepdims=True), 1e-12)
-    p = distort_normalized(camera, pn)                                  # (n, 4, M, 2)
     normal = np.stack([tang[..., 1], -tang[..., 0]], axis=-1)
     centre = out.mean(axis=1)[:, None, None, :]
     flip = ((p - centre) * normal).sum(-1) < 0
@@ -286,11 +310,12 @@ def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border
     bright = 0.5 * (prof[..., -1] + prof[..., -2])
     contrast = bright - dark
     step = (2.0 * hw / (_PROFILE_POINTS - 1))[:, :, None]
-    integral = np.trapezoid(prof - dark[..., None], dx=1.0, axis=-1) * step
+    # the trapezoid rule over the profile, less the dark level: sum - half the ends - (P - 1) dark
+    integral = (prof.sum(-1) - 0.5 * (prof[..., 0] + prof[..., -1]) - (_PROFILE_POINTS - 1) * dark) * step
     e = hw[:, :, None] - integral / np.where(contrast > 0, contrast, 1.0)
     valid = inside & (contrast > _MIN_CONTRAST) & (np.abs(e) < hw[:, :, None])
     edge_px = p + e[..., None] * normal
-    edge_n = _undistort_near(camera, edge_px, pn)
+    edge_n = _undistort_near(camera, edge_px, pn, iterations=2, at_guess=(p, Jp))   # ~1e-10 px after 2
     w = valid.astype(float)
     for _rep in range(2):  # fit, drop outliers (> 3.5 robust sigma), refit
         nrm, off = _fit_lines(edge_n, w)
@@ -379,8 +404,23 @@ def detect_tags(camera: CameraModel, image: np.ndarray, refine: str = "edges",
     corners, ids, _ = _detector(refine, int(border_bits), thresholds).detectMarkers(image)
     if ids is None or len(ids) == 0:
         return {}
-    ids = ids.ravel().astype(int)
-    c = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
+    return quads_to_corners(camera, image, ids.ravel().astype(int), np.asarray(corners, dtype=float).reshape(-1, 4, 2),
+                            refine, bias, border_bits)
+
+
+def aruco_detector(refine: str = "edges", border_bits: int = 1, thresholds: str = "one") -> cv2.aruco.ArucoDetector:
+    """The (cached) OpenCV detector ``detect_tags`` runs: its quad search and decoding."""
+    return _detector(refine, int(border_bits), thresholds)
+
+
+def quads_to_corners(camera: CameraModel, image: np.ndarray, ids: np.ndarray, quads: np.ndarray, refine: str = "edges",
+                     bias: CornerBias | None = None, border_bits: int = 1) -> dict[int, np.ndarray]:
+    """``detect_tags`` after the quad search: OpenCV's quads (n, 4, 2) of tags ``ids`` (n,)
+    in ``image`` refined (edges, cornersubpix), bias-corrected, repeated ids left out."""
+    c = np.asarray(quads, dtype=float).reshape(-1, 4, 2)
+    ids = np.asarray(ids, dtype=int).ravel()
+    if len(ids) == 0:
+        return {}
     if refine == "edges":  # tags whose sides cannot be fitted (cut by the image border, occluded) are dropped
         c, ok = refine_corners_edges(camera, image, _EDGE_SEED.correct(c), border_bits=int(border_bits))
         ids, c = ids[ok], c[ok]

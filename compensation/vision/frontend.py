@@ -29,7 +29,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from compensation.vision.camera import CameraModel, CornerBias, detect_tags, undistort_pixels
+from compensation.vision.camera import CameraModel, CornerBias, detect_tags, distortion_jacobian, undistort_pixels
 
 CACHE_NAME = "detections.npz"
 _CACHE_VERSION = 3  # 3: keyed by the images' sizes and times, skipped frames kept; no cell-measured bias
@@ -41,6 +41,10 @@ class FrontendOptions:
     corner_bias: CornerBias | None = None   # a bias the user measured for this camera and refiner (None: none)
     workers: int = 2                 # processes for detection (1: in this process)
     chunk: int = 32                  # frames per job
+    tracking: bool = False           # windowed quad search around the tags of the previous frames
+    #                                  (vision.tracking.TagTracker; the same corners, but a tag that comes into
+    #                                  view outside the windows waits for the next full search: off by default)
+    full_every: int = 10             # with tracking: a full-frame search every this many frames (and at each chunk)
 
 
 @dataclass
@@ -84,21 +88,6 @@ class FrameObservations:
 
 # ------------------------------------------------------------------------------------
 # geometry
-
-
-def distortion_jacobian(camera: CameraModel, z: np.ndarray) -> np.ndarray:
-    """d pixel / d z (..., 2, 2) of the radial-tangential model at normalised points z (..., 2)."""
-    x, y = z[..., 0], z[..., 1]
-    r2 = x * x + y * y
-    k1, k2, k3, p1, p2 = camera.k1, camera.k2, camera.k3, camera.p1, camera.p2
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dr = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)                 # d radial / d r2
-    J = np.empty(z.shape[:-1] + (2, 2))
-    J[..., 0, 0] = camera.fx * (radial + 2.0 * x * x * dr + 2.0 * p1 * y + 6.0 * p2 * x)
-    J[..., 0, 1] = camera.fx * (2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y)
-    J[..., 1, 0] = camera.fy * (2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y)
-    J[..., 1, 1] = camera.fy * (radial + 2.0 * y * y * dr + 6.0 * p1 * y + 2.0 * p2 * x)
-    return J
 
 
 def board_corners(boards) -> dict[int, np.ndarray]:
@@ -164,9 +153,15 @@ def read_grey(path: str | Path, camera: CameraModel | None = None) -> tuple[np.n
 
 
 def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, corner_bias: CornerBias | None,
-                  border_bits: tuple = (1,)):
+                  border_bits: tuple = (1,), full_every: int | None = None):
+    """Detections of consecutive frames; full_every: with a TagTracker per tag border (None: each frame alone)."""
     import cv2  # noqa: PLC0415
     cv2.setNumThreads(1)
+    trackers = None
+    if full_every is not None:
+        from compensation.vision.tracking import TagTracker, TrackingOptions  # noqa: PLC0415
+        trackers = {bits: TagTracker(camera, refine, corner_bias, bits, options=TrackingOptions(full_every=full_every))
+                    for bits in border_bits}
     out = []
     for p in paths:
         img, note = read_grey(p, camera)
@@ -175,9 +170,16 @@ def _detect_chunk(camera: CameraModel, paths: list[str], refine: str, corner_bia
             continue
         det: dict = {}
         for bits in border_bits:   # one pass per tag border the log's boards carry (Kalibr's grids: 2)
-            det.update(detect_tags(camera, img, refine=refine, bias=corner_bias, border_bits=bits))
+            if trackers is not None:
+                det.update(trackers[bits].detect(img))
+            else:
+                det.update(detect_tags(camera, img, refine=refine, bias=corner_bias, border_bits=bits))
         out.append((det, note))
     return out
+
+
+def _tracking_every(options: FrontendOptions) -> int | None:
+    return int(options.full_every) if options.tracking else None
 
 
 def _border_bits(log) -> tuple:
@@ -193,6 +195,8 @@ def _cache_key(log, options: FrontendOptions, frames: np.ndarray | None = None) 
     h.update(np.asarray(log.cam_stamps_ns, dtype=np.int64).tobytes())
     h.update(repr(log.camera).encode())
     h.update(f"{options.refine}/{options.corner_bias}/{_CACHE_VERSION}".encode())
+    if options.tracking:
+        h.update(f"tracking/{options.full_every}/{options.chunk}".encode())
     if _border_bits(log) != (1,):
         h.update(f"border_bits{_border_bits(log)}".encode())
     paths = log.image_paths if frames is None else [log.image_paths[int(k)] for k in frames]
@@ -314,14 +318,16 @@ def detect_log(log, options: FrontendOptions | None = None, cache_dir: str | Pat
         from joblib import Parallel, delayed  # noqa: PLC0415
         par = Parallel(n_jobs=workers, backend="loky", return_as="generator")
         done = 0
-        for part in par(delayed(_detect_chunk)(log.camera, c, options.refine, options.corner_bias, bits) for c in chunks):
+        for part in par(delayed(_detect_chunk)(log.camera, c, options.refine, options.corner_bias, bits,
+                                               _tracking_every(options)) for c in chunks):
             results.extend(part)
             done += len(part)
             if len(chunks) >= 10 and (done // options.chunk) % max(1, len(chunks) // 10) == 0:
                 say(f"  detection: {done}/{n} frames ({done / (time.perf_counter() - start):.0f} frames/s)")
     else:
         for c in chunks:
-            results.extend(_detect_chunk(log.camera, c, options.refine, options.corner_bias, bits))
+            results.extend(_detect_chunk(log.camera, c, options.refine, options.corner_bias, bits,
+                                         _tracking_every(options)))
     out: list[dict] = [{} for _ in range(n_all)]
     unreadable, converted = [], []
     for k, p, (det, note) in zip(index.tolist(), paths, results):
