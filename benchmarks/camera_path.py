@@ -1,0 +1,317 @@
+"""The camera path in real time (issue 17): tag detection and the VIO back end, per frame,
+against the code of a baseline commit measured in the same run.
+
+    python benchmarks/camera_path.py [--log DIR] [--baseline main] [--repeat 3] [--path-frames 120] [--out FILE]
+
+On one core (OPENBLAS_NUM_THREADS=1 before numpy, OpenCV one thread), for a 100 Hz camera
+and a 200 Hz IMU:
+- the baseline: the tree of ``--baseline`` (a commit or branch, default main) exported with
+  ``git archive`` into a temporary directory and run in a child process of this run (the
+  same frames, detections and options), alternating with ours;
+- the back end (compensation.vio.estimator.run_vio with the detections given), process
+  time, best of --repeat, ours vs the baseline's, and the estimates of both (they must agree
+  within float noise);
+- detection on 1280 x 1024 frames, ms a frame (mean over consecutive frames, best of two
+  passes): ``camera.detect_tags`` (the full search, edge refiner), the windowed search of
+  ``vision.tracking.TagTracker`` (full frame every 10 and on loss), and the baseline's
+  detect_tags; on the VIO log's frames (the ones the back end runs on) and on a rendered
+  path of two 6 x 4 boards at 0.6-0.9 m (benchmarks/cell.py's), where the corners are
+  compared with the projected truth, and the windowed corners with the full search's;
+- the whole path (detection + back end) a frame, and the goal lines of issue 17.
+The log: --log DIR, or the short reference-cell log of benchmarks/vio.py rendered into a
+temporary directory (~20 s). Results go to benchmarks/results/camera_path.txt.
+"""
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))  # run from a checkout without installing
+
+from compensation.io.euroc import read_euroc  # noqa: E402
+from compensation.vio.estimator import VioOptions, run_vio  # noqa: E402
+from compensation.vision.camera import detect_tags  # noqa: E402
+from compensation.vision.frontend import load_detections, save_detections  # noqa: E402
+from compensation.vision.tracking import TagTracker  # noqa: E402
+
+GOAL_BACKEND_MS, GOAL_DETECT_MS, GOAL_PATH_MS = 1.0, 3.5, 5.0
+
+# run in the child with the baseline tree first on sys.path: the same measurements with its code
+_CHILD = r"""
+import os, sys, json, time
+for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[v] = "1"
+sys.path.insert(0, sys.argv[1])
+import cv2, numpy as np
+cv2.setNumThreads(1)
+task, args = sys.argv[2], json.loads(sys.argv[3])
+from compensation.io.euroc import read_euroc
+from compensation.vision.camera import detect_tags
+import compensation
+assert os.path.realpath(compensation.__file__).startswith(os.path.realpath(sys.argv[1])), compensation.__file__
+if task == "backend":
+    from compensation.vio.estimator import VioOptions, run_vio
+    from compensation.vision.frontend import load_detections
+    log = read_euroc(args["log"])
+    det = load_detections(args["detections"])
+    best = float("inf")
+    for _ in range(args["repeat"]):
+        c0 = time.process_time()
+        res = run_vio(log, VioOptions(), detections=det)
+        best = min(best, time.process_time() - c0)
+    np.save(args["out"], res.T_world_cam)
+    from benchmarks.vio import _errors
+    print(json.dumps({"seconds": best, "errors": _errors(log, res)}))
+else:   # detection of the frames in an .npy stack (or of a log's frames)
+    if "log" in args:
+        log = read_euroc(args["log"])
+        camera, frames = log.camera, [log.image(int(i)) for i in range(len(log.cam_stamps_ns))]
+    else:
+        from compensation.vision.camera import CameraModel
+        camera, frames = CameraModel(), np.load(args["frames"])
+    best, dets = float("inf"), None
+    for _ in range(2):
+        t0 = time.perf_counter()
+        d = [detect_tags(camera, im) for im in frames]
+        best = min(best, time.perf_counter() - t0)
+        dets = d
+    flat = {f"{k}_{i}": c for k, dd in enumerate(dets) for i, c in dd.items()}
+    np.savez(args["out"], **flat)
+    print(json.dumps({"seconds_per_frame": best / len(frames)}))
+"""
+
+
+def _child(base: Path, task: str, args: dict) -> dict:
+    r = subprocess.run([sys.executable, "-c", _CHILD, str(base), task, json.dumps(args)], capture_output=True,
+                       text=True, cwd=str(base), env={**os.environ, "PYTHONPATH": str(base)})
+    if r.returncode != 0:
+        raise RuntimeError(f"baseline child failed: {r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _export(ref: str, dest: Path) -> str:
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", ref], capture_output=True, text=True,
+                            check=True).stdout.strip()
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", commit], capture_output=True, check=True).stdout
+    dest.mkdir(parents=True, exist_ok=True)
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    return commit
+
+
+def _detect_seq(fn, frames) -> tuple[float, list[dict]]:
+    """Best of two passes over consecutive frames: (seconds a frame, the detections)."""
+    best, out = np.inf, None
+    for _ in range(2):
+        t0 = time.perf_counter()
+        d = fn(frames)
+        best = min(best, time.perf_counter() - t0)
+        out = d
+    return best / len(frames), out
+
+
+def _tracked(camera):
+    def run(frames):
+        tr = TagTracker(camera)
+        out = [tr.detect(im) for im in frames]
+        run.stats = tr.stats
+        return out
+    return run
+
+
+def _compare(a: list[dict], b: list[dict]) -> tuple[int, int, float]:
+    """(tags in a, tags of a missing from b, max |a - b| px over the tags in both)."""
+    n = miss = 0
+    dmax = 0.0
+    for da, db in zip(a, b):
+        n += len(da)
+        miss += len(set(da) - set(db))
+        for i in set(da) & set(db):
+            dmax = max(dmax, float(np.abs(np.asarray(da[i]) - np.asarray(db[i])).max()))
+    return n, miss, dmax
+
+
+def _unflat(npz, n: int) -> list[dict]:
+    out: list[dict] = [{} for _ in range(n)]
+    with np.load(npz) as f:
+        for k in f.files:
+            fr, i = k.split("_")
+            out[int(fr)][int(i)] = f[k]
+    return out
+
+
+def _truth_errors(camera, dets: list[dict], poses, boards) -> np.ndarray:
+    from compensation.cell import renderer  # noqa: PLC0415
+    e = [renderer.corner_errors(d, renderer.truth_corners(camera, T, boards))[1] for d, T in zip(dets, poses)]
+    return np.linalg.norm(np.concatenate(e).reshape(-1, 2), axis=1)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--log", help="EuRoC log directory (default: render the short reference-cell log)")
+    ap.add_argument("--baseline", default="main", help="commit or branch measured as the baseline (default main)")
+    ap.add_argument("--repeat", type=int, default=3, help="best of this many back-end runs, each side, twice")
+    ap.add_argument("--path-frames", type=int, default=120, help="rendered frames of the two-board path (100 Hz)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "camera_path.txt"))
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(1)
+    lines = []
+
+    def say(msg=""):
+        print(msg, flush=True)
+        lines.append(msg)
+
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        commit = _export(args.baseline, tmp / "base")
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True).stdout.strip()
+        if args.log:
+            log_dir = Path(args.log)
+        else:
+            from benchmarks.vio import _make_log  # noqa: PLC0415
+            log_dir = _make_log(tmp)
+        log = read_euroc(log_dir)
+        n = len(log.cam_stamps_ns)
+        span = float(log.cam_times_s[-1] - log.cam_times_s[0])
+        say(f"# camera path benchmark (x86_64, python {platform.python_version()}, OpenCV {cv2.__version__}, "
+            "one thread, OPENBLAS_NUM_THREADS=1)")
+        say(f"# ours: this tree (HEAD {head} + working tree); baseline: {args.baseline} = {commit[:10]} "
+            "(git archive, run in a child process of this run)")
+        say(f"# log: {'given: ' + str(log_dir) if args.log else 'short reference-cell log (benchmarks/vio.py)'}: "
+            f"{n} frames at {log.camera.rate_hz:g} Hz over {span:.2f} s, IMU {log.imu_model.rate_hz:g} Hz; "
+            f"load average at start {os.getloadavg()[0]:.1f} (2 cores, shared)")
+        say()
+
+        # --- detection on the log's frames -----------------------------------------------
+        frames = [log.image(i) for i in range(n)]
+        base_log = _child(tmp / "base", "detect", {"log": str(log_dir), "out": str(tmp / "base_log.npz")})
+        t_full, det_full = _detect_seq(lambda fr: [detect_tags(log.camera, im) for im in fr], frames)
+        trk = _tracked(log.camera)
+        t_trk, det_trk = _detect_seq(trk, frames)
+        det_base = _unflat(tmp / "base_log.npz", n)
+        nb, mb, db = _compare(det_base, det_full)
+        nf, mf, df = _compare(det_full, det_trk)
+        st = trk.stats
+        say(f"detection, the log's {n} consecutive frames ({log.camera.width} x {log.camera.height}), ms a frame "
+            "(mean, best of 2 passes)")
+        say(f"  baseline detect_tags     {base_log['seconds_per_frame'] * 1e3:7.2f}")
+        say(f"  ours, full search        {t_full * 1e3:7.2f}   ({base_log['seconds_per_frame'] / t_full:.2f}x); "
+            f"corners vs the baseline's: max |d| {db:.2e} px, {mb} of {nb} tags missing")
+        say(f"  ours, windowed (tracker) {t_trk * 1e3:7.2f}   ({base_log['seconds_per_frame'] / t_trk:.2f}x); "
+            f"{st['full']} full / {st['windowed']} windowed frames ({st['lost']} lost), "
+            f"{100 * st['area'] / max(st['windowed'], 1):.0f} % of the image searched; corners vs the full search's: "
+            f"max |d| {df:.2e} px, {mf} of {nf} tags not found (come into view between full searches)")
+        say()
+
+        # --- detection on a rendered path with its truth ----------------------------------
+        from benchmarks.cell import CAMERA, _boards, _path  # noqa: PLC0415
+        from compensation.cell import renderer  # noqa: PLC0415
+        boards = _boards()
+        poses = _path(args.path_frames)
+        rng = np.random.default_rng(2024)
+        rendered = [renderer.render_image(CAMERA, T, boards, rng) for T in poses]
+        np.save(tmp / "path.npy", np.stack(rendered))
+        base_path = _child(tmp / "base", "detect", {"frames": str(tmp / "path.npy"), "out": str(tmp / "base_path.npz")})
+        p_full, pd_full = _detect_seq(lambda fr: [detect_tags(CAMERA, im) for im in fr], rendered)
+        trk2 = _tracked(CAMERA)
+        p_trk, pd_trk = _detect_seq(trk2, rendered)
+        pd_base = _unflat(tmp / "base_path.npz", len(rendered))
+        e_base, e_full, e_trk = (_truth_errors(CAMERA, d, poses, boards) for d in (pd_base, pd_full, pd_trk))
+        nf2, mf2, df2 = _compare(pd_full, pd_trk)
+        st2 = trk2.stats
+        say(f"detection, rendered path of two 6 x 4 boards at 0.6-0.9 m ({len(rendered)} frames at 100 Hz, "
+            f"{np.mean([len(d) for d in pd_full]):.1f} tags a frame), ms a frame; corner error against the projected "
+            "truth: rms, p95, max px (corners found)")
+
+        def acc(e):
+            return f"rms {np.sqrt(np.mean(e ** 2)):.4f}, p95 {np.percentile(e, 95):.4f}, max {e.max():.4f} ({e.size})"
+        say(f"  baseline detect_tags     {base_path['seconds_per_frame'] * 1e3:7.2f}   {acc(e_base)}")
+        say(f"  ours, full search        {p_full * 1e3:7.2f}   {acc(e_full)}   "
+            f"({base_path['seconds_per_frame'] / p_full:.2f}x)")
+        say(f"  ours, windowed (tracker) {p_trk * 1e3:7.2f}   {acc(e_trk)}   "
+            f"({base_path['seconds_per_frame'] / p_trk:.2f}x)")
+        say(f"    {st2['full']} full / {st2['windowed']} windowed frames ({st2['lost']} lost), "
+            f"{100 * st2['area'] / max(st2['windowed'], 1):.0f} % of the image searched; windowed vs full corners: "
+            f"max |d| {df2:.2e} px, {mf2} of {nf2} tags not found")
+        say()
+
+        # --- the back end ------------------------------------------------------------------
+        try:   # no detection pool in the way of the timings
+            from joblib.externals.loky import get_reusable_executor  # noqa: PLC0415
+            get_reusable_executor().shutdown(wait=True)
+        except Exception:  # noqa: BLE001
+            pass
+        save_detections(tmp / "det.npz", det_full)
+        det = load_detections(tmp / "det.npz")
+        from benchmarks.vio import _errors  # noqa: PLC0415
+        ours, base = np.inf, np.inf
+        res = None
+        for _ in range(2):   # alternate: ours, baseline, ours, baseline
+            for _ in range(args.repeat):
+                c0 = time.process_time()
+                res = run_vio(log, VioOptions(), detections=det)
+                ours = min(ours, time.process_time() - c0)
+            b = _child(tmp / "base", "backend", {"log": str(log_dir), "detections": str(tmp / "det.npz"),
+                                                 "repeat": args.repeat, "out": str(tmp / "base_Tc.npy")})
+            base = min(base, b["seconds"])
+        e, eb = _errors(log, res), b["errors"]
+        Tc_b = np.load(tmp / "base_Tc.npy")
+        ok = np.isfinite(Tc_b[:, 0, 3]) & np.isfinite(res.T_world_cam[:, 0, 3])
+        dT = float(np.abs(res.T_world_cam[ok, :3, 3] - Tc_b[ok, :3, 3]).max()) if ok.any() else float("nan")
+        res_trk = run_vio(log, VioOptions(), detections=det_trk)
+        et = _errors(log, res_trk)
+        say("back end (run_vio, the full search's detections given), process time, best of "
+            f"{2 * args.repeat} runs a side")
+        say(f"  baseline        {base / n * 1e3:7.3f} ms a frame   {span / base:6.1f}x real time")
+        say(f"  ours            {ours / n * 1e3:7.3f} ms a frame   {span / ours:6.1f}x real time   "
+            f"({base / ours:.2f}x the baseline)")
+        say("  estimates        ours | baseline | ours on the windowed detections")
+        for key in ("ate_mm", "rpe_mm", "time_offset_error_ms", "time_offset_std_ms"):
+            if key in e:
+                say(f"  {key:22s} {e[key]:12.7f} | {eb[key]:12.7f} | {et[key]:12.7f}")
+        for key, r in (("extrinsic_error_mm", 4), ("extrinsic_std_mm", 4), ("extrinsic_rotation_error_deg", 5)):
+            say(f"  {key:28s} {np.round(e[key], r).tolist()} | {np.round(eb[key], r).tolist()} | "
+                f"{np.round(et[key], r).tolist()}")
+        say(f"  camera positions, ours - baseline: max {dT * 1e6:.3g} um over {int(ok.sum())} frames")
+        say()
+
+        # --- the whole path and the goals -----------------------------------------------------
+        be, be_b = ours / n * 1e3, base / n * 1e3
+        det_ms = min(t_trk, t_full) * 1e3
+        path_ms, path_b = det_ms + be, base_log["seconds_per_frame"] * 1e3 + be_b
+        say(f"whole camera path a frame (detection on the log's frames + back end): ours {path_ms:.2f} ms "
+            f"({'windowed' if t_trk <= t_full else 'full'} detection), baseline {path_b:.2f} ms "
+            f"({path_b / path_ms:.2f}x)")
+        load_end = os.getloadavg()[0]
+        say(f"goals of issue 17 (one core; load average at the end {load_end:.1f} on 2 shared cores: "
+            "other sessions' work slows ours and the baseline's alike, the ratios hold, the absolute figures do not)")
+        for what, value, goal in (("back end", be, GOAL_BACKEND_MS),
+                                  ("detection (log frames)", det_ms, GOAL_DETECT_MS),
+                                  ("detection (rendered path)", min(p_trk, p_full) * 1e3, GOAL_DETECT_MS),
+                                  ("whole path", path_ms, GOAL_PATH_MS)):
+            say(f"  {what:26s} {value:7.2f} ms a frame, goal <= {goal:.1f}: {'met' if value <= goal else 'NOT met'}")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
