@@ -258,6 +258,7 @@ def undistort_pixels(camera: CameraModel, px: np.ndarray) -> np.ndarray:
 _EDGE_SAMPLES = 32      # profiles per tag side
 _PROFILE_POINTS = 21    # samples per profile
 _MIN_CONTRAST = 25.0    # grey levels between the inside and the outside of an edge
+_BLUR_MARGIN = 1.2      # px of a profile an edge's blurred step takes beyond its position
 
 
 def _fit_lines(pts: np.ndarray, w: np.ndarray):
@@ -283,7 +284,7 @@ def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border
     # profile half width: inside, the black border is border_bits cells wide; stay ~1.2 px
     # (the blur) short of the data bits beyond it
     border = border_bits * cell
-    hw = np.clip(np.minimum(0.6 * border, border - 1.2), 1.2, 3.5)            # (n, 4) px
+    hw = np.clip(np.minimum(0.6 * border, border - _BLUR_MARGIN), 1.2, 3.5)   # (n, 4) px
     skip = np.clip(np.maximum(np.roll(cell, 1, axis=1), 2.0 + hw) / np.maximum(side, 1e-9), 0.0, 0.4)
     f = np.linspace(0.0, 1.0, _EDGE_SAMPLES)
     t = skip[..., None] + (1.0 - 2.0 * skip[..., None]) * f   # (n, 4, M)
@@ -335,7 +336,11 @@ def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border
     new = distort_normalized(camera, xn)
     moved = np.linalg.norm(new - out, axis=-1).max(-1)
     good &= moved < np.maximum(2.0, hw.max(axis=1) + 1.0)
-    return new, good, moved
+    # the corners a pass can move without needing another: the profiles reach hw either side of
+    # the old edge and the transition (the blur) needs _BLUR_MARGIN of them, so a move up to
+    # hw - _BLUR_MARGIN left the edge's whole step inside every profile (the integral was unbiased)
+    settled = moved <= hw.min(axis=1) - _BLUR_MARGIN
+    return new, good, moved, settled
 
 
 def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.ndarray,
@@ -346,9 +351,10 @@ def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.nda
     of a profile is where the integrated intensity says the step is (unbiased for any
     symmetric blur); the edge points are undistorted, a straight line is fitted to each side
     in normalised coordinates (robust to outliers), neighbouring lines are intersected and
-    the corner is distorted back to pixels. A tag whose corners moved more than tol_px is
-    fitted again from its new corners (the profiles were off-centre), up to ``iterations``
-    passes. border_bits: the tags' black border in cells (the profiles stay inside it).
+    the corner is distorted back to pixels. A tag whose corners moved more than tol_px, and
+    more than its profiles could take without cutting the edge's blurred step (half width
+    less the blur margin), is fitted again from its new corners (the profiles were
+    off-centre), up to ``iterations`` passes. border_bits: the tags' black border in cells (the profiles stay inside it).
     Returns (corners, ok): ok is False for tags whose sides could not be fitted
     (their input corners are returned)."""
     corners = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
@@ -360,10 +366,10 @@ def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.nda
     out = corners.copy()
     active = np.arange(n)
     for _ in range(iterations):
-        new, good, moved = _edge_fit_once(camera, img, out[active], border_bits)
+        new, good, moved, settled = _edge_fit_once(camera, img, out[active], border_bits)
         out[active[good]] = new[good]
         ok[active[~good]] = False
-        active = active[good & (moved > tol_px)]
+        active = active[good & (moved > tol_px) & ~settled]
         if active.size == 0:
             break
     out[~ok] = corners[~ok]
