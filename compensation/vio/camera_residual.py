@@ -36,6 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from robots.transforms import cross3
+
 
 @dataclass
 class CameraJacobians:
@@ -86,10 +88,10 @@ def camera_jacobians(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info) -> Ca
     J_point = np.einsum("nkj,nij->nki", B, R)               # dr/dP_w = B R^T
     pose = np.empty((len(Z), 2, 6))
     pose[:, :, :3] = -J_point                               # d P_b / d p = -R^T
-    pose[:, :, 3:] = np.cross(B, P_b[:, None, :])           # d P_b / d theta = [P_b]x
+    pose[:, :, 3:] = cross3(B, P_b[:, None, :])           # d P_b / d theta = [P_b]x
     ext = np.empty((len(Z), 2, 6))
     ext[:, :, :3] = -B                                      # d P_c / d p_bc = -R_bc^T
-    ext[:, :, 3:] = np.cross(A, P_c[:, None, :])            # d P_c / d phi = [P_c]x
+    ext[:, :, 3:] = cross3(A, P_c[:, None, :])            # d P_c / d phi = [P_c]x
     J_td = np.einsum("nij,nj->ni", S, vel)
     return CameraJacobians(r, pose, ext, J_td, J_point, Z)
 
@@ -106,7 +108,7 @@ def predicted_image_velocity(p, R, v, omega_b, p_bc, R_bc, P_w) -> np.ndarray:
     td towards half a frame period, the errors-in-variables effect.)"""
     P_b = (P_w - p) @ R                                    # R^T (P_w - p), rows
     P_c = (P_b - p_bc) @ R_bc
-    dP_b = -np.cross(omega_b, P_b) - R.T @ v
+    dP_b = -cross3(omega_b, P_b) - R.T @ v
     dP_c = dP_b @ R_bc
     iz = 1.0 / P_c[:, 2]
     return (dP_c[:, :2] - P_c[:, :2] * (dP_c[:, 2] * iz)[:, None]) * iz[:, None]

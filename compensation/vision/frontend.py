@@ -111,10 +111,11 @@ def observations(camera: CameraModel, detections: dict[int, np.ndarray], known: 
     corner = np.tile(np.arange(4), len(ids))
     z = undistort_pixels(camera, px)
     D = distortion_jacobian(camera, z)
-    is_known = np.array([i in known for i in tag], dtype=bool)
+    known_ids = [int(i) for i in ids if int(i) in known]
+    is_known = np.repeat(np.isin(ids, known_ids), 4)
     P_w = np.full((len(tag), 3), np.nan)
-    if is_known.any():
-        P_w[is_known] = np.stack([known[i] for i in ids if i in known]).reshape(-1, 3)
+    if known_ids:
+        P_w[is_known] = np.stack([known[i] for i in known_ids]).reshape(-1, 3)
     return FrameObservations(tag, corner, px, z, D, is_known, P_w, np.zeros((len(tag), 2)))
 
 
