@@ -242,3 +242,34 @@ def test_board_cut_by_the_image_border_returns_only_good_tags(board):
               if (c >= 0).all() and (c[:, 0] < CAM.width - 1).all() and (c[:, 1] < CAM.height - 1).all()]
     assert 4 <= len(det) < 24 and len(det) >= len(inside) - 3
     assert np.linalg.norm(e, axis=-1).max() < 0.3
+
+
+# --- windowed detection (vision.tracking) ------------------------------------------------
+
+def test_tracker_windows_give_the_full_searchs_corners_and_a_lost_tag_triggers_a_full_search(board):
+    from compensation.vision.tracking import TagTracker, TrackingOptions
+    rng = np.random.default_rng(5)
+    # a camera sliding 2 mm and turning 0.1 degree a frame, at 0.55 m: the board moves a few px a frame
+    frames = []
+    for k in range(8):
+        T = _board_pose_view(board, 0.55 + 0.002 * k, 0.1 * k, 5.0)
+        T[:3, 3] += T[:3, 0] * 0.002 * k
+        frames.append((T, render_image(CAM, T, [board], rng)))
+    tracker = TagTracker(CAM, options=TrackingOptions(full_every=5))
+    for T, img in frames:
+        full = detect_tags(CAM, img)
+        win = tracker.detect(img)
+        assert sorted(win) == sorted(full) == list(range(24))
+        for i in full:  # the same quads, the same refiner: the same corners
+            np.testing.assert_allclose(win[i], full[i], atol=1e-9)
+        _, e, _ = corner_errors(win, truth_corners(CAM, T, [board]))
+        assert np.linalg.norm(e, axis=-1).max() < 0.3
+    assert tracker.stats == {**tracker.stats, "full": 2, "windowed": 6, "lost": 0}   # frames 0 and 5 in full
+    assert 0.05 < tracker.stats["area"] / 6 < 0.8                                     # a part of the image searched
+    # a tag the prediction says is there but the image lacks (painted over): the frame is searched in full
+    img = frames[-1][1].copy()
+    c = tracker.predict()[7]
+    cv2.fillConvexPoly(img, np.round(c + 4 * (c - c.mean(axis=0)) / 10).astype(np.int32), 255)
+    tracker.since_full = 0
+    det = tracker.detect(img)
+    assert 7 not in det and len(det) == 23 and tracker.stats["lost"] == 1 and tracker.stats["full"] == 3

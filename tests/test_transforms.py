@@ -91,3 +91,21 @@ def test_parent_frame_covariance_maps_the_right_perturbation():
     Tp = boxplus(T, xi)
     y = np.concatenate([Tp[:3, 3] - T[:3, 3], matrix_to_rotvec(Tp[:3, :3] @ T[:3, :3].T)])
     assert np.allclose(parent_frame_covariance(T, np.outer(xi, xi)), np.outer(y, y), atol=1e-15)
+
+
+def test_numpy_rotation_maps_agree_with_scipy_to_rounding_and_cross3_with_numpy():
+    from scipy.spatial.transform import Rotation
+
+    from robots.transforms import cross3, matrix_to_rotvec
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(400, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([[0.0, 1e-12, 1e-7, 1e-4], rng.uniform(0.0, np.pi - 1e-6, 395), [np.pi - 1e-9]])
+    v = axes * angles[:, None]
+    R = Rotation.from_rotvec(v).as_matrix()
+    np.testing.assert_allclose(rotvec_to_matrix(v), R, atol=2e-15)
+    np.testing.assert_allclose(matrix_to_rotvec(R), Rotation.from_matrix(R).as_rotvec(), atol=2e-9)
+    np.testing.assert_allclose(matrix_to_rotvec(R[:-1]), v[:-1], atol=2e-14)   # up to pi - 1e-6 exactly
+    assert rotvec_to_matrix(v[5]).shape == (3, 3) and matrix_to_rotvec(R[5]).shape == (3,)
+    a, b = rng.normal(size=(7, 1, 3)), rng.normal(size=(5, 3))
+    np.testing.assert_allclose(cross3(a, b), np.cross(a, b), atol=1e-15)
