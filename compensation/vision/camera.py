@@ -258,20 +258,21 @@ def undistort_pixels(camera: CameraModel, px: np.ndarray) -> np.ndarray:
 _EDGE_SAMPLES = 32      # profiles per tag side
 _PROFILE_POINTS = 21    # samples per profile
 _MIN_CONTRAST = 25.0    # grey levels between the inside and the outside of an edge
-_BLUR_MARGIN = 1.2      # px of a profile an edge's blurred step takes beyond its position
 
 
-def _fit_lines(pts: np.ndarray, w: np.ndarray):
-    """Weighted total-least-squares lines through pts (..., M, 2): unit normal (..., 2) and
-    offset (...,) with normal . x = offset (closed-form 2 x 2 eigenvector)."""
+def _fit_lines_xy(x: np.ndarray, y: np.ndarray, w: np.ndarray):
+    """Weighted total-least-squares lines through the points (x, y) (..., M) with weights w:
+    unit normal (nx, ny) and offset (...,) with nx x + ny y = offset (closed-form 2 x 2
+    eigenvector)."""
     sw = np.maximum(w.sum(-1), 1e-12)
-    mx = (pts[..., 0] * w).sum(-1) / sw
-    my = (pts[..., 1] * w).sum(-1) / sw
-    dx, dy = pts[..., 0] - mx[..., None], pts[..., 1] - my[..., None]
-    sxx, syy, sxy = (w * dx * dx).sum(-1), (w * dy * dy).sum(-1), (w * dx * dy).sum(-1)
+    mx = (w * x).sum(-1) / sw
+    my = (w * y).sum(-1) / sw
+    dx, dy = x - mx[..., None], y - my[..., None]
+    wdx = w * dx
+    sxx, syy, sxy = (wdx * dx).sum(-1), (w * dy * dy).sum(-1), (wdx * dy).sum(-1)
     theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)       # direction of the line
-    normal = np.stack([-np.sin(theta), np.cos(theta)], axis=-1)
-    return normal, normal[..., 0] * mx + normal[..., 1] * my
+    nx, ny = -np.sin(theta), np.cos(theta)
+    return nx, ny, nx * mx + ny * my
 
 
 def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border_bits: int = 1):
@@ -284,7 +285,7 @@ def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border
     # profile half width: inside, the black border is border_bits cells wide; stay ~1.2 px
     # (the blur) short of the data bits beyond it
     border = border_bits * cell
-    hw = np.clip(np.minimum(0.6 * border, border - _BLUR_MARGIN), 1.2, 3.5)   # (n, 4) px
+    hw = np.clip(np.minimum(0.6 * border, border - 1.2), 1.2, 3.5)            # (n, 4) px
     skip = np.clip(np.maximum(np.roll(cell, 1, axis=1), 2.0 + hw) / np.maximum(side, 1e-9), 0.0, 0.4)
     f = np.linspace(0.0, 1.0, _EDGE_SAMPLES)
     t = skip[..., None] + (1.0 - 2.0 * skip[..., None]) * f   # (n, 4, M)
@@ -318,29 +319,25 @@ def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border
     edge_px = p + e[..., None] * normal
     edge_n = _undistort_near(camera, edge_px, pn, iterations=2, at_guess=(p, Jp))   # ~1e-10 px after 2
     w = valid.astype(float)
+    ex, ey = np.ascontiguousarray(edge_n[..., 0]), np.ascontiguousarray(edge_n[..., 1])
     for _rep in range(2):  # fit, drop outliers (> 3.5 robust sigma), refit
-        nrm, off = _fit_lines(edge_n, w)
-        r = (edge_n * nrm[..., None, :]).sum(-1) - off[..., None]
+        nx, ny, off = _fit_lines_xy(ex, ey, w)
+        r = ex * nx[..., None] + ey * ny[..., None] - off[..., None]
         scale = np.sqrt((w * r * r).sum(-1) / np.maximum(w.sum(-1), 1))[..., None]
         w = (valid & (np.abs(r) <= 3.5 * np.maximum(scale, 1e-7))).astype(float)
-    nrm, off = _fit_lines(edge_n, w)
+    nx, ny, off = _fit_lines_xy(ex, ey, w)
     good = (w.sum(-1) >= 6).all(-1)
-    # corner i = side i-1 x side i
-    n1, o1 = np.roll(nrm, 1, axis=1), np.roll(off, 1, axis=1)
-    A = np.stack([n1, nrm], axis=-2)                                    # (n, 4, 2, 2)
-    det = np.linalg.det(A)
+    # corner i = side i-1 x side i: n1 . x = o1 and n . x = off (Cramer's rule)
+    ax, ay, o1 = np.roll(nx, 1, axis=1), np.roll(ny, 1, axis=1), np.roll(off, 1, axis=1)
+    det = ax * ny - ay * nx
     good &= (np.abs(det) > 1e-6).all(-1)
-    A[~good] = np.eye(2)
-    rhs = np.stack([o1, off], axis=-1)
-    xn = np.linalg.solve(A, rhs[..., None])[..., 0]
+    det = np.where(good[:, None], det, 1.0)
+    xn = np.stack([(o1 * ny - ay * off) / det, (ax * off - o1 * nx) / det], axis=-1)
+    xn[~good] = cn[~good]
     new = distort_normalized(camera, xn)
     moved = np.linalg.norm(new - out, axis=-1).max(-1)
     good &= moved < np.maximum(2.0, hw.max(axis=1) + 1.0)
-    # the corners a pass can move without needing another: the profiles reach hw either side of
-    # the old edge and the transition (the blur) needs _BLUR_MARGIN of them, so a move up to
-    # hw - _BLUR_MARGIN left the edge's whole step inside every profile (the integral was unbiased)
-    settled = moved <= hw.min(axis=1) - _BLUR_MARGIN
-    return new, good, moved, settled
+    return new, good, moved
 
 
 def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.ndarray,
@@ -351,10 +348,9 @@ def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.nda
     of a profile is where the integrated intensity says the step is (unbiased for any
     symmetric blur); the edge points are undistorted, a straight line is fitted to each side
     in normalised coordinates (robust to outliers), neighbouring lines are intersected and
-    the corner is distorted back to pixels. A tag whose corners moved more than tol_px, and
-    more than its profiles could take without cutting the edge's blurred step (half width
-    less the blur margin), is fitted again from its new corners (the profiles were
-    off-centre), up to ``iterations`` passes. border_bits: the tags' black border in cells (the profiles stay inside it).
+    the corner is distorted back to pixels. A tag whose corners moved more than tol_px is
+    fitted again from its new corners (the profiles were off-centre), up to ``iterations``
+    passes. border_bits: the tags' black border in cells (the profiles stay inside it).
     Returns (corners, ok): ok is False for tags whose sides could not be fitted
     (their input corners are returned)."""
     corners = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
@@ -366,10 +362,10 @@ def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.nda
     out = corners.copy()
     active = np.arange(n)
     for _ in range(iterations):
-        new, good, moved, settled = _edge_fit_once(camera, img, out[active], border_bits)
+        new, good, moved = _edge_fit_once(camera, img, out[active], border_bits)
         out[active[good]] = new[good]
         ok[active[~good]] = False
-        active = active[good & (moved > tol_px) & ~settled]
+        active = active[good & (moved > tol_px)]
         if active.size == 0:
             break
     out[~ok] = corners[~ok]
