@@ -167,6 +167,7 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", default="main", help="commit or branch measured as the baseline (default main)")
     ap.add_argument("--repeat", type=int, default=3, help="best of this many back-end runs, each side, twice")
     ap.add_argument("--path-frames", type=int, default=120, help="rendered frames of the two-board path (100 Hz)")
+    ap.add_argument("--views", type=int, default=48, help="oblique single-board views for the corner accuracy")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "camera_path.txt"))
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
@@ -249,6 +250,20 @@ def main(argv=None) -> int:
         say(f"    {st2['full']} full / {st2['windowed']} windowed frames ({st2['lost']} lost), "
             f"{100 * st2['area'] / max(st2['windowed'], 1):.0f} % of the image searched; windowed vs full corners: "
             f"max |d| {df2:.2e} px, {mf2} of {nf2} tags not found")
+
+        # oblique single-board views over the cell's range (benchmarks/cell.py's corner-bias views)
+        from benchmarks.cell import _bias_poses  # noqa: PLC0415
+        items = _bias_poses(args.views, np.random.default_rng(7))
+        views = [renderer.render_image(CAMERA, T, [b], rng) for T, b in items]
+        np.save(tmp / "views.npy", np.stack(views))
+        _child(tmp / "base", "detect", {"frames": str(tmp / "views.npy"), "out": str(tmp / "base_views.npz")})
+        vd_base = _unflat(tmp / "base_views.npz", len(views))
+        vd_ours = [detect_tags(CAMERA, im) for im in views]
+        ev_base, ev_ours = (np.concatenate([_truth_errors(CAMERA, [d], [T], [b]) for d, (T, b) in zip(dd, items)])
+                            for dd in (vd_base, vd_ours))
+        _, mv, dv = _compare(vd_base, vd_ours)
+        say(f"  corner accuracy on {len(views)} single-board views, 0.3-1.0 m, 0-40 deg oblique: baseline {acc(ev_base)}; "
+            f"ours {acc(ev_ours)}; ours vs baseline max |d| {dv:.2e} px, {mv} tags missing")
         say()
 
         # --- the back end ------------------------------------------------------------------

@@ -194,14 +194,27 @@ def fit_rigid_transform(source: np.ndarray, target: np.ndarray, weights: np.ndar
 def so3_exp(phi: np.ndarray) -> np.ndarray:
     """Exp of rotation vectors (..., 3) -> (..., 3, 3) (Rodrigues, series near 0)."""
     phi = np.asarray(phi, dtype=float)
-    th2 = np.sum(phi * phi, axis=-1)[..., None, None]
-    th = np.sqrt(th2)
+    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
+    th2 = x * x + y * y + z * z
     small = th2 < 1e-8
-    ths = np.where(small, 1.0, th)
+    ths = np.sqrt(np.where(small, 1.0, th2))
     a = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
     b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / (ths * ths))
-    K = skew(phi)
-    return np.eye(3) + a * K + b * (K @ K)
+    # I + a K + b K^2 with K^2 = phi phi^T - th^2 I, entry by entry (no batched 3 x 3 products)
+    c = 1.0 - b * th2
+    bx, by, bz = b * x, b * y, b * z
+    ax, ay, az = a * x, a * y, a * z
+    R = np.empty(phi.shape[:-1] + (3, 3))
+    R[..., 0, 0] = c + bx * x
+    R[..., 1, 1] = c + by * y
+    R[..., 2, 2] = c + bz * z
+    R[..., 0, 1] = bx * y - az
+    R[..., 1, 0] = bx * y + az
+    R[..., 0, 2] = bx * z + ay
+    R[..., 2, 0] = bx * z - ay
+    R[..., 1, 2] = by * z - ax
+    R[..., 2, 1] = by * z + ax
+    return R
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:

@@ -273,3 +273,23 @@ def test_tracker_windows_give_the_full_searchs_corners_and_a_lost_tag_triggers_a
     tracker.since_full = 0
     det = tracker.detect(img)
     assert 7 not in det and len(det) == 23 and tracker.stats["lost"] == 1 and tracker.stats["full"] == 3
+
+
+def test_detect_log_with_tracking_gives_the_full_searchs_detections(board, tmp_path):
+    from types import SimpleNamespace
+
+    from compensation.vision.frontend import FrontendOptions, detect_log
+    rng = np.random.default_rng(6)
+    (tmp_path / "cam0").mkdir()
+    paths = []
+    for k in range(6):
+        T = _board_pose_view(board, 0.6, 0.1 * k, -5.0)
+        T[:3, 3] += T[:3, 0] * 0.002 * k
+        paths.append(tmp_path / "cam0" / f"{k}.png")
+        cv2.imwrite(str(paths[-1]), render_image(CAM, T, [board], rng))
+    log = SimpleNamespace(root=tmp_path, camera=CAM, image_paths=paths, boards=[board],
+                          cam_stamps_ns=np.arange(6, dtype=np.int64) * 10_000_000)
+    full, _ = detect_log(log, FrontendOptions(workers=1))
+    tracked, _ = detect_log(log, FrontendOptions(workers=1, tracking=True, full_every=4))
+    assert [sorted(d) for d in tracked] == [sorted(d) for d in full] == [list(range(24))] * 6
+    assert max(np.abs(tracked[k][i] - full[k][i]).max() for k in range(6) for i in full[k]) < 1e-9

@@ -1469,36 +1469,38 @@ class _Run:
             self.stats["sq_residual"] += float(np.sum(r * r))
             self.stats["n_residual"] += int(r.size)
             self.stats["norms"].append(np.linalg.norm(r, axis=1).astype(np.float32))
-        for j, slot in enumerate(slots):
-            f = win.frames[slot]
-            i = f.index
-            self.out_T[i] = make_transform(x.R[slot], x.p[slot])
-            self.out_Tc[i] = self.out_T[i] @ T_bc
-            self.out_td[i] = win.td
-            self.out_v[i], self.out_bg[i], self.out_ba[i] = x.v[slot], x.bg[slot], x.ba[slot]
-            self.out_t[i] = f.t
-            sel = np.concatenate([6 * j + np.arange(6), ext])
-            C = Call[np.ix_(sel, sel)]
-            held = np.concatenate([np.zeros(6, bool), win.fixed[:6]])   # held globals: no uncertainty
-            C[held, :] = 0.0
-            C[:, held] = 0.0
-            M = np.eye(6)
-            M[3:, 3:] = x.R[slot]
-            self.out_cov[i] = M @ C[:6, :6] @ M.T
-            # the camera pose's: d_p_wc = d_p - R [p_bc]x d_theta + R d_pbc, world rotation R_wc (R_bc^T d_theta + d_phi),
-            # with the map the corners' information was built with (camera_map: first-estimate extrinsic), so that
-            # the body-extrinsic trade the data cannot tell (large when gravity is free: the body's roll and pitch
-            # are then known through the extrinsic only) cancels here as it does in the information
-            R_wc = x.R[slot] @ win.R_bc
-            R_lin = R_wc @ win.R_bc_fej.T
-            Jc = np.zeros((6, 12))
-            Jc[:3, :3] = np.eye(3)
-            Jc[:3, 3:6] = -R_lin @ skew(win.p_bc_fej)
-            Jc[:3, 6:9] = R_lin
-            Jc[3:, 3:6] = R_wc @ win.R_bc_fej.T
-            Jc[3:, 9:12] = R_wc
-            self.out_cov_cam[i] = Jc @ C @ Jc.T
-            self.bits[i] |= f.flags
+        # every slot at once (the same formulas per slot, batched)
+        fs = [win.frames[sl] for sl in slots]
+        ii = np.array([f.index for f in fs], dtype=int)
+        R, p = x.R[slots], x.p[slots]
+        self.out_T[ii] = make_transform(R, p)
+        self.out_Tc[ii] = self.out_T[ii] @ T_bc
+        self.out_td[ii] = win.td
+        self.out_v[ii], self.out_bg[ii], self.out_ba[ii] = x.v[slots], x.bg[slots], x.ba[slots]
+        self.out_t[ii] = [f.t for f in fs]
+        sel = np.concatenate([6 * np.arange(m)[:, None] + np.arange(6)[None], np.broadcast_to(ext, (m, 6))], axis=1)
+        C = Call[sel[:, :, None], sel[:, None, :]]                          # (m, 12, 12)
+        held = np.concatenate([np.zeros(6, bool), win.fixed[:6]])   # held globals: no uncertainty
+        C[:, held, :] = 0.0
+        C[:, :, held] = 0.0
+        M = np.zeros((m, 6, 6))
+        M[:, :3, :3] = np.eye(3)
+        M[:, 3:, 3:] = R
+        self.out_cov[ii] = M @ C[:, :6, :6] @ np.swapaxes(M, 1, 2)
+        # the camera pose's: d_p_wc = d_p - R [p_bc]x d_theta + R d_pbc, world rotation R_wc (R_bc^T d_theta + d_phi),
+        # with the map the corners' information was built with (camera_map: first-estimate extrinsic), so that
+        # the body-extrinsic trade the data cannot tell (large when gravity is free: the body's roll and pitch
+        # are then known through the extrinsic only) cancels here as it does in the information
+        R_wc = R @ win.R_bc
+        R_lin = R_wc @ win.R_bc_fej.T
+        Jc = np.zeros((m, 6, 12))
+        Jc[:, :3, :3] = np.eye(3)
+        Jc[:, :3, 3:6] = -R_lin @ skew(win.p_bc_fej)
+        Jc[:, :3, 6:9] = R_lin
+        Jc[:, 3:, 3:6] = R_lin
+        Jc[:, 3:, 9:12] = R_wc
+        self.out_cov_cam[ii] = Jc @ C @ np.swapaxes(Jc, 1, 2)
+        self.bits[ii] |= np.array([f.flags for f in fs], dtype=self.bits.dtype)
 
     def leave(self, slot: int):
         """A frame leaving the window: its unknown corners feed the landmark tracks."""

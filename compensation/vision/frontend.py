@@ -13,9 +13,12 @@ residual exactly like a pixel one) and, for known tags, the world point. The ima
 velocity of a corner (normalised units / s, for the time-offset term) is filled in by the
 estimator from the body's motion (``camera_residual.predicted_image_velocity``).
 
-Detection dominates the cost (10-25 ms a frame); it is excluded from the estimator's
-real-time budget, runs in a process pool over frames (joblib, ``workers``) and can be
-cached in a file (``detections.npz``) so re-runs skip it.
+Detection dominates the cost (benchmarks/camera_path.py); it runs in a process pool over
+chunks of frames (joblib, ``workers``) and can be cached in a file (``detections.npz``) so
+re-runs skip it. ``tracking``: within a chunk, ``vision.tracking.TagTracker`` searches for
+quads only around the tags of the previous frames (the same corners; a tag that comes into
+view outside the windows is found at the next full search, every ``full_every`` frames and
+at each chunk's first).
 """
 from __future__ import annotations
 
