@@ -114,8 +114,9 @@ def observations(camera: CameraModel, detections: dict[int, np.ndarray], known: 
     corner = np.tile(np.arange(4), len(ids))
     z = undistort_pixels(camera, px)
     D = distortion_jacobian(camera, z)
-    known_ids = [int(i) for i in ids if int(i) in known]
-    is_known = np.repeat(np.isin(ids, known_ids), 4)
+    known_id = [int(i) in known for i in ids]
+    known_ids = [int(i) for i, k in zip(ids, known_id) if k]
+    is_known = np.repeat(np.array(known_id, dtype=bool), 4)
     P_w = np.full((len(tag), 3), np.nan)
     if known_ids:
         P_w[is_known] = np.stack([known[i] for i in known_ids]).reshape(-1, 3)
