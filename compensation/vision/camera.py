@@ -275,9 +275,13 @@ def _fit_lines_xy(x: np.ndarray, y: np.ndarray, w: np.ndarray):
     return nx, ny, nx * mx + ny * my
 
 
-def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border_bits: int = 1):
-    """One pass of the edge fit from corners ``out`` (n, 4, 2): (new corners, good, moved px)."""
+def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border_bits: int = 1,
+                   origin: tuple[int, int] = (0, 0)):
+    """One pass of the edge fit from corners ``out`` (n, 4, 2): (new corners, good, moved px).
+    img: the image, or the part of it whose pixel (0, 0) is the image's ``origin`` (x, y)
+    (profiles reaching beyond it are left out, as beyond the image's border)."""
     H, W = img.shape[:2]
+    ox, oy = origin
     cn = undistort_pixels(camera, out)                        # (n, 4, 2) normalised
     side = np.linalg.norm(np.roll(out, -1, axis=1) - out, axis=-1)  # (n, 4) px
     # cell size across side i: the neighbouring sides' length / (6 + 2 border) (perspective-aware)
@@ -305,7 +309,9 @@ def _edge_fit_once(camera: CameraModel, img: np.ndarray, out: np.ndarray, border
     qx = p32[..., 0, None] + s * n32[..., 0, None]                    # (n, 4, M, P)
     qy = p32[..., 1, None] + s * n32[..., 1, None]
     ends = [(qx[..., k], qy[..., k]) for k in (0, -1)]                 # a profile is a segment
-    inside = np.logical_and.reduce([(x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1) for x, y in ends])
+    inside = np.logical_and.reduce([(x >= ox) & (x <= ox + W - 1) & (y >= oy) & (y <= oy + H - 1) for x, y in ends])
+    if ox or oy:
+        qx, qy = qx - np.float32(ox), qy - np.float32(oy)
     prof = cv2.remap(img, qx.reshape(-1, _PROFILE_POINTS), qy.reshape(-1, _PROFILE_POINTS), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE).reshape(qx.shape)
     dark = 0.5 * (prof[..., 0] + prof[..., 1])
@@ -358,11 +364,18 @@ def refine_corners_edges(camera: CameraModel, image: np.ndarray, corners: np.nda
     ok = np.ones(n, bool)
     if n == 0:
         return corners, ok
-    img = image.astype(np.float32) if image.dtype != np.float32 else image
+    # the part of the image the profiles can reach, in float (not the whole frame): the tags'
+    # bounding box plus what every pass may move a corner (hw + 1 <= 4.5 px) and a profile's reach
+    H, W = image.shape[:2]
+    margin = iterations * 4.5 + 3.5 + 2.0
+    lo = np.clip(np.floor(corners.reshape(-1, 2).min(axis=0) - margin), 0, [W, H]).astype(int)
+    hi = np.clip(np.ceil(corners.reshape(-1, 2).max(axis=0) + margin) + 1, 0, [W, H]).astype(int)
+    img = image[lo[1]:hi[1], lo[0]:hi[0]].astype(np.float32)
+    origin = (int(lo[0]), int(lo[1]))
     out = corners.copy()
     active = np.arange(n)
     for _ in range(iterations):
-        new, good, moved = _edge_fit_once(camera, img, out[active], border_bits)
+        new, good, moved = _edge_fit_once(camera, img, out[active], border_bits, origin)
         out[active[good]] = new[good]
         ok[active[~good]] = False
         active = active[good & (moved > tol_px)]
