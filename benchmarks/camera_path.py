@@ -86,7 +86,7 @@ else:   # detection of the frames in an .npy stack (or of a log's frames)
         from compensation.vision.camera import CameraModel
         camera, frames = CameraModel(), np.load(args["frames"])
     best, dets = float("inf"), None
-    for _ in range(2):
+    for _ in range(args.get("passes", 2)):
         t0 = time.perf_counter()
         d = [detect_tags(camera, im) for im in frames]
         best = min(best, time.perf_counter() - t0)
@@ -114,24 +114,28 @@ def _export(ref: str, dest: Path) -> str:
     return commit
 
 
-def _detect_seq(fn, frames) -> tuple[float, list[dict]]:
-    """Best of two passes over consecutive frames: (seconds a frame, the detections)."""
-    best, out = np.inf, None
-    for _ in range(2):
-        t0 = time.perf_counter()
-        d = fn(frames)
-        best = min(best, time.perf_counter() - t0)
-        out = d
-    return best / len(frames), out
-
-
-def _tracked(camera):
-    def run(frames):
+def _detect_paired(camera, frames, base: Path, child_args: dict, passes: int = 2):
+    """Full search and tracker timed frame by frame in turns (which goes first alternates), so
+    that the machine's load falls on both alike; the baseline's detect_tags (a child process)
+    between our passes. Best pass of each: (full s/frame, windowed s/frame, baseline s/frame,
+    full detections, windowed detections, tracker stats)."""
+    best_f = best_w = best_b = np.inf
+    for _ in range(passes):
+        best_b = min(best_b, _child(base, "detect", {**child_args, "passes": 1})["seconds_per_frame"])
         tr = TagTracker(camera)
-        out = [tr.detect(im) for im in frames]
-        run.stats = tr.stats
-        return out
-    return run
+        tf = tw = 0.0
+        det_f, det_w = [], []
+        for k, im in enumerate(frames):
+            for which in ((0, 1) if k % 2 == 0 else (1, 0)):
+                t0 = time.perf_counter()
+                if which == 0:
+                    det_f.append(detect_tags(camera, im))
+                    tf += time.perf_counter() - t0
+                else:
+                    det_w.append(tr.detect(im))
+                    tw += time.perf_counter() - t0
+        best_f, best_w = min(best_f, tf / len(frames)), min(best_w, tw / len(frames))
+    return best_f, best_w, best_b, det_f, det_w, tr.stats
 
 
 def _compare(a: list[dict], b: list[dict]) -> tuple[int, int, float]:
@@ -201,16 +205,14 @@ def main(argv=None) -> int:
 
         # --- detection on the log's frames -----------------------------------------------
         frames = [log.image(i) for i in range(n)]
-        base_log = _child(tmp / "base", "detect", {"log": str(log_dir), "out": str(tmp / "base_log.npz")})
-        t_full, det_full = _detect_seq(lambda fr: [detect_tags(log.camera, im) for im in fr], frames)
-        trk = _tracked(log.camera)
-        t_trk, det_trk = _detect_seq(trk, frames)
+        t_full, t_trk, t_base, det_full, det_trk, st = _detect_paired(
+            log.camera, frames, tmp / "base", {"log": str(log_dir), "out": str(tmp / "base_log.npz")})
+        base_log = {"seconds_per_frame": t_base}
         det_base = _unflat(tmp / "base_log.npz", n)
         nb, mb, db = _compare(det_base, det_full)
         nf, mf, df = _compare(det_full, det_trk)
-        st = trk.stats
         say(f"detection, the log's {n} consecutive frames ({log.camera.width} x {log.camera.height}), ms a frame "
-            "(mean, best of 2 passes)")
+            "(mean, best of 2 passes; ours full and windowed in turns frame by frame, the baseline between passes)")
         say(f"  baseline detect_tags     {base_log['seconds_per_frame'] * 1e3:7.2f}")
         say(f"  ours, full search        {t_full * 1e3:7.2f}   ({base_log['seconds_per_frame'] / t_full:.2f}x); "
             f"corners vs the baseline's: max |d| {db:.2e} px, {mb} of {nb} tags missing")
@@ -228,14 +230,12 @@ def main(argv=None) -> int:
         rng = np.random.default_rng(2024)
         rendered = [renderer.render_image(CAMERA, T, boards, rng) for T in poses]
         np.save(tmp / "path.npy", np.stack(rendered))
-        base_path = _child(tmp / "base", "detect", {"frames": str(tmp / "path.npy"), "out": str(tmp / "base_path.npz")})
-        p_full, pd_full = _detect_seq(lambda fr: [detect_tags(CAMERA, im) for im in fr], rendered)
-        trk2 = _tracked(CAMERA)
-        p_trk, pd_trk = _detect_seq(trk2, rendered)
+        p_full, p_trk, p_base, pd_full, pd_trk, st2 = _detect_paired(
+            CAMERA, rendered, tmp / "base", {"frames": str(tmp / "path.npy"), "out": str(tmp / "base_path.npz")})
+        base_path = {"seconds_per_frame": p_base}
         pd_base = _unflat(tmp / "base_path.npz", len(rendered))
         e_base, e_full, e_trk = (_truth_errors(CAMERA, d, poses, boards) for d in (pd_base, pd_full, pd_trk))
         nf2, mf2, df2 = _compare(pd_full, pd_trk)
-        st2 = trk2.stats
         say(f"detection, rendered path of two 6 x 4 boards at 0.6-0.9 m ({len(rendered)} frames at 100 Hz, "
             f"{np.mean([len(d) for d in pd_full]):.1f} tags a frame), ms a frame; corner error against the projected "
             "truth: rms, p95, max px (corners found)")
@@ -256,7 +256,7 @@ def main(argv=None) -> int:
         items = _bias_poses(args.views, np.random.default_rng(7))
         views = [renderer.render_image(CAMERA, T, [b], rng) for T, b in items]
         np.save(tmp / "views.npy", np.stack(views))
-        _child(tmp / "base", "detect", {"frames": str(tmp / "views.npy"), "out": str(tmp / "base_views.npz")})
+        _child(tmp / "base", "detect", {"frames": str(tmp / "views.npy"), "out": str(tmp / "base_views.npz"), "passes": 1})
         vd_base = _unflat(tmp / "base_views.npz", len(views))
         vd_ours = [detect_tags(CAMERA, im) for im in views]
         ev_base, ev_ours = (np.concatenate([_truth_errors(CAMERA, [d], [T], [b]) for d, (T, b) in zip(dd, items)])
