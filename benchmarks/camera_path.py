@@ -6,8 +6,9 @@ against the code of a baseline commit measured in the same run.
 On one core (OPENBLAS_NUM_THREADS=1 before numpy, OpenCV one thread), for a 100 Hz camera
 and a 200 Hz IMU:
 - the baseline: the tree of ``--baseline`` (a commit or branch, default main) exported with
-  ``git archive`` into a temporary directory and run in a child process of this run (the
-  same frames, detections and options), alternating with ours;
+  ``git archive`` into a temporary directory; its back end runs in a child process of this
+  run, alternating with ours (the same log, detections and options); its camera.py is
+  imported into this process beside ours and timed in turns with ours frame by frame;
 - the back end (compensation.vio.estimator.run_vio with the detections given), process
   time, best of --repeat, ours vs the baseline's, and the estimates of both (they must agree
   within float noise);
@@ -29,6 +30,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import importlib  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import subprocess  # noqa: E402
@@ -65,7 +67,7 @@ from compensation.io.euroc import read_euroc
 from compensation.vision.camera import detect_tags
 import compensation
 assert os.path.realpath(compensation.__file__).startswith(os.path.realpath(sys.argv[1])), compensation.__file__
-if task == "backend":
+if task == "backend":   # the only task
     from compensation.vio.estimator import VioOptions, run_vio
     from compensation.vision.frontend import load_detections
     log = read_euroc(args["log"])
@@ -78,22 +80,6 @@ if task == "backend":
     np.save(args["out"], res.T_world_cam)
     from benchmarks.vio import _errors
     print(json.dumps({"seconds": best, "errors": _errors(log, res)}))
-else:   # detection of the frames in an .npy stack (or of a log's frames)
-    if "log" in args:
-        log = read_euroc(args["log"])
-        camera, frames = log.camera, [log.image(int(i)) for i in range(len(log.cam_stamps_ns))]
-    else:
-        from compensation.vision.camera import CameraModel
-        camera, frames = CameraModel(), np.load(args["frames"])
-    best, dets = float("inf"), None
-    for _ in range(args.get("passes", 2)):
-        t0 = time.perf_counter()
-        d = [detect_tags(camera, im) for im in frames]
-        best = min(best, time.perf_counter() - t0)
-        dets = d
-    flat = {f"{k}_{i}": c for k, dd in enumerate(dets) for i, c in dd.items()}
-    np.savez(args["out"], **flat)
-    print(json.dumps({"seconds_per_frame": best / len(frames)}))
 """
 
 
@@ -114,28 +100,45 @@ def _export(ref: str, dest: Path) -> str:
     return commit
 
 
-def _detect_paired(camera, frames, base: Path, child_args: dict, passes: int = 2):
-    """Full search and tracker timed frame by frame in turns (which goes first alternates), so
-    that the machine's load falls on both alike; the baseline's detect_tags (a child process)
-    between our passes. Best pass of each: (full s/frame, windowed s/frame, baseline s/frame,
-    full detections, windowed detections, tracker stats)."""
-    best_f = best_w = best_b = np.inf
+def _base_module(base: Path, name: str):
+    """The baseline tree's module ``name`` imported into this process beside ours: our
+    compensation / robots packages set aside while it imports (its own imports bind to the
+    baseline's modules), then put back. For modules without imports inside functions
+    (camera.py: those would resolve to ours when called)."""
+    def ours(k):
+        return k.split(".")[0] in ("compensation", "robots")
+    saved = {k: v for k, v in sys.modules.items() if ours(k)}
+    for k in saved:
+        del sys.modules[k]
+    sys.path.insert(0, str(base))
+    try:
+        mod = importlib.import_module(name)
+    finally:
+        sys.path.remove(str(base))
+        for k in [k for k in sys.modules if ours(k)]:
+            del sys.modules[k]
+        sys.modules.update(saved)
+    assert Path(mod.__file__).resolve().is_relative_to(base.resolve()), mod.__file__
+    return mod
+
+
+def _detect_paired(camera, frames, base_detect, passes: int = 2):
+    """Our full search, our tracker and the baseline's detect_tags timed frame by frame in
+    turns (the order rotates), so that the machine's load falls on all three alike. Best pass
+    of each: ((full, windowed, baseline) s/frame, their detections, the tracker's stats)."""
+    best = np.full(3, np.inf)
     for _ in range(passes):
-        best_b = min(best_b, _child(base, "detect", {**child_args, "passes": 1})["seconds_per_frame"])
         tr = TagTracker(camera)
-        tf = tw = 0.0
-        det_f, det_w = [], []
+        spent = np.zeros(3)
+        dets = ([], [], [])
+        fns = (lambda im: detect_tags(camera, im), tr.detect, lambda im: base_detect(camera, im))
         for k, im in enumerate(frames):
-            for which in ((0, 1) if k % 2 == 0 else (1, 0)):
+            for which in np.roll(np.arange(3), k % 3):
                 t0 = time.perf_counter()
-                if which == 0:
-                    det_f.append(detect_tags(camera, im))
-                    tf += time.perf_counter() - t0
-                else:
-                    det_w.append(tr.detect(im))
-                    tw += time.perf_counter() - t0
-        best_f, best_w = min(best_f, tf / len(frames)), min(best_w, tw / len(frames))
-    return best_f, best_w, best_b, det_f, det_w, tr.stats
+                dets[which].append(fns[which](im))
+                spent[which] += time.perf_counter() - t0
+        best = np.minimum(best, spent / len(frames))
+    return best, dets, tr.stats
 
 
 def _compare(a: list[dict], b: list[dict]) -> tuple[int, int, float]:
@@ -148,15 +151,6 @@ def _compare(a: list[dict], b: list[dict]) -> tuple[int, int, float]:
         for i in set(da) & set(db):
             dmax = max(dmax, float(np.abs(np.asarray(da[i]) - np.asarray(db[i])).max()))
     return n, miss, dmax
-
-
-def _unflat(npz, n: int) -> list[dict]:
-    out: list[dict] = [{} for _ in range(n)]
-    with np.load(npz) as f:
-        for k in f.files:
-            fr, i = k.split("_")
-            out[int(fr)][int(i)] = f[k]
-    return out
 
 
 def _truth_errors(camera, dets: list[dict], poses, boards) -> np.ndarray:
@@ -205,14 +199,13 @@ def main(argv=None) -> int:
 
         # --- detection on the log's frames -----------------------------------------------
         frames = [log.image(i) for i in range(n)]
-        t_full, t_trk, t_base, det_full, det_trk, st = _detect_paired(
-            log.camera, frames, tmp / "base", {"log": str(log_dir), "out": str(tmp / "base_log.npz")})
+        base_detect = _base_module(tmp / "base", "compensation.vision.camera").detect_tags
+        (t_full, t_trk, t_base), (det_full, det_trk, det_base), st = _detect_paired(log.camera, frames, base_detect)
         base_log = {"seconds_per_frame": t_base}
-        det_base = _unflat(tmp / "base_log.npz", n)
         nb, mb, db = _compare(det_base, det_full)
         nf, mf, df = _compare(det_full, det_trk)
         say(f"detection, the log's {n} consecutive frames ({log.camera.width} x {log.camera.height}), ms a frame "
-            "(mean, best of 2 passes; ours full and windowed in turns frame by frame, the baseline between passes)")
+            "(mean, best of 2 passes; the three in turns frame by frame, the baseline's camera.py imported beside ours)")
         say(f"  baseline detect_tags     {base_log['seconds_per_frame'] * 1e3:7.2f}")
         say(f"  ours, full search        {t_full * 1e3:7.2f}   ({base_log['seconds_per_frame'] / t_full:.2f}x); "
             f"corners vs the baseline's: max |d| {db:.2e} px, {mb} of {nb} tags missing")
@@ -229,11 +222,8 @@ def main(argv=None) -> int:
         poses = _path(args.path_frames)
         rng = np.random.default_rng(2024)
         rendered = [renderer.render_image(CAMERA, T, boards, rng) for T in poses]
-        np.save(tmp / "path.npy", np.stack(rendered))
-        p_full, p_trk, p_base, pd_full, pd_trk, st2 = _detect_paired(
-            CAMERA, rendered, tmp / "base", {"frames": str(tmp / "path.npy"), "out": str(tmp / "base_path.npz")})
+        (p_full, p_trk, p_base), (pd_full, pd_trk, pd_base), st2 = _detect_paired(CAMERA, rendered, base_detect)
         base_path = {"seconds_per_frame": p_base}
-        pd_base = _unflat(tmp / "base_path.npz", len(rendered))
         e_base, e_full, e_trk = (_truth_errors(CAMERA, d, poses, boards) for d in (pd_base, pd_full, pd_trk))
         nf2, mf2, df2 = _compare(pd_full, pd_trk)
         say(f"detection, rendered path of two 6 x 4 boards at 0.6-0.9 m ({len(rendered)} frames at 100 Hz, "
@@ -255,9 +245,7 @@ def main(argv=None) -> int:
         from benchmarks.cell import _bias_poses  # noqa: PLC0415
         items = _bias_poses(args.views, np.random.default_rng(7))
         views = [renderer.render_image(CAMERA, T, [b], rng) for T, b in items]
-        np.save(tmp / "views.npy", np.stack(views))
-        _child(tmp / "base", "detect", {"frames": str(tmp / "views.npy"), "out": str(tmp / "base_views.npz"), "passes": 1})
-        vd_base = _unflat(tmp / "base_views.npz", len(views))
+        vd_base = [base_detect(CAMERA, im) for im in views]
         vd_ours = [detect_tags(CAMERA, im) for im in views]
         ev_base, ev_ours = (np.concatenate([_truth_errors(CAMERA, [d], [T], [b]) for d, (T, b) in zip(dd, items)])
                             for dd in (vd_base, vd_ours))
