@@ -191,7 +191,7 @@ def main(argv=None) -> int:
         say(f"# camera path benchmark (x86_64, python {platform.python_version()}, OpenCV {cv2.__version__}, "
             "one thread, OPENBLAS_NUM_THREADS=1)")
         say(f"# ours: this tree (HEAD {head} + working tree); baseline: {args.baseline} = {commit[:10]} "
-            "(git archive, run in a child process of this run)")
+            "(git archive; its back end in a child process of this run, its camera.py imported beside ours)")
         say(f"# log: {'given: ' + str(log_dir) if args.log else 'short reference-cell log (benchmarks/vio.py)'}: "
             f"{n} frames at {log.camera.rate_hz:g} Hz over {span:.2f} s, IMU {log.imu_model.rate_hz:g} Hz; "
             f"load average at start {os.getloadavg()[0]:.1f} (2 cores, shared)")
