@@ -227,7 +227,10 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     small = s < 1e-6
     f = np.where(small, 1.0 + th * th / 6.0, th / np.where(small, 1.0, s))
     out = w * f[..., None]
-    far = c < -0.9
+    # scipy near pi, and for matrices that are not quite rotations (averages, accumulated
+    # products): scipy projects them onto SO(3) first, the closed form would not
+    drift = np.abs(np.einsum("...ij,...kj->...ik", R, R) - np.eye(3)).max(axis=(-2, -1))
+    far = (c < -0.9) | (drift > 1e-9)
     if np.any(far):
         out[far] = _scipy_log(R[far])
     return out
