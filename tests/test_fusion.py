@@ -122,6 +122,39 @@ def test_noisy_poses_within_three_sigma(views):
     assert np.max(np.abs(z)) < 4.5
 
 
+def test_layer_selection_over_the_stops_keeps_the_true_layers(views):
+    """k-fold selection over 60 stops (compensation.estimation.selection): the truth has geometry and
+    compliance errors, the request adds gear; gear is dropped (its removal lowers the held-out RMS)
+    and compliance kept (without it the held-out error is 2 mm instead of 0.04 mm)."""
+    robot, obs, B, truth, params, _ = _synthetic(views, ("geometry", "compliance"), seed=2, sigma=(20e-6, 2e-5))
+    res = calibrate_from_camera(robot, obs, None, B, FusionOptions(layers=("geometry", "compliance", "gear"), folds=3))
+    assert res.layers == ("geometry", "compliance")
+    rms = {tuple(r["layers"]): r["heldout_stops"]["rms_mm"] for r in res.layer_report}
+    # the combinations the elimination tried, in order, and their held-out RMS (mm)
+    assert list(rms) == [("geometry", "compliance", "gear"), ("geometry", "gear"), ("geometry", "compliance"),
+                         ("geometry",)]
+    expected = [0.0391894, 0.998267, 0.0367469, 2.10587]
+    assert np.allclose(list(rms.values()), expected, rtol=1e-5)
+    assert [r["kept"] for r in res.layer_report] == [False, False, True, False]
+    assert [d["name"] for d in res.dropped if d.get("kind") == "layer"] == ["gear"]
+
+
+def test_folds_are_dealt_by_whole_groups():
+    from compensation.estimation.selection import backward_elimination, group_folds
+    groups = np.array([3, 3, -1, 0, 7, 0, 3, 5, -1, 7])
+    fold = group_folds(groups, 2, seed=0)
+    assert np.all(fold[groups < 0] == -1)
+    for g in (0, 3, 5, 7):
+        assert len(set(fold[groups == g])) == 1
+    assert sorted(np.bincount([fold[groups == g][0] for g in (0, 3, 5, 7)])) == [2, 2]  # 4 groups, 2 folds
+    # elimination on a table of scores where a removal must gain more than 0.1: c goes (1.0 -> 0.9);
+    # removing b next would cost (0.9 -> 0.95), so the elimination stops
+    table = {("a", "b", "c"): 1.0, ("b", "c"): 3.0, ("a", "c"): 2.0, ("a", "b"): 0.9, ("a",): 0.95, ("b",): 5.0}
+    kept = backward_elimination(("a", "b", "c"), table.__getitem__, lambda cur, small, _: table[small] > table[cur] - 0.1,
+                                admissible=lambda combo: len(combo) >= 1)
+    assert kept == ("a", "b")
+
+
 def _run_with_motion(views, seed, offset_s):
     """Stops plus single frames while moving (the true camera pose at the true time, stamped with
     the offset), the encoder stream quantised: a pose-level run that observes the time offset."""

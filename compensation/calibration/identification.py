@@ -63,6 +63,8 @@ import scipy.linalg
 
 from compensation.calibration.region import region_record
 from compensation.estimation.robust import CHI_MEDIAN, robust_scale, robust_weight
+from compensation.estimation.selection import (backward_elimination, group_folds, heldout_score, significantly_better,
+                                               spatial_blocks)
 from robots.description import Robot, with_nominal
 from robots.error_model import ARCSEC, GEAR_HIGH_ORDERS, GEAR_HIGH_TERMS, GEAR_ORDERS, GEAR_TERMS, PPM, ErrorTerms, \
     backlash_offset, error_terms_of, gear_basis, gravity_torques, thermal_positions, with_error_terms
@@ -1233,27 +1235,6 @@ def _pose_summary(data: Measurements) -> str:
     return "joint ranges covered: " + ", ".join(f"q{i + 1} {s:.0f} deg" for i, s in enumerate(span))
 
 
-def spatial_blocks(robot: Robot, q: np.ndarray, k: int, seed: int = 0) -> np.ndarray:
-    """(N,) block of each row: k regions of the joint space (k-means, seeded), each joint's angle
-    weighted by how far it moves the tool (the RMS norm of its position Jacobian column over the
-    rows), so a block is a region of the workspace that a fit without it must extrapolate into."""
-    from scipy.cluster.vq import kmeans2  # noqa: PLC0415
-    from robots.kinematics import geometric_jacobian  # noqa: PLC0415
-    J = geometric_jacobian(robot, q)[:, :3]
-    lever = np.sqrt(np.mean(np.sum(J ** 2, axis=1), axis=0))  # m per rad, per joint
-    x = (q - q.mean(axis=0)) * lever
-    best = None
-    for attempt in range(4):
-        _, label = kmeans2(x, k, seed=seed + attempt, minit="++")
-        sizes = np.bincount(label, minlength=k)
-        if sizes.min() > 0 and (best is None or sizes.min() > np.bincount(best, minlength=k).min()):
-            best = label
-    if best is None:  # degenerate data: fall back to blocks along the principal direction
-        u = np.linalg.svd(x - x.mean(axis=0), full_matrices=False)[2][0]
-        best = np.minimum((np.argsort(np.argsort(x @ u)) * k) // len(x), k - 1)
-    return best
-
-
 # a fold's fit starts at the all-rows optimum and stops once a step gains less than this fraction of the cost:
 # its held-out errors then differ from the converged ones by a few parts per million
 FOLD_TOLERANCE = 1e-6
@@ -1270,12 +1251,9 @@ class _CrossValidator:
                  reject: np.ndarray, frames: tuple[str, ...]):
         self.data, self.sigma, self.options, self.reject = data, sigma, options, reject
         ids = data.pose_ids()
-        unique, first = np.unique(ids, return_index=True)
-        rng = np.random.default_rng(options.seed)
-        fold_of_pose = np.empty(unique.size, dtype=int)
-        fold_of_pose[rng.permutation(unique.size)] = np.arange(unique.size) % options.folds
+        first = np.unique(ids, return_index=True)[1]
         block_of_pose = spatial_blocks(start.robot, data.q[first], options.folds, options.seed)
-        self.splits = {"random": fold_of_pose[ids]}
+        self.splits = {"random": group_folds(ids, options.folds, options.seed)}
         if options.blocked_folds:
             self.splits["blocked"] = block_of_pose[ids]
         self.starts = {}
@@ -1349,21 +1327,6 @@ def prior_for(params: list[Param], strength: float | None, priors: ParameterPrio
     if strength is None:
         return None
     return np.array([strength * priors.of_kind(p.kind) if p.group in PRIOR_GROUPS else np.inf for p in params])
-
-
-def significantly_better(errors_a: np.ndarray, errors_b: np.ndarray) -> bool:
-    """Whether held-out errors a (per row, m) are lower than b, paired by row, by more than one standard
-    error of the mean difference of their squares."""
-    d = errors_b ** 2 - errors_a ** 2
-    d = d[np.isfinite(d)]
-    if d.size < 2:
-        return bool(np.mean(d) > 0) if d.size else False
-    return bool(np.mean(d) > np.std(d, ddof=1) / np.sqrt(d.size))
-
-
-def heldout_score(held: dict, reject: np.ndarray) -> float:
-    """The selection criterion: the mean over the kinds of folds of the held-out RMS (m)."""
-    return float(np.mean([np.sqrt(np.mean(v[~reject] ** 2)) for v in held.values()]))
 
 
 def _zero_layers(state: ModelState, layers):
@@ -1683,41 +1646,21 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             held_kinds[combo] = {kind: v[~reject] for kind, v in helds.items()}
             return layer_rows[combo]["score_mm"]
 
-        # backward elimination: drop the layer whose removal lowers the held-out error most, until none does;
-        # the extensions (EXTENSION_LAYERS: higher gear harmonics, thermal growth) are judged first, each on top
-        # of everything else, and once they have shown their worth the other layers are judged as before
-        current = full
-        evaluate(current)
-        settled: set[str] = set()
-        while current:
-            pending = [x for x in current if x in EXTENSION_LAYERS and x not in settled]
-            trials = {}
-            for layer in pending or current:
-                smaller = tuple(x for x in current if x != layer)
-                if refusal(smaller) is None:
-                    trials[layer] = evaluate(smaller)
-            if not trials:
-                if pending:
-                    settled.update(pending)
-                    continue
-                break
-            layer, value = min(trials.items(), key=lambda kv: kv[1])
-            smaller = tuple(x for x in current if x != layer)
+        def keeps(current, smaller, extensions):
             # keep the layer only if it lowers the held-out error by more than one standard error of the
             # paired difference (the one-standard-error rule): a layer that helps by noise is left out; an
             # extension must do so on each kind of fold on its own (random and blocked: the pooled rows hold
             # every row twice, which makes the pooled standard error too small)
-            if pending:
-                better = all(significantly_better(held_kinds[current][k], held_kinds[smaller][k])
-                             for k in held_kinds[current])
-            else:
-                better = significantly_better(held_rows[current], held_rows[smaller])
-            if not better:
-                current = smaller
-            elif pending:
-                settled.update(pending)  # even the least useful extension pays its way: keep them all
-            else:
-                break
+            if extensions:
+                return all(significantly_better(held_kinds[current][k], held_kinds[smaller][k])
+                           for k in held_kinds[current])
+            return significantly_better(held_rows[current], held_rows[smaller])
+
+        # backward elimination: drop the layer whose removal lowers the held-out error most, until none does;
+        # the extensions (EXTENSION_LAYERS: higher gear harmonics, thermal growth) are judged first, each on top
+        # of everything else, and once they have shown their worth the other layers are judged as before
+        current = backward_elimination(full, evaluate, keeps, admissible=lambda combo: refusal(combo) is None,
+                                       first=EXTENSION_LAYERS)
         chosen = current
         for baseline in ((), ("geometry",)):  # what the user has today, and plain DH calibration
             if baseline not in layer_rows and (not baseline or "geometry" in requested) and refusal(baseline) is None:

@@ -85,6 +85,7 @@ from compensation.calibration.identification import (DEG, Measurements, ModelSta
                                                      model_parameter_columns)
 from compensation.calibration.identification import CORE_LAYERS as LAYERS  # the fusion's layers (no extensions)
 from compensation.estimation.robust import huber_weight, robust_scale
+from compensation.estimation.selection import backward_elimination, group_folds
 
 # physical bounds on the deviations from nominal (bounding-box constraints)
 BOUNDS = {
@@ -896,12 +897,7 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
     chosen, final = requested, full
     stops = np.unique(obs.stop[obs.stop >= 0])
     if options.folds >= 2 and len(requested) > 1 and len(stops) >= 2 * options.folds:
-        rng = np.random.default_rng(options.seed)
-        fold_of = np.empty(len(stops), dtype=int)
-        fold_of[rng.permutation(len(stops))] = np.arange(len(stops)) % options.folds
-        fold = np.full(len(obs), -1)
-        for s, f in zip(stops, fold_of):
-            fold[obs.stop == s] = f
+        fold = group_folds(obs.stop, options.folds, options.seed)  # whole stops; moving frames -1
         cache: dict = {}
 
         # the stops alone (the time offset, which only the moves see, stays at the full solve's value)
@@ -925,18 +921,14 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
             cache[layers] = (error_statistics(err[keep]), len(ps))
             return cache[layers]
 
-        current = requested
-        best = heldout(current)[0]["rms_mm"]
-        while len(current) > 1:
-            trials = {x: heldout(tuple(y for y in current if y != x))[0]["rms_mm"] for x in current if x != "geometry"}
-            if not trials:
-                break
-            x, v = min(trials.items(), key=lambda kv: kv[1])
-            if v <= best:
-                current, best = tuple(y for y in current if y != x), v
-            else:
-                break
-        chosen = current
+        def score(layers):
+            return heldout(layers)[0]["rms_mm"]
+
+        # backward elimination; geometry is always kept, and so is the last layer; a layer stays when
+        # removing it raises the held-out RMS at all
+        chosen = backward_elimination(
+            requested, score, lambda current, smaller, _: score(smaller) > score(current),
+            admissible=lambda layers: len(layers) >= 1 and ("geometry" in layers or "geometry" not in requested))
         for layers, (stats, n_par) in cache.items():
             layer_report.append({"layers": list(layers), "n_parameters": n_par, "heldout_stops": stats,
                                  "kept": layers == chosen})
