@@ -85,9 +85,10 @@ def measured_points(robot: Robot, data: Measurements, direction: np.ndarray | No
     """
     terms = error_terms_of(robot)
     q = data.q
-    if data.target is None:
+    target = data.target_labels()
+    if target is None:
         return predict_poses(robot, q, None, direction)[:, :3, 3], None
-    names = list(dict.fromkeys(data.target.tolist()))
+    names = list(dict.fromkeys(target.tolist()))
     if len(names) == 1 and names[0] not in terms.targets:
         return predict_poses(robot, q, None, direction)[:, :3, 3], None
     missing = [n for n in names if n not in terms.targets]
@@ -97,7 +98,7 @@ def measured_points(robot: Robot, data: Measurements, direction: np.ndarray | No
     pred = np.zeros((len(data), 3))
     tools = np.zeros((len(data), 4, 4))
     for name in names:
-        rows = data.target == name
+        rows = target == name
         pred[rows] = predict_poses(robot, q[rows], name, None if direction is None else direction[rows])[:, :3, 3]
         T = np.eye(4)
         T[:3, 3] = terms.targets[name]
@@ -113,8 +114,8 @@ def revisit_ids(data: Measurements) -> np.ndarray:
         key = np.round(np.rad2deg(data.q), 6)
         _, inv = np.unique(key, axis=0, return_inverse=True)
         base = inv.ravel().astype(str)
-    if data.target is not None:
-        base = np.char.add(np.char.add(base, "/"), data.target.astype(str))
+    if data.named_targets:
+        base = np.char.add(np.char.add(base, "/"), data.target_labels())
     return base
 
 
@@ -122,13 +123,13 @@ def _residuals(robot: Robot, data: Measurements, directions, register: str, note
     """(robot, predicted, tools, residual), the robot registered to the measurements first
     when ``register`` says so (or, for "auto", when the raw RMS says the frames differ)."""
     predicted, tools = measured_points(robot, data, directions)
-    residual = data.positions - predicted
+    residual = data.p - predicted
     raw_rms = float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))) * MM)
     if register == "yes" or (register == "auto" and raw_rms > REGISTER_ABOVE_MM):
-        T, _ = fit_rigid_transform(predicted, data.positions)
+        T, _ = fit_rigid_transform(predicted, data.p)
         robot = robot.replace(base=T @ robot.base)
         predicted, tools = measured_points(robot, data, directions)
-        residual = data.positions - predicted
+        residual = data.p - predicted
         notes.append(f"The model's frame was registered to the measurements by a rigid fit first "
                      f"(raw RMS {raw_rms:.3f} mm; moved by {np.linalg.norm(T[:3, 3]) * MM:.1f} mm, "
                      f"{np.rad2deg(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))):.3f} deg).")
@@ -159,10 +160,10 @@ def _residual_frame(robot: Robot, data: Measurements, predicted, residual, remai
     res_df = pd.DataFrame({f"q{i + 1}_deg": np.rad2deg(data.q[:, i]) for i in range(robot.n_joints)})
     if data.id is not None:
         res_df.insert(0, "id", data.id)
-    if data.target is not None:
-        res_df["target"] = data.target
+    if data.named_targets:
+        res_df["target"] = data.target_labels()
     for k, a in enumerate("xyz"):
-        res_df[f"measured_{a}_mm"] = data.positions[:, k] * MM
+        res_df[f"measured_{a}_mm"] = data.p[:, k] * MM
     for k, a in enumerate("xyz"):
         res_df[f"predicted_{a}_mm"] = predicted[:, k] * MM
     for k, a in enumerate("xyz"):
@@ -192,7 +193,7 @@ def attribute_errors(robot: Robot, data: Measurements, nominal: Robot | None = N
 
     hot = grid_hotspots(data.q, residual)
     ids = revisit_ids(data)
-    iso = pose_table(ids, predicted * MM, data.positions * MM) if len(set(ids)) < len(data) else pd.DataFrame()
+    iso = pose_table(ids, predicted * MM, data.p * MM) if len(set(ids)) < len(data) else pd.DataFrame()
     theta = robot.model_angles(data.q)
     delta, weight = fit.joint_angle_errors(include=("gear", "offset"))
     tables = {
@@ -222,7 +223,7 @@ def attribute_errors(robot: Robot, data: Measurements, nominal: Robot | None = N
         "error_vs_joints.png": plots.error_vs_joints_figure(data.q, residual, o.bins),
         "joint_angle_errors.png": plots.joint_angle_errors_figure(fit),
         "contributions.png": plots.contributions_figure(fit.sources()),
-        "workspace_map.png": plots.workspace_map_figure(data.positions, residual),
+        "workspace_map.png": plots.workspace_map_figure(data.p, residual),
     }
     torque_fig = plots.torque_errors_figure(fit)
     if torque_fig is not None:

@@ -20,7 +20,7 @@ from compensation.calibration.identification import (CalibrationError, Calibrati
                                                      structural_identifiability)
 from compensation.cli import cli
 from compensation.calibration.pose_planning import PosePlanOptions, plan_poses
-from compensation.io.measurements import Measurements as TrackerMeasurements, write_measurements
+from compensation.io.measurements import write_measurements
 from compensation.cell.tracker import TrackerModel
 from robots.description import load_robot, parse_robot
 from robots.error_model import ARCSEC
@@ -322,7 +322,7 @@ def test_calibrate_command_end_to_end(full_cell, tmp_path):
     nominal, true, plan, p_meas, _ = full_cell
     from robots.description import save_robot  # noqa: PLC0415
     save_robot(nominal, tmp_path / "nominal.yaml")
-    m = TrackerMeasurements(q=plan.q, positions=p_meas, id=np.arange(len(plan.q)), t=np.arange(len(plan.q)) * 3.0)
+    m = Measurements(plan.q, p_meas, id=np.arange(len(plan.q)), t=np.arange(len(plan.q)) * 3.0)
     write_measurements(tmp_path / "m.csv", m)
     runner = CliRunner()
     res = runner.invoke(cli, ["calibrate", "--robot", str(tmp_path / "nominal.yaml"), "--measurements",

@@ -132,7 +132,7 @@ def cell_measurements(path: Path, n: int = 60, seed: int = 4, robot_name: str = 
     q = rng.uniform(np.maximum(nominal.q_min + m, -np.pi), np.minimum(nominal.q_max - m, np.pi),
                     size=(n, nominal.n_joints))
     p = TrackerModel().measure(true.tool_position(q, last_move_directions(q, initial=1), rng), rng)
-    write_measurements(path, Measurements(q=q, positions=p))
+    write_measurements(path, Measurements(q, p))
     return nominal, true, q, p
 
 

@@ -64,7 +64,7 @@ def test_european_export_with_euler_angles_becomes_our_table(tmp_path):
     np.testing.assert_allclose(m.q[0], q, atol=1e-12)
     np.testing.assert_allclose(m.position_std[0], [1e-5] * 3)
     np.testing.assert_allclose(m.orientation_std[0], np.deg2rad([0.01] * 3))
-    assert list(m.station) == ["C", "C"]
+    assert list(m.station_labels()) == ["C", "C"] and m.station_names == ("C",)
 
 
 @pytest.mark.parametrize("change, message", [
@@ -108,8 +108,8 @@ def test_cli_imports_the_ipa_ur10_export(tmp_path):
     assert res.exit_code == 0, res.output
     assert "wrote 632 rows" in res.output
     m = read_measurements(out, 6)
-    assert m.q.shape == (632, 6) and m.orientation.shape == (632, 4)
+    assert m.q.shape == (632, 6) and m.orientation.shape == (632, 3, 3)
     # first row of the file: shoulder_pan 0,934319 rad, measurement_x 2336,7643 mm, 20,74250031 deg C
     assert m.q[0, 0] == pytest.approx(0.934319)
-    assert m.positions[0, 0] == pytest.approx(2.3367643)
+    assert m.p[0, 0] == pytest.approx(2.3367643)
     assert m.temperature[0] == pytest.approx(20.7425, abs=1e-4)

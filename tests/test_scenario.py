@@ -150,19 +150,19 @@ def test_simulated_run_files(tmp_path):
     run = result.run
     m = read_measurements(tmp_path / "measurements.csv", 6)
     truth = read_measurements(tmp_path / "truth_positions.csv", 6)
-    assert len(m) == 2 * 8 * 2 and set(m.target) == {"tool", "B"}  # 8 poses x 2 repetitions x 2 reflectors
+    assert len(m) == 2 * 8 * 2 and set(m.target_labels()) == {"tool", "B"}  # 8 poses x 2 repetitions x 2 reflectors
     assert np.all(np.diff(m.t) >= 0) and set(m.id) == set(range(8))
     # tracker noise on top of the truth, with the AT960's size
-    err = (m.positions - truth.positions) / sc.tracker.sigma(truth.positions)[:, None]
+    err = (m.p - truth.p) / sc.tracker.sigma(truth.p)[:, None]
     assert 0.5 < err.std() < 1.6
     # the truth file predicts the truth up to backlash and repeatability (< 0.5 mm here)
     true_model = load_robot(tmp_path / "truth.yaml")
-    tool_rows = m.target == "tool"
+    tool_rows = m.target_labels() == "tool"
     pred = predict_poses(true_model, m.q[tool_rows])[:, :3, 3]
-    gap = np.linalg.norm(pred - truth.positions[tool_rows], axis=1)
+    gap = np.linalg.norm(pred - truth.p[tool_rows], axis=1)
     assert gap.max() < 0.5e-3 and gap.max() > 1e-6
     assert np.allclose(predict_poses(true_model, m.q[~tool_rows], target="B")[:, :3, 3],
-                       truth.positions[~tool_rows], atol=0.5e-3)
+                       truth.p[~tool_rows], atol=0.5e-3)
     # the nominal model is off by metres (unknown base) and the camera section is passed through
     nominal = load_robot(tmp_path / "nominal.yaml")
     assert np.allclose(nominal.tool[:3, 3], [0.06, 0.04, 0.1])

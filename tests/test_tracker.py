@@ -48,9 +48,9 @@ def test_tracker_model_from_dict():
 
 def _measurements(n=7, targets=False):
     rng = np.random.default_rng(1)
-    return Measurements(q=rng.uniform(-3, 3, (n, 6)), positions=rng.uniform(-3, 3, (n, 3)), id=np.arange(n),
-                        t=np.arange(n) * 2.5, target=np.array(["tool", "B"] * (n // 2) + ["tool"] * (n % 2))
-                        if targets else None)
+    return Measurements.from_columns(rng.uniform(-3, 3, (n, 6)), rng.uniform(-3, 3, (n, 3)),
+                                     np.array(["tool", "B"] * (n // 2) + ["tool"] * (n % 2)) if targets else None,
+                                     id=np.arange(n), t=np.arange(n) * 2.5)
 
 
 @pytest.mark.parametrize("targets", [False, True])
@@ -62,11 +62,13 @@ def test_measurements_round_trip(tmp_path, targets):
     assert header[:3] == ["id", "t_s", "q1_deg"] and {"x_mm", "y_mm", "z_mm"} <= set(header)
     back = read_measurements(path, n_joints=6)
     assert np.abs(back.q - m.q).max() < 1e-11
-    assert np.abs(back.positions - m.positions).max() < 1e-12
+    assert np.abs(back.p - m.p).max() < 1e-12
     assert np.array_equal(back.id, m.id) and np.allclose(back.t, m.t)
-    assert (back.target is None) == (not targets)
+    assert back.named_targets == targets and (back.target_labels() is None) == (not targets)
+    assert "dir1" not in header  # no approach directions given: none written (the reader takes the row order)
     if targets:
-        assert list(back.target) == list(m.target)
+        assert list(back.target_labels()) == ["tool", "B"] * 3 + ["tool"]
+        assert back.target_names == ("tool", "B") and list(back.target) == [0, 1] * 3 + [0]
 
 
 def _write(tmp_path, df, name="bad.csv"):

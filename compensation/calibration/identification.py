@@ -62,13 +62,13 @@ import numpy as np
 import scipy.linalg
 
 from compensation.calibration.region import region_record
+from compensation.io.measurements import Measurements  # the one measurements table (rows of q and p)
 from compensation.estimation.robust import CHI_MEDIAN, robust_scale, robust_weight
 from compensation.estimation.selection import (backward_elimination, group_folds, heldout_score, significantly_better,
                                                spatial_blocks)
 from robots.description import Robot, with_nominal
 from robots.error_model import ARCSEC, GEAR_HIGH_ORDERS, GEAR_HIGH_TERMS, GEAR_ORDERS, GEAR_TERMS, PPM, ErrorTerms, \
     backlash_offset, error_terms_of, gear_basis, gravity_torques, thermal_positions, with_error_terms
-from robots.error_model import last_move_directions
 from robots.identifiability import absorption, kept_spectrum, pivoted_columns
 from robots.error_model import last_move_directions as directions_from_sequence  # noqa: F401  (the old name)
 from robots.priors import DEFAULT_PRIORS, ParameterPriors
@@ -103,102 +103,6 @@ class CalibrationError(ValueError):
 
 
 # --------------------------------------------------------------------------- data
-
-
-@dataclass
-class Measurements:
-    """Measured positions of a target point at joint configurations.
-
-    q: (N, n) controller angles, rad. p: (N, 3) positions in the tracker (world) frame, m.
-    target: (N,) index into target_names. rows: (N,) row numbers of the source file (the
-    header being row 1), used in every message and report. named_targets: the file had a
-    `target` column, so the model stores every target's offset under its name.
-    """
-
-    q: np.ndarray
-    p: np.ndarray
-    target: np.ndarray | None = None
-    target_names: tuple[str, ...] = ("tool",)
-    rows: np.ndarray | None = None
-    named_targets: bool = False
-    direction: np.ndarray | None = None  # (N, n) +1/-1: the sign each joint last moved (backlash);
-    # None: from the row order (robots.error_model.last_move_directions)
-    # optional, from real exports (attach): measured orientation (N, 3, 3) in the tracker frame,
-    # per-row standard deviations of position (N, 3) m and orientation (N, 3) rad, temperature
-    # (N,) deg C, station (N,) index into station_names (one tracker placement, one base frame, each)
-    orientation: np.ndarray | None = None
-    position_std: np.ndarray | None = None
-    orientation_std: np.ndarray | None = None
-    temperature: np.ndarray | None = None
-    station: np.ndarray | None = None
-    station_names: tuple[str, ...] = ("",)
-
-    def __post_init__(self):
-        self.q = np.atleast_2d(np.asarray(self.q, dtype=float))
-        self.p = np.atleast_2d(np.asarray(self.p, dtype=float))
-        N = self.q.shape[0]
-        self.target = np.zeros(N, dtype=int) if self.target is None else np.asarray(self.target, dtype=int)
-        self.rows = np.arange(N) + 2 if self.rows is None else np.asarray(self.rows, dtype=int)
-        self.target_names = tuple(self.target_names)
-        if self.direction is None:
-            self.direction = last_move_directions(self.q)
-        self.direction = np.asarray(self.direction, dtype=float)
-        self.station = np.zeros(N, dtype=int) if self.station is None else np.asarray(self.station, dtype=int)
-        self.station_names = tuple(self.station_names)
-
-    def attach(self, orientation=None, position_std=None, orientation_std=None, temperature=None,
-               station=None) -> "Measurements":
-        """Add the optional columns of a measurements table: orientation as (N, 4) qw, qx, qy, qz or
-        (N, 3, 3); station as (N,) names (numbered in order of first appearance)."""
-        from robots.transforms import quaternion_wxyz_to_matrix  # noqa: PLC0415
-        if orientation is not None:
-            o = np.asarray(orientation, dtype=float)
-            self.orientation = quaternion_wxyz_to_matrix(o) if o.shape[-1] == 4 else o
-        if position_std is not None:
-            self.position_std = np.asarray(position_std, dtype=float).reshape(len(self), 3)
-        if orientation_std is not None:
-            self.orientation_std = np.asarray(orientation_std, dtype=float).reshape(len(self), 3)
-        if temperature is not None:
-            self.temperature = np.asarray(temperature, dtype=float).reshape(len(self))
-        if station is not None:
-            names = [str(t) for t in np.asarray(station)]
-            order = list(dict.fromkeys(names))
-            index = {t: k for k, t in enumerate(order)}
-            self.station = np.array([index[t] for t in names], dtype=int)
-            self.station_names = tuple(order)
-        return self
-
-    @property
-    def n_stations(self) -> int:
-        return len(self.station_names)
-
-    def __len__(self) -> int:
-        return self.q.shape[0]
-
-    @classmethod
-    def from_columns(cls, q: np.ndarray, p: np.ndarray, target_names=None, rows=None) -> "Measurements":
-        """From table columns: target_names is the (N,) `target` column or None (one unnamed point).
-
-        Targets are numbered in order of first appearance; the first is the model's tool."""
-        if target_names is None:
-            return cls(q, p, rows=rows)
-        names = [str(t) for t in np.asarray(target_names)]
-        order = list(dict.fromkeys(names))
-        index = {t: k for k, t in enumerate(order)}
-        return cls(q, p, np.array([index[t] for t in names], dtype=int), tuple(order), rows, named_targets=True)
-
-    def subset(self, index) -> "Measurements":
-        pick = lambda a: None if a is None else a[index]  # noqa: E731
-        return Measurements(self.q[index], self.p[index], self.target[index], self.target_names,
-                            self.rows[index], self.named_targets, self.direction[index],
-                            pick(self.orientation), pick(self.position_std), pick(self.orientation_std),
-                            pick(self.temperature), self.station[index], self.station_names)
-
-    def pose_ids(self, tolerance: float = 1e-6) -> np.ndarray:
-        """Index of the distinct joint configuration of each row (revisits share one)."""
-        key = np.round(self.q / tolerance).astype(np.int64)
-        _, inverse = np.unique(key, axis=0, return_inverse=True)
-        return inverse.reshape(-1)
 
 
 @dataclass

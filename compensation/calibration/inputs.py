@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 
 
 def read_calibration_measurements(path: str, n_joints: int, mapping: str | None = None):
@@ -13,7 +12,6 @@ def read_calibration_measurements(path: str, n_joints: int, mapping: str | None 
     backlash directions from its dir1..dirN columns if it has them, else from the row order.
 
     mapping: a mapping YAML (compensation.io.real_exports) when the file is a real export."""
-    from compensation.calibration.identification import Measurements  # noqa: PLC0415
     from compensation.io.measurements import read_measurements  # noqa: PLC0415
     if mapping is not None:
         import tempfile  # noqa: PLC0415
@@ -23,10 +21,4 @@ def read_calibration_measurements(path: str, n_joints: int, mapping: str | None 
         with tempfile.TemporaryDirectory() as tmp:
             write_imported(df, Path(tmp) / "measurements.csv")
             return read_calibration_measurements(str(Path(tmp) / "measurements.csv"), n_joints)
-    m = read_measurements(path, n_joints)
-    data = Measurements.from_columns(m.q, m.positions, m.target)
-    data.attach(orientation=m.orientation, position_std=m.position_std, orientation_std=m.orientation_std,
-                temperature=m.temperature, station=m.station)
-    if m.direction is not None:  # dir1..dirN columns: the approach directions, not the row order
-        data.direction = np.asarray(m.direction, dtype=float)
-    return data
+    return read_measurements(path, n_joints)

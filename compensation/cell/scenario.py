@@ -747,14 +747,14 @@ def simulate_tracker_run(scenario: Scenario, out_dir: str | Path, progress: Call
     order = np.lexsort((np.concatenate([np.full(len(run.q_visits), i) for i in range(len(names))]),
                         np.concatenate(rows_t)))
     cat = lambda rows: np.concatenate(rows)[order]  # noqa: E731
-    m = Measurements(q=cat(rows_q), positions=cat(rows_p), id=cat(rows_id), t=cat(rows_t),
-                     target=cat(rows_target) if sc.targets else None, direction=cat(rows_dir))
+    m = Measurements.from_columns(cat(rows_q), cat(rows_p), cat(rows_target) if sc.targets else None,
+                                  id=cat(rows_id), t=cat(rows_t), direction=cat(rows_dir))
     write_measurements(out / "measurements.csv", m)
-    truth_positions = Measurements(q=m.q, positions=cat(rows_true), id=m.id, t=m.t, target=m.target)
+    truth_positions = Measurements.from_columns(m.q, cat(rows_true), m.target_labels(), id=m.id, t=m.t)
     write_measurements(out / "truth_positions.csv", truth_positions)
     files += ["measurements.csv", "truth_positions.csv"]
     say(f"tracker: {len(m)} measurements ({sc.tracker.name}, "
-        f"1 sigma {sc.tracker.sigma(m.positions).min() * 1e6:.0f}-{sc.tracker.sigma(m.positions).max() * 1e6:.0f} um)")
+        f"1 sigma {sc.tracker.sigma(m.p).min() * 1e6:.0f}-{sc.tracker.sigma(m.p).max() * 1e6:.0f} um)")
 
     # encoders, 250 Hz over the whole program, on the controller clock
     t = sc.encoders.sample_times(motion.duration)

@@ -190,7 +190,7 @@ def _measurements(run_dir: Path):
     from compensation.io.measurements import read_measurements  # noqa: PLC0415
     m = read_measurements(run_dir / "measurements.csv")
     truth = pd.read_csv(run_dir / "truth_positions.csv")[["x_mm", "y_mm", "z_mm"]].to_numpy() * 1e-3
-    return Measurements.from_columns(m.q, m.positions, m.target), truth
+    return Measurements.from_columns(m.q, m.p, m.target_labels()), truth  # directions from the row order
 
 
 def _evaluate(models: dict, data, truth, reg: np.ndarray, floor: np.ndarray, vectors: dict | None = None) -> dict:

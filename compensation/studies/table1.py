@@ -349,9 +349,8 @@ def analyse_run(run_dir: str | Path, estimators=("vio",), options: Table1Options
     meas = read_measurements(run_dir / "measurements.csv")
     if meas.t is None or meas.id is None:
         raise ValueError(f"{run_dir}/measurements.csv: needs the id and t_s columns (which stop, when)")
-    if meas.target is not None:
-        keep = meas.target == "tool"
-        meas = type(meas)(q=meas.q[keep], positions=meas.positions[keep], id=meas.id[keep], t=meas.t[keep])
+    if meas.named_targets:
+        meas = meas.subset(meas.target_labels() == "tool")
     nominal = load_robot(run_dir / "nominal.yaml")
     p_reflector = nominal.tool[:3, 3]        # flange -> reflector, nominal
     stop = np.asarray(meas.id, dtype=int)
@@ -362,11 +361,11 @@ def analyse_run(run_dir: str | Path, estimators=("vio",), options: Table1Options
     truth_mm = None
     if (run_dir / "truth_positions.csv").exists():
         tr = read_measurements(run_dir / "truth_positions.csv")
-        if tr.target is not None:
-            tr = type(tr)(q=tr.q[tr.target == "tool"], positions=tr.positions[tr.target == "tool"])
+        if tr.named_targets:
+            tr = tr.subset(tr.target_labels() == "tool")
         if len(tr) == len(meas):
-            truth_mm = tr.positions * 1e3
-    tracker_mm = meas.positions * 1e3
+            truth_mm = tr.p * 1e3
+    tracker_mm = meas.p * 1e3
     info = {"run_dir": str(run_dir), "visits": int(len(meas)), "repetitions": int(repetition.max() + 1),
             "stops": int(stop.max() + 1), "frames_in_log": int(len(log.image_paths)),
             "capture": log.cam_extras.get("capture", "unknown"),

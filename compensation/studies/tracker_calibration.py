@@ -63,7 +63,7 @@ def _scenario(name: str, poses: dict, seed: int, errors_seed: int, base_dir: Pat
 def _measurements(path: Path) -> Measurements:
     from compensation.io.measurements import read_measurements  # noqa: PLC0415
     m = read_measurements(path)
-    return Measurements.from_columns(m.q, m.positions, m.target)
+    return Measurements.from_columns(m.q, m.p, m.target_labels())  # directions from the row order
 
 
 def run_study(out_dir: Path, n_train: int = 120, n_heldout: int = 200, errors_seed: int = 210,
