@@ -59,6 +59,25 @@ class Fields:
             self.fail(where, "must not be the zero vector")
         return v / norm
 
+    def quantity(self, d: dict, base: str, units: dict[str, float], default=None, *, n: int | None = None,
+                 where: str = ""):
+        """The value under a unit-carrying key of d (``base_mm``, ``base_m`` ...: the first of units'
+        keys present), in SI: a number, or a list of n numbers with ``n``. A bare ``base`` fails (no
+        unit); a missing key gives default (or fails without one). where: the field path of d."""
+        at = f"{where}.{base}" if where else base
+        for unit, scale in units.items():
+            key = f"{base}_{unit}"
+            if key in d:
+                field = f"{where}.{key}" if where else key
+                value = self.vector(d[key], n, field) if n is not None else self.number(d[key], field)
+                return value * scale
+        first = f"{base}_{next(iter(units))}"
+        if base in d:
+            self.fail(at, f"no unit (name it {first})")
+        if default is None:
+            self.fail(f"{where}.{first}" if where else first, "missing required key")
+        return np.asarray(default, dtype=float) if n is not None else float(default)
+
     def mapping(self, value, where: str, keys: Iterable[str], required: Iterable[str] = ()) -> dict:
         """A mapping with keys among ``keys`` (None: an empty one), the ``required`` ones present."""
         keys = tuple(keys)
@@ -75,10 +94,28 @@ class Fields:
         return value
 
 
+def read_yaml(path: str | Path, error: type[Exception] = ValueError) -> Any:
+    """The parsed YAML of a file, safe loading only (no Python objects). OpenCV's ``%YAML:1.0``
+    first line (EuRoC's sensor.yaml files carry it; PyYAML refuses it) is skipped. A missing or
+    unreadable file or bad YAML raises ``error`` in one line naming the file."""
+    path = Path(path)
+    if not path.exists():
+        raise error(f"{path}: no such file")
+    try:
+        text = path.read_text()
+        if text.startswith("%YAML"):
+            text = text.split("\n", 1)[1] if "\n" in text else ""
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise error(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot be read ({exc})") from None
+
+
 def load_document(name_or_path: str | Path, bundled_names: Callable[[], list[str]],
                   bundled_path: Callable[[str], Path], error: type[Exception], what: str) -> tuple[Any, str]:
-    """(parsed YAML, its origin) of a file, or of a bundled document of that name. Safe
-    loading only (no Python objects); a missing file or bad YAML raises ``error`` in one line."""
+    """(parsed YAML, its origin) of a file, or of a bundled document of that name (read_yaml).
+    A name that is neither raises ``error`` in one line, naming the bundled ones."""
     text = str(name_or_path)
     path = Path(text)
     if not path.exists():
@@ -86,9 +123,4 @@ def load_document(name_or_path: str | Path, bundled_names: Callable[[], list[str
         if text not in names:
             raise error(f"{text}: no such file and no bundled {what} of that name (bundled: {', '.join(names)})")
         path = bundled_path(text)
-    try:
-        return yaml.safe_load(path.read_text()), str(path)
-    except yaml.YAMLError as exc:
-        raise error(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise error(f"{path}: cannot be read ({exc})") from None
+    return read_yaml(path, error), str(path)

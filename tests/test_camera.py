@@ -63,8 +63,26 @@ def test_board_dict_round_trip_and_validation(board):
         boards_from_dict(boards_to_dict([board, board]))
     with pytest.raises(ValueError, match="whole number of tag cells"):
         TagBoard(spacing=0.012)
-    with pytest.raises(ValueError, match="no unit"):
+    with pytest.raises(ValueError, match=r"^boards\[0\] board: tag_size: no unit \(name it tag_size_mm\)$"):
         boards_from_dict([{"tag_size": 40}])
+    # the field checks of robots.schema: one line naming the board and the field
+    for bad, message in [
+        ({"family": "tag25h9"}, r"^boards\[0\] board: family: tag25h9 is not supported \(only tag36h11\)$"),
+        ({"name": "b", "cols": 2.5}, r"^boards\[0\] b: cols: expected a whole number, got 2.5$"),
+        ({"rows": 0}, r"^boards\[0\] board: rows: must be at least 1, got 0$"),
+        ({"spacing_mm": "wide"}, r"^boards\[0\] board: spacing_mm: expected a number, got 'wide'$"),
+        ({"pose": {"xyz_mm": [1, 2]}}, r"^boards\[0\] board: pose.xyz_mm: expected a list of 3 numbers, got \[1, 2\]$"),
+        ({"pose": {"xyz": [1, 2, 3]}}, r"^boards\[0\] board: pose.xyz: no unit \(name it xyz_mm\)$"),
+        ({"pose": {"rpy_deg": [0, 0, 0], "frame": "base"}}, r"^boards\[0\] board: pose.frame: unknown key"),
+        ({"type": "hexgrid"}, r"^boards\[0\] board: type: unknown board type 'hexgrid'"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            boards_from_dict([bad])
+    # lengths in m and angles in rad read as their mm and deg twins
+    a, b = boards_from_dict([{"name": "a", "tag_size_m": 0.08, "pose": {"xyz_m": [1, 0, 0], "rpy_rad": [0, 0, np.pi / 2]}},
+                             {"name": "b", "first_id": 24, "tag_size_mm": 80, "pose": {"xyz_mm": [1000, 0, 0],
+                                                                                     "rpy_deg": [0, 0, 90]}}])
+    assert a.tag_size == b.tag_size == 0.08 and np.allclose(a.T_world_board, b.T_world_board, atol=1e-12)
 
 
 def test_texture_is_a_real_apriltag_board():

@@ -237,3 +237,42 @@ def test_reads_a_log_in_the_genuine_euroc_format(tmp_path):
     assert log.imu.gyro.shape == (2, 3) and np.isclose(log.imu.accel[0, 0], 8.1476917083333333)
     assert log.t0_ns == 1403636579758555392 and np.isclose(log.cam_times_s[0], 0.005000192)
     assert np.isclose(log.groundtruth.T_world_imu[0, 0, 3], 4.688319)
+
+
+@pytest.mark.parametrize("sensor, edit, message", [
+    ("cam0", lambda s: s.replace("intrinsics: [458.654, 457.296, 367.215, 248.375] #fu, fv, cu, cv\n", ""),
+     r"cam0/sensor.yaml: intrinsics: missing required key$"),
+    ("cam0", lambda s: s.replace("[458.654, 457.296, 367.215, 248.375]", "[458.654, fast, 367.215, 248.375]"),
+     r"cam0/sensor.yaml: intrinsics: expected \[fu, fv, cu, cv\], got \[458.654, 'fast'"),
+    ("cam0", lambda s: s.replace("resolution: [752, 480]", "resolution: [752.5, 480]"),
+     r"cam0/sensor.yaml: resolution: expected a whole number, got 752.5$"),
+    ("cam0", lambda s: s.replace("1.76187114e-05]", "1.76187114e-05, 0.1, 0.2]"),
+     r"cam0/sensor.yaml: distortion_coefficients: needs 4 or 5 values \(k1, k2, p1, p2\[, k3\]\)$"),
+    ("cam0", lambda s: s.replace("distortion_model: radial-tangential", "distortion_model: equidistant"),
+     r"cam0/sensor.yaml: distortion_model: equidistant is not supported \(radial-tangential\)$"),
+    ("cam0", lambda s: s.replace("rate_hz: 20", "rate_hz: -20"), r"cam0/sensor.yaml: rate_hz: must be positive, got -20$"),
+    ("cam0", lambda s: s.replace("0.0, 0.0, 0.0, 1.0]", "0.0, 0.0, 0.0]"),
+     r"cam0/sensor.yaml: T_BS: expected a 4 x 4 matrix \(cols, rows, data\)$"),
+    ("cam0", lambda s: s.replace("[0.0148655429818,", "[1.5,"), r"cam0/sensor.yaml: T_BS: not a rigid transform$"),
+    ("imu0", lambda s: s.replace("gyroscope_random_walk: 1.9393e-05", "gyroscope_random_walk: many"),
+     r"imu0/sensor.yaml: gyroscope_random_walk: expected a number, got 'many'$"),
+    ("imu0", lambda s: s.replace("rate_hz: 200\n", ""), r"imu0/sensor.yaml: rate_hz: missing required key$"),
+    ("imu0", lambda s: s.replace("0.0, 0.0, 1.0, 0.0,\n", "0.0, 0.0, 1.0, 0.5,\n"),
+     r"imu0/sensor.yaml: T_BS: must be the identity \(the IMU is the body frame\)$"),
+    ("imu0", lambda s: "%YAML:1.0\n" + s.replace("sensor_type: imu", "model: {gyro_bias_sigma: x}"),
+     r"imu0/sensor.yaml: model.gyro_bias_sigma: expected a number, got 'x'$"),
+])
+def test_sensor_yaml_fields_fail_in_one_line(tmp_path, sensor, edit, message):
+    """The sensor.yaml checks (robots.schema.Fields): one line, the file, the field, the reason;
+    the unedited EuRoC files read (the %YAML:1.0 line of OpenCV's files is skipped)."""
+    from compensation.io.euroc import read_camera_yaml, read_imu_yaml
+    path = tmp_path / sensor / "sensor.yaml"
+    path.parent.mkdir()
+    text = EUROC_CAM0_YAML if sensor == "cam0" else EUROC_IMU0_YAML
+    read = read_camera_yaml if sensor == "cam0" else read_imu_yaml
+    path.write_text("%YAML:1.0\n" + text)
+    assert read(path)[0].rate_hz == (20.0 if sensor == "cam0" else 200.0)
+    path.write_text(edit(text))
+    with pytest.raises(TableError) as exc:
+        read(path)
+    assert re.search(message, _one_line(exc)), _one_line(exc)

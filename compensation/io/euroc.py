@@ -24,6 +24,7 @@ increase, an empty or NaN cell, an image that does not exist or has the wrong si
 """
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -37,6 +38,7 @@ import pandas as pd
 import yaml
 
 from robots.io import TableError, atomic_write_csv, atomic_write_text
+from robots.schema import Fields, read_yaml
 from robots.transforms import matrix_to_quaternion_wxyz, quaternion_wxyz_to_matrix
 
 from compensation.vision.camera import CameraModel
@@ -370,83 +372,81 @@ def read_euroc_csv(path: Path, required: list[tuple[str, str]], text: tuple[str,
     return stamps, values, strings
 
 
-def _load_yaml(path: Path) -> dict:
-    if not path.exists():
-        raise TableError(f"{path}: no such file")
-    try:
-        text = path.read_text()
-        if text.startswith("%YAML"):
-            text = text.split("\n", 1)[1]
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise TableError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+def _load_yaml(path: Path) -> tuple[dict, Fields]:
+    """A sensor.yaml's fields and the checks that name the file (robots.schema)."""
+    data = read_yaml(path, TableError)
     if not isinstance(data, dict):
         raise TableError(f"{path}: expected a mapping of sensor fields")
-    return data
+    return data, Fields(str(path), TableError)
 
 
-def _matrix(path: Path, d: dict, key: str = "T_BS") -> np.ndarray:
-    m = d.get(key)
-    if m is None:
-        return np.eye(4)
-    try:
-        data = m["data"] if isinstance(m, dict) else m
-        T = np.asarray(data, dtype=float).reshape(4, 4)
-    except (KeyError, TypeError, ValueError):
-        raise TableError(f"{path}: {key} must be a 4 x 4 matrix (cols, rows, data)") from None
-    if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise TableError(f"{path}: {key} is not a rigid transform")
-    return T
-
-
-def _need(path: Path, d: dict, key: str):
+def _need(f: Fields, d: dict, key: str):
     if key not in d:
-        raise TableError(f"{path}: field {key} is missing")
+        f.fail(key, "missing required key")
     return d[key]
 
 
-def read_camera_yaml(path: Path) -> tuple[CameraModel, np.ndarray, dict]:
-    d = _load_yaml(path)
+def _matrix(f: Fields, d: dict, key: str = "T_BS") -> np.ndarray:
+    """A 4 x 4 rigid transform in OpenCV's matrix form (cols, rows, data) or as a list; identity when absent."""
+    m = d.get(key)
+    if m is None:
+        return np.eye(4)
+    data = m.get("data") if isinstance(m, dict) else m
     try:
-        fu, fv, cu, cv = (float(x) for x in _need(path, d, "intrinsics"))
-        w, h = (int(x) for x in _need(path, d, "resolution"))
-        dist = [float(x) for x in _need(path, d, "distortion_coefficients")]
+        T = np.asarray(data, dtype=float).reshape(4, 4)
     except (TypeError, ValueError):
-        raise TableError(f"{path}: intrinsics [fu, fv, cu, cv], resolution [w, h] and distortion_coefficients "
-                         "must be numbers") from None
+        f.fail(key, "expected a 4 x 4 matrix (cols, rows, data)")
+    if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) or not np.allclose(T[3], [0, 0, 0, 1]):
+        f.fail(key, "not a rigid transform")
+    return T
+
+
+def read_camera_yaml(path: Path) -> tuple[CameraModel, np.ndarray, dict]:
+    d, f = _load_yaml(path)
+    fu, fv, cu, cv = f.vector(_need(f, d, "intrinsics"), 4, "intrinsics", "[fu, fv, cu, cv]")
+    resolution = _need(f, d, "resolution")
+    f.vector(resolution, 2, "resolution", "[width, height] in pixels")
+    w, h = (f.number(v, "resolution", integer=True, positive=True) for v in resolution)
+    dist = _need(f, d, "distortion_coefficients")
+    if not (isinstance(dist, (list, tuple)) and len(dist) in (4, 5)):
+        f.fail("distortion_coefficients", "needs 4 or 5 values (k1, k2, p1, p2[, k3])")
+    dist = f.vector(dist, len(dist), "distortion_coefficients", "4 or 5 numbers (k1, k2, p1, p2[, k3])")
     model = d.get("distortion_model", "radial-tangential")
     if model not in ("radial-tangential", "radtan", "plumb_bob"):
-        raise TableError(f"{path}: distortion_model {model} is not supported (radial-tangential)")
+        f.fail("distortion_model", f"{model} is not supported (radial-tangential)")
     if d.get("camera_model", "pinhole") != "pinhole":
-        raise TableError(f"{path}: camera_model {d.get('camera_model')} is not supported (pinhole)")
-    if len(dist) not in (4, 5):
-        raise TableError(f"{path}: distortion_coefficients needs 4 or 5 values (k1, k2, p1, p2[, k3])")
+        f.fail("camera_model", f"{d.get('camera_model')} is not supported (pinhole)")
     try:
-        cam = CameraModel(width=w, height=h, fx=fu, fy=fv, cx=cu, cy=cv, k1=dist[0], k2=dist[1], p1=dist[2],
-                          p2=dist[3], k3=dist[4] if len(dist) == 5 else 0.0,
-                          rate_hz=float(d.get("rate_hz", 100.0)), noise_sigma=float(d.get("image_noise_sigma", 2.0)),
+        cam = CameraModel(width=w, height=h, fx=float(fu), fy=float(fv), cx=float(cu), cy=float(cv), k1=float(dist[0]),
+                          k2=float(dist[1]), p1=float(dist[2]), p2=float(dist[3]),
+                          k3=float(dist[4]) if len(dist) == 5 else 0.0,
+                          rate_hz=f.number(d.get("rate_hz", 100.0), "rate_hz", positive=True),
+                          noise_sigma=f.number(d.get("image_noise_sigma", 2.0), "image_noise_sigma", minimum=0),
                           shutter=str(d.get("shutter", "global")))
     except ValueError as exc:
         raise TableError(f"{path}: {exc}") from None
     known = set(camera_sensor_yaml(cam, np.eye(4)))
-    return cam, _matrix(path, d), {k: v for k, v in d.items() if k not in known}
+    return cam, _matrix(f, d), {k: v for k, v in d.items() if k not in known}
 
 
 def read_imu_yaml(path: Path) -> tuple[ImuModel, dict]:
-    d = _load_yaml(path)
-    fields_ = dict(d.get("model") or {})
+    d, f = _load_yaml(path)
+    fields_ = dict(f.mapping(d.get("model"), "model", [x.name for x in dataclasses.fields(ImuModel)]))
     mapping = {"rate_hz": "rate_hz", "gyroscope_noise_density": "gyro_noise_density",
                "gyroscope_random_walk": "gyro_random_walk", "accelerometer_noise_density": "accel_noise_density",
                "accelerometer_random_walk": "accel_random_walk"}
     for src, dst in mapping.items():
-        fields_[dst] = _need(path, d, src)
+        fields_[dst] = f.number(_need(f, d, src), src, positive=src == "rate_hz", minimum=0)
+    for key, value in fields_.items():
+        if key not in mapping.values():
+            fields_[key] = f.number(value, f"model.{key}")
     try:
         model = ImuModel.from_dict(fields_)
     except (TypeError, ValueError) as exc:
         raise TableError(f"{path}: {exc}") from None
-    T = _matrix(path, d)
+    T = _matrix(f, d)
     if not np.allclose(T, np.eye(4), atol=1e-9):
-        raise TableError(f"{path}: T_BS must be the identity (the IMU is the body frame)")
+        f.fail("T_BS", "must be the identity (the IMU is the body frame)")
     known = set(imu_sensor_yaml(model))
     return model, {k: v for k, v in d.items() if k not in known}
 

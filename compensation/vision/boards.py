@@ -436,27 +436,15 @@ _LENGTH = {"mm": 1e-3, "m": 1.0}
 _ANGLE = {"deg": np.pi / 180.0, "rad": 1.0}
 
 
-def _get_unit(d: dict, base: str, units: dict, default=None, where: str = "board"):
-    for unit, scale in units.items():
-        key = f"{base}_{unit}"
-        if key in d:
-            return np.asarray(d[key], dtype=float) * scale
-    if base in d:
-        raise ValueError(f"{where}: key {base} has no unit (name it {base}_{next(iter(units))})")
-    if default is None:
-        raise ValueError(f"{where}: key {base}_{next(iter(units))} is missing")
-    return np.asarray(default, dtype=float)
-
-
 def _pose_to_dict(T: np.ndarray) -> dict:
     xyz, rpy = transform_to_xyz_rpy(T)
     return {"xyz_mm": [float(v) for v in xyz * 1e3], "rpy_deg": [float(v) for v in np.rad2deg(rpy)]}
 
 
-def _pose_from_dict(d: dict, where: str) -> np.ndarray:
-    d = d or {}
-    xyz = _get_unit(d, "xyz", _LENGTH, [0, 0, 0], where)
-    rpy = _get_unit(d, "rpy", _ANGLE, [0, 0, 0], where)
+def _pose_from_dict(d, f: Fields, where: str = "pose") -> np.ndarray:
+    d = f.mapping(d, where, ("xyz_mm", "xyz_m", "xyz", "rpy_deg", "rpy_rad", "rpy"))
+    xyz = f.quantity(d, "xyz", _LENGTH, [0, 0, 0], n=3, where=where)
+    rpy = f.quantity(d, "rpy", _ANGLE, [0, 0, 0], n=3, where=where)
     return xyz_rpy_to_transform(xyz, rpy)
 
 
@@ -478,30 +466,42 @@ def board_to_dict(board) -> dict:
 
 
 def board_from_dict(d: dict, where: str = "board"):
+    """A board in the cell from its YAML fields (board_to_dict's): ``type`` apriltag_grid (cols,
+    rows, first_id, tag_size_mm, spacing_mm, margin_mm), aprilgrid (Kalibr's fields) or charuco
+    (squares_x, squares_y, first_id, square_size_mm, marker_size_mm, margin_mm), with a name and
+    a ``pose`` (xyz_mm, rpy_deg). Lengths take _mm or _m, angles _deg or _rad. Errors are one line
+    naming where and the board (ValueError)."""
+    if not isinstance(d, dict):
+        Fields(where, ValueError).fail("document", "expected a mapping of board fields")
     kind = d.get("type", "apriltag_grid")
     name = str(d.get("name", "board"))
     where = f"{where} {name}"
+    f = Fields(where, ValueError)
     if d.get("family", FAMILY) != FAMILY:
-        raise ValueError(f"{where}: family {d['family']} is not supported (only {FAMILY})")
-    T = _pose_from_dict(d.get("pose"), where)
+        f.fail("family", f"{d['family']} is not supported (only {FAMILY})")
+    T = _pose_from_dict(d.get("pose"), f)
+
+    def count(key, default, minimum=1):
+        return f.number(d.get(key, default), key, integer=True, minimum=minimum)
+
+    def length(key, default):
+        return float(f.quantity(d, key, _LENGTH, default))
+
     if kind == "apriltag_grid":
-        return TagBoard(cols=int(d.get("cols", 6)), rows=int(d.get("rows", 4)),
-                        tag_size=float(_get_unit(d, "tag_size", _LENGTH, 0.040, where)),
-                        spacing=float(_get_unit(d, "spacing", _LENGTH, 0.010, where)),
-                        margin=float(_get_unit(d, "margin", _LENGTH, 0.010, where)),
-                        first_id=int(d.get("first_id", 0)), T_world_board=T, name=name)
+        return TagBoard(cols=count("cols", 6), rows=count("rows", 4), tag_size=length("tag_size", 0.040),
+                        spacing=length("spacing", 0.010), margin=length("margin", 0.010),
+                        first_id=count("first_id", 0, 0), T_world_board=T, name=name)
     if kind == "aprilgrid":  # Kalibr's fields plus a name and a pose (a grid in the cell)
         grid = target_from_dict({k: v for k, v in d.items() if k not in ("type", "family", "name", "pose")}
                                 | {"target_type": "aprilgrid"}, where)
         grid.name, grid.T_world_board = name, T
         return grid
     if kind == "charuco":
-        return CharucoTarget(squares_x=int(d.get("squares_x", 9)), squares_y=int(d.get("squares_y", 7)),
-                             square_size=float(_get_unit(d, "square_size", _LENGTH, 0.030, where)),
-                             marker_size=float(_get_unit(d, "marker_size", _LENGTH, 0.022, where)),
-                             margin=float(_get_unit(d, "margin", _LENGTH, 0.030, where)),
-                             first_id=int(d.get("first_id", 0)), T_world_board=T, name=name)
-    raise ValueError(f"{where}: unknown board type '{kind}' (apriltag_grid, aprilgrid or charuco)")
+        return CharucoTarget(squares_x=count("squares_x", 9), squares_y=count("squares_y", 7),
+                             square_size=length("square_size", 0.030), marker_size=length("marker_size", 0.022),
+                             margin=length("margin", 0.030), first_id=count("first_id", 0, 0), T_world_board=T,
+                             name=name)
+    f.fail("type", f"unknown board type '{kind}' (apriltag_grid, aprilgrid or charuco)")
 
 
 def boards_to_dict(boards) -> list[dict]:
