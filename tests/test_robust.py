@@ -40,3 +40,26 @@ def test_robust_weight_knows_its_losses():
     assert np.array_equal(robust_weight(z, "linear", 3.0), np.ones(3))
     with pytest.raises(ValueError, match="unknown robust loss"):
         robust_weight(z, "tukey", 3.0)
+
+
+def test_damped_step_raises_the_damping_until_the_cost_falls():
+    """compensation.estimation.damped: the LM step acceptance of the calibration and the fusion."""
+    from compensation.estimation.damped import damped_step
+    # cost(x) = (x - 3)^2 + 10 max(0, x - 2)^2 from x = 0 (cost 9); the damped model sees only the
+    # parabola (step 3 / (1 + lam)), so its long steps are rejected until the damping shortens them
+    cost = lambda x: (x - 3.0) ** 2 + 10.0 * max(0.0, x - 2.0) ** 2  # noqa: E731
+    tried = []
+
+    def solve(lam):
+        tried.append(lam)
+        return None if lam < 1e-3 else np.array([3.0 / (1.0 + lam)])  # a failed solve below 1e-3
+
+    step, trial, lam = damped_step(solve, lambda s: (s[0], cost(s[0])), cost(0.0), 1e-4, tries=10, raise_floor=1e-6)
+    # 1e-4: no solution; 1e-3: x = 2.997, cost 9.94; 1e-2: x = 2.970, cost 9.41; 0.1: x = 2.727, cost 5.36
+    assert tried == pytest.approx([1e-4, 1e-3, 1e-2, 1e-1])
+    assert step[0] == pytest.approx(3.0 / 1.1) and trial[1] == pytest.approx(5.3636, abs=1e-4)
+    assert lam == pytest.approx(1e-2)  # a tenth of the accepted damping
+    # no acceptable step within the tries: none, and the damping raised tenfold per try from the floor
+    step, trial, lam = damped_step(lambda lam: np.array([10.0]), lambda s: (s[0], cost(s[0])), cost(0.0), 0.0,
+                                   tries=3, raise_floor=1e-6)
+    assert step is None and trial is None and lam == pytest.approx(1e-4)

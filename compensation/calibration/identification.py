@@ -63,6 +63,7 @@ import scipy.linalg
 
 from compensation.calibration.region import region_record
 from compensation.io.measurements import Measurements  # the one measurements table (rows of q and p)
+from compensation.estimation.damped import damped_step
 from compensation.estimation.robust import CHI_MEDIAN, robust_scale, robust_weight
 from compensation.estimation.selection import (backward_elimination, group_folds, heldout_score, significantly_better,
                                                spatial_blocks)
@@ -864,25 +865,24 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
             H = As.T @ As + np.diag(Ds / cn ** 2)
             g = As.T @ b - Ds * deviation / cn
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
-            accepted = False
-            for _ in range(12):
+
+            def solve_damped(lam):  # Marquardt: the damping scales with the diagonal
                 try:
-                    step_s = scipy.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g, assume_a="pos")
+                    return scipy.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g, assume_a="pos")
                 except (np.linalg.LinAlgError, scipy.linalg.LinAlgError, ValueError):
-                    lam = max(lam * 10, 1e-6)
-                    continue
+                    return None
+
+            def try_step(step_s):
                 trial = apply_step(state, params, step_s / cn)
                 e_trial = pose_rows(trial, data, params, tau, jacobian=False)[0]
                 dev_trial = deviation + step_s / cn
                 cost_trial = float(np.sum(w * np.sum(whiten(e_trial) ** 2, axis=1))) + float(np.sum(Ds * dev_trial ** 2))
-                if cost_trial <= cost * (1 + 1e-12):
-                    accepted = True
-                    break
-                lam = max(lam * 10, 1e-6)
-            if not accepted:
+                return trial, cost_trial, e_trial, dev_trial
+
+            step_s, accepted, lam = damped_step(solve_damped, try_step, cost, lam, tries=12, raise_floor=1e-6)
+            if step_s is None:
                 break
-            state, deviation = trial, dev_trial
-            lam = max(lam / 10, 1e-9)
+            state, cost_trial, e_trial, deviation = accepted
             converged = np.max(np.abs(step_s)) < 1e-4 or \
                 (not robust_on and cost - cost_trial < tolerance * cost) or \
                 (robust_on and abs(previous_cost - cost_trial) < 1e-6 * cost_trial)

@@ -84,6 +84,7 @@ from compensation.calibration.identification import (DEG, Measurements, ModelSta
                                                      candidate_parameters, error_statistics, initial_state,
                                                      model_parameter_columns)
 from compensation.calibration.identification import CORE_LAYERS as LAYERS  # the fusion's layers (no extensions)
+from compensation.estimation.damped import damped_step
 from compensation.estimation.robust import huber_weight, robust_scale
 from compensation.estimation.selection import backward_elimination, group_folds
 
@@ -590,23 +591,19 @@ def solve_program(problem: FusionProblem, state: FusionState, *, max_iterations:
             Hs = H / np.outer(cn, cn)
             gs = g / cn
             lo, hi = (lo_b - dev) * cn, (hi_b - dev) * cn
-            accepted = False
-            for _ in range(10):
-                xs = step_prog.solve(Hs + lam * np.eye(P), gs, np.minimum(lo, 0.0), np.maximum(hi, 0.0))
-                if xs is None:
-                    lam *= 10
-                    continue
+
+            def try_step(xs):
                 trial = apply_fusion_step(state, params, xs / cn)
                 r_t, _ = problem.evaluate(trial, jacobian=False)
-                cost_t = cost_of(r_t, W, w, problem.prior(trial))
-                if cost_t <= cost * (1 + 1e-12):
-                    accepted = True
-                    break
-                lam *= 10
-            if not accepted:
+                return trial, cost_of(r_t, W, w, problem.prior(trial))
+
+            # the damped step is the bounded QP of _DrakeStep on the scaled system (unit diagonal)
+            xs, accepted, lam = damped_step(
+                lambda lam: step_prog.solve(Hs + lam * np.eye(P), gs, np.minimum(lo, 0.0), np.maximum(hi, 0.0)),
+                try_step, cost, lam, tries=10)
+            if xs is None:
                 break
-            state = trial
-            lam = max(lam / 10, 1e-9)
+            state, cost_t = accepted
             W = problem.information(state)
             r, J = problem.evaluate(state)
             small = np.max(np.abs(xs)) < 1e-6
