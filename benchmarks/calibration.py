@@ -43,10 +43,11 @@ if str(ROOT) not in sys.path:
 
 from scipy.optimize import least_squares  # noqa: E402
 
-from compensation.calibration.identification import (CalibrationOptions, Measurements, apply_step, calibrate,  # noqa: E402
-                                                     candidate_parameters, fit, initial_frames, initial_state,
-                                                     measurement_sigma, predict, predict_and_jacobian,
-                                                     structural_identifiability)  # noqa: E402
+from compensation.calibration.identification import (CalibrationOptions, calibrate, fit,  # noqa: E402
+                                                     measurement_sigma, structural_identifiability)
+from compensation.calibration.model import (apply_step, candidate_parameters, initial_frames,  # noqa: E402
+                                            initial_state, predict, predict_and_jacobian)
+from compensation.io.measurements import Measurements  # noqa: E402
 from compensation.cell.tracker import TrackerModel  # noqa: E402
 from robots import load_robot  # noqa: E402
 from robots.transforms import xyz_rpy_to_transform  # noqa: E402

@@ -79,11 +79,11 @@ from robots.transforms import invert_transform, matrix_to_rotvec, parent_frame_c
 from trajectories.stops import find_stops as stops_of_stream
 
 from compensation.vision.corner_noise import static_floor
-from compensation.calibration.identification import (DEG, Measurements, ModelState, Param,
-                                                     analyse_identifiability, apply_step, calibrated_robot,
-                                                     candidate_parameters, error_statistics, initial_state,
-                                                     model_parameter_columns)
-from compensation.calibration.identification import CORE_LAYERS as LAYERS  # the fusion's layers (no extensions)
+from compensation.calibration.identification import analyse_identifiability, calibrated_robot, error_statistics
+from compensation.calibration.model import (DEG, ModelState, Param, apply_step, candidate_parameters, initial_state,
+                                            model_parameter_columns)
+from compensation.calibration.model import CORE_LAYERS as LAYERS  # the fusion's layers (no extensions)
+from compensation.io.measurements import Measurements
 from compensation.estimation.damped import damped_step
 from compensation.estimation.robust import huber_weight, robust_scale
 from compensation.estimation.selection import backward_elimination, group_folds

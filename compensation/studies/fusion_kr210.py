@@ -229,8 +229,8 @@ def registration_poses(robot, data, n: int = 10) -> np.ndarray:
     """The n poses (indices into data) that best determine the registration (the board -> tracker
     transform and the reflector offset, 9 parameters): greedy D-optimal on their position Jacobian
     (compensation.calibration.pose_planning.greedy_d_optimal), as a user picks the registration poses."""
-    from compensation.calibration.identification import (Measurements, candidate_parameters, initial_state,
-                                                         predict_and_jacobian)  # noqa: PLC0415
+    from compensation.calibration.model import candidate_parameters, initial_state, predict_and_jacobian  # noqa: PLC0415
+    from compensation.io.measurements import Measurements  # noqa: PLC0415
     from compensation.calibration.pose_planning import greedy_d_optimal  # noqa: PLC0415
     fake = Measurements(data.q, np.zeros_like(data.p))
     state = initial_state(robot, fake)
