@@ -3,7 +3,8 @@
 The measurement model is the one the product predicts with (robots.error_model): the
 rigid DH chain at the effective joint angles q + joint_map^-1 (gear(theta) + c * tau(q)),
 the measured point at a per-target offset in the flange frame, the base anywhere in the
-tracker (world) frame. The steps, each a function of its own:
+tracker (world) frame; its parameters, state, prediction and Jacobian are in
+compensation.calibration.model. The steps, each a function of its own:
 
 1. `validate_measurements`: shape, NaN, scale (metres labelled mm), joint limits,
    duplicated poses; one clear message each.
@@ -62,26 +63,23 @@ import numpy as np
 import scipy.linalg
 
 from compensation.calibration.region import region_record
+from compensation.io.measurements import Measurements  # the one measurements table (rows of q and p)
+from compensation.estimation.damped import damped_step
 from compensation.estimation.robust import CHI_MEDIAN, robust_scale, robust_weight
+from compensation.estimation.selection import (backward_elimination, group_folds, heldout_score, significantly_better,
+                                               spatial_blocks)
 from robots.description import Robot, with_nominal
-from robots.error_model import ARCSEC, GEAR_HIGH_ORDERS, GEAR_HIGH_TERMS, GEAR_ORDERS, GEAR_TERMS, PPM, ErrorTerms, \
-    backlash_offset, error_terms_of, gear_basis, gravity_torques, thermal_positions, with_error_terms
-from robots.error_model import last_move_directions
+from robots.error_model import ARCSEC, PPM, ErrorTerms, \
+    gravity_torques, with_error_terms
 from robots.identifiability import absorption, kept_spectrum, pivoted_columns
 from robots.error_model import last_move_directions as directions_from_sequence  # noqa: F401  (the old name)
 from robots.priors import DEFAULT_PRIORS, ParameterPriors
-from robots.kinematics import JOINT_PARAMETERS, identification_jacobian, link_frames
-from robots.transforms import fit_rigid_transform, matrix_to_rotvec, rotvec_to_matrix, transform_to_xyz_rpy
+from robots.kinematics import JOINT_PARAMETERS, link_frames
+from robots.transforms import matrix_to_rotvec, transform_to_xyz_rpy
 
-LAYERS = ("geometry", "compliance", "gear", "gear_high", "backlash", "thermal")
-CORE_LAYERS = ("geometry", "compliance", "gear", "backlash")  # the camera + IMU fusion's (compensation.fusion)
-# layers that extend others (gear_high: gear; thermal: the lengths): the layer selection judges them first
-EXTENSION_LAYERS = ("gear_high", "thermal")
-# layers let go first when the data cannot support the whole requested model
-REDUCTION_ORDER = ("thermal", "backlash", "gear_high", "gear", "compliance", "geometry")
-GROUPS = ("base", "tool") + LAYERS  # what --only may name
-DEG = np.pi / 180.0
-DEG_PER_KNM = DEG * 1e-3  # compliance unit of the model files: deg/kNm in rad/(N m)
+from compensation.calibration.model import (_torques, _with_tool, apply_step, CalibrationError, candidate_parameters, DEG,
+    DEG_PER_KNM, EXTENSION_LAYERS, GROUPS, initial_frames, initial_state, LAYERS, ModelState, parallel_joints, Param,
+    pose_rows, predict, REDUCTION_ORDER, target_parameter_names, uses_orientation)
 
 # a-priori sizes of each kind of parameter: robots.priors (data-sheet-style, shared with the
 # fusion; CalibrationOptions.priors overrides them). They scale the observability index, the
@@ -91,112 +89,9 @@ DEG_PER_KNM = DEG * 1e-3  # compliance unit of the model files: deg/kNm in rad/(
 PLAUSIBLE_SCALE = {"length": 1e-3, "angle": 1e-3, "compliance": 1e-6, "gear": 3e-4, "backlash": 1e-4, "thermal": 1e-4}
 TYPICAL_SIGMA = 20e-6  # m: weights of the structural analysis on random poses
 
-# priority of the pivoted QR: where columns cannot be separated, the higher one is kept
-_PRIORITY = {"frame": 1e6, "joint": 1e3, "joint_low": 1.0, "compliance": 1e-3, "gear": 1e-3, "backlash": 1e-3,
-             "gear_high": 1e-4, "thermal": 1e-3}
-
-
-class CalibrationError(ValueError):
-    """Data that cannot calibrate the requested model; the message gives the numbers."""
 
 
 # --------------------------------------------------------------------------- data
-
-
-@dataclass
-class Measurements:
-    """Measured positions of a target point at joint configurations.
-
-    q: (N, n) controller angles, rad. p: (N, 3) positions in the tracker (world) frame, m.
-    target: (N,) index into target_names. rows: (N,) row numbers of the source file (the
-    header being row 1), used in every message and report. named_targets: the file had a
-    `target` column, so the model stores every target's offset under its name.
-    """
-
-    q: np.ndarray
-    p: np.ndarray
-    target: np.ndarray | None = None
-    target_names: tuple[str, ...] = ("tool",)
-    rows: np.ndarray | None = None
-    named_targets: bool = False
-    direction: np.ndarray | None = None  # (N, n) +1/-1: the sign each joint last moved (backlash);
-    # None: from the row order (robots.error_model.last_move_directions)
-    # optional, from real exports (attach): measured orientation (N, 3, 3) in the tracker frame,
-    # per-row standard deviations of position (N, 3) m and orientation (N, 3) rad, temperature
-    # (N,) deg C, station (N,) index into station_names (one tracker placement, one base frame, each)
-    orientation: np.ndarray | None = None
-    position_std: np.ndarray | None = None
-    orientation_std: np.ndarray | None = None
-    temperature: np.ndarray | None = None
-    station: np.ndarray | None = None
-    station_names: tuple[str, ...] = ("",)
-
-    def __post_init__(self):
-        self.q = np.atleast_2d(np.asarray(self.q, dtype=float))
-        self.p = np.atleast_2d(np.asarray(self.p, dtype=float))
-        N = self.q.shape[0]
-        self.target = np.zeros(N, dtype=int) if self.target is None else np.asarray(self.target, dtype=int)
-        self.rows = np.arange(N) + 2 if self.rows is None else np.asarray(self.rows, dtype=int)
-        self.target_names = tuple(self.target_names)
-        if self.direction is None:
-            self.direction = last_move_directions(self.q)
-        self.direction = np.asarray(self.direction, dtype=float)
-        self.station = np.zeros(N, dtype=int) if self.station is None else np.asarray(self.station, dtype=int)
-        self.station_names = tuple(self.station_names)
-
-    def attach(self, orientation=None, position_std=None, orientation_std=None, temperature=None,
-               station=None) -> "Measurements":
-        """Add the optional columns of a measurements table: orientation as (N, 4) qw, qx, qy, qz or
-        (N, 3, 3); station as (N,) names (numbered in order of first appearance)."""
-        from robots.transforms import quaternion_wxyz_to_matrix  # noqa: PLC0415
-        if orientation is not None:
-            o = np.asarray(orientation, dtype=float)
-            self.orientation = quaternion_wxyz_to_matrix(o) if o.shape[-1] == 4 else o
-        if position_std is not None:
-            self.position_std = np.asarray(position_std, dtype=float).reshape(len(self), 3)
-        if orientation_std is not None:
-            self.orientation_std = np.asarray(orientation_std, dtype=float).reshape(len(self), 3)
-        if temperature is not None:
-            self.temperature = np.asarray(temperature, dtype=float).reshape(len(self))
-        if station is not None:
-            names = [str(t) for t in np.asarray(station)]
-            order = list(dict.fromkeys(names))
-            index = {t: k for k, t in enumerate(order)}
-            self.station = np.array([index[t] for t in names], dtype=int)
-            self.station_names = tuple(order)
-        return self
-
-    @property
-    def n_stations(self) -> int:
-        return len(self.station_names)
-
-    def __len__(self) -> int:
-        return self.q.shape[0]
-
-    @classmethod
-    def from_columns(cls, q: np.ndarray, p: np.ndarray, target_names=None, rows=None) -> "Measurements":
-        """From table columns: target_names is the (N,) `target` column or None (one unnamed point).
-
-        Targets are numbered in order of first appearance; the first is the model's tool."""
-        if target_names is None:
-            return cls(q, p, rows=rows)
-        names = [str(t) for t in np.asarray(target_names)]
-        order = list(dict.fromkeys(names))
-        index = {t: k for k, t in enumerate(order)}
-        return cls(q, p, np.array([index[t] for t in names], dtype=int), tuple(order), rows, named_targets=True)
-
-    def subset(self, index) -> "Measurements":
-        pick = lambda a: None if a is None else a[index]  # noqa: E731
-        return Measurements(self.q[index], self.p[index], self.target[index], self.target_names,
-                            self.rows[index], self.named_targets, self.direction[index],
-                            pick(self.orientation), pick(self.position_std), pick(self.orientation_std),
-                            pick(self.temperature), self.station[index], self.station_names)
-
-    def pose_ids(self, tolerance: float = 1e-6) -> np.ndarray:
-        """Index of the distinct joint configuration of each row (revisits share one)."""
-        key = np.round(self.q / tolerance).astype(np.int64)
-        _, inverse = np.unique(key, axis=0, return_inverse=True)
-        return inverse.reshape(-1)
 
 
 @dataclass
@@ -253,419 +148,6 @@ def measurement_sigma(robot: Robot, data: Measurements, options: CalibrationOpti
 
 
 # --------------------------------------------------------------------------- parameters
-
-
-@dataclass(frozen=True)
-class Param:
-    """One identification parameter: its name, group and where it lives in the model."""
-
-    name: str
-    group: str  # joint, base, target, compliance, gear, gear_high, backlash, thermal
-    layer: str  # frames, geometry, compliance, gear, gear_high, backlash, thermal
-    index: int  # joint/base: column of the kinematic chart; target: 3 k + axis; compliance: joint; gear, gear_high:
-    # 4 i + term; thermal: 0
-    kind: str  # length, angle, compliance, gear, backlash, thermal
-    priority: float = 1.0
-
-
-def parallel_joints(robot: Robot, tolerance: float = 1e-3) -> list[int]:
-    """Joints (0-based) whose axis is parallel to the next one's, where Hayati beta replaces d."""
-    s = np.abs(np.sin(robot.alpha))
-    if robot.convention == "dh":
-        return [i for i in range(robot.n_joints - 1) if s[i] < tolerance]
-    return [i for i in range(1, robot.n_joints) if s[i] < tolerance]
-
-
-def target_parameter_names(target_names: tuple[str, ...]) -> list[str]:
-    names = []
-    for k, t in enumerate(target_names):
-        prefix = "tool" if k == 0 else f"target_{t}"
-        names += [f"{prefix}_tx", f"{prefix}_ty", f"{prefix}_tz"]
-    return names
-
-
-def candidate_parameters(robot: Robot, target_names: tuple[str, ...], layers: tuple[str, ...],
-                         frames: tuple[str, ...] = ("base", "tool"), orientation: bool = False,
-                         n_stations: int = 1) -> list[Param]:
-    """Every parameter the requested layers could identify, before the identifiability analysis.
-
-    orientation: the rows measure the tool's orientation too (6-DoF), so the tool frame's
-    rotation is identified (tool_rx, tool_ry, tool_rz, about the tool axes). n_stations: one
-    base frame per tracker placement; the base_* parameters are the first station's, the
-    others' are station_<k>_*."""
-    n = robot.n_joints
-    parallel = parallel_joints(robot)
-    params: list[Param] = []
-    if "base" in frames:
-        for k, p in enumerate(("tx", "ty", "tz", "rx", "ry", "rz")):
-            params.append(Param(f"base_{p}", "base", "frames", 5 * n + k, "length" if k < 3 else "angle",
-                                _PRIORITY["frame"]))
-        for st in range(1, n_stations):
-            for k, p in enumerate(("tx", "ty", "tz", "rx", "ry", "rz")):
-                params.append(Param(f"station{st + 1}_{p}", "station", "frames", 6 * st + k,
-                                    "length" if k < 3 else "angle", _PRIORITY["frame"]))
-    if "tool" in frames:
-        for j, name in enumerate(target_parameter_names(target_names)):
-            params.append(Param(name, "target", "frames", j, "length", _PRIORITY["frame"]))
-        if orientation:
-            for k, p in enumerate(("rx", "ry", "rz")):
-                params.append(Param(f"tool_{p}", "tool_rot", "frames", 5 * n + 9 + k, "angle", _PRIORITY["frame"]))
-    if "geometry" in layers:
-        for i in range(n):
-            for j, p in enumerate(JOINT_PARAMETERS):
-                if p == "beta" and i not in parallel:
-                    continue
-                low = p == "d" and i in parallel
-                params.append(Param(f"{p}{i + 1}", "joint", "geometry", 5 * i + j,
-                                    "length" if p in ("a", "d") else "angle",
-                                    _PRIORITY["joint_low" if low else "joint"]))
-    if "compliance" in layers:
-        for i in range(n):
-            params.append(Param(f"c{i + 1}", "compliance", "compliance", i, "compliance", _PRIORITY["compliance"]))
-    if "gear" in layers:
-        for i in range(n):
-            for k, t in enumerate(GEAR_TERMS):
-                params.append(Param(f"gear{i + 1}_{t}", "gear", "gear", 4 * i + k, "gear", _PRIORITY["gear"]))
-    if "gear_high" in layers:
-        for i in range(n):
-            for k, t in enumerate(GEAR_HIGH_TERMS):
-                params.append(Param(f"gear{i + 1}_{t}", "gear_high", "gear_high", 4 * i + k, "gear",
-                                    _PRIORITY["gear_high"]))
-    if "backlash" in layers:
-        for i in range(n):
-            params.append(Param(f"backlash{i + 1}", "backlash", "backlash", i, "backlash", _PRIORITY["backlash"]))
-    if "thermal" in layers:
-        params.append(Param("cte", "thermal", "thermal", 0, "thermal", _PRIORITY["thermal"]))
-    return params
-
-
-# --------------------------------------------------------------------------- model
-
-
-@dataclass
-class ModelState:
-    """The model being identified: rigid geometry (with base and tool), target offsets, error
-    terms (compliance, gear and backlash; the offsets stand for the terms' targets)."""
-
-    robot: Robot
-    offsets: np.ndarray  # (K, 3) target points in the flange frame, m; offsets[0] is robot.tool's translation
-    terms: ErrorTerms
-    target_names: tuple[str, ...] | None = None  # names of the offsets' rows
-    stations: np.ndarray | None = None  # (S, 4, 4) station k's frame <- station 0's (robot.base's world); [0] = I
-
-    def copy(self) -> "ModelState":
-        return ModelState(self.robot, self.offsets.copy(), self.terms.copy(), self.target_names,
-                          None if self.stations is None else self.stations.copy())
-
-    def station_frames(self, data: "Measurements") -> np.ndarray | None:
-        """(N, 4, 4) per row: its station's frame from station 0's, or None when all rows are station 0."""
-        if self.stations is None or not np.any(data.station):
-            return None
-        return self.stations[data.station]
-
-    def target_index(self, data: "Measurements") -> np.ndarray:
-        """Row of offsets for each measurement: by name when the data names its targets differently."""
-        if self.target_names is None or not data.named_targets or tuple(data.target_names) == self.target_names:
-            return data.target
-        known = {t: k for k, t in enumerate(self.target_names)}
-        missing = [t for t in data.target_names if t not in known]
-        if missing:
-            raise CalibrationError(f"unknown target '{missing[0]}' (the model has: {', '.join(self.target_names)})")
-        return np.array([known[t] for t in data.target_names], dtype=int)[data.target]
-
-    def effective_angles(self, data: "Measurements", tau: np.ndarray | None, high: bool = False):
-        """Controller angles the rigid chain sees: deflection (gear, compliance) and backlash applied;
-        the gear basis (high: with the higher harmonics)."""
-        delta, basis = _deflection(self, data.q, tau, high)
-        q_eff = data.q + self.robot.controller_angles(delta)
-        if np.any(self.terms.backlash):
-            q_eff = q_eff + backlash_offset(self.terms.backlash, data.direction)
-        return q_eff, basis
-
-
-def _with_tool(robot: Robot, offset: np.ndarray) -> Robot:
-    """The robot with its tool point moved to offset (flange frame); the payload stays where it is on the flange
-    (its centre of mass is given in the tool frame, so it is re-expressed)."""
-    T = robot.tool.copy()
-    T[:3, 3] = offset
-    com = robot.payload_com + robot.tool[:3, :3].T @ (robot.tool[:3, 3] - T[:3, 3])
-    return dataclasses.replace(robot, tool=T, payload_com=com)
-
-
-def _deflection(state: ModelState, q: np.ndarray, tau: np.ndarray | None, high: bool = False):
-    """Model-space joint deflection (N, n) and the gear basis (N, n, 4) at commanded angles q, or
-    (N, n, 8) with the higher harmonics (orders 3 and 4) when the model has them or high is set."""
-    theta = state.robot.model_angles(q)
-    if high or np.any(state.terms.gear_high):
-        basis = gear_basis(theta, GEAR_ORDERS + GEAR_HIGH_ORDERS)
-        delta = np.einsum("nik,ik->ni", basis[..., :4], state.terms.gear) + \
-            np.einsum("nik,ik->ni", basis[..., 4:], state.terms.gear_high)
-    else:
-        basis = gear_basis(theta)
-        delta = np.einsum("nik,ik->ni", basis, state.terms.gear)
-    if tau is not None:
-        delta = delta + state.terms.compliance * tau
-    return delta, basis
-
-
-def _torques(state: ModelState, q: np.ndarray, needed: bool) -> np.ndarray | None:
-    robot = state.robot
-    if not needed or not (robot.has_masses or robot.payload_mass > 0):
-        return None
-    return gravity_torques(robot, q)
-
-
-def predict(state: ModelState, data: Measurements, tau: np.ndarray | None = None) -> np.ndarray:
-    """Predicted positions of every row's target, (N, 3) m. tau: gravity torques if known."""
-    return predict_pose(state, data, tau)[0]
-
-
-def predict_pose(state: ModelState, data: Measurements, tau: np.ndarray | None = None):
-    """Predicted positions (N, 3) m of every row's target, in its station's frame, and the tool
-    frame's orientation (N, 3, 3)."""
-    robot = state.robot
-    if tau is None:
-        tau = _torques(state, data.q, bool(np.any(state.terms.compliance)))
-    q_eff, _ = state.effective_angles(data, tau)
-    F = link_frames(robot, q_eff)[:, -1]
-    p = np.einsum("nij,nj->ni", F[:, :3, :3], state.offsets[state.target_index(data)]) + F[:, :3, 3]
-    p = thermal_positions(robot, p, state.terms.thermal_scale(data.temperature))
-    R = F[:, :3, :3] @ robot.tool[:3, :3]
-    S = state.station_frames(data)
-    if S is not None:
-        p = np.einsum("nij,nj->ni", S[:, :3, :3], p) + S[:, :3, 3]
-        R = S[:, :3, :3] @ R
-    return p, R
-
-
-def _rotation_residual(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
-    """(N, 3) world rotation vectors log(R_meas R_pred^T), rad."""
-    return matrix_to_rotvec(R_meas @ np.swapaxes(R_pred, 1, 2))
-
-
-def uses_orientation(data: Measurements) -> bool:
-    """Orientation rows enter the fit when measured for a single target (the tool frame's)."""
-    return data.orientation is not None and len(data.target_names) == 1
-
-
-def pose_rows(state: ModelState, data: Measurements, params: list[Param], tau: np.ndarray | None = None,
-              jacobian: bool = True):
-    """Residuals measured - predicted (N, m) and their Jacobian d predicted / d params (N, m, P):
-    m = 3 (positions, m) or 6 (positions, then the orientation's world rotation vector, rad)
-    when the rows measure orientation (uses_orientation)."""
-    six = uses_orientation(data)
-    if not jacobian:
-        p, R = predict_pose(state, data, tau)
-        e = data.p - p
-        return (np.concatenate([e, _rotation_residual(data.orientation, R)], axis=1) if six else e), None
-    if not six:
-        p, J = predict_and_jacobian(state, data, params, tau)
-        return data.p - p, J
-    p, J, R = predict_and_jacobian(state, data, params, tau, orientation=True)
-    return np.concatenate([data.p - p, _rotation_residual(data.orientation, R)], axis=1), J
-
-
-def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Param],
-                         tau: np.ndarray | None = None, orientation: bool = False):
-    """Predicted positions (N, 3) and their derivatives w.r.t. params (N, 3, P).
-
-    The compliance columns are J_theta,i * tau_i (the torques' own, second-order dependence
-    on the geometry is left out); tau: gravity torques at data.q if already computed.
-    orientation: also the tool frame's orientation, and 6 Jacobian rows (positions, then the
-    world rotation vector): returns (positions, J (N, 6, P), rotations (N, 3, 3))."""
-    robot = state.robot
-    n = robot.n_joints
-    if tau is None:
-        need_tau = any(p.group == "compliance" for p in params) or bool(np.any(state.terms.compliance))
-        tau = _torques(state, data.q, need_tau)
-    q_eff, basis = state.effective_angles(data, tau, high=any(p.group == "gear_high" for p in params))
-    N = len(data)
-    m = 6 if orientation else 3
-    J_chart = np.empty((N, m, 5 * n + 12))
-    positions = np.empty((N, 3))
-    F = link_frames(robot, q_eff)[:, -1]
-    target = state.target_index(data)
-    positions[:] = np.einsum("nij,nj->ni", F[:, :3, :3], state.offsets[target]) + F[:, :3, 3]
-    for k in np.unique(target):
-        rows = target == k
-        J_chart[rows] = identification_jacobian(_with_tool(robot, state.offsets[k]), q_eff[rows])[:, :m]
-    J = model_parameter_columns(J_chart, params, robot, tau, basis, data.direction)
-    for c, p in enumerate(params):
-        if p.group == "target":
-            k, axis = divmod(p.index, 3)
-            rows = target == k
-            J[rows, :3, c] = F[rows, :3, axis]
-        elif p.group == "thermal":  # the point moves away from the base origin by cte (T - T_ref)
-            J[:, :3, c] = (data.temperature - state.terms.reference_c)[:, None] * (positions - robot.base[:3, 3])
-    # thermal growth (the other columns' own factor 1 + cte dT, a few 1e-5, is left out)
-    positions = thermal_positions(robot, positions, state.terms.thermal_scale(data.temperature))
-    R = F[:, :3, :3] @ robot.tool[:3, :3]
-    S = state.station_frames(data)
-    if S is not None:  # rows of other stations: everything seen through that station's frame
-        Rs = S[:, :3, :3]
-        positions = np.einsum("nij,nj->ni", Rs, positions) + S[:, :3, 3]
-        R = Rs @ R
-        J[:, :3] = np.einsum("nij,njp->nip", Rs, J[:, :3])
-        if orientation:
-            J[:, 3:] = np.einsum("nij,njp->nip", Rs, J[:, 3:])
-    for c, p in enumerate(params):
-        if p.group == "station":
-            st, k = divmod(p.index, 6)
-            rows = data.station == st
-            axis = np.zeros(3)
-            axis[k % 3] = 1.0
-            if k < 3:
-                J[rows, :3, c] = axis
-            else:
-                J[rows, :3, c] = np.cross(axis, positions[rows])
-                if orientation:
-                    J[rows, 3:, c] = axis
-    if orientation:
-        return positions, J, R
-    return positions, J
-
-
-MODEL_GROUPS = ("joint", "base", "compliance", "gear", "gear_high", "backlash", "thermal")  # the robot model's parameters
-
-
-def model_parameter_columns(J_chart: np.ndarray, params: list[Param], robot: Robot, tau: np.ndarray | None,
-                            basis: np.ndarray, direction: np.ndarray) -> np.ndarray:
-    """The Jacobian (N, m, P) of a pose quantity w.r.t. params, filled in the columns of the
-    robot model's parameters (MODEL_GROUPS) from the chart Jacobian J_chart (N, m, 5 n + 12 ...)
-    of robots.kinematics.identification_jacobian at the effective angles, and zero in the
-    others (targets, hand-eye, time: their callers fill them). Compliance and gear act
-    through the joint angle (their columns are the theta column times the torque tau (N, n)
-    or the gear basis (N, n, 4)); backlash shifts the controller angle by -width / 2 times
-    the direction (N, n) each joint last moved."""
-    n = robot.n_joints
-    J = np.zeros(J_chart.shape[:2] + (len(params),))
-    J_ctrl = None
-    for c, p in enumerate(params):
-        if p.group in ("joint", "base", "tool_rot"):
-            J[:, :, c] = J_chart[:, :, p.index]
-        elif p.group == "compliance":
-            J[:, :, c] = J_chart[:, :, 5 * p.index + 3] * (tau[:, p.index, None] if tau is not None else 0.0)
-        elif p.group == "gear":
-            i, term = divmod(p.index, 4)
-            J[:, :, c] = J_chart[:, :, 5 * i + 3] * basis[:, i, term, None]
-        elif p.group == "gear_high":  # basis columns 4..7: orders 3 and 4
-            i, term = divmod(p.index, 4)
-            J[:, :, c] = J_chart[:, :, 5 * i + 3] * basis[:, i, 4 + term, None]
-        elif p.group == "backlash":
-            if J_ctrl is None:
-                J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map  # d (pose) / d controller angle
-            J[:, :, c] = -0.5 * J_ctrl[:, :, p.index] * direction[:, p.index, None]
-    return J
-
-
-def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> ModelState:
-    """The state with a parameter step applied in the chart of predict_and_jacobian."""
-    from robots.kinematics import apply_parameter_update  # noqa: PLC0415
-
-    robot = state.robot
-    n = robot.n_joints
-    chart = np.zeros(5 * n + 12)
-    out = state.copy()
-    station_step = {}
-    for p, d in zip(params, step):
-        if p.group in ("joint", "base", "tool_rot"):
-            chart[p.index] += d
-        elif p.group == "station":
-            st, k = divmod(p.index, 6)
-            station_step.setdefault(st, np.zeros(6))[k] += d
-        elif p.group == "target":
-            k, axis = divmod(p.index, 3)
-            out.offsets[k, axis] += d
-        elif p.group == "compliance":
-            out.terms.compliance[p.index] += d
-        elif p.group == "backlash":
-            out.terms.backlash[p.index] += d
-        elif p.group == "gear":
-            out.terms.gear.flat[p.index] += d
-        elif p.group == "gear_high":
-            out.terms.gear_high.flat[p.index] += d
-        elif p.group == "thermal":
-            out.terms.cte += d
-        else:
-            raise ValueError(f"apply_step: parameter {p.name} of group '{p.group}' is not one of the model's "
-                             f"({', '.join(MODEL_GROUPS + ('target',))})")
-    if np.any(chart):
-        robot = apply_parameter_update(robot, chart)
-    out.robot = _with_tool(robot, out.offsets[0])
-    for st, d in station_step.items():
-        T = out.stations[st]
-        Rd = rotvec_to_matrix(d[3:])
-        out.stations[st] = np.block([[Rd @ T[:3, :3], (Rd @ T[:3, 3] + d[:3])[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
-    return out
-
-
-def initial_state(robot: Robot, data: Measurements) -> ModelState:
-    """The starting model: the description's geometry and terms, targets at their known or nominal offsets."""
-    terms = error_terms_of(robot)
-    offsets = np.array([terms.targets.get(name, robot.tool[:3, 3]) for name in data.target_names],
-                       dtype=float).reshape(-1, 3)
-    return ModelState(_with_tool(robot, offsets[0]), offsets,
-                      ErrorTerms(terms.compliance, terms.gear, backlash=terms.backlash, gear_high=terms.gear_high,
-                                 cte=terms.cte, reference_c=terms.reference_c), tuple(data.target_names))
-
-
-# --------------------------------------------------------------------------- initialisation and checks
-
-
-def initial_frames(state: ModelState, data: Measurements, sigma: np.ndarray | None = None,
-                   fit_base: bool = True, fit_targets: bool = True, iterations: int = 30) -> ModelState:
-    """Closed-form base frame (weighted Kabsch) alternated with linear target offsets.
-
-    measured p = R_base (R_flange,i o_k + t_flange,i) + t_base, flange poses in the robot's
-    base frame from the model's kinematics (with its error terms).
-    """
-    robot = state.robot
-    w = np.ones(len(data)) if sigma is None else 1.0 / sigma ** 2
-    tau = _torques(state, data.q, bool(np.any(state.terms.compliance)))
-    q_eff, _ = state.effective_angles(data, tau)
-    F = link_frames(dataclasses.replace(robot, base=np.eye(4)), q_eff)[:, -1]  # flange in the base frame
-    Rf, tf = F[:, :3, :3], F[:, :3, 3]
-    S = data.n_stations
-    # station k's robot base: the given one where known (state.stations), else fitted
-    bases = np.empty((S, 4, 4))
-    for st in range(S):
-        known = state.stations[st] if state.stations is not None and st < len(state.stations) else np.eye(4)
-        bases[st] = known @ robot.base
-    offsets = state.offsets.copy()
-    present = [st for st in range(S) if np.any(data.station == st)]
-    for _ in range(iterations):
-        previous = (bases.copy(), offsets.copy())
-        if fit_base:
-            x = np.einsum("nij,nj->ni", Rf, offsets[data.target]) + tf
-            for st in present:
-                rows = data.station == st
-                bases[st], _ = fit_rigid_transform(x[rows], data.p[rows], w[rows])
-        if fit_targets:
-            Rb, tb = bases[data.station, :3, :3], bases[data.station, :3, 3]
-            for k in range(len(data.target_names)):
-                rows = data.target == k
-                if not np.any(rows):
-                    continue
-                A = Rb[rows] @ Rf[rows]  # (m, 3, 3)
-                b = data.p[rows] - tb[rows] - np.einsum("nij,nj->ni", Rb[rows], tf[rows])
-                sw = np.sqrt(w[rows])[:, None]
-                offsets[k] = np.linalg.lstsq((A * sw[:, :, None]).reshape(-1, 3), (b * sw).reshape(-1), rcond=None)[0]
-        if not (fit_base and fit_targets):
-            break
-        change = np.abs(bases[:, :3, 3] - previous[0][:, :3, 3]).max() + np.abs(offsets - previous[1]).max()
-        if change < 1e-10:
-            break
-    out = state.copy()
-    tool = robot.tool.copy()
-    if fit_targets and uses_orientation(data):  # the tool frame's rotation: chordal mean of R_flange^T R_measured
-        M = np.einsum("nji,njk->ik", bases[data.station, :3, :3] @ Rf, data.orientation)
-        U, _, Vt = np.linalg.svd(M)
-        tool[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    out.robot = _with_tool(dataclasses.replace(robot, base=bases[0], tool=tool), offsets[0])
-    out.offsets = offsets
-    if S > 1:
-        out.stations = np.stack([bases[st] @ np.linalg.inv(bases[0]) for st in range(S)])
-    return out
 
 
 def validate_measurements(robot: Robot, data: Measurements) -> list[str]:
@@ -958,25 +440,24 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
             H = As.T @ As + np.diag(Ds / cn ** 2)
             g = As.T @ b - Ds * deviation / cn
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
-            accepted = False
-            for _ in range(12):
+
+            def solve_damped(lam):  # Marquardt: the damping scales with the diagonal
                 try:
-                    step_s = scipy.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g, assume_a="pos")
+                    return scipy.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g, assume_a="pos")
                 except (np.linalg.LinAlgError, scipy.linalg.LinAlgError, ValueError):
-                    lam = max(lam * 10, 1e-6)
-                    continue
+                    return None
+
+            def try_step(step_s):
                 trial = apply_step(state, params, step_s / cn)
                 e_trial = pose_rows(trial, data, params, tau, jacobian=False)[0]
                 dev_trial = deviation + step_s / cn
                 cost_trial = float(np.sum(w * np.sum(whiten(e_trial) ** 2, axis=1))) + float(np.sum(Ds * dev_trial ** 2))
-                if cost_trial <= cost * (1 + 1e-12):
-                    accepted = True
-                    break
-                lam = max(lam * 10, 1e-6)
-            if not accepted:
+                return trial, cost_trial, e_trial, dev_trial
+
+            step_s, accepted, lam = damped_step(solve_damped, try_step, cost, lam, tries=12, raise_floor=1e-6)
+            if step_s is None:
                 break
-            state, deviation = trial, dev_trial
-            lam = max(lam / 10, 1e-9)
+            state, cost_trial, e_trial, deviation = accepted
             converged = np.max(np.abs(step_s)) < 1e-4 or \
                 (not robust_on and cost - cost_trial < tolerance * cost) or \
                 (robust_on and abs(previous_cost - cost_trial) < 1e-6 * cost_trial)
@@ -1233,27 +714,6 @@ def _pose_summary(data: Measurements) -> str:
     return "joint ranges covered: " + ", ".join(f"q{i + 1} {s:.0f} deg" for i, s in enumerate(span))
 
 
-def spatial_blocks(robot: Robot, q: np.ndarray, k: int, seed: int = 0) -> np.ndarray:
-    """(N,) block of each row: k regions of the joint space (k-means, seeded), each joint's angle
-    weighted by how far it moves the tool (the RMS norm of its position Jacobian column over the
-    rows), so a block is a region of the workspace that a fit without it must extrapolate into."""
-    from scipy.cluster.vq import kmeans2  # noqa: PLC0415
-    from robots.kinematics import geometric_jacobian  # noqa: PLC0415
-    J = geometric_jacobian(robot, q)[:, :3]
-    lever = np.sqrt(np.mean(np.sum(J ** 2, axis=1), axis=0))  # m per rad, per joint
-    x = (q - q.mean(axis=0)) * lever
-    best = None
-    for attempt in range(4):
-        _, label = kmeans2(x, k, seed=seed + attempt, minit="++")
-        sizes = np.bincount(label, minlength=k)
-        if sizes.min() > 0 and (best is None or sizes.min() > np.bincount(best, minlength=k).min()):
-            best = label
-    if best is None:  # degenerate data: fall back to blocks along the principal direction
-        u = np.linalg.svd(x - x.mean(axis=0), full_matrices=False)[2][0]
-        best = np.minimum((np.argsort(np.argsort(x @ u)) * k) // len(x), k - 1)
-    return best
-
-
 # a fold's fit starts at the all-rows optimum and stops once a step gains less than this fraction of the cost:
 # its held-out errors then differ from the converged ones by a few parts per million
 FOLD_TOLERANCE = 1e-6
@@ -1270,12 +730,9 @@ class _CrossValidator:
                  reject: np.ndarray, frames: tuple[str, ...]):
         self.data, self.sigma, self.options, self.reject = data, sigma, options, reject
         ids = data.pose_ids()
-        unique, first = np.unique(ids, return_index=True)
-        rng = np.random.default_rng(options.seed)
-        fold_of_pose = np.empty(unique.size, dtype=int)
-        fold_of_pose[rng.permutation(unique.size)] = np.arange(unique.size) % options.folds
+        first = np.unique(ids, return_index=True)[1]
         block_of_pose = spatial_blocks(start.robot, data.q[first], options.folds, options.seed)
-        self.splits = {"random": fold_of_pose[ids]}
+        self.splits = {"random": group_folds(ids, options.folds, options.seed)}
         if options.blocked_folds:
             self.splits["blocked"] = block_of_pose[ids]
         self.starts = {}
@@ -1349,21 +806,6 @@ def prior_for(params: list[Param], strength: float | None, priors: ParameterPrio
     if strength is None:
         return None
     return np.array([strength * priors.of_kind(p.kind) if p.group in PRIOR_GROUPS else np.inf for p in params])
-
-
-def significantly_better(errors_a: np.ndarray, errors_b: np.ndarray) -> bool:
-    """Whether held-out errors a (per row, m) are lower than b, paired by row, by more than one standard
-    error of the mean difference of their squares."""
-    d = errors_b ** 2 - errors_a ** 2
-    d = d[np.isfinite(d)]
-    if d.size < 2:
-        return bool(np.mean(d) > 0) if d.size else False
-    return bool(np.mean(d) > np.std(d, ddof=1) / np.sqrt(d.size))
-
-
-def heldout_score(held: dict, reject: np.ndarray) -> float:
-    """The selection criterion: the mean over the kinds of folds of the held-out RMS (m)."""
-    return float(np.mean([np.sqrt(np.mean(v[~reject] ** 2)) for v in held.values()]))
 
 
 def _zero_layers(state: ModelState, layers):
@@ -1683,41 +1125,21 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
             held_kinds[combo] = {kind: v[~reject] for kind, v in helds.items()}
             return layer_rows[combo]["score_mm"]
 
-        # backward elimination: drop the layer whose removal lowers the held-out error most, until none does;
-        # the extensions (EXTENSION_LAYERS: higher gear harmonics, thermal growth) are judged first, each on top
-        # of everything else, and once they have shown their worth the other layers are judged as before
-        current = full
-        evaluate(current)
-        settled: set[str] = set()
-        while current:
-            pending = [x for x in current if x in EXTENSION_LAYERS and x not in settled]
-            trials = {}
-            for layer in pending or current:
-                smaller = tuple(x for x in current if x != layer)
-                if refusal(smaller) is None:
-                    trials[layer] = evaluate(smaller)
-            if not trials:
-                if pending:
-                    settled.update(pending)
-                    continue
-                break
-            layer, value = min(trials.items(), key=lambda kv: kv[1])
-            smaller = tuple(x for x in current if x != layer)
+        def keeps(current, smaller, extensions):
             # keep the layer only if it lowers the held-out error by more than one standard error of the
             # paired difference (the one-standard-error rule): a layer that helps by noise is left out; an
             # extension must do so on each kind of fold on its own (random and blocked: the pooled rows hold
             # every row twice, which makes the pooled standard error too small)
-            if pending:
-                better = all(significantly_better(held_kinds[current][k], held_kinds[smaller][k])
-                             for k in held_kinds[current])
-            else:
-                better = significantly_better(held_rows[current], held_rows[smaller])
-            if not better:
-                current = smaller
-            elif pending:
-                settled.update(pending)  # even the least useful extension pays its way: keep them all
-            else:
-                break
+            if extensions:
+                return all(significantly_better(held_kinds[current][k], held_kinds[smaller][k])
+                           for k in held_kinds[current])
+            return significantly_better(held_rows[current], held_rows[smaller])
+
+        # backward elimination: drop the layer whose removal lowers the held-out error most, until none does;
+        # the extensions (EXTENSION_LAYERS: higher gear harmonics, thermal growth) are judged first, each on top
+        # of everything else, and once they have shown their worth the other layers are judged as before
+        current = backward_elimination(full, evaluate, keeps, admissible=lambda combo: refusal(combo) is None,
+                                       first=EXTENSION_LAYERS)
         chosen = current
         for baseline in ((), ("geometry",)):  # what the user has today, and plain DH calibration
             if baseline not in layer_rows and (not baseline or "geometry" in requested) and refusal(baseline) is None:

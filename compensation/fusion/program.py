@@ -79,12 +79,14 @@ from robots.transforms import invert_transform, matrix_to_rotvec, parent_frame_c
 from trajectories.stops import find_stops as stops_of_stream
 
 from compensation.vision.corner_noise import static_floor
-from compensation.calibration.identification import (DEG, Measurements, ModelState, Param,
-                                                     analyse_identifiability, apply_step, calibrated_robot,
-                                                     candidate_parameters, error_statistics, initial_state,
-                                                     model_parameter_columns)
-from compensation.calibration.identification import CORE_LAYERS as LAYERS  # the fusion's layers (no extensions)
+from compensation.calibration.identification import analyse_identifiability, calibrated_robot, error_statistics
+from compensation.calibration.model import (DEG, ModelState, Param, apply_step, candidate_parameters, initial_state,
+                                            model_parameter_columns)
+from compensation.calibration.model import CORE_LAYERS as LAYERS  # the fusion's layers (no extensions)
+from compensation.io.measurements import Measurements
+from compensation.estimation.damped import damped_step
 from compensation.estimation.robust import huber_weight, robust_scale
+from compensation.estimation.selection import backward_elimination, group_folds
 
 # physical bounds on the deviations from nominal (bounding-box constraints)
 BOUNDS = {
@@ -589,23 +591,19 @@ def solve_program(problem: FusionProblem, state: FusionState, *, max_iterations:
             Hs = H / np.outer(cn, cn)
             gs = g / cn
             lo, hi = (lo_b - dev) * cn, (hi_b - dev) * cn
-            accepted = False
-            for _ in range(10):
-                xs = step_prog.solve(Hs + lam * np.eye(P), gs, np.minimum(lo, 0.0), np.maximum(hi, 0.0))
-                if xs is None:
-                    lam *= 10
-                    continue
+
+            def try_step(xs):
                 trial = apply_fusion_step(state, params, xs / cn)
                 r_t, _ = problem.evaluate(trial, jacobian=False)
-                cost_t = cost_of(r_t, W, w, problem.prior(trial))
-                if cost_t <= cost * (1 + 1e-12):
-                    accepted = True
-                    break
-                lam *= 10
-            if not accepted:
+                return trial, cost_of(r_t, W, w, problem.prior(trial))
+
+            # the damped step is the bounded QP of _DrakeStep on the scaled system (unit diagonal)
+            xs, accepted, lam = damped_step(
+                lambda lam: step_prog.solve(Hs + lam * np.eye(P), gs, np.minimum(lo, 0.0), np.maximum(hi, 0.0)),
+                try_step, cost, lam, tries=10)
+            if xs is None:
                 break
-            state = trial
-            lam = max(lam / 10, 1e-9)
+            state, cost_t = accepted
             W = problem.information(state)
             r, J = problem.evaluate(state)
             small = np.max(np.abs(xs)) < 1e-6
@@ -896,12 +894,7 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
     chosen, final = requested, full
     stops = np.unique(obs.stop[obs.stop >= 0])
     if options.folds >= 2 and len(requested) > 1 and len(stops) >= 2 * options.folds:
-        rng = np.random.default_rng(options.seed)
-        fold_of = np.empty(len(stops), dtype=int)
-        fold_of[rng.permutation(len(stops))] = np.arange(len(stops)) % options.folds
-        fold = np.full(len(obs), -1)
-        for s, f in zip(stops, fold_of):
-            fold[obs.stop == s] = f
+        fold = group_folds(obs.stop, options.folds, options.seed)  # whole stops; moving frames -1
         cache: dict = {}
 
         # the stops alone (the time offset, which only the moves see, stays at the full solve's value)
@@ -925,18 +918,14 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
             cache[layers] = (error_statistics(err[keep]), len(ps))
             return cache[layers]
 
-        current = requested
-        best = heldout(current)[0]["rms_mm"]
-        while len(current) > 1:
-            trials = {x: heldout(tuple(y for y in current if y != x))[0]["rms_mm"] for x in current if x != "geometry"}
-            if not trials:
-                break
-            x, v = min(trials.items(), key=lambda kv: kv[1])
-            if v <= best:
-                current, best = tuple(y for y in current if y != x), v
-            else:
-                break
-        chosen = current
+        def score(layers):
+            return heldout(layers)[0]["rms_mm"]
+
+        # backward elimination; geometry is always kept, and so is the last layer; a layer stays when
+        # removing it raises the held-out RMS at all
+        chosen = backward_elimination(
+            requested, score, lambda current, smaller, _: score(smaller) > score(current),
+            admissible=lambda layers: len(layers) >= 1 and ("geometry" in layers or "geometry" not in requested))
         for layers, (stats, n_par) in cache.items():
             layer_report.append({"layers": list(layers), "n_parameters": n_par, "heldout_stops": stats,
                                  "kept": layers == chosen})
