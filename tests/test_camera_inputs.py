@@ -266,3 +266,73 @@ def test_joint_eye_in_hand_fit_recovers_a_known_time_offset_and_hand_eye():
     r0 = fit_eye_in_hand(views, img_stamps, track, (640, 480), K, dist, X0, Z0, estimate_time_offset=False,
                          per_view_errors=False)
     assert r0.rms_all_px > 1.5 * r.rms_all_px
+
+
+def test_joint_eye_in_hand_fit_recovers_a_known_rolling_shutter_readout_and_offset():
+    """Synthetic corners of a moving body seen by a rolling shutter: row v of a 480-row image
+    at the body's pose of stamp + 12 ms + (v / 480) 25 ms. The fit with the readout recovers
+    the readout, the offset and X within 3 of their stated sigmas (signs right); without the
+    readout the residual is larger; predict() reproduces the noiseless corners from the pose
+    source alone; select_fit picks the readout on folds."""
+    from compensation.vision.eye_in_hand import fit_eye_in_hand, select_fit
+    from compensation.vision.intrinsics import CalibrationViews
+    from robots.transforms import boxminus, boxplus, invert_transform
+    rng = np.random.default_rng(12)
+    grid = AprilGrid()
+    P = grid.corners_board().reshape(-1, 3)
+    K = np.array([[600.0, 0, 322.0], [0, 605.0, 243.0], [0, 0, 1]])
+    dist = np.array([0.1, -0.2, 0.001, -0.002])
+    X = xyz_rpy_to_transform([0.10, 0.016, -0.086], np.deg2rad([-115.0, 1.0, -89.0]))
+    Z = xyz_rpy_to_transform([1.3, -0.4, 0.03], [0.0, 0.0, 0.0])
+    t_s = np.arange(0, 20.0, 0.01)
+    stamps_body = 1_606_153_863_000_000_000 + np.round(t_s * 1e9).astype(np.int64)
+    cam_world = np.stack([1.6 + 0.3 * np.sin(0.3 * t_s), -0.1 + 0.4 * np.sin(0.2 * t_s + 1),
+                          1.9 + 0.2 * np.cos(0.25 * t_s)], 1)
+    T_body = []
+    for k, c in enumerate(cam_world):
+        look = Z[:3, 3] + [0.3, 0.3, 0.0] - c
+        zc = look / np.linalg.norm(look)
+        xc = np.cross(zc, [0, 0, 1.0]); xc /= np.linalg.norm(xc)
+        R = np.stack([xc, np.cross(zc, xc), zc], 1)
+        wobble = xyz_rpy_to_transform([0, 0, 0], [0.1 * np.sin(t_s[k]), 0, 0.2 * np.cos(0.5 * t_s[k])])
+        T_wc = np.eye(4); T_wc[:3, :3] = R @ wobble[:3, :3]
+        T_wc[:3, 3] = c
+        T_body.append(T_wc @ invert_transform(X))
+    track = PoseTrack(stamps_body, np.stack(T_body))
+    offset, readout = 0.012, 0.025
+    img_stamps = stamps_body[100:1900:90] + 3_000_000
+    views, clean = CalibrationViews(), []
+    for s in img_stamps:
+        px = None
+        for _ in range(6):                      # each corner's row sets its time: iterate to the fixed point
+            off = offset + (0.0 if px is None else px[:, 1] / 480.0 * readout)
+            T = invert_transform(track(np.full(len(P), s), off) @ X) @ Z
+            Pc = np.einsum("nij,nj->ni", T[:, :3, :3], P) + T[:, :3, 3]
+            px = cv2.projectPoints(Pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+        clean.append(px)
+        assert views.add(P, px + rng.normal(0, 0.2, px.shape), int(s))
+    top_bottom = np.ptp(np.concatenate(clean)[:, 1])
+    assert top_bottom > 200                          # the grid spans enough rows to tell readout from offset
+    X0 = boxplus(X, np.r_[np.deg2rad([1.0, -1.0, 0.5]), 0.01, -0.01, 0.02])
+    Z0 = boxplus(Z, np.r_[np.deg2rad([0.5, 0.5, -1.0]), -0.02, 0.01, 0.01])
+    K0 = K + [[5, 0, 3], [0, -4, 2], [0, 0, 0]]
+    r = fit_eye_in_hand(views, img_stamps, track, (640, 480), K0, dist * 0.5, X0, Z0, estimate_time_offset=True,
+                        estimate_readout=True, per_view_errors=False)
+    std = dict(zip(r.names, r.std))
+    assert abs(r.readout_s - readout) < 3 * std["readout"] and std["readout"] < 5e-3, (r.readout_s, std["readout"])
+    assert abs(r.time_offset_s - offset) < 3 * std["dt"] and std["dt"] < 3e-3, (r.time_offset_s, std["dt"])
+    err = boxminus(X, r.T_body_cam)
+    sig = np.array([std[f"X_{k}{a}"] for k in "rt" for a in "xyz"])
+    assert np.all(np.abs(err) < 3 * sig), (err, sig)
+    assert r.sigma_px == pytest.approx(0.2, rel=0.15)
+    # from the pose source alone, the fit's corners are the noiseless ones to about the noise's effect
+    pred = r.predict(track, img_stamps, [P] * len(img_stamps))
+    assert float(np.sqrt(np.mean((np.concatenate(pred) - np.concatenate(clean)) ** 2))) < 0.1
+    # the offset alone (no readout) leaves a larger residual
+    r0 = fit_eye_in_hand(views, img_stamps, track, (640, 480), K0, dist * 0.5, X0, Z0, estimate_time_offset=True,
+                         per_view_errors=False)
+    assert r0.rms_all_px > 1.2 * r.rms_all_px, (r0.rms_all_px, r.rms_all_px)
+    best, scores = select_fit(views, img_stamps, track, (640, 480), K0, dist * 0.5, X0, Z0,
+                              [dict(per_view_errors=False, estimate_time_offset=True, estimate_readout=ro)
+                               for ro in (False, True)])
+    assert best["estimate_readout"] and scores[1]["cv_rms_px"] < scores[0]["cv_rms_px"], scores

@@ -70,22 +70,62 @@ class EyeInHandResult:
     estimate_time_offset: bool = True
     weights: list = field(default_factory=list)   # per view, the corners' robust weights
     pose_sigma: tuple | None = None  # estimated per-view pose-source error: (rotation rad, translation m)
+    readout_s: float = 0.0           # rolling shutter: row v is seen at stamp + time_offset_s + (v / height) readout_s
+    estimate_readout: bool = False
+    std_source: str = ""             # where ``std`` comes from (set with the jackknife; see ``std``)
 
     @property
     def std(self) -> np.ndarray:
-        """Per parameter, the larger of the formal and the jackknife standard deviation."""
+        """Per parameter, the larger of the formal and the jackknife standard deviation. Without
+        the random effects the formal one takes every corner as independent (a view's corners
+        share the pose source's error at that instant) and is far too small: the jackknife's
+        is then the std (``uncertainty`` says so; ``compensate handeye`` always runs it then)."""
         if self.jackknife_std is None:
             return self.formal_std
         return np.maximum(self.formal_std, self.jackknife_std)
 
-    def camera_poses(self, body_at: Callable, stamps_ns: np.ndarray) -> np.ndarray:
-        """T_world_cam (V, 4, 4) predicted from the pose source alone at image stamps (ns)."""
-        return body_at(np.asarray(stamps_ns, dtype=np.int64), self.time_offset_s) @ self.T_body_cam
+    @property
+    def uncertainty(self) -> str:
+        """Which estimate ``std`` is, in words."""
+        if self.jackknife_std is None:
+            if self.pose_sigma is None:
+                return ("formal (J^T W J)^-1 scaled by the robust variance, every corner independent: too small, a "
+                        "view's corners share the pose source's error (run the jackknife)")
+            return "formal (J^T W J)^-1 scaled by the robust variance, with the per-image random effects"
+        if self.pose_sigma is None:
+            return ("std = max(formal, jackknife over views): the jackknife (leave one image out); the formal std "
+                    "takes the corners as independent (no random effects) and is far too small")
+        return "std = max(formal (J^T W J)^-1 with the per-image random effects, jackknife over views)"
+
+    def camera_poses(self, body_at: Callable, stamps_ns: np.ndarray, row_frac=0.0) -> np.ndarray:
+        """T_world_cam (V, 4, 4) predicted from the pose source alone at image stamps (ns), at
+        the time of image row ``row_frac`` x height (a scalar or one per stamp) when the fit
+        has a rolling-shutter readout."""
+        st = np.asarray(stamps_ns, dtype=np.int64)
+        if self.readout_s == 0.0:
+            return body_at(st, self.time_offset_s) @ self.T_body_cam
+        off = self.time_offset_s + np.broadcast_to(np.asarray(row_frac, dtype=float), st.shape) * self.readout_s
+        return _corner_poses(body_at, st, off) @ self.T_body_cam
 
     def predict(self, body_at: Callable, stamps_ns: np.ndarray, points: list) -> list[np.ndarray]:
-        """Pixels (n_i, 2) of target points (n_i, 3) in images at stamps_ns, from the pose source alone."""
-        T = invert_transform(self.camera_poses(body_at, stamps_ns)) @ self.T_world_target
-        return [_project(T_i, P, self.K, self.dist) for T_i, P in zip(T, points)]
+        """Pixels (n_i, 2) of target points (n_i, 3) in images at stamps_ns, from the pose source
+        alone. With a rolling-shutter readout each point's row (hence its time) is the fixed
+        point of its own prediction (three rounds from the row at the image's stamp)."""
+        st = np.asarray(stamps_ns, dtype=np.int64)
+        T = invert_transform(self.camera_poses(body_at, st)) @ self.T_world_target
+        out = [_project(T_i, P, self.K, self.dist) for T_i, P in zip(T, points)]
+        if self.readout_s == 0.0 or not len(out):
+            return out
+        Pc = np.concatenate([np.asarray(P, dtype=float).reshape(-1, 3) for P in points])
+        t_c = np.repeat(st, [len(o) for o in out])
+        split = np.cumsum([len(o) for o in out])[:-1]
+        for _ in range(3):
+            v = np.concatenate(out)[:, 1] / float(self.image_size[1])
+            T = invert_transform(self.camera_poses(body_at, t_c, v)) @ self.T_world_target
+            P_cam = np.einsum("nij,nj->ni", T[:, :3, :3], Pc) + T[:, :3, 3]
+            px = cv2.projectPoints(P_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)[0]
+            out = np.split(px.reshape(-1, 2), split)
+        return out
 
     def as_dict(self) -> dict:
         std = dict(zip(self.names, self.std.tolist()))
@@ -106,13 +146,20 @@ class EyeInHandResult:
                 "time_offset_ms": float(self.time_offset_s * 1e3),
                 "time_offset_std_ms": float(std["dt"] * 1e3) if "dt" in std else 0.0,
                 "estimate_time_offset": bool(self.estimate_time_offset),
+                "rolling_shutter_readout_ms": float(self.readout_s * 1e3),
+                "rolling_shutter_readout_std_ms": float(std["readout"] * 1e3) if "readout" in std else 0.0,
+                "estimate_readout": bool(self.estimate_readout),
+                "random_effects": self.pose_sigma is not None,
                 "corner_sigma_px": float(self.sigma_px), "rms_px_inliers": float(self.rms_px),
                 "rms_px_all": float(self.rms_all_px), "n_views": int(self.n_views), "n_points": int(self.n_points),
                 "n_outliers": int(self.n_outliers),
                 "pose_source_sigma": None if self.pose_sigma is None else {
                     "rotation_deg": float(np.rad2deg(self.pose_sigma[0])), "translation_mm": float(self.pose_sigma[1] * 1e3)},
-                "uncertainty": "std = max(formal (J^T W J)^-1 scaled by the robust corner variance, jackknife over "
-                               "views)" if jack is not None else "formal (J^T W J)^-1 scaled by the robust variance",
+                "uncertainty": self.uncertainty,
+                "std_source": ("jackknife (formal corners-independent std far smaller)" if self.pose_sigma is None
+                               else "max(formal with random effects, jackknife)") if jack is not None
+                else ("formal with random effects" if self.pose_sigma is not None
+                      else "formal, corners independent: too small"),
                 "formal_std": formal, "jackknife_std": jack}
 
 
@@ -122,24 +169,45 @@ def _project(T_cam_target: np.ndarray, P: np.ndarray, K: np.ndarray, dist: np.nd
     return px.reshape(-1, 2)
 
 
-def _param_names(n_dist: int, time_offset: bool) -> tuple:
+def _param_names(n_dist: int, time_offset: bool, readout: bool = False) -> tuple:
     pose = lambda p: tuple(f"{p}_r{a}" for a in "xyz") + tuple(f"{p}_t{a}" for a in "xyz")  # noqa: E731
-    return INTRINSIC_NAMES + DIST_NAMES[:n_dist] + pose("X") + pose("Z") + (("dt",) if time_offset else ())
+    return (INTRINSIC_NAMES + DIST_NAMES[:n_dist] + pose("X") + pose("Z") + (("dt",) if time_offset else ())
+            + (("readout",) if readout else ()))
+
+
+def _corner_poses(body_at, stamps_ns, offsets_s) -> np.ndarray:
+    """T_world_body (n, 4, 4) at stamps_ns (n,) + offsets_s (n,): a pose source taking one
+    offset per stamp (``PoseTrack`` does), else one call per distinct offset."""
+    try:
+        return body_at(stamps_ns, offsets_s)
+    except TypeError:
+        return np.concatenate([body_at(stamps_ns[k:k + 1], float(o)) for k, o in enumerate(offsets_s)])
 
 
 class _Problem:
-    """The stacked residual at a parameter vector: intrinsics, dist, xi_X, xi_Z[, dt], then
-    with ``per_view`` one pose error xi_i (6) of the pose source per view (random effects)."""
+    """The stacked residual at a parameter vector: intrinsics, dist, xi_X, xi_Z[, dt][, readout],
+    then with ``per_view`` one pose error xi_i (6) of the pose source per view (random effects).
+    With ``readout`` (a rolling shutter read top row first) a corner at row v of an image of
+    height H is seen at the body's pose of stamp + dt + (v / H) readout."""
 
-    def __init__(self, views: CalibrationViews, stamps_ns, body_at, X0, Z0, n_dist, time_offset, per_view):
+    def __init__(self, views: CalibrationViews, stamps_ns, body_at, X0, Z0, n_dist, time_offset, per_view,
+                 readout=False, height=None):
         self.P = [np.asarray(p, dtype=float) for p in views.object_points]
         self.px = [np.asarray(p, dtype=float) for p in views.image_points]
         self.t = np.asarray(stamps_ns, dtype=np.int64)
         self.body_at, self.X0, self.Z0 = body_at, X0, Z0
-        self.n_dist, self.time_offset, self.per_view = n_dist, time_offset, per_view
-        self.n_global = 4 + n_dist + 12 + (1 if time_offset else 0)
+        self.n_dist, self.time_offset, self.per_view, self.readout = n_dist, time_offset, per_view, readout
+        self.n_global = 4 + n_dist + 12 + (1 if time_offset else 0) + (1 if readout else 0)
         self.n = self.n_global + (6 * len(self.px) if per_view else 0)
         self.split = np.cumsum([len(p) for p in self.px])[:-1]
+        if readout:
+            if not height:
+                raise ValueError("eye-in-hand: a rolling-shutter readout needs the image height")
+            counts = [len(p) for p in self.px]
+            self.view_of = np.repeat(np.arange(len(self.px)), counts)
+            self.t_c = np.repeat(self.t, counts)
+            self.row_frac = np.concatenate(self.px)[:, 1] / float(height)   # the detected corner's row
+            self.P_c = np.concatenate(self.P)
 
     def unpack(self, p):
         K = np.array([[p[0], 0.0, p[2]], [0.0, p[1], p[3]], [0.0, 0.0, 1.0]])
@@ -148,13 +216,22 @@ class _Problem:
         X = boxplus(self.X0, p[o:o + 6])
         Z = boxplus(self.Z0, p[o + 6:o + 12])
         dt = float(p[o + 12]) if self.time_offset else 0.0
-        return K, dist, X, Z, dt
+        ro = float(p[o + 12 + int(self.time_offset)]) if self.readout else 0.0
+        return K, dist, X, Z, dt, ro
 
     def deltas(self, p) -> np.ndarray:
         return p[self.n_global:].reshape(-1, 6) if self.per_view else np.zeros((len(self.px), 6))
 
     def residuals(self, p) -> list[np.ndarray]:
-        K, dist, X, Z, dt = self.unpack(p)
+        K, dist, X, Z, dt, ro = self.unpack(p)
+        if self.readout:   # every corner at its own row's time
+            B = _corner_poses(self.body_at, self.t_c, dt + self.row_frac * ro)
+            if self.per_view:
+                B = boxplus(B, self.deltas(p)[self.view_of])
+            T = invert_transform(B @ X) @ Z
+            Pc = np.einsum("nij,nj->ni", T[:, :3, :3], self.P_c) + T[:, :3, 3]
+            pred = cv2.projectPoints(Pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+            return np.split(np.concatenate(self.px) - pred, self.split)
         B = self.body_at(self.t, dt)
         if self.per_view:
             B = boxplus(B, self.deltas(p))
@@ -172,7 +249,8 @@ class _Problem:
 def fit_eye_in_hand(views: CalibrationViews, stamps_ns: np.ndarray, body_at: Callable, image_size, K0, dist0,
                     X0, Z0, *, lens: str = "radtan4", estimate_time_offset: bool = True, time_offset0_s: float = 0.0,
                     per_view_errors: bool = True, pose_sigma0=(np.deg2rad(0.05), 1e-3), loss: str = "cauchy",
-                    robust_k: float = ROBUST_K, iterations: int = 8, max_nfev: int = 200) -> EyeInHandResult:
+                    robust_k: float = ROBUST_K, iterations: int = 8, max_nfev: int = 200,
+                    estimate_readout: bool = False, readout0_s: float = 0.015) -> EyeInHandResult:
     """The joint least squares over intrinsics, lens, X = T_body_cam, Z = T_world_target and
     the time offset, from a first guess (K0, dist0 of any length, X0, Z0).
 
@@ -186,7 +264,9 @@ def fit_eye_in_hand(views: CalibrationViews, stamps_ns: np.ndarray, body_at: Cal
     corners are taken as independent. loss: a loss of compensation.estimation.robust
     ("cauchy", "huber" or "linear") on each corner's residual norm over the robust corner
     scale, by iteratively re-weighted least squares (``iterations`` rounds, which also
-    re-estimate the corner scale and the pose sigmas)."""
+    re-estimate the corner scale and the pose sigmas). estimate_readout: a rolling shutter,
+    rows read top to bottom in ``readout_s`` (>= 0, started at ``readout0_s``): each corner is
+    seen at the body's pose of stamp + time offset + (v / height) readout_s, v its detected row."""
     if lens not in LENS_MODELS:
         raise ValueError(f"eye-in-hand: unknown lens model '{lens}' (one of {', '.join(LENS_MODELS)})")
     if len(views) < 3:
@@ -194,15 +274,21 @@ def fit_eye_in_hand(views: CalibrationViews, stamps_ns: np.ndarray, body_at: Cal
     n_dist = LENS_MODELS[lens]
     V = len(views)
     prob = _Problem(views, stamps_ns, body_at, np.asarray(X0, float), np.asarray(Z0, float), n_dist,
-                    estimate_time_offset, per_view_errors)
+                    estimate_time_offset, per_view_errors, estimate_readout, int(image_size[1]))
     d0 = np.zeros(n_dist)
     d_in = np.asarray(dist0, dtype=float).ravel()[:n_dist]
     d0[:len(d_in)] = d_in
     K0 = np.asarray(K0, dtype=float)
     p = np.concatenate([[K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2]], d0, np.zeros(12),
-                        [time_offset0_s] if estimate_time_offset else [], np.zeros(6 * V if per_view_errors else 0)])
+                        [time_offset0_s] if estimate_time_offset else [], [readout0_s] if estimate_readout else [],
+                        np.zeros(6 * V if per_view_errors else 0)])
     scale = np.concatenate([[10.0, 10.0, 10.0, 10.0], np.full(n_dist, 0.01), np.full(12, 1e-3),
-                            [1e-3] if estimate_time_offset else [], np.full(6 * V if per_view_errors else 0, 1e-3)])
+                            [1e-3] if estimate_time_offset else [], [1e-3] if estimate_readout else [],
+                            np.full(6 * V if per_view_errors else 0, 1e-3)])
+    lower = np.full(len(p), -np.inf)
+    if estimate_readout:                                    # a readout time is not negative
+        lower[prob.n_global - 1] = 0.0
+    bounds = (lower, np.full(len(p), np.inf))
     groups = _column_groups(prob)
     w = np.ones(sum(len(px) for px in prob.px))
     sigma_px = 1.0
@@ -219,7 +305,7 @@ def fit_eye_in_hand(views: CalibrationViews, stamps_ns: np.ndarray, body_at: Cal
     for it in range(max(1, iterations)):
         sw = np.sqrt(w)
         sol = least_squares(whitened, p, jac=_grouped_jacobian(whitened, groups, scale), args=(sw, sigma_px, s_rot, s_tr),
-                            method="trf", x_scale=scale, max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
+                            method="trf", x_scale=scale, bounds=bounds, max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
         p = sol.x
         r = prob.residuals(p)
         norms = np.linalg.norm(np.concatenate(r), axis=1)
@@ -241,9 +327,9 @@ def fit_eye_in_hand(views: CalibrationViews, stamps_ns: np.ndarray, body_at: Cal
             break
     sw = np.sqrt(w)
     sol = least_squares(whitened, p, jac=_grouped_jacobian(whitened, groups, scale), args=(sw, sigma_px, s_rot, s_tr),
-                        method="trf", x_scale=scale, max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
+                        method="trf", x_scale=scale, bounds=bounds, max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
     p = sol.x
-    K, dist, X, Z, dt = prob.unpack(p)
+    K, dist, X, Z, dt, ro = prob.unpack(p)
     J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
     cov = np.linalg.pinv(J.T @ J)
     rr = sol.fun
@@ -252,12 +338,14 @@ def fit_eye_in_hand(views: CalibrationViews, stamps_ns: np.ndarray, body_at: Cal
     formal = np.sqrt(np.clip(np.diag(cov)[:prob.n_global] * max(red, 1.0), 0.0, None))
     allr = np.concatenate(prob.residuals(p))
     inl = w > 0.5
-    return EyeInHandResult(lens=lens, K=K, dist=dist, T_body_cam=X, T_world_target=Z, time_offset_s=dt,
+    return EyeInHandResult(lens=lens, K=K, dist=dist, T_body_cam=X, T_world_target=Z, time_offset_s=dt, readout_s=ro,
+                           estimate_readout=estimate_readout,
                            image_size=(int(image_size[0]), int(image_size[1])), sigma_px=float(sigma_px),
                            rms_px=float(np.sqrt(np.mean(np.sum(allr[inl] ** 2, axis=1)))),
                            rms_all_px=float(np.sqrt(np.mean(np.sum(allr ** 2, axis=1)))),
                            n_views=V, n_points=len(allr), n_outliers=int((~inl).sum()), formal_std=formal,
-                           names=_param_names(n_dist, estimate_time_offset), estimate_time_offset=estimate_time_offset,
+                           names=_param_names(n_dist, estimate_time_offset, estimate_readout),
+                           estimate_time_offset=estimate_time_offset,
                            weights=np.split(w, prob.split), pose_sigma=(s_rot, s_tr) if per_view_errors else None)
 
 
@@ -298,6 +386,8 @@ def parameter_vector(res: EyeInHandResult, X_ref: np.ndarray, Z_ref: np.ndarray)
          *boxminus(res.T_world_target, Z_ref)]
     if res.estimate_time_offset:
         v.append(res.time_offset_s)
+    if res.estimate_readout:
+        v.append(res.readout_s)
     return np.asarray(v, dtype=float)
 
 
@@ -326,7 +416,7 @@ def jackknife(views: CalibrationViews, stamps_ns, body_at, res: EyeInHandResult,
         r = fit_eye_in_hand(subset_views(views, keep), np.asarray(stamps_ns)[keep], body_at, res.image_size, res.K,
                             res.dist, res.T_body_cam, res.T_world_target, lens=res.lens,
                             estimate_time_offset=res.estimate_time_offset, time_offset0_s=res.time_offset_s,
-                            **options)
+                            estimate_readout=res.estimate_readout, readout0_s=res.readout_s, **options)
         thetas.append(parameter_vector(r, res.T_body_cam, res.T_world_target))
     th = np.asarray(thetas)
     return np.sqrt((V - 1) / V * np.sum((th - th.mean(axis=0)) ** 2, axis=0))
@@ -357,32 +447,52 @@ def initial_guess(views: CalibrationViews, stamps_ns, body_at, image_size, time_
 
 class PoseTrack:
     """A sampled pose source (a tracked body, flange poses at the encoders' stamps) as the
-    ``body_at(stamps_ns, offset_s)`` of ``fit_eye_in_hand``: positions linearly, rotations by
-    SLERP (scipy), in float seconds from the first sample (ns stamps as float64 would lose
-    256 ns). A time outside the samples is an error naming it."""
+    ``body_at(stamps_ns, offset_s)`` of ``fit_eye_in_hand`` (offset_s a scalar or one per
+    stamp), in float seconds from the first sample (ns stamps as float64 would lose 256 ns).
+    interpolation "linear": positions linearly, rotations by SLERP (scipy); "cubic": a cubic
+    spline of the positions and scipy's RotationSpline (continuous angular velocity). A time
+    outside the samples is an error naming it."""
 
-    def __init__(self, stamps_ns: np.ndarray, T: np.ndarray, what: str = "pose source"):
-        from scipy.spatial.transform import Rotation, Slerp  # noqa: PLC0415
+    def __init__(self, stamps_ns: np.ndarray, T: np.ndarray, what: str = "pose source",
+                 interpolation: str = "linear"):
+        from scipy.interpolate import CubicSpline  # noqa: PLC0415
+        from scipy.spatial.transform import Rotation, RotationSpline, Slerp  # noqa: PLC0415
+        if interpolation not in ("linear", "cubic"):
+            raise ValueError(f"{what}: unknown interpolation '{interpolation}' (linear or cubic)")
         self.t0 = int(np.asarray(stamps_ns)[0])
-        self.t = (np.asarray(stamps_ns, dtype=np.int64) - self.t0) * 1e-9
+        self.stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
+        self.t = (self.stamps_ns - self.t0) * 1e-9
         if len(self.t) < 2 or np.any(np.diff(self.t) <= 0):
             raise ValueError(f"{what}: needs at least 2 poses with increasing stamps")
         self.T = np.asarray(T, dtype=float)
-        self.what = what
-        self._slerp = Slerp(self.t, Rotation.from_matrix(self.T[:, :3, :3]))
+        self.what, self.interpolation = what, interpolation
+        R = Rotation.from_matrix(self.T[:, :3, :3])
+        if interpolation == "cubic" and len(self.t) >= 3:
+            self._rot, self._pos = RotationSpline(self.t, R), CubicSpline(self.t, self.T[:, :3, 3], axis=0)
+        else:
+            self._rot, self._pos = Slerp(self.t, R), None
+
+    def with_interpolation(self, interpolation: str) -> "PoseTrack":
+        """The same samples interpolated another way."""
+        return PoseTrack(self.stamps_ns, self.T, self.what, interpolation)
 
     def covers(self, stamps_ns: np.ndarray, margin_s: float = 0.0) -> np.ndarray:
         q = (np.asarray(stamps_ns, dtype=np.int64) - self.t0) * 1e-9
         return (q >= self.t[0] + margin_s) & (q <= self.t[-1] - margin_s)
 
     def __call__(self, stamps_ns: np.ndarray, offset_s: float = 0.0) -> np.ndarray:
-        q = (np.asarray(stamps_ns, dtype=np.int64) - self.t0) * 1e-9 + float(offset_s)
+        off = np.asarray(offset_s, dtype=float)
+        q = (np.asarray(stamps_ns, dtype=np.int64) - self.t0) * 1e-9 + off
         out = (q < self.t[0]) | (q > self.t[-1])
         if out.any():
-            raise ValueError(f"{self.what}: no pose at {int(np.asarray(stamps_ns)[np.argmax(out)])} ns "
-                             f"(+ {offset_s * 1e3:.1f} ms): outside its samples")
-        p = np.stack([np.interp(q, self.t, self.T[:, k, 3]) for k in range(3)], axis=1)
-        return make_transform(self._slerp(q).as_matrix(), p)
+            k = int(np.argmax(out))
+            raise ValueError(f"{self.what}: no pose at {int(np.asarray(stamps_ns)[k])} ns "
+                             f"(+ {float(np.broadcast_to(off, q.shape)[k]) * 1e3:.1f} ms): outside its samples")
+        if self._pos is None:
+            p = np.stack([np.interp(q, self.t, self.T[:, k, 3]) for k in range(3)], axis=1)
+        else:
+            p = self._pos(q)
+        return make_transform(self._rot(q).as_matrix(), p)
 
 
 # ------------------------------------------------------------------------------------
@@ -427,26 +537,86 @@ def detect_images(images, target, camera=None, refine: str = "cornersubpix", thr
     return out
 
 
-def select_lens_model(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist0, X0, Z0,
-                      lenses=tuple(LENS_MODELS), folds: int = 4, progress=None, **options) -> tuple[str, dict]:
-    """The lens model of LENS_MODELS with the least error on views held out of the fit:
-    ``folds`` interleaved folds of the views (view k in fold k % folds), each predicted from
-    the pose source alone by a fit on the others. Returns (best, {lens: held-out RMS px})."""
+AUTO = "auto"
+
+
+def fit_choices(lens: str = AUTO, random_effects=AUTO, time_offset=AUTO, readout=AUTO,
+                interpolation: str = "linear") -> list[dict]:
+    """The candidate settings of ``fit_eye_in_hand`` for ``select_fit``: every combination of
+    the given values, each "auto" standing for all of its values (lens: LENS_MODELS;
+    random_effects, time_offset, readout: off and on; interpolation "auto": linear and cubic)."""
+    import itertools  # noqa: PLC0415
+
+    def values(v, all_values):
+        return list(all_values) if v == AUTO else [v]
+    out = []
+    for ln, re, to, ro, ip in itertools.product(values(lens, LENS_MODELS), values(random_effects, (False, True)),
+                                                values(time_offset, (False, True)), values(readout, (False, True)),
+                                                values(interpolation, ("linear", "cubic"))):
+        c = dict(lens=ln, per_view_errors=bool(re), estimate_time_offset=bool(to), estimate_readout=bool(ro))
+        if ip != "linear":
+            c["interpolation"] = ip
+        out.append(c)
+    return out
+
+
+def choice_name(c: dict) -> str:
+    """A candidate of ``fit_choices`` in words: 'radtan4, random effects, time offset, readout'."""
+    parts = [c.get("lens", "radtan4"), "random effects" if c.get("per_view_errors", True) else "corners independent"]
+    parts += ["time offset"] if c.get("estimate_time_offset", True) else []
+    parts += ["rolling-shutter readout"] if c.get("estimate_readout", False) else []
+    parts += [f"{c['interpolation']} track"] if c.get("interpolation", "linear") != "linear" else []
+    return ", ".join(parts)
+
+
+def track_for(body_at, choice: dict):
+    """The pose source a candidate asks for (``interpolation`` of a ``PoseTrack``)."""
+    ip = choice.get("interpolation", "linear")
+    if ip == "linear" or getattr(body_at, "interpolation", "linear") == ip:
+        return body_at
+    if not hasattr(body_at, "with_interpolation"):
+        raise ValueError(f"eye-in-hand: interpolation '{ip}' needs a PoseTrack pose source")
+    return body_at.with_interpolation(ip)
+
+
+def select_fit(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist0, X0, Z0, candidates=None,
+               folds: int = 4, progress=None, **options) -> tuple[dict, list[dict]]:
+    """Of the candidate settings of ``fit_eye_in_hand`` (dicts of its keywords, plus
+    ``interpolation`` of the pose source; default ``fit_choices()``: every lens, random effects
+    off / on, time offset off / on, rolling-shutter readout off / on), the one with the least
+    error on views held out of the fit: ``folds`` interleaved folds of the views (view k in
+    fold k % folds), each predicted from the pose source alone by a fit on the others. Ties
+    within 1e-9 px go to the earlier (simpler) candidate. Returns (best, [{"choice", "name",
+    "cv_rms_px"} per candidate])."""
     V = len(views)
     if V < 2 * folds:
-        raise ValueError(f"eye-in-hand: {V} views are too few for {folds} folds of lens selection")
+        raise ValueError(f"eye-in-hand: {V} views are too few for {folds} folds of model selection")
+    candidates = fit_choices() if candidates is None else list(candidates)
     stamps_ns = np.asarray(stamps_ns)
-    scores = {}
-    for lens in lenses:
+    scores = []
+    for c in candidates:
+        track = track_for(body_at, c)
+        kw = {**options, **{k: v for k, v in c.items() if k != "interpolation"}}
         err = []
         for f in range(folds):
             fit_idx = [k for k in range(V) if k % folds != f]
             test_idx = [k for k in range(V) if k % folds == f]
-            r = fit_eye_in_hand(subset_views(views, fit_idx), stamps_ns[fit_idx], body_at, image_size, K0, dist0,
-                                X0, Z0, lens=lens, **options)
-            pred = r.predict(body_at, stamps_ns[test_idx], [views.object_points[k] for k in test_idx])
+            r = fit_eye_in_hand(subset_views(views, fit_idx), stamps_ns[fit_idx], track, image_size, K0, dist0,
+                                X0, Z0, **kw)
+            pred = r.predict(track, stamps_ns[test_idx], [views.object_points[k] for k in test_idx])
             err += [np.sum((views.image_points[k] - p) ** 2, axis=1) for k, p in zip(test_idx, pred)]
-        scores[lens] = float(np.sqrt(np.mean(np.concatenate(err))))
+        rms = float(np.sqrt(np.mean(np.concatenate(err))))
+        scores.append({"choice": dict(c), "name": choice_name(c), "cv_rms_px": rms})
         if progress:
-            progress(f"  lens {lens}: {scores[lens]:.3f} px RMS on held-out folds")
-    return min(scores, key=scores.get), scores
+            progress(f"  {choice_name(c)}: {rms:.3f} px RMS on held-out folds")
+    best = min(range(len(scores)), key=lambda k: (round(scores[k]["cv_rms_px"], 9), k))
+    return dict(candidates[best]), scores
+
+
+def select_lens_model(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist0, X0, Z0,
+                      lenses=tuple(LENS_MODELS), folds: int = 4, progress=None, **options) -> tuple[str, dict]:
+    """``select_fit`` over the lens alone (the other settings from ``options``): (best lens,
+    {lens: held-out RMS px})."""
+    best, scores = select_fit(views, stamps_ns, body_at, image_size, K0, dist0, X0, Z0,
+                              [{"lens": ln} for ln in lenses], folds, progress, **options)
+    return best["lens"], {s["choice"]["lens"]: s["cv_rms_px"] for s in scores}
