@@ -53,6 +53,9 @@ def test_kalibr_corner_order_is_the_one_a_homography_confirms(data):
 
 
 def test_held_out_reprojection_beats_the_plain_opencv_pipeline(data):
+    """The product with the settings it chooses itself on 4 folds of the 20 training images
+    (lens, random effects, time offset, rolling-shutter readout, track interpolation) against
+    the plain OpenCV pipeline, both computed here, on the 9 held-out images that show tags."""
     folder, grid, body, images = data
     size = (640, 480)
     train, test = split(len(images))
@@ -61,8 +64,12 @@ def test_held_out_reprojection_beats_the_plain_opencv_pipeline(data):
     K, dist, X, Z = run_baseline(bv, bst, body, size)
     base = held_out(K, dist, X, Z, 0.0, bvt, bstt, body)
     out, (_, _, vt, _), _ = run_product(images, folder, grid, body, train, test, size, progress=lambda _m: None)
-    ours = out["product"]
+    ours, sel = out["product"], out["selection"]
     assert len(vt) == len(bvt) == 9            # of the 10 held-out images one shows no tag
+    # the choice is the fold scores' least (48 settings), and is what the product row ran
+    scores = {sc["name"]: sc["cv_rms_px"] for sc in sel["cv_rms_px"]}
+    assert len(scores) == 48 and sel["chosen_name"] == ours["choice_name"]
+    assert scores[sel["chosen_name"]] == pytest.approx(min(scores.values()), abs=1e-4)
     assert ours["held_out"]["rms_px"] < base["rms_px"], (ours["held_out"]["rms_px"], base["rms_px"])
     assert ours["held_out"]["camera_position_mm"]["mean"] < 10.0
     fit = ours["fit"]
@@ -70,13 +77,22 @@ def test_held_out_reprojection_beats_the_plain_opencv_pipeline(data):
     t_ours = np.asarray(fit["T_body_cam"]["matrix"])[:3, 3]
     std = np.asarray(fit["T_body_cam"]["std_translation_mm"]) * 1e-3
     assert np.all(np.abs(t_ours - X[:3, 3]) < 3.0 * std + 1e-3), (t_ours, X[:3, 3], std)
-    # the std along the optical axis is not the README's too-small formal 0.3-1.6 mm
+    # the std along the optical axis is not the README's too-small formal 0.3-1.6 mm: without random
+    # effects it is the jackknife's
     R = np.asarray(fit["T_body_cam"]["matrix"])[:3, :3]
     axis = np.abs(R[:, 2])                  # the optical axis in the body frame
     assert float(std @ axis) > 2e-3
-    # the robust loss down-weights some corners, and the random effects size the body's error
+    if not fit["random_effects"]:
+        assert fit["jackknife_std"] is not None and fit["std_source"].startswith("jackknife")
+        jack_t = np.array([fit["jackknife_std"][f"X_t{a}"] for a in "xyz"])
+        np.testing.assert_allclose(std, jack_t, rtol=1e-9)
+        formal_t = np.array([fit["formal_std"][f"X_t{a}"] for a in "xyz"])
+        assert float(formal_t @ axis) < 0.5 * float(jack_t @ axis)     # the formal one would claim far too much
+    else:
+        assert 0.02 < fit["pose_source_sigma"]["rotation_deg"] < 0.5
+        assert 0.3 < fit["pose_source_sigma"]["translation_mm"] < 10
+    # the robust loss down-weights some corners
     assert 0 < fit["n_outliers"] < 0.2 * fit["n_points"]
-    assert 0.02 < fit["pose_source_sigma"]["rotation_deg"] < 0.5 and 0.3 < fit["pose_source_sigma"]["translation_mm"] < 10
 
 
 def _subset(tmp_path: Path, data, idx) -> Path:
@@ -120,10 +136,19 @@ def test_intrinsics_and_handeye_commands_on_real_images(tmp_path, data):
     again = yaml.safe_load((tmp_path / "j.yaml").read_text())
     np.testing.assert_allclose(again["intrinsics"], intr["intrinsics"], atol=0.01)   # corners written to 1e-4 px
     # hand-eye from the tracked body
+    # (the random effects chosen on folds; the full automatic choice of 48 settings is the test above's)
     r3 = _compensate("handeye", "--poses", str(DATA / "body0" / "data.csv"), "--images", str(cam0),
-                     "--target", str(TARGET), "--out", str(tmp_path / "he.yaml"), "--no-jackknife")
+                     "--target", str(TARGET), "--out", str(tmp_path / "he.yaml"), "--no-jackknife", "--lens", "radtan4",
+                     "--random-effects", "auto", "--time-offset", "off", "--rolling-shutter", "off",
+                     "--interpolation", "linear")
     assert r3.returncode == 0, r3.stderr
     he = yaml.safe_load((tmp_path / "he.yaml").read_text())
+    assert he["settings"]["how"]["random_effects"] == "4 folds of the images" and he["settings"]["how"]["lens"] == "given"
+    cv = he["settings"]["cv_rms_px"]
+    assert len(cv) == 2 and he["random_effects"] == (cv["radtan4, random effects"] < cv["radtan4, corners independent"])
+    # without random effects the jackknife runs despite --no-jackknife, and is the std
+    assert (he["jackknife_std"] is not None) == (not he["random_effects"])
+    assert he["std_source"].startswith("jackknife" if not he["random_effects"] else "formal with random effects")
     t = np.asarray(he["T_body_cam"]["matrix"])[:3, 3]
     # the camera sits about 100 mm, 16 mm, -86 mm from the body's origin (both pipelines on 20 images, the
     # product on 29): 15 images find it within 3 of their own sigmas (weakest along the optical axis)

@@ -17,28 +17,40 @@ from compensation.commands._parsing import camera_input_options
               help="Output hand-eye YAML.")
 @click.option("--model", "model_arg", default=None, metavar="M",
               help="Robot description (bundled name or YAML) for a joint stream: flange poses by its nominal FK.")
-@click.option("--lens", type=click.Choice(["radtan4", "radtan5", "rational", "auto"]), default="radtan4",
-              show_default=True, help="Lens model of the joint fit; auto: the one with the least error on images held "
-                                      "out of the fit (4 folds; 12 more fits).")
-@click.option("--estimate-time-offset", is_flag=True,
-              help="Estimate the image-to-pose time offset in the fit (on the yac-mocap images it raised the held-out "
-                   "error: off by default).")
+@click.option("--lens", type=click.Choice(["radtan4", "radtan5", "rational", "auto"]), default="auto",
+              show_default=True, help="Lens model of the joint fit; auto: chosen with the other auto settings by the "
+                                      "error on images held out of the fit (4 folds of the images).")
+@click.option("--random-effects", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+              help="The body's own pose error at each image as a random effect (on), or every corner independent "
+                   "(off); auto: by the folds.")
+@click.option("--time-offset", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+              help="Estimate the image-to-pose time offset; auto: by the folds.")
+@click.option("--estimate-time-offset", is_flag=True, hidden=True, help="Old spelling of --time-offset on.")
+@click.option("--rolling-shutter", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+              help="Estimate a rolling-shutter readout time (row v seen at stamp + offset + v / height x readout); "
+                   "auto: by the folds.")
+@click.option("--interpolation", type=click.Choice(["auto", "linear", "cubic"]), default="auto", show_default=True,
+              help="The body's pose between its samples: linear (positions linearly, rotations by SLERP) or cubic "
+                   "(cubic spline, RotationSpline); auto: by the folds.")
 @click.option("--jackknife/--no-jackknife", default=True, show_default=True,
-              help="Leave-one-image-out spread of every parameter (the honest uncertainty; one refit per image).")
-def command(poses_path, images_dir, target_path, out_path, model_arg, corners_path, lens, estimate_time_offset,
-            jackknife, size):
+              help="Leave-one-image-out spread of every parameter (the honest uncertainty; one refit per image). "
+                   "Always run when the chosen fit has no random effects (its formal std is far too small).")
+def command(poses_path, images_dir, target_path, out_path, model_arg, corners_path, lens, random_effects, time_offset,
+            estimate_time_offset, rolling_shutter, interpolation, jackknife, size):
     """Eye-in-hand calibration: the camera's pose on the body (a robot flange or any tracked
-    body), the target's pose in the body's world, the intrinsics and, if asked, the time
-    offset, in one least squares on the corner reprojection. The body's pose is interpolated
-    at each image's stamp (positions linearly, rotations by SLERP): body and camera need not
-    be synchronised. Corners hidden or disturbed (mocap markers) are down-weighted by a
-    robust loss; the body's own error at each image is estimated as a random effect.
+    body), the target's pose in the body's world, the intrinsics and, if chosen, the time
+    offset and a rolling shutter's readout, in one least squares on the corner reprojection.
+    The body's pose is interpolated at each image's (or each corner's row's) time: body and
+    camera need not be synchronised. Corners hidden or disturbed (mocap markers) are
+    down-weighted by a robust loss. The settings left at auto (lens, random effects, time
+    offset, readout, interpolation) are chosen together by the corner error on images held
+    out of the fit (4 interleaved folds of the images).
 
     \b
     Writes F (YAML): T_body_cam and T_world_target (4 x 4, with 1-sigma rotation in deg
-    and translation in mm), intrinsics and distortion with std, the time offset, corner
-    noise, RMS, and the pose source's estimated error. std is the larger of the formal
-    and the jackknife one.
+    and translation in mm), intrinsics and distortion with std, the time offset, readout,
+    corner noise, RMS, the pose source's estimated error (with random effects), the settings
+    and how each was chosen (with the fold scores), and std_source: where the std comes from.
 
     \b
     Example:
@@ -52,8 +64,10 @@ def command(poses_path, images_dir, target_path, out_path, model_arg, corners_pa
     from compensation.cli import UserInputError  # noqa: PLC0415
     from compensation.commands._parsing import camera_detections, image_size  # noqa: PLC0415
     from compensation.io.camera_inputs import read_target  # noqa: PLC0415
-    from compensation.vision.eye_in_hand import (detect_images, fit_eye_in_hand, initial_guess,  # noqa: PLC0415
-                                                 jackknife as jack, select_lens_model, target_views)
+    from compensation.vision.eye_in_hand import (choice_name, detect_images, fit_choices,  # noqa: PLC0415
+                                                 fit_eye_in_hand, fit_settings, initial_guess, select_fit,
+                                                 target_views, track_for)
+    from compensation.vision.eye_in_hand import jackknife as jack  # noqa: PLC0415
     from robots.io import atomic_write_text, check_writable, json_ready  # noqa: PLC0415
 
     check_writable(Path(out_path), command="compensate handeye")
@@ -76,18 +90,33 @@ def command(poses_path, images_dir, target_path, out_path, model_arg, corners_pa
     if source == "images" and hasattr(target, "n_tags"):  # detect again with the first camera model
         dets2 = detect_images([folder.image(int(i)) for i in views.frames], target, intr.camera())
         views, stamps = target_views(dets2, stamps, target, frames=views.frames)
-    if lens == "auto":
-        lens, scores = select_lens_model(views, stamps, track, wh, intr.K, intr.dist, X0, Z0,
-                                         estimate_time_offset=estimate_time_offset, progress=click.echo)
-        click.echo(f"handeye: lens {lens} (held-out folds: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + " px)")
-    res = fit_eye_in_hand(views, stamps, track, wh, intr.K, intr.dist, X0, Z0, lens=lens,
-                          estimate_time_offset=estimate_time_offset)
+    if estimate_time_offset:
+        time_offset = "on"
+    onoff = {"on": True, "off": False, "auto": "auto"}
+    given = dict(lens=lens, random_effects=random_effects, time_offset=time_offset, readout=rolling_shutter,
+                 interpolation=interpolation)
+    candidates = fit_choices(lens, onoff[random_effects], onoff[time_offset], onoff[rolling_shutter], interpolation)
+    scores = []
+    if len(candidates) > 1:
+        click.echo(f"handeye: choosing {', '.join(k for k, v in given.items() if v == 'auto')} on 4 folds of the "
+                   f"images ({len(candidates)} settings, {4 * len(candidates)} fits) ...")
+        choice, scores = select_fit(views, stamps, track, wh, intr.K, intr.dist, X0, Z0, candidates,
+                                    progress=click.echo)
+    else:
+        choice = candidates[0]
+    click.echo(f"handeye: settings: {choice_name(choice)}")
+    fit_track = track_for(track, choice)
+    res = fit_eye_in_hand(views, stamps, fit_track, wh, intr.K, intr.dist, X0, Z0, **fit_settings(choice))
     click.echo(f"handeye: joint fit: {res.rms_px:.3f} px RMS over the inliers ({res.n_outliers} of {res.n_points} "
                f"corners down-weighted), corner sigma {res.sigma_px:.3f} px")
-    if jackknife:
-        click.echo(f"handeye: jackknife over {len(views)} images ...")
-        res.jackknife_std = jack(views, stamps, track, res)
+    if jackknife or res.pose_sigma is None:
+        why = "" if jackknife else " (no random effects: the formal std is far too small)"
+        click.echo(f"handeye: jackknife over {len(views)} images{why} ...")
+        res.jackknife_std = jack(views, stamps, fit_track, res)
     doc = res.as_dict()
+    doc["settings"] = {"chosen": {**choice, "interpolation": choice.get("interpolation", "linear")},
+                       "how": {k: ("4 folds of the images" if v == "auto" else "given") for k, v in given.items()},
+                       "cv_rms_px": {sc["name"]: sc["cv_rms_px"] for sc in scores}}
     doc.update({"body": "the robot flange (nominal FK of the joints)" if kind == "joints" else "the tracked body",
                 "poses": str(poses_path), "target": str(target_path), "source": source,
                 "images_used": [int(folder.stamps_ns[i]) for i in views.frames]})
@@ -95,7 +124,8 @@ def command(poses_path, images_dir, target_path, out_path, model_arg, corners_pa
     d = doc["T_body_cam"]
     click.echo(f"handeye: t_body_cam {np.round(res.T_body_cam[:3, 3] * 1e3, 2).tolist()} mm "
                f"(std {np.round(d['std_translation_mm'], 2).tolist()} mm, rotation std "
-               f"{np.round(d['std_rotation_deg'], 3).tolist()} deg); time offset {res.time_offset_s * 1e3:.2f} ms")
+               f"{np.round(d['std_rotation_deg'], 3).tolist()} deg, {doc['std_source']}); time offset "
+               f"{res.time_offset_s * 1e3:.2f} ms, readout {res.readout_s * 1e3:.2f} ms")
     click.echo(f"wrote {out_path}")
 
 

@@ -136,16 +136,18 @@ def run_baseline(views, stamps, body_at, size):
 # metrics
 
 
-def held_out(K, dist, X, Z, time_offset_s, views, stamps, body_at) -> dict:
-    """Held-out reprojection (every corner, px) and camera pose errors (mm, deg) from the body alone."""
+def held_out(K, dist, X, Z, time_offset_s, views, stamps, body_at, readout_s=0.0, height=480) -> dict:
+    """Held-out reprojection (every corner, px) and camera pose errors (mm, deg) from the body
+    alone (``eye_in_hand.predict_corners``: with a rolling-shutter readout each corner at its
+    own predicted row's time; the camera pose at the mean row of the image's corners)."""
+    from compensation.vision.eye_in_hand import predict_corners  # noqa: PLC0415
     from compensation.vision.pnp import solve_pnp  # noqa: PLC0415
-    from robots.transforms import invert_transform  # noqa: PLC0415
-    B = body_at(stamps, time_offset_s) @ X                                 # predicted T_world_cam
-    T = invert_transform(B) @ Z
+    pred = predict_corners(body_at, stamps, views.object_points, K, dist, X, Z, time_offset_s, readout_s, height)
+    rows = np.array([np.mean(p[:, 1]) / height for p in views.image_points])
+    B = (body_at(stamps, time_offset_s + rows * readout_s) if readout_s else body_at(stamps, time_offset_s)) @ X
     res, pos, rot = [], [], []
-    for T_i, B_i, P, px in zip(T, B, views.object_points, views.image_points):
-        r, t = _rt(T_i)
-        res.append(px - cv2.projectPoints(P.reshape(-1, 1, 3), r, t, K, dist)[0].reshape(-1, 2))
+    for pr, B_i, P, px in zip(pred, B, views.object_points, views.image_points):
+        res.append(px - pr)
         T_grid_cam = solve_pnp(P, px, K, dist)
         C = Z @ T_grid_cam
         pos.append(np.linalg.norm(C[:3, 3] - B_i[:3, 3]))
@@ -158,19 +160,49 @@ def held_out(K, dist, X, Z, time_offset_s, views, stamps, body_at) -> dict:
             "camera_rotation_deg": {"mean": float(np.mean(rot)), "max": float(np.max(rot))}}
 
 
-PRODUCT = dict(lens="radtan4", estimate_time_offset=False, per_view_errors=True)
-VARIANTS = {
-    "time offset estimated": dict(estimate_time_offset=True),
-    "lens radtan5": dict(lens="radtan5"),
-    "lens rational": dict(lens="rational"),
-    "no random effects (corners independent)": dict(per_view_errors=False),
-    "edge-fit corners (camera.refine_corners_edges)": dict(refine="edges"),
-}
+# the product's settings are chosen on 4 folds of the training images (eye_in_hand.select_fit over
+# eye_in_hand.fit_choices()); each variant is the chosen setting with one choice changed, measured on
+# the test split for the record only (its fold score is reported beside it)
+VARIANTS = ("random effects", "time offset", "rolling-shutter readout", "track interpolation", "other lenses",
+            "edge-fit corners (camera.refine_corners_edges)")
+
+
+def _variant_choices(name: str, chosen: dict) -> list[tuple[str, dict]]:
+    from compensation.vision.eye_in_hand import LENS_MODELS  # noqa: PLC0415
+    if name == "random effects":
+        return [("random effects " + ("off" if chosen["per_view_errors"] else "on"),
+                 {**chosen, "per_view_errors": not chosen["per_view_errors"]})]
+    if name == "time offset":
+        return [("time offset " + ("off" if chosen["estimate_time_offset"] else "estimated"),
+                 {**chosen, "estimate_time_offset": not chosen["estimate_time_offset"]})]
+    if name == "rolling-shutter readout":
+        on = chosen["estimate_readout"]
+        out = [("readout " + ("off" if on else "estimated"), {**chosen, "estimate_readout": not on})]
+        if not chosen["estimate_time_offset"]:   # the readout with the offset (the stamp's row is not known)
+            out.append(("readout and time offset estimated", {**chosen, "estimate_readout": True,
+                                                              "estimate_time_offset": True}))
+        return out
+    if name == "track interpolation":
+        cubic = chosen.get("interpolation", "linear") == "cubic"
+        return [(("linear (SLERP)" if cubic else "cubic (RotationSpline)") + " track",
+                 {**{k: v for k, v in chosen.items() if k != "interpolation"}, **({} if cubic else {"interpolation": "cubic"})})]
+    if name == "other lenses":
+        return [(f"lens {ln}", {**chosen, "lens": ln}) for ln in LENS_MODELS if ln != chosen["lens"]]
+    return [(name, {**chosen, "refine": "edges"})]
+
+
+def _same(a: dict, b: dict) -> bool:
+    norm = lambda c: {**c, "interpolation": c.get("interpolation", "linear")}  # noqa: E731
+    return norm(a) == norm(b)
 
 
 def run_product(images, folder, target, body_at, train, test, size, variants=(), jackknife=False, progress=print,
-                select_lens=False):
-    from compensation.vision.eye_in_hand import fit_eye_in_hand, initial_guess  # noqa: PLC0415
+                choice=None):
+    """The product on the split: settings chosen on 4 folds of the training images
+    (``select_fit``; or ``choice`` given), the fit on all 20, the held-out error of it and of
+    each variant. Returns (rows, (views, stamps, test views, test stamps), {name: result})."""
+    from compensation.vision.eye_in_hand import (choice_name, fit_eye_in_hand, fit_settings,  # noqa: PLC0415
+                                                 initial_guess, select_fit, track_for)
     from compensation.vision.eye_in_hand import jackknife as jack  # noqa: PLC0415
     from compensation.vision.intrinsics import detect_grid  # noqa: PLC0415
     first, st0 = _views(images, train, folder.stamps_ns, target,
@@ -180,44 +212,49 @@ def run_product(images, folder, target, body_at, train, test, size, variants=(),
     v, st = _views(images, train, folder.stamps_ns, target, detect)
     vt, stt = _views(images, test, folder.stamps_ns, target, detect)
     out, results = {}, {}
-    if select_lens:   # the choice made on the 20 training images alone (4 interleaved folds)
-        from compensation.vision.eye_in_hand import select_lens_model  # noqa: PLC0415
-        best, scores = select_lens_model(v, st, body_at, size, intr.K, intr.dist, X0, Z0,
-                                         estimate_time_offset=False, progress=progress)
-        out["lens_selection"] = {"chosen": best, "cv_rms_px": scores}
-        progress(f"lens chosen on the training folds: {best}")
-        # the other choices on the same folds (reported, not applied: see the report)
-        cv = {}
-        for name, opts in (("random effects off", dict(per_view_errors=False)),
-                           ("time offset estimated", dict(estimate_time_offset=True))):
-            cv[name] = select_lens_model(v, st, body_at, size, intr.K, intr.dist, X0, Z0, lenses=(best,),
-                                         **{"estimate_time_offset": False, **opts})[1][best]
-            progress(f"  {name}: {cv[name]:.3f} px RMS on the training folds")
-        out["lens_selection"]["cv_rms_px_other_choices"] = cv
-    for name, opts in [("product", {})] + [(k, VARIANTS[k]) for k in variants]:
+    scores = []
+    if choice is None:   # the choice made on the 20 training images alone (4 interleaved folds)
         started = time.perf_counter()
-        opts = dict(opts)
+        choice, scores = select_fit(v, st, body_at, size, intr.K, intr.dist, X0, Z0, progress=progress)
+        out["selection"] = {"chosen": choice, "chosen_name": choice_name(choice), "folds": 4,
+                            "rule": "least RMS over the corners of the held-out folds (view k in fold k % 4)",
+                            "cv_rms_px": scores, "seconds": round(time.perf_counter() - started, 1)}
+        progress(f"chosen on the training folds: {choice_name(choice)} ({out['selection']['seconds']} s)")
+    rows = [("product", dict(choice))]
+    for name in variants:
+        rows += _variant_choices(name, choice)
+    for name, c in rows:
+        started = time.perf_counter()
+        c = dict(c)
         fv, fst, tv, tst = v, st, vt, stt
-        if "refine" in opts:   # the same fit on corners from another refiner
-            refine = opts.pop("refine")
+        if "refine" in c:   # the same fit on corners from another refiner
+            refine = c.pop("refine")
             d = lambda im: detect_grid(im, target, intr.camera(), refine, thresholds="all")  # noqa: E731
             fv, fst = _views(images, train, folder.stamps_ns, target, d)
             tv, tst = _views(images, test, folder.stamps_ns, target, d)
-        r = fit_eye_in_hand(fv, fst, body_at, size, intr.K, intr.dist, X0, Z0, **{**PRODUCT, **opts})
-        row = {"held_out": held_out(r.K, r.dist, r.T_body_cam, r.T_world_target, r.time_offset_s, tv, tst, body_at),
+        track = track_for(body_at, c)
+        r = fit_eye_in_hand(fv, fst, track, size, intr.K, intr.dist, X0, Z0, **fit_settings(c))
+        row = {"choice": c, "choice_name": choice_name(c),
+               "held_out": held_out(r.K, r.dist, r.T_body_cam, r.T_world_target, r.time_offset_s, tv, tst, track,
+                                    r.readout_s, size[1]),
                "fit": r.as_dict(), "seconds": round(time.perf_counter() - started, 1)}
-        if jackknife and name == "product":
-            r.jackknife_std = jack(fv, fst, body_at, r)
+        cv = [sc["cv_rms_px"] for sc in scores if _same(sc["choice"], c)]
+        if cv and name != "edge-fit corners (camera.refine_corners_edges)":
+            row["cv_rms_px"] = cv[0]
+        # the honest std: the jackknife, always when the fit has no random effects (its formal std is far too small)
+        if name == "product" and (jackknife or not c["per_view_errors"]):
+            r.jackknife_std = jack(fv, fst, track, r)
             row["fit"] = r.as_dict()
+            row["seconds"] = round(time.perf_counter() - started, 1)
         out[name], results[name] = row, r
-        progress(f"{name}: held-out {row['held_out']['rms_px']:.3f} px RMS, camera "
+        progress(f"{name} ({choice_name(c)}): held-out {row['held_out']['rms_px']:.3f} px RMS, camera "
                  f"{row['held_out']['camera_position_mm']['mean']:.1f} mm mean; train {r.rms_px:.3f} px (inliers), "
-                 f"{r.n_outliers} corners down-weighted, t_body_cam {np.round(r.T_body_cam[:3, 3] * 1e3, 1).tolist()} mm "
-                 f"({row['seconds']} s)")
+                 f"{r.n_outliers} corners down-weighted, t_body_cam {np.round(r.T_body_cam[:3, 3] * 1e3, 1).tolist()} mm, "
+                 f"dt {r.time_offset_s * 1e3:.1f} ms, readout {r.readout_s * 1e3:.1f} ms ({row['seconds']} s)")
     return out, (v, st, vt, stt), results
 
 
-def run_study(data_dir: Path, variants=tuple(VARIANTS), jackknife=False, progress=print, select_lens=False) -> dict:
+def run_study(data_dir: Path, variants=VARIANTS, jackknife=False, progress=print) -> dict:
     folder, target, body_at, images = load(data_dir)
     size = (images[0].shape[1], images[0].shape[0])
     train, test = split(len(images))
@@ -229,8 +266,7 @@ def run_study(data_dir: Path, variants=tuple(VARIANTS), jackknife=False, progres
     progress(f"baseline: held-out {base['rms_px']:.3f} px RMS, camera {base['camera_position_mm']['mean']:.1f} mm mean "
              f"({base['camera_position_mm']['max']:.1f} max), t_body_cam {np.round(X[:3, 3] * 1e3, 1).tolist()} mm "
              f"({time.perf_counter() - started:.1f} s)")
-    product, _, _ = run_product(images, folder, target, body_at, train, test, size, variants, jackknife, progress,
-                                select_lens)
+    product, _, _ = run_product(images, folder, target, body_at, train, test, size, variants, jackknife, progress)
     return {"data": str(data_dir), "train_images": train, "test_images": test,
             "baseline": {"held_out": base, "t_body_cam_mm": (X[:3, 3] * 1e3).tolist()}, "product": product}
 
@@ -239,17 +275,22 @@ def main(argv=None) -> int:
     from robots.io import atomic_write_text, json_ready  # noqa: PLC0415
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "yac-mocap")
-    parser.add_argument("--jackknife", action="store_true", help="leave-one-view-out std of the product's fit")
+    parser.add_argument("--jackknife", action="store_true",
+                        help="leave-one-view-out std of the product's fit (always run without random effects)")
     parser.add_argument("--no-variants", action="store_true", help="only the baseline and the product")
-    parser.add_argument("--select-lens", action="store_true", help="choose the lens by 4 folds of the training images")
+    parser.add_argument("--select-lens", action="store_true",
+                        help="kept for old command lines: the lens and every other setting are always chosen by 4 "
+                             "folds of the training images")
     parser.add_argument("--out", type=Path, default=RESULTS, help="results JSON")
     args = parser.parse_args(argv)
     if not (args.data / "cam0").exists():
         print(f"real_yac_mocap: no data at {args.data}", file=sys.stderr)
         return 2
     started = time.perf_counter()
-    result = run_study(args.data, () if args.no_variants else tuple(VARIANTS), args.jackknife, select_lens=args.select_lens)
+    result = run_study(args.data, () if args.no_variants else VARIANTS, args.jackknife)
     result["seconds"] = round(time.perf_counter() - started, 1)
+    result["command"] = "python -m compensation.studies.real_yac_mocap " + " ".join(argv if argv is not None
+                                                                                    else sys.argv[1:])
     atomic_write_text(args.out, json.dumps(json_ready(result), indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0

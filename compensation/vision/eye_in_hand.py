@@ -37,7 +37,8 @@ from scipy.optimize import least_squares
 
 from compensation.estimation.robust import robust_scale, robust_weight
 from compensation.vision.intrinsics import CalibrationViews
-from robots.transforms import boxminus, boxplus, invert_transform, make_transform
+from robots.transforms import (boxminus, boxplus, invert_transform, make_transform, matrix_to_rotvec,
+                               rotvec_to_matrix)
 
 # name -> number of distortion coefficients in OpenCV's order (k1, k2, p1, p2[, k3[, k4, k5, k6]])
 LENS_MODELS = {"radtan4": 4, "radtan5": 5, "rational": 8}
@@ -109,23 +110,9 @@ class EyeInHandResult:
 
     def predict(self, body_at: Callable, stamps_ns: np.ndarray, points: list) -> list[np.ndarray]:
         """Pixels (n_i, 2) of target points (n_i, 3) in images at stamps_ns, from the pose source
-        alone. With a rolling-shutter readout each point's row (hence its time) is the fixed
-        point of its own prediction (three rounds from the row at the image's stamp)."""
-        st = np.asarray(stamps_ns, dtype=np.int64)
-        T = invert_transform(self.camera_poses(body_at, st)) @ self.T_world_target
-        out = [_project(T_i, P, self.K, self.dist) for T_i, P in zip(T, points)]
-        if self.readout_s == 0.0 or not len(out):
-            return out
-        Pc = np.concatenate([np.asarray(P, dtype=float).reshape(-1, 3) for P in points])
-        t_c = np.repeat(st, [len(o) for o in out])
-        split = np.cumsum([len(o) for o in out])[:-1]
-        for _ in range(3):
-            v = np.concatenate(out)[:, 1] / float(self.image_size[1])
-            T = invert_transform(self.camera_poses(body_at, t_c, v)) @ self.T_world_target
-            P_cam = np.einsum("nij,nj->ni", T[:, :3, :3], Pc) + T[:, :3, 3]
-            px = cv2.projectPoints(P_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)[0]
-            out = np.split(px.reshape(-1, 2), split)
-        return out
+        alone (``predict_corners``)."""
+        return predict_corners(body_at, stamps_ns, points, self.K, self.dist, self.T_body_cam, self.T_world_target,
+                               self.time_offset_s, self.readout_s, self.image_size[1])
 
     def as_dict(self) -> dict:
         std = dict(zip(self.names, self.std.tolist()))
@@ -161,6 +148,29 @@ class EyeInHandResult:
                 else ("formal with random effects" if self.pose_sigma is not None
                       else "formal, corners independent: too small"),
                 "formal_std": formal, "jackknife_std": jack}
+
+
+def predict_corners(body_at: Callable, stamps_ns, points: list, K, dist, T_body_cam, T_world_target,
+                    time_offset_s: float = 0.0, readout_s: float = 0.0, height: int = 0) -> list[np.ndarray]:
+    """Pixels (n_i, 2) of target points (n_i, 3) in images at stamps_ns from the pose source
+    alone: the body at stamp + time_offset_s, with a rolling-shutter readout at stamp +
+    time_offset_s + (v / height) readout_s, each point's row v the fixed point of its own
+    prediction (three rounds from the row predicted at the image's stamp)."""
+    st = np.asarray(stamps_ns, dtype=np.int64)
+    T = invert_transform(body_at(st, time_offset_s) @ T_body_cam) @ T_world_target
+    out = [_project(T_i, P, K, dist) for T_i, P in zip(T, points)]
+    if readout_s == 0.0 or not len(out):
+        return out
+    Pc = np.concatenate([np.asarray(P, dtype=float).reshape(-1, 3) for P in points])
+    t_c = np.repeat(st, [len(o) for o in out])
+    split = np.cumsum([len(o) for o in out])[:-1]
+    for _ in range(3):
+        v = np.concatenate(out)[:, 1] / float(height)
+        T = invert_transform(_corner_poses(body_at, t_c, time_offset_s + v * readout_s) @ T_body_cam) @ T_world_target
+        P_cam = np.einsum("nij,nj->ni", T[:, :3, :3], Pc) + T[:, :3, 3]
+        px = cv2.projectPoints(P_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)[0]
+        out = np.split(px.reshape(-1, 2), split)
+    return out
 
 
 def _project(T_cam_target: np.ndarray, P: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -224,8 +234,10 @@ class _Problem:
 
     def residuals(self, p) -> list[np.ndarray]:
         K, dist, X, Z, dt, ro = self.unpack(p)
-        if self.readout:   # every corner at its own row's time
-            B = _corner_poses(self.body_at, self.t_c, dt + self.row_frac * ro)
+        if self.readout:   # every corner at its own row's time (the last times' poses kept: most columns keep them)
+            if getattr(self, "_cache", (None,))[0] != (dt, ro):
+                self._cache = ((dt, ro), _corner_poses(self.body_at, self.t_c, dt + self.row_frac * ro))
+            B = self._cache[1]
             if self.per_view:
                 B = boxplus(B, self.deltas(p)[self.view_of])
             T = invert_transform(B @ X) @ Z
@@ -469,8 +481,10 @@ class PoseTrack:
         R = Rotation.from_matrix(self.T[:, :3, :3])
         if interpolation == "cubic" and len(self.t) >= 3:
             self._rot, self._pos = RotationSpline(self.t, R), CubicSpline(self.t, self.T[:, :3, 3], axis=0)
-        else:
+        else:   # SLERP as scipy's Slerp: R_k Exp(a log(R_k^T R_k+1)), vectorised here (scipy's is slow per call)
             self._rot, self._pos = Slerp(self.t, R), None
+            Rm = self.T[:, :3, :3]
+            self._w = matrix_to_rotvec(np.swapaxes(Rm[:-1], 1, 2) @ Rm[1:])
 
     def with_interpolation(self, interpolation: str) -> "PoseTrack":
         """The same samples interpolated another way."""
@@ -488,11 +502,12 @@ class PoseTrack:
             k = int(np.argmax(out))
             raise ValueError(f"{self.what}: no pose at {int(np.asarray(stamps_ns)[k])} ns "
                              f"(+ {float(np.broadcast_to(off, q.shape)[k]) * 1e3:.1f} ms): outside its samples")
-        if self._pos is None:
-            p = np.stack([np.interp(q, self.t, self.T[:, k, 3]) for k in range(3)], axis=1)
-        else:
-            p = self._pos(q)
-        return make_transform(self._rot(q).as_matrix(), p)
+        if self._pos is not None:
+            return make_transform(self._rot(q).as_matrix(), self._pos(q))
+        p = np.stack([np.interp(q, self.t, self.T[:, k, 3]) for k in range(3)], axis=1)
+        k = np.clip(np.searchsorted(self.t, q, side="right") - 1, 0, len(self.t) - 2)
+        a = (q - self.t[k]) / (self.t[k + 1] - self.t[k])
+        return make_transform(self.T[k, :3, :3] @ rotvec_to_matrix(a[..., None] * self._w[k]), p)
 
 
 # ------------------------------------------------------------------------------------
@@ -538,10 +553,11 @@ def detect_images(images, target, camera=None, refine: str = "cornersubpix", thr
 
 
 AUTO = "auto"
+TIE_PX = 1e-4            # fold scores this close are a tie (select_fit takes the simpler candidate)
 
 
 def fit_choices(lens: str = AUTO, random_effects=AUTO, time_offset=AUTO, readout=AUTO,
-                interpolation: str = "linear") -> list[dict]:
+                interpolation: str = AUTO) -> list[dict]:
     """The candidate settings of ``fit_eye_in_hand`` for ``select_fit``: every combination of
     the given values, each "auto" standing for all of its values (lens: LENS_MODELS;
     random_effects, time_offset, readout: off and on; interpolation "auto": linear and cubic)."""
@@ -583,11 +599,13 @@ def select_fit(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist
                folds: int = 4, progress=None, **options) -> tuple[dict, list[dict]]:
     """Of the candidate settings of ``fit_eye_in_hand`` (dicts of its keywords, plus
     ``interpolation`` of the pose source; default ``fit_choices()``: every lens, random effects
-    off / on, time offset off / on, rolling-shutter readout off / on), the one with the least
+    off / on, time offset off / on, rolling-shutter readout off / on, linear / cubic track
+    interpolation), the one with the least
     error on views held out of the fit: ``folds`` interleaved folds of the views (view k in
-    fold k % folds), each predicted from the pose source alone by a fit on the others. Ties
-    within 1e-9 px go to the earlier (simpler) candidate. Returns (best, [{"choice", "name",
-    "cv_rms_px"} per candidate])."""
+    fold k % folds), each predicted from the pose source alone by a fit on the others. Scores
+    within TIE_PX of the least go to the earliest (simplest) of them (a readout that stays at
+    its bound 0 scores as its absence). Returns (best, [{"choice", "name", "cv_rms_px"} per
+    candidate])."""
     V = len(views)
     if V < 2 * folds:
         raise ValueError(f"eye-in-hand: {V} views are too few for {folds} folds of model selection")
@@ -596,7 +614,7 @@ def select_fit(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist
     scores = []
     for c in candidates:
         track = track_for(body_at, c)
-        kw = {**options, **{k: v for k, v in c.items() if k != "interpolation"}}
+        kw = {**options, **fit_settings(c)}
         err = []
         for f in range(folds):
             fit_idx = [k for k in range(V) if k % folds != f]
@@ -609,8 +627,15 @@ def select_fit(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist
         scores.append({"choice": dict(c), "name": choice_name(c), "cv_rms_px": rms})
         if progress:
             progress(f"  {choice_name(c)}: {rms:.3f} px RMS on held-out folds")
-    best = min(range(len(scores)), key=lambda k: (round(scores[k]["cv_rms_px"], 9), k))
+    least = min(sc["cv_rms_px"] for sc in scores)
+    best = min(k for k, sc in enumerate(scores) if sc["cv_rms_px"] <= least + TIE_PX)
     return dict(candidates[best]), scores
+
+
+def fit_settings(choice: dict) -> dict:
+    """A candidate of ``fit_choices`` as keywords of ``fit_eye_in_hand`` (without the track's
+    interpolation: ``track_for`` takes that)."""
+    return {k: v for k, v in choice.items() if k != "interpolation"}
 
 
 def select_lens_model(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist0, X0, Z0,
