@@ -1,6 +1,6 @@
 """Real images: eye-in-hand on a camera carried by a motion-captured body (issue 14, item 3).
 
-    python -m compensation.studies.real_yac_mocap --data ../shared/data/yac-mocap [--jackknife]
+    python -m compensation.studies.real_yac_mocap --data ../shared/data/yac-mocap [--jackknife] [--no-variants]
 
 The data (../shared/data/yac-mocap, README there: 30 images of a Kalibr AprilGrid from an
 Intel D435i on a Vicon-tracked body) goes through the product's readers (image folder,
@@ -17,11 +17,15 @@ with their detections. Two pipelines, in the same process:
 - product: the same detections refined by the product's detector (``cornersubpix``, window
   from the tag's border), the staged first guess of ``eye_in_hand.initial_guess``, then
   ``eye_in_hand.fit_eye_in_hand``: one least squares over intrinsics, hand-eye and grid pose
-  with a Cauchy loss on the corners (the mocap markers' corners fall out by their residual)
-  and the tracked body's error at each image as a random effect whose size is estimated.
+  with a Cauchy loss on the corners (the mocap markers' corners fall out by their residual).
+  Its settings are ``compensate handeye``'s defaults (auto): the lens, the random effects (the
+  tracked body's error at each image), the time offset, the rolling shutter's readout and the
+  track's interpolation, all chosen together by ``eye_in_hand.select_fit`` on 4 interleaved
+  folds of the 20 training images, never on the held-out 10. Without random effects the
+  std is the jackknife's (run then whatever ``--jackknife`` says).
 
-Variants of the product (time offset estimated, other lens models, no random effects) are
-measured on the same split and printed, so that each choice is made by held-out error.
+Variants (the chosen setting with one choice changed) are measured on the same split and
+reported beside their fold scores, for the record: the test split chooses nothing.
 Camera position / rotation error: the camera pose predicted from the body (T_world_body X)
 against the held-out image's own PnP pose (with the pipeline's intrinsics) put in the world
 by the estimated grid pose. Writes benchmarks/results/real_yac_mocap.json.
@@ -178,7 +182,7 @@ def _variant_choices(name: str, chosen: dict) -> list[tuple[str, dict]]:
     if name == "rolling-shutter readout":
         on = chosen["estimate_readout"]
         out = [("readout " + ("off" if on else "estimated"), {**chosen, "estimate_readout": not on})]
-        if not chosen["estimate_time_offset"]:   # the readout with the offset (the stamp's row is not known)
+        if not (chosen["estimate_time_offset"] or on):   # the readout with the offset (the stamp's row is not known)
             out.append(("readout and time offset estimated", {**chosen, "estimate_readout": True,
                                                               "estimate_time_offset": True}))
         return out
