@@ -52,10 +52,12 @@ def test_kalibr_corner_order_is_the_one_a_homography_confirms(data):
         assert rms[best] < 2.0 and sorted(rms.values())[1] > 10.0, rms
 
 
+@pytest.mark.slow
 def test_held_out_reprojection_beats_the_plain_opencv_pipeline(data):
     """The product with the settings it chooses itself on 4 folds of the 20 training images
     (lens, random effects, time offset, rolling-shutter readout, track interpolation) against
-    the plain OpenCV pipeline, both computed here, on the 9 held-out images that show tags."""
+    the plain OpenCV pipeline, both computed here, on the 9 held-out images that show tags.
+    Slow: the choice is 192 fits (about 30 minutes on a loaded core)."""
     folder, grid, body, images = data
     size = (640, 480)
     train, test = split(len(images))
