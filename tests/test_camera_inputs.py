@@ -336,3 +336,11 @@ def test_joint_eye_in_hand_fit_recovers_a_known_rolling_shutter_readout_and_offs
                               [dict(per_view_errors=False, estimate_time_offset=True, estimate_readout=ro)
                                for ro in (False, True)])
     assert best["estimate_readout"] and scores[1]["cv_rms_px"] < scores[0]["cv_rms_px"], scores
+    # the greedy climb (compensate handeye's default) from the simplest of offset x readout
+    # reaches the full search's choice: offset first, then the readout on top of it
+    grid4 = [dict(per_view_errors=False, estimate_time_offset=to, estimate_readout=ro)
+             for to in (False, True) for ro in (False, True)]
+    greedy, g_scores = select_fit(views, img_stamps, track, (640, 480), K0, dist * 0.5, X0, Z0, grid4)
+    full, f_scores = select_fit(views, img_stamps, track, (640, 480), K0, dist * 0.5, X0, Z0, grid4, search="full")
+    assert greedy == full == grid4[3], (g_scores, f_scores)
+    assert {s["name"]: s["cv_rms_px"] for s in g_scores}.items() <= {s["name"]: s["cv_rms_px"] for s in f_scores}.items()

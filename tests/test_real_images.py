@@ -145,7 +145,8 @@ def test_intrinsics_and_handeye_commands_on_real_images(tmp_path, data):
                      "--interpolation", "linear")
     assert r3.returncode == 0, r3.stderr
     he = yaml.safe_load((tmp_path / "he.yaml").read_text())
-    assert he["settings"]["how"]["random_effects"] == "4 folds of the images" and he["settings"]["how"]["lens"] == "given"
+    how = he["settings"]["how"]
+    assert how["random_effects"] == "4 folds of the images, greedy search" and how["lens"] == "given"
     cv = he["settings"]["cv_rms_px"]
     assert len(cv) == 2 and he["random_effects"] == (cv["radtan4, random effects"] < cv["radtan4, corners independent"])
     # without random effects the jackknife runs despite --no-jackknife, and is the std

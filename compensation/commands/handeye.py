@@ -32,11 +32,14 @@ from compensation.commands._parsing import camera_input_options
 @click.option("--interpolation", type=click.Choice(["auto", "linear", "cubic"]), default="auto", show_default=True,
               help="The body's pose between its samples: linear (positions linearly, rotations by SLERP) or cubic "
                    "(cubic spline, RotationSpline); auto: by the folds.")
+@click.option("--search", type=click.Choice(["greedy", "full"]), default="greedy", show_default=True,
+              help="How the auto settings are chosen: greedy climbs from the simplest setting one change at a time "
+                   "(about a third of the fits), full scores every combination.")
 @click.option("--jackknife/--no-jackknife", default=True, show_default=True,
               help="Leave-one-image-out spread of every parameter (the honest uncertainty; one refit per image). "
                    "Always run when the chosen fit has no random effects (its formal std is far too small).")
 def command(poses_path, images_dir, target_path, out_path, model_arg, corners_path, lens, random_effects, time_offset,
-            estimate_time_offset, rolling_shutter, interpolation, jackknife, size):
+            estimate_time_offset, rolling_shutter, interpolation, search, jackknife, size):
     """Eye-in-hand calibration: the camera's pose on the body (a robot flange or any tracked
     body), the target's pose in the body's world, the intrinsics and, if chosen, the time
     offset and a rolling shutter's readout, in one least squares on the corner reprojection.
@@ -99,9 +102,9 @@ def command(poses_path, images_dir, target_path, out_path, model_arg, corners_pa
     scores = []
     if len(candidates) > 1:
         click.echo(f"handeye: choosing {', '.join(k for k, v in given.items() if v == 'auto')} on 4 folds of the "
-                   f"images ({len(candidates)} settings, {4 * len(candidates)} fits) ...")
+                   f"images ({len(candidates)} settings, {search} search, up to {4 * len(candidates)} fits) ...")
         choice, scores = select_fit(views, stamps, track, wh, intr.K, intr.dist, X0, Z0, candidates,
-                                    progress=click.echo)
+                                    progress=click.echo, search=search)
     else:
         choice = candidates[0]
     click.echo(f"handeye: settings: {choice_name(choice)}")
@@ -115,7 +118,8 @@ def command(poses_path, images_dir, target_path, out_path, model_arg, corners_pa
         res.jackknife_std = jack(views, stamps, fit_track, res)
     doc = res.as_dict()
     doc["settings"] = {"chosen": {**choice, "interpolation": choice.get("interpolation", "linear")},
-                       "how": {k: ("4 folds of the images" if v == "auto" else "given") for k, v in given.items()},
+                       "how": {k: (f"4 folds of the images, {search} search" if v == "auto" else "given")
+                               for k, v in given.items()},
                        "cv_rms_px": {sc["name"]: sc["cv_rms_px"] for sc in scores}}
     doc.update({"body": "the robot flange (nominal FK of the joints)" if kind == "joints" else "the tracked body",
                 "poses": str(poses_path), "target": str(target_path), "source": source,

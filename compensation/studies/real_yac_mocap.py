@@ -201,7 +201,7 @@ def _same(a: dict, b: dict) -> bool:
 
 
 def run_product(images, folder, target, body_at, train, test, size, variants=(), jackknife=False, progress=print,
-                choice=None):
+                choice=None, search="full"):
     """The product on the split: settings chosen on 4 folds of the training images
     (``select_fit``; or ``choice`` given), the fit on all 20, the held-out error of it and of
     each variant. Returns (rows, (views, stamps, test views, test stamps), {name: result})."""
@@ -219,10 +219,10 @@ def run_product(images, folder, target, body_at, train, test, size, variants=(),
     scores = []
     if choice is None:   # the choice made on the 20 training images alone (4 interleaved folds)
         started = time.perf_counter()
-        choice, scores = select_fit(v, st, body_at, size, intr.K, intr.dist, X0, Z0, progress=progress)
+        choice, scores = select_fit(v, st, body_at, size, intr.K, intr.dist, X0, Z0, progress=progress, search=search)
         out["selection"] = {"chosen": choice, "chosen_name": choice_name(choice), "folds": 4,
                             "rule": "least RMS over the corners of the held-out folds (view k in fold k % 4)",
-                            "cv_rms_px": scores, "seconds": round(time.perf_counter() - started, 1)}
+                            "search": search, "cv_rms_px": scores, "seconds": round(time.perf_counter() - started, 1)}
         progress(f"chosen on the training folds: {choice_name(choice)} ({out['selection']['seconds']} s)")
     rows = [("product", dict(choice))]
     for name in variants:
@@ -258,7 +258,7 @@ def run_product(images, folder, target, body_at, train, test, size, variants=(),
     return out, (v, st, vt, stt), results
 
 
-def run_study(data_dir: Path, variants=VARIANTS, jackknife=False, progress=print) -> dict:
+def run_study(data_dir: Path, variants=VARIANTS, jackknife=False, progress=print, search="full") -> dict:
     folder, target, body_at, images = load(data_dir)
     size = (images[0].shape[1], images[0].shape[0])
     train, test = split(len(images))
@@ -270,7 +270,8 @@ def run_study(data_dir: Path, variants=VARIANTS, jackknife=False, progress=print
     progress(f"baseline: held-out {base['rms_px']:.3f} px RMS, camera {base['camera_position_mm']['mean']:.1f} mm mean "
              f"({base['camera_position_mm']['max']:.1f} max), t_body_cam {np.round(X[:3, 3] * 1e3, 1).tolist()} mm "
              f"({time.perf_counter() - started:.1f} s)")
-    product, _, _ = run_product(images, folder, target, body_at, train, test, size, variants, jackknife, progress)
+    product, _, _ = run_product(images, folder, target, body_at, train, test, size, variants, jackknife, progress,
+                                search=search)
     return {"data": str(data_dir), "train_images": train, "test_images": test,
             "baseline": {"held_out": base, "t_body_cam_mm": (X[:3, 3] * 1e3).tolist()}, "product": product}
 
@@ -285,13 +286,16 @@ def main(argv=None) -> int:
     parser.add_argument("--select-lens", action="store_true",
                         help="kept for old command lines: the lens and every other setting are always chosen by 4 "
                              "folds of the training images")
+    parser.add_argument("--search", choices=("full", "greedy"), default="full",
+                        help="full (default here: every setting's fold score is recorded) or greedy (compensate "
+                             "handeye's default, which reaches the same choice on this data with 15 of the 48)")
     parser.add_argument("--out", type=Path, default=RESULTS, help="results JSON")
     args = parser.parse_args(argv)
     if not (args.data / "cam0").exists():
         print(f"real_yac_mocap: no data at {args.data}", file=sys.stderr)
         return 2
     started = time.perf_counter()
-    result = run_study(args.data, () if args.no_variants else VARIANTS, args.jackknife)
+    result = run_study(args.data, () if args.no_variants else VARIANTS, args.jackknife, search=args.search)
     result["seconds"] = round(time.perf_counter() - started, 1)
     result["command"] = "python -m compensation.studies.real_yac_mocap " + " ".join(argv if argv is not None
                                                                                     else sys.argv[1:])

@@ -596,7 +596,7 @@ def track_for(body_at, choice: dict):
 
 
 def select_fit(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist0, X0, Z0, candidates=None,
-               folds: int = 4, progress=None, **options) -> tuple[dict, list[dict]]:
+               folds: int = 4, progress=None, search: str = "greedy", **options) -> tuple[dict, list[dict]]:
     """Of the candidate settings of ``fit_eye_in_hand`` (dicts of its keywords, plus
     ``interpolation`` of the pose source; default ``fit_choices()``: every lens, random effects
     off / on, time offset off / on, rolling-shutter readout off / on, linear / cubic track
@@ -604,15 +604,26 @@ def select_fit(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist
     error on views held out of the fit: ``folds`` interleaved folds of the views (view k in
     fold k % folds), each predicted from the pose source alone by a fit on the others. Scores
     within TIE_PX of the least go to the earliest (simplest) of them (a readout that stays at
-    its bound 0 scores as its absence). Returns (best, [{"choice", "name", "cv_rms_px"} per
+    its bound 0 scores as its absence).
+
+    search: "full" scores every candidate; "greedy" (the default: a third of the fits on
+    fit_choices()'s 48) climbs from the first (simplest) candidate to the best of the
+    candidates that differ from it in one setting, while that gains more than TIE_PX, and
+    stops where none does. Returns (best, [{"choice", "name", "cv_rms_px"} per scored
     candidate])."""
     V = len(views)
     if V < 2 * folds:
         raise ValueError(f"eye-in-hand: {V} views are too few for {folds} folds of model selection")
+    if search not in ("greedy", "full"):
+        raise ValueError(f"eye-in-hand: unknown search '{search}' (greedy or full)")
     candidates = fit_choices() if candidates is None else list(candidates)
     stamps_ns = np.asarray(stamps_ns)
-    scores = []
-    for c in candidates:
+    scored: dict[int, float] = {}
+
+    def score(i: int) -> float:
+        if i in scored:
+            return scored[i]
+        c = candidates[i]
         track = track_for(body_at, c)
         kw = {**options, **fit_settings(c)}
         err = []
@@ -623,13 +634,39 @@ def select_fit(views: CalibrationViews, stamps_ns, body_at, image_size, K0, dist
                                 X0, Z0, **kw)
             pred = r.predict(track, stamps_ns[test_idx], [views.object_points[k] for k in test_idx])
             err += [np.sum((views.image_points[k] - p) ** 2, axis=1) for k, p in zip(test_idx, pred)]
-        rms = float(np.sqrt(np.mean(np.concatenate(err))))
-        scores.append({"choice": dict(c), "name": choice_name(c), "cv_rms_px": rms})
+        scored[i] = float(np.sqrt(np.mean(np.concatenate(err))))
         if progress:
-            progress(f"  {choice_name(c)}: {rms:.3f} px RMS on held-out folds")
-    least = min(sc["cv_rms_px"] for sc in scores)
-    best = min(k for k, sc in enumerate(scores) if sc["cv_rms_px"] <= least + TIE_PX)
+            progress(f"  {choice_name(c)}: {scored[i]:.3f} px RMS on held-out folds")
+        return scored[i]
+
+    if search == "full":
+        for i in range(len(candidates)):
+            score(i)
+        least = min(scored.values())
+        best = min(i for i, v in scored.items() if v <= least + TIE_PX)
+    else:
+        keys = [_setting_items(c) for c in candidates]
+        best = 0
+        while True:
+            neighbours = [i for i in range(len(candidates)) if len(keys[i] ^ keys[best]) == 2]
+            here = score(best)
+            trial = [(score(i), i) for i in neighbours]
+            gain = [(v, i) for v, i in trial if v < here - TIE_PX]
+            if not gain:
+                break
+            least = min(v for v, _ in gain)
+            best = min(i for v, i in gain if v <= least + TIE_PX)
+    scores = [{"choice": dict(candidates[i]), "name": choice_name(candidates[i]), "cv_rms_px": scored[i]}
+              for i in sorted(scored)]
     return dict(candidates[best]), scores
+
+
+def _setting_items(c: dict) -> frozenset:
+    """A candidate as its (setting, value) pairs, the defaults of ``fit_eye_in_hand`` filled in
+    (two candidates that differ in one setting differ in two pairs)."""
+    full = {"lens": "radtan4", "per_view_errors": True, "estimate_time_offset": True, "estimate_readout": False,
+            "interpolation": "linear", **c}
+    return frozenset(full.items())
 
 
 def fit_settings(choice: dict) -> dict:
