@@ -94,7 +94,7 @@ def run_study(data_dir: Path, seed: int = 0, n_train: int = 200, n_register: int
     from robots.description import load_robot  # noqa: PLC0415
 
     nominal = load_robot("ur10")
-    out: dict = {"data": str(data_dir), "seed": seed, "n_train": n_train, "n_register": n_register,
+    out: dict = {"data": os.path.relpath(data_dir, ROOT), "seed": seed, "n_train": n_train, "n_register": n_register,
                  "row_std": row_std, "product_terms": None if terms is None else list(terms),
                  "goals_mean_mm": GOALS, "protocols": {}, "models": {}}
     with tempfile.TemporaryDirectory() as tmp:

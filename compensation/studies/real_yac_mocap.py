@@ -272,7 +272,7 @@ def run_study(data_dir: Path, variants=VARIANTS, jackknife=False, progress=print
              f"({time.perf_counter() - started:.1f} s)")
     product, _, _ = run_product(images, folder, target, body_at, train, test, size, variants, jackknife, progress,
                                 search=search)
-    return {"data": str(data_dir), "train_images": train, "test_images": test,
+    return {"data": os.path.relpath(data_dir, ROOT), "train_images": train, "test_images": test,
             "baseline": {"held_out": base, "t_body_cam_mm": (X[:3, 3] * 1e3).tolist()}, "product": product}
 
 
