@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import yaml
 
 from robots.io import TableError, atomic_write_csv
+from robots.schema import read_yaml
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".bmp", ".tif", ".tiff")
 CORNER_COLUMNS = ("t_ns", "tag_id", "corner", "u_px", "v_px")
@@ -107,14 +107,7 @@ def read_image_folder(path: str | Path, need_images: bool = True) -> ImageFolder
 def read_target(path: str | Path):
     """A calibration target from a Kalibr-style YAML (aprilgrid, checkerboard, charuco)."""
     from compensation.vision.boards import target_from_dict  # noqa: PLC0415
-    path = Path(path)
-    if not path.is_file():
-        raise TableError(f"{path}: no such file")
-    try:
-        d = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise TableError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    return target_from_dict(d, str(path))
+    return target_from_dict(read_yaml(path, TableError), str(path))
 
 
 # ------------------------------------------------------------------------------------

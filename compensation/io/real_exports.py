@@ -38,10 +38,10 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import yaml
 from scipy.spatial.transform import Rotation
 
 from robots.io import ANGLE, LENGTH, TableError, joint_angles, lengths, read_table
+from robots.schema import read_yaml
 
 _OUR_COLUMN = re.compile(r"^(q\d+_(deg|rad)|[xyz]_(mm|m|um)|[xyz]_std_(mm|m|um)|r[xyz]_std_(deg|rad)|"
                          r"qw|qx|qy|qz|temperature_c|target|id|t_s)$")
@@ -77,14 +77,7 @@ class ExportMapping:
 
 
 def load_mapping(path: str | Path) -> ExportMapping:
-    path = Path(path)
-    if not path.exists():
-        raise MappingError(f"{path}: no such file")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise MappingError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    return parse_mapping(data, str(path))
+    return parse_mapping(read_yaml(path, MappingError), str(path))
 
 
 def parse_mapping(data, origin: str = "<mapping>") -> ExportMapping:
