@@ -150,7 +150,8 @@ def _nll(theta: np.ndarray, pairs: tuple, y: np.ndarray, floor: float, kernel: s
     if info != 0:
         return 1e30, np.zeros_like(theta)
     # d nll = -1/2 tr(W dK), W = alpha alpha^T - m K^-1: each pair stands for both of its (symmetric) entries
-    w = 2.0 * (np.einsum("ik,ik->i", alpha[iu[0]], alpha[iu[1]]) - m * Kinv[iu[1], iu[0]])
+    # (alpha alpha^T by one product, then its pairs: gathering the rows of alpha per pair costs ten times more)
+    w = 2.0 * ((alpha @ alpha.T)[iu] - m * Kinv[iu[1], iu[0]])
     trace = float(np.sum(alpha * alpha) - m * np.trace(Kinv))
     grad = np.empty_like(theta)
     if kernel == "ard":  # dK / d log l_i = K d2_i (zero on the diagonal), dK / d log s = 2 K
