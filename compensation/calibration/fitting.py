@@ -80,21 +80,42 @@ class _Whitening:
 
 
 class _DampedSolver:
-    """The damped Gauss-Newton iterations of one fit (its rows, parameters, weights, prior and counters)."""
+    """The damped Gauss-Newton iterations of one fit (its rows, parameters, weights, prior and counters).
+
+    With a linearisation given (the torques, residuals and Jacobian at the starting state, evaluated once
+    for several fits), the Jacobian is kept for every step (chord Gauss-Newton): each step re-evaluates
+    the residuals only. That is what a cross-validation fold's refit from the all-rows optimum needs: its
+    own optimum is a small step away, where the Jacobian differs from the start's by that step's size."""
 
     def __init__(self, data: Measurements, params: list[Param], white: _Whitening, D: np.ndarray, dof: int, *,
-                 loss: str, loss_scale: float, tolerance: float, final_jacobian: bool, need_tau: bool):
+                 loss: str, loss_scale: float, tolerance: float, final_jacobian: bool, need_tau: bool,
+                 start: ModelState | None = None, linearisation: tuple | None = None):
         self.data, self.params, self.white, self.D, self.dof = data, params, white, D, dof
         self.loss, self.loss_scale, self.tolerance, self.final_jacobian = loss, loss_scale, tolerance, final_jacobian
         self.need_tau = need_tau
         self.iterations = self.jacobians = 0
         self._last: tuple | None = None  # (state, e, J) of the last evaluation
+        self.frozen = linearisation is not None
+        self._tau0 = None
+        if linearisation is not None:
+            tau0, e0, J0 = linearisation
+            self._last, self._tau0 = (start, e0, J0), (start, tau0)
+
+    def torques(self, state: ModelState):
+        if self._tau0 is not None and self._tau0[0] is state:
+            return self._tau0[1]
+        return _torques(state, self.data.q, self.need_tau)
 
     def rows(self, state: ModelState, tau):
         """Residuals and Jacobian at state; the last ones again when state is the state they were evaluated at
-        (the next stage of the fit starts where the last one ended: its torques are the same too)."""
+        (the next stage of the fit starts where the last one ended: its torques are the same too); with a
+        frozen Jacobian, the residuals at state and the linearisation's Jacobian."""
         if self._last is not None and self._last[0] is state:
             return self._last[1], self._last[2]
+        if self.frozen:
+            e = pose_rows(state, self.data, self.params, tau, jacobian=False)[0]
+            self._last = (state, e, self._last[2])
+            return e, self._last[2]
         self.jacobians += 1
         e, J = pose_rows(state, self.data, self.params, tau)
         self._last = (state, e, J)
@@ -107,11 +128,12 @@ class _DampedSolver:
         step on the column-scaled weighted normal equations (Marquardt damping, the prior on the deviation
         from the start), and stops when the step is tiny or the cost stops falling."""
         data, params, white, N, P = self.data, self.params, self.white, len(self.data), len(self.params)
-        tau = _torques(state, data.q, self.need_tau)
+        tau = self.torques(state)
         lam = 1e-6
         e, J = self.rows(state, tau)
         white.balance(e, active)
         r, Jw = white.residuals(e), white.jacobian(J)
+        gram = None  # (Jw, w, As, cn, H): the scaled normal equations, kept while the Jacobian and weights stay
         # the prior weighs against the data at the data's actual scatter (robust variance factor),
         # not at the instrument's sigma alone
         Ds = self.D * (_robust_scale(np.linalg.norm(r, axis=1), active, self.dof) ** 2 if np.any(self.D) else 1.0)
@@ -122,12 +144,16 @@ class _DampedSolver:
             w = robust_weight(u / _robust_scale(u, active, self.dof), self.loss, self.loss_scale) if robust_on \
                 else np.ones(N)
             w[~active] = 0.0
-            A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
+            if gram is not None and gram[0] is Jw and np.array_equal(gram[1], w):
+                As, cn, H = gram[2:]
+            else:
+                A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
+                cn = np.linalg.norm(A, axis=0)
+                cn[cn == 0] = 1.0
+                As = A / cn
+                H = As.T @ As + np.diag(Ds / cn ** 2)
+                gram = (Jw, w, As, cn, H)
             b = (np.sqrt(w)[:, None] * r).reshape(-1)
-            cn = np.linalg.norm(A, axis=0)
-            cn[cn == 0] = 1.0
-            As = A / cn
-            H = As.T @ As + np.diag(Ds / cn ** 2)
             g = As.T @ b - Ds * deviation / cn
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
 
@@ -158,8 +184,11 @@ class _DampedSolver:
                 break
             if tau is not None:  # the torques follow the geometry and base (gravity direction)
                 tau = _torques(state, data.q, True)
+            J_before = J
             e, J = self.rows(state, tau)
-            r, Jw = white.residuals(e), white.jacobian(J)
+            r = white.residuals(e)
+            if J is not J_before:
+                Jw = white.jacobian(J)
             if converged:
                 break
         return state, e, J, deviation
@@ -169,7 +198,7 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
         loss: str = "huber", loss_scale: float = 3.0, outlier_threshold: float = 5.0,
         max_iterations: int = 60, exclude: np.ndarray | None = None, robust: bool = True,
         prior: np.ndarray | None = None, high_breakdown: bool = False, tolerance: float = 1e-9,
-        final_jacobian: bool = True) -> Fit:
+        final_jacobian: bool = True, linearisation: tuple | None = None, covariance: bool = True) -> Fit:
     """Robust weighted Levenberg-Marquardt with analytic Jacobians, then an inlier fit with covariance.
 
     Rows are positions (sigma per axis) and, where measured, orientations (their own sigma,
@@ -186,6 +215,10 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     tolerance: the least-squares stage stops when a step lowers the cost by less than this fraction.
     final_jacobian: False when only the fitted state is wanted (a fold's fit): the Jacobian is not
     evaluated again at the last step, so the covariance is that of the step before (residuals are the last).
+    linearisation: (tau, residuals, Jacobian) of data's rows at state (pose_rows; tau: the gravity torques or
+    None), computed once for several fits from the same state (cross-validation folds): the fit keeps that
+    Jacobian for every step (chord Gauss-Newton, see _DampedSolver). covariance: False when the covariance
+    is not wanted (NaN then: a fold's fit).
     exclude: rows known to be bad (not used; reported as outliers). prior: (P,) 1-sigma of each
     parameter's deviation from its starting value (np.inf: none); poorly identified parameters
     stay near their start instead of wandering.
@@ -198,7 +231,7 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     dof = 6 if white.sigma_r is not None else 3
     D = np.zeros(P) if prior is None else np.where(np.isfinite(prior), 1.0 / np.maximum(prior, 1e-300) ** 2, 0.0)
     solver = _DampedSolver(data, params, white, D, dof, loss=loss, loss_scale=loss_scale, tolerance=tolerance,
-                           final_jacobian=final_jacobian, need_tau=need_tau)
+                           final_jacobian=final_jacobian, need_tau=need_tau, start=state, linearisation=linearisation)
     deviation = np.zeros(P)  # parameters minus their starting values, in the step chart
 
     active = ~exclude
@@ -224,7 +257,10 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
             break
         outliers = new
     inlier = base_active & ~outliers
-    cov, variance_factor = _inlier_covariance(white.jacobian(J), white.residuals(e), inlier, D)
+    if covariance:
+        cov, variance_factor = _inlier_covariance(white.jacobian(J), white.residuals(e), inlier, D)
+    else:
+        cov, variance_factor = np.full((P, P), np.nan), np.nan
     u = np.linalg.norm(e[:, :3], axis=1) / sigma
     z = u / _robust_scale(u, inlier, 3)
     w = np.where(inlier, 1.0, 0.0)
