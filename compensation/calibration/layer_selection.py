@@ -11,7 +11,6 @@ the held-out error (``select_residual_gp``).
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -19,7 +18,8 @@ import numpy as np
 
 from compensation.calibration.fitting import Fit, fit
 from compensation.calibration.identification import error_statistics
-from compensation.calibration.model import EXTENSION_LAYERS, LAYERS, ModelState, Param, initial_frames, predict
+from compensation.calibration.model import (EXTENSION_LAYERS, LAYERS, ModelState, Param, _torques, initial_frames,
+                                            pose_rows, predict)
 from compensation.calibration.options import CalibrationOptions, combo_name, say
 from compensation.estimation.selection import (backward_elimination, group_folds, heldout_score, significantly_better,
                                                spatial_blocks)
@@ -45,48 +45,63 @@ class CrossValidator:
     def __init__(self, start: ModelState, data: Measurements, sigma: np.ndarray, options: CalibrationOptions,
                  reject: np.ndarray, frames: tuple[str, ...]):
         self.data, self.sigma, self.options, self.reject = data, sigma, options, reject
+        self.start, self.frames = start, frames
         ids = data.pose_ids()
         first = np.unique(ids, return_index=True)[1]
         block_of_pose = spatial_blocks(start.robot, data.q[first], options.folds, options.seed)
         self.splits = {"random": group_folds(ids, options.folds, options.seed)}
         if options.blocked_folds:
             self.splits["blocked"] = block_of_pose[ids]
-        self.starts = {}
-        for kind, fold in self.splits.items():
-            for k in range(options.folds):
-                train = fold != k
-                self.starts[kind, k] = initial_frames(start, data.subset(train), sigma[train],
-                                                      fit_base="base" in frames, fit_targets="tool" in frames)
+        self.starts: dict[tuple, ModelState] = {}  # each fold's closed-form frames (a start without warm), on demand
         self.cache: dict[tuple, dict] = {}
         self.states: dict[tuple, ModelState] = {}
+
+    def fold_start(self, kind: str, k: int) -> ModelState:
+        """The starting model of fold k of this kind without a warm start: its training rows' closed-form frames."""
+        if (kind, k) not in self.starts:
+            train = self.splits[kind] != k
+            self.starts[kind, k] = initial_frames(self.start, self.data.subset(train), self.sigma[train],
+                                                  fit_base="base" in self.frames, fit_targets="tool" in self.frames)
+        return self.starts[kind, k]
 
     def heldout(self, combo: tuple, params: list[Param], prior: np.ndarray | None = None,
                 warm: ModelState | None = None) -> dict:
         """Held-out position error (N,) m of every row per kind of fold, each predicted by the fit without its fold.
 
-        warm: the same model fitted to all rows; each fold's fit starts from it (the fold's own
-        optimum is found from there in a few iterations; its frames are the fold's closed-form ones)."""
+        warm: the same model fitted to all rows; every fold's fit starts from it and shares its linearisation
+        (the torques, residuals and Jacobian of every row at warm, evaluated once): a fold's Gauss-Newton
+        steps keep that Jacobian and re-evaluate the residuals (its optimum is a small step away, where
+        the Jacobian differs by that step's size). Without warm, each fold starts from its own closed-form
+        frames and re-linearises at every step."""
         key = (combo, None if prior is None else tuple(np.round(prior, 12)))
         if key in self.cache:
             return self.cache[key]
         o, data = self.options, self.data
+        off = [layer for layer in LAYERS if layer not in combo]
+        shared = None
+        if warm is not None:
+            s0 = warm.copy()
+            zero_layers(s0, off)
+            need_tau = any(p.group == "compliance" for p in params) or bool(np.any(s0.terms.compliance))
+            tau = _torques(s0, data.q, need_tau)
+            shared = (s0, tau) + pose_rows(s0, data, params, tau)
         result = {}
         for kind, fold in self.splits.items():
             out = np.full(len(data), np.nan)
             for k in range(o.folds):
                 test, train = fold == k, fold != k
-                if warm is not None:
-                    s0 = warm.copy()
-                    s0.robot = dataclasses.replace(s0.robot, base=self.starts[kind, k].robot.base)
-                    s0.stations = None if self.starts[kind, k].stations is None else self.starts[kind, k].stations.copy()
+                linearisation = None
+                if shared is not None:
+                    s0, tau, e, J = shared
+                    linearisation = (None if tau is None else tau[train], e[train], J[train])
                 else:
-                    s0 = self.starts[kind, k].copy()
-                zero_layers(s0, [layer for layer in LAYERS if layer not in combo])
+                    s0 = self.fold_start(kind, k).copy()
+                    zero_layers(s0, off)
                 # the rows were judged on all data (reject): a fold refits the others by least squares
                 f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
                         outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
                         exclude=self.reject[train], prior=prior, robust=False, tolerance=FOLD_TOLERANCE,
-                        final_jacobian=False)
+                        final_jacobian=False, linearisation=linearisation, covariance=False)
                 out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
                 self.states[key, kind, k] = f.state
             result[kind] = out
@@ -174,6 +189,8 @@ class Selection:
     fits: dict[tuple, Fit] = field(default_factory=dict)  # all-rows fits of the combinations scored
     cv: CrossValidator | None = None
     selected: bool = False  # whether layers were selected at all (folds >= 2, layers to choose from)
+    scores: "_LayerScores | None" = None  # the held-out scores, for a selection again without a vetoed layer
+    full: tuple[str, ...] = ()  # the combination the selection started from
 
 
 class _LayerScores:
@@ -239,7 +256,21 @@ def select_layers(problem: CalibrationProblem, full: tuple[str, ...], fit_full: 
     sel.prior_strength, sel.prior_scores = choose_prior_strength(problem, sel.cv, full, fit_full, reject)
     if sel.prior_strength is not None:
         sel.fits = {}
-    scores = _LayerScores(problem, sel, reject)
+    sel.scores, sel.full = _LayerScores(problem, sel, reject), full
+    sel.chosen = _eliminate(problem, sel, full)
+    return sel
+
+
+def reselect_without(problem: CalibrationProblem, sel: Selection, layer: str) -> tuple[str, ...]:
+    """The layers kept when layer may not be (vetoed after the selection: a fit no structure can have): the
+    backward elimination again, from the combination without it, on the same folds, prior and scores."""
+    sel.chosen = _eliminate(problem, sel, tuple(x for x in sel.full if x != layer))
+    return sel.chosen
+
+
+def _eliminate(problem: CalibrationProblem, sel: Selection, full: tuple[str, ...]) -> tuple[str, ...]:
+    """Backward elimination from full (select_layers), never worse than the nominal model."""
+    options, scores = problem.options, sel.scores
     chosen = backward_elimination(full, scores.evaluate, scores.keeps,
                                   admissible=lambda combo: problem.refusal(combo) is None, first=EXTENSION_LAYERS)
     for baseline in ((), ("geometry",)):  # what the user has today, and plain DH calibration
@@ -260,8 +291,7 @@ def select_layers(problem: CalibrationProblem, full: tuple[str, ...], fit_full: 
                              for r in rows.values())
     say(options, f"held-out RMS (mm{', random/blocked folds' if options.blocked_folds else ''}): "
                  f"{summary_line}; kept: {combo_name(chosen)}")
-    sel.chosen = chosen
-    return sel
+    return chosen
 
 
 def select_residual_gp(problem: CalibrationProblem, sel: Selection, chosen: tuple[str, ...], final: Fit,

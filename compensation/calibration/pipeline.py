@@ -52,8 +52,8 @@ import numpy as np
 from compensation.calibration.fitting import Fit, fit
 from compensation.calibration.identification import (Identifiability, data_identifiability,
                                                      structural_identifiability, unseparated_frames)
-from compensation.calibration.layer_selection import (Selection, prior_for, select_layers, select_residual_gp,
-                                                      zero_layers)
+from compensation.calibration.layer_selection import (Selection, prior_for, reselect_without, select_layers,
+                                                      select_residual_gp, zero_layers)
 from compensation.calibration.model import (DEG_PER_KNM, EXTENSION_LAYERS, GROUPS, LAYERS, CalibrationError,
                                             ModelState, candidate_parameters, initial_frames, initial_state, predict,
                                             uses_orientation)
@@ -299,7 +299,9 @@ def _final_fit(problem: CalibrationProblem, sel: Selection, full: tuple[str, ...
                              "ppm/K (CalibrationOptions.max_cte), what an arm's structure can have: it stands in for "
                              "other errors that drifted with the temperature")
         notes.append(vetoes["thermal"])
-        chosen = tuple(x for x in chosen if x != "thermal")
+        # the other layers judged again without it (what they were judged against included the growth)
+        chosen = reselect_without(problem, sel, "thermal") if sel.selected else \
+            tuple(x for x in chosen if x != "thermal")
         final = fit_of(chosen)
     # compliance kept only where physically plausible: no joint is negatively compliant, and a joint whose
     # gravity torque comes only from the base's tilt (axis vertical on a level base) is not softer than
