@@ -113,18 +113,20 @@ class ResidualGP:
         return gp
 
 
-def _pairwise_squares(x: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+def _pairwise_squares(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(M, n) squared differences, per column, of the M = N (N - 1) / 2 pairs of distinct rows of x (N, n)
     (the strict upper triangle: the kernel matrix is symmetric with the signal on its diagonal), and the
-    pairs' indices: what every evaluation of the likelihood scales by its length scales."""
-    iu = np.triu_indices(len(x), 1)
-    return (x[iu[0]] - x[iu[1]]) ** 2, iu
+    pairs' flat indices into an (N, N) matrix, upper (i < j) and lower (j, i): what every evaluation of the
+    likelihood scales by its length scales (flat indices: a tenth of the cost of (i, j) index pairs)."""
+    N = len(x)
+    iu = np.triu_indices(N, 1)
+    return (x[iu[0]] - x[iu[1]]) ** 2, iu[0] * N + iu[1], iu[1] * N + iu[0]
 
 
 def _nll(theta: np.ndarray, pairs: tuple, y: np.ndarray, floor: float, kernel: str):
     """Negative log marginal likelihood of y (N, 3) and its gradient w.r.t. theta (logs of the
     length scales, the signal size(s), the noise above the floor); pairs: _pairwise_squares of the inputs."""
-    D2, iu = pairs
+    D2, upper, lower = pairs
     N, m = y.shape
     n = D2.shape[1]
     inv = np.exp(-2.0 * theta[:n])  # 1 / length^2
@@ -133,12 +135,15 @@ def _nll(theta: np.ndarray, pairs: tuple, y: np.ndarray, floor: float, kernel: s
         ks = signal[0] ** 2 * np.exp(-0.5 * (D2 @ inv))  # (M,) off-diagonal kernel values
     else:
         signal = np.exp(theta[n:2 * n])
-        parts = np.exp(-0.5 * (D2 * inv)) * signal ** 2  # (M, n): one kernel per joint
+        parts = D2 * (-0.5 * inv)  # (M, n): one kernel per joint, exp(-d^2 / (2 l^2)) s^2, in place
+        np.exp(parts, out=parts)
+        parts *= signal ** 2
         ks = parts.sum(axis=1)
     noise = np.exp(theta[-1]) + floor
-    K = np.zeros((N, N))
-    K[iu] = ks
-    K += K.T
+    K = np.zeros(N * N)
+    K[upper] = ks
+    K[lower] = ks
+    K = K.reshape(N, N)
     K[np.diag_indices(N)] = float(np.sum(signal ** 2)) + noise ** 2
     try:
         L = np.linalg.cholesky(K)
@@ -151,7 +156,7 @@ def _nll(theta: np.ndarray, pairs: tuple, y: np.ndarray, floor: float, kernel: s
         return 1e30, np.zeros_like(theta)
     # d nll = -1/2 tr(W dK), W = alpha alpha^T - m K^-1: each pair stands for both of its (symmetric) entries
     # (alpha alpha^T by one product, then its pairs: gathering the rows of alpha per pair costs ten times more)
-    w = 2.0 * ((alpha @ alpha.T)[iu] - m * Kinv[iu[1], iu[0]])
+    w = 2.0 * (np.take(alpha @ alpha.T, upper) - m * np.take(Kinv, lower))
     trace = float(np.sum(alpha * alpha) - m * np.trace(Kinv))
     grad = np.empty_like(theta)
     if kernel == "ard":  # dK / d log l_i = K d2_i (zero on the diagonal), dK / d log s = 2 K
