@@ -85,7 +85,8 @@ class _DampedSolver:
     With a linearisation given (the torques, residuals and Jacobian at the starting state, evaluated once
     for several fits), the Jacobian is kept for every step (chord Gauss-Newton): each step re-evaluates
     the residuals only. That is what a cross-validation fold's refit from the all-rows optimum needs: its
-    own optimum is a small step away, where the Jacobian differs from the start's by that step's size."""
+    own optimum is a small step away, where the Jacobian differs from the start's by that step's size;
+    the fit stops when the model's next step would gain less than the tolerance (not evaluating it)."""
 
     def __init__(self, data: Measurements, params: list[Param], white: _Whitening, D: np.ndarray, dof: int, *,
                  loss: str, loss_scale: float, tolerance: float, final_jacobian: bool, need_tau: bool,
@@ -165,16 +166,24 @@ class _DampedSolver:
 
             def try_step(step_s):
                 trial = apply_step(state, params, step_s / cn)
-                e_trial = pose_rows(trial, data, params, tau, jacobian=False)[0]
+                # a frozen Jacobian's trial has its own torques: accepted, its residuals are the next step's
+                tau_trial = _torques(trial, data.q, True) if self.frozen and tau is not None else tau
+                e_trial = pose_rows(trial, data, params, tau_trial, jacobian=False)[0]
                 dev_trial = deviation + step_s / cn
                 cost_trial = float(np.sum(w * np.sum(white.residuals(e_trial) ** 2, axis=1))) + \
                     float(np.sum(Ds * dev_trial ** 2))
-                return trial, cost_trial, e_trial, dev_trial
+                return trial, cost_trial, e_trial, dev_trial, tau_trial
 
+            if self.frozen and not robust_on:
+                # the model is the one iterated on: when its next step would gain less than the tolerance, the
+                # fit has converged without evaluating that step
+                step_s = solve_damped(lam)
+                if step_s is not None and float(step_s @ (2.0 * g - H @ step_s)) < self.tolerance * cost:
+                    break
             step_s, accepted, lam = damped_step(solve_damped, try_step, cost, lam, tries=12, raise_floor=1e-6)
             if step_s is None:
                 break
-            state, cost_trial, e_trial, deviation = accepted
+            state, cost_trial, e_trial, deviation, tau_trial = accepted
             converged = np.max(np.abs(step_s)) < 1e-4 or \
                 (not robust_on and cost - cost_trial < self.tolerance * cost) or \
                 (robust_on and abs(previous_cost - cost_trial) < 1e-6 * cost_trial)
@@ -182,7 +191,9 @@ class _DampedSolver:
             if converged and not self.final_jacobian:  # the caller wants the state alone: no Jacobian at the end
                 e = e_trial
                 break
-            if tau is not None:  # the torques follow the geometry and base (gravity direction)
+            if self.frozen:  # the trial's residuals, with its own torques
+                tau, self._last = tau_trial, (state, e_trial, J)
+            elif tau is not None:  # the torques follow the geometry and base (gravity direction)
                 tau = _torques(state, data.q, True)
             J_before = J
             e, J = self.rows(state, tau)
