@@ -209,3 +209,43 @@ def test_a_model_with_both_extensions_round_trips_and_every_command_predicts_wit
     o = back.base[:3, 3]
     cold = predict_poses(back, q)[:, :3, 3]
     np.testing.assert_allclose(p[3] - o, (1 + 20e-6 * 8.5) * (cold[3] - o), atol=1e-9)
+
+
+# ------------------------------------------------------------------------------ the folds' refits
+
+
+def test_fold_refits_from_the_shared_linearisation_reach_each_folds_own_optimum():
+    """The layer selection refits each fold from the all-rows fit with that fit's Jacobian kept (one
+    linearisation for all folds, CrossValidator.heldout): its held-out errors are those of a fold fit that
+    re-linearises at every step and is converged to 1e-14, to a hundredth of a micrometre (the errors are
+    tens of micrometres; the all-rows fit itself, a fold that was not refitted, is ten micrometres off)."""
+    from compensation.calibration.fitting import fit  # noqa: PLC0415
+    from compensation.calibration.identification import structural_identifiability  # noqa: PLC0415
+    from compensation.calibration.layer_selection import CrossValidator, prior_for  # noqa: PLC0415
+    from compensation.calibration.model import (candidate_parameters, initial_frames, initial_state,  # noqa: PLC0415
+                                                predict)
+
+    nominal = ur10_with_tool()
+    data = measure(true_robot(nominal, 5), 150, 6)
+    options = CalibrationOptions()
+    sigma = measurement_sigma(nominal, data, options)
+    start = initial_frames(initial_state(nominal, data), data, sigma)
+    layers = ("geometry", "compliance")
+    cands = candidate_parameters(start.robot, data.target_names, layers)
+    params = [cands[j] for j in structural_identifiability(start, cands, 1, options.rank_tolerance).kept]
+    prior = prior_for(params, 1.0, options.priors)
+    warm = fit(start, data, params, sigma, prior=prior).state
+    reject = np.zeros(len(data), dtype=bool)
+    cv = CrossValidator(start, data, sigma, options, reject, ("base", "tool"))
+    held = cv.heldout(layers, params, prior, warm=warm)
+    for kind, fold in cv.splits.items():
+        reference = np.full(len(data), np.nan)
+        for k in range(options.folds):
+            test, train = fold == k, fold != k
+            f = fit(warm, data.subset(train), params, sigma[train], robust=False, prior=prior, tolerance=1e-14,
+                    max_iterations=200)
+            reference[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
+        assert 10e-6 < np.sqrt(np.mean(reference ** 2)) < 100e-6, kind
+        np.testing.assert_allclose(held[kind], reference, rtol=0, atol=1e-8)
+        # the all-rows fit has seen the held-out rows: its errors there are not the folds'
+        assert np.max(np.abs(np.linalg.norm(data.p - predict(warm, data), axis=1) - reference)) > 1e-7
