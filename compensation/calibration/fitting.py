@@ -128,7 +128,7 @@ class _DampedSolver:
         Each iteration re-weights the rows by the loss of their normalised residual norms, takes one damped
         step on the column-scaled weighted normal equations (Marquardt damping, the prior on the deviation
         from the start), and stops when the step is tiny or the cost stops falling."""
-        data, params, white, N, P = self.data, self.params, self.white, len(self.data), len(self.params)
+        data, params, white, N = self.data, self.params, self.white, len(self.data)
         tau = self.torques(state)
         lam = 1e-6
         e, J = self.rows(state, tau)
@@ -145,15 +145,9 @@ class _DampedSolver:
             w = robust_weight(u / _robust_scale(u, active, self.dof), self.loss, self.loss_scale) if robust_on \
                 else np.ones(N)
             w[~active] = 0.0
-            if gram is not None and gram[0] is Jw and np.array_equal(gram[1], w):
-                As, cn, H = gram[2:]
-            else:
-                A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
-                cn = np.linalg.norm(A, axis=0)
-                cn[cn == 0] = 1.0
-                As = A / cn
-                H = As.T @ As + np.diag(Ds / cn ** 2)
-                gram = (Jw, w, As, cn, H)
+            if gram is None or gram[0] is not Jw or not np.array_equal(gram[1], w):
+                gram = (Jw, w) + _scaled_normal_matrix(Jw, w, Ds)
+            As, cn, H = gram[2:]
             b = (np.sqrt(w)[:, None] * r).reshape(-1)
             g = As.T @ b - Ds * deviation / cn
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
@@ -203,6 +197,16 @@ class _DampedSolver:
             if converged:
                 break
         return state, e, J, deviation
+
+
+def _scaled_normal_matrix(Jw: np.ndarray, w: np.ndarray, Ds: np.ndarray):
+    """(As, cn, H) of whitened rows Jw (N, m, P) weighted by w (N,): the weighted rows (N m, P) with their
+    columns scaled to unit norm (by cn), and the scaled normal matrix with the prior Ds, As^T As + Ds / cn^2."""
+    A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, Jw.shape[-1])
+    cn = np.linalg.norm(A, axis=0)
+    cn[cn == 0] = 1.0
+    As = A / cn
+    return As, cn, As.T @ As + np.diag(Ds / cn ** 2)
 
 
 def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray, *,
