@@ -16,8 +16,12 @@ Timed, best of three:
   ("2-point") on the same weighted residuals, parameters and starting point; and the same
   solver with our analytic Jacobian, to separate the Jacobian from the solver.
 Printed: total time, iterations, time per iteration and per Jacobian, the ratio to the
-baseline, and the agreement of the solutions. Results go to
-benchmarks/results/calibration.txt.
+baseline, and the agreement of the solutions. Then the whole `calibrate` with its 5-fold layer
+selection (issue 17), against the code of BASELINE_COMMIT (before the fold refits shared their
+linearisation) run in a subprocess on the same rows in the same run: CPU and wall time, their
+ratio, and what must not change: the layers kept, the prior strength, the residual-GP decision,
+the held-out CV error, and the final parameters (max difference over their standard deviations).
+Results go to benchmarks/results/calibration.txt.
 
 Timings pin BLAS to one thread (OPENBLAS_NUM_THREADS=1, set by benchmarks/_bench.py before
 numpy is imported): threaded BLAS makes them swing widely on a small machine.
@@ -31,6 +35,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout, be
 from benchmarks import _bench  # noqa: E402  (first: BLAS on one thread before numpy is imported)
 
 import argparse  # noqa: E402
+import inspect  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -52,6 +60,9 @@ from compensation.cell.true_robot import draw_true_robot, with_tool  # noqa: E40
 
 TARGET_S = 0.5
 CV_GOAL_S = 1.0  # s: the whole calibrate with k-fold layer selection (issue 17)
+# main before issue 17's fold refits (a fold's fit re-linearised at every step, from its own closed-form frames)
+BASELINE_COMMIT = "8582f5aaf3c2554f03730a33c234ac6a14cfcfb2"
+TOOL_XYZ = (0.06, 0.04, 0.10)  # m, the benchmark's tool point on the KR 210's flange
 RESULTS = _bench.ROOT / "benchmarks" / "results" / "calibration.txt"
 
 
@@ -65,7 +76,7 @@ def best_time(fn, repeats=3):
 
 
 def make_problem(n_poses: int, seed: int):
-    nominal = with_tool(load_robot("kuka_kr210_r2700"), xyz_rpy_to_transform(np.array([0.06, 0.04, 0.10]), np.zeros(3)))
+    nominal = with_tool(load_robot("kuka_kr210_r2700"), xyz_rpy_to_transform(np.array(TOOL_XYZ), np.zeros(3)))
     true = draw_true_robot(nominal, 210)
     rng = np.random.default_rng(seed)
     lo, hi = np.maximum(nominal.q_min + 0.09, -np.pi), np.minimum(nominal.q_max - 0.09, np.pi)
@@ -75,10 +86,109 @@ def make_problem(n_poses: int, seed: int):
     return nominal, Measurements(q, TrackerModel().measure(p_true, rng))
 
 
+# run by a subprocess with the baseline's checkout first on sys.path: the same calibrate on the same rows, timed
+# by this file's time_calibrate and _outcome (their source is passed along)
+_BASELINE_HEAD = """
+import json, sys, time
+sys.path.insert(0, sys.argv[1])
+from benchmarks import _bench  # noqa: F401  (BLAS on one thread)
+import numpy as np
+from compensation.calibration.options import CalibrationOptions
+from compensation.calibration.pipeline import calibrate
+from compensation.cell.true_robot import with_tool
+from compensation.io.measurements import Measurements
+from robots.description import load_robot
+from robots.transforms import xyz_rpy_to_transform
+rows = np.load(sys.argv[2])
+nominal = with_tool(load_robot("kuka_kr210_r2700"), xyz_rpy_to_transform(rows["tool"], np.zeros(3)))
+data = Measurements(rows["q"], rows["p"])
+"""
+
+
+def _outcome(res, cpu_s: float, wall_s: float) -> dict:
+    kept = next(r for r in res.layer_report if r["kept"])
+    return {"cpu_s": cpu_s, "wall_s": wall_s, "layers": list(res.layers), "heldout_mm": kept["score_mm"],
+            "prior": (res.summary.get("priors") or {}).get("strength"),
+            "gp": (res.summary.get("residual_gp") or {}).get("kept"),
+            "parameters": {p["name"]: [p["delta"], p["std"]] for p in res.parameters}}
+
+
+def time_calibrate(nominal, data, repeats: int) -> dict:
+    """The whole calibrate with its default 5-fold layer selection, best CPU time of repeats."""
+    best, res = None, None
+    for _ in range(repeats):
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        res = calibrate(nominal, data, CalibrationOptions())
+        t = (time.process_time() - cpu0, time.perf_counter() - wall0)
+        best = t if best is None or t[0] < best[0] else best
+    return _outcome(res, *best)
+
+
+def baseline_calibrate(data, repeats: int) -> dict | str:
+    """The same on the code of BASELINE_COMMIT (git archive into a temporary checkout, run in a subprocess
+    with this interpreter): its outcome, or why it could not run."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = Path(tmp) / "baseline"
+        tree.mkdir()
+        archive = subprocess.run(["git", "-C", str(_bench.ROOT), "archive", BASELINE_COMMIT, "compensation", "robots",
+                                  "trajectories", "analysis", "benchmarks"], capture_output=True)
+        if archive.returncode != 0:
+            return f"git archive {BASELINE_COMMIT[:9]} failed: {archive.stderr.decode().strip()}"
+        untar = subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, capture_output=True)
+        if untar.returncode != 0:
+            return f"tar failed: {untar.stderr.decode().strip()}"
+        rows = Path(tmp) / "rows.npz"
+        np.savez(rows, q=data.q, p=data.p, tool=np.array(TOOL_XYZ))
+        script = "\n".join([_BASELINE_HEAD, inspect.getsource(_outcome), inspect.getsource(time_calibrate),
+                            "print(json.dumps(time_calibrate(nominal, data, int(sys.argv[3]))))"])
+        run = subprocess.run([sys.executable, "-c", script, str(tree), str(rows), str(repeats)],
+                             capture_output=True, text=True, cwd=tmp)
+        if run.returncode != 0:
+            return f"baseline run failed: {run.stderr.strip().splitlines()[-1] if run.stderr.strip() else '?'}"
+        return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def compare_outcomes(ours: dict, base: dict) -> list[str]:
+    """What must not change between the two runs of calibrate, one line each."""
+    common = [k for k in ours["parameters"] if k in base["parameters"]]
+    z = max((abs(ours["parameters"][k][0] - base["parameters"][k][0]) / max(base["parameters"][k][1], 1e-300)
+             for k in common), default=float("nan"))
+    same = ours["layers"] == base["layers"] and ours["prior"] == base["prior"] and ours["gp"] == base["gp"]
+    return [f"  layers kept: {', '.join(ours['layers'])} (baseline: {', '.join(base['layers'])}); prior strength "
+            f"{ours['prior']} ({base['prior']}); residual GP kept: {ours['gp']} ({base['gp']}): "
+            f"{'same selection' if same else 'SELECTION DIFFERS'}",
+            f"  held-out CV error of the kept layers (mean of random and blocked folds): {ours['heldout_mm']:.5f} mm "
+            f"(baseline {base['heldout_mm']:.5f} mm)",
+            f"  final parameters: {len(common)} in common of {len(ours['parameters'])}/{len(base['parameters'])}, "
+            f"max |difference| / std {z:.2e}"]
+
+
+def report_whole_calibrate(say, nominal, data, repeats: int):
+    """The whole calibrate, without and with its 5-fold layer selection, ours against the baseline's."""
+    t_cal, _ = best_time(lambda: calibrate(nominal, data, CalibrationOptions(folds=0)), 1)
+    say(f"whole `calibrate` without cross-validation (checks, closed-form frames, identifiability, robust fit, "
+        f"report): {t_cal:.2f} s; with 5-fold selection of the layers (best CPU time of {repeats} runs; CPU "
+        "time is what a loaded machine changes least):")
+    ours = time_calibrate(nominal, data, repeats)
+    base = baseline_calibrate(data, repeats)
+    say(f"  ours    : {ours['cpu_s']:.2f} s CPU ({ours['wall_s']:.2f} s wall)")
+    if isinstance(base, str):
+        say(f"  baseline: not run ({base})")
+    else:
+        say(f"  baseline: {base['cpu_s']:.2f} s CPU ({base['wall_s']:.2f} s wall), main at {BASELINE_COMMIT[:9]}, "
+            "same rows, same run")
+        say(f"  ratio baseline / ours: {base['cpu_s'] / ours['cpu_s']:.2f} x CPU, "
+            f"{base['wall_s'] / ours['wall_s']:.2f} x wall")
+        for line in compare_outcomes(ours, base):
+            say(line)
+    say(f"  goal (issue 17) <= {CV_GOAL_S:g} s CPU: {'met' if ours['cpu_s'] <= CV_GOAL_S else 'NOT met'}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--poses", type=int, default=500)
     parser.add_argument("--seed", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=2, help="runs of the whole calibrate (best CPU time)")
     args = parser.parse_args(argv)
     report = _bench.Report()
     say = report.say
@@ -139,14 +249,7 @@ def main(argv=None) -> int:
         say()
         rows.append((name, t_robust))
 
-    t_cal, res = best_time(lambda: calibrate(nominal, data, CalibrationOptions(folds=0)), 1)
-    say(f"whole `calibrate` without cross-validation (checks, closed-form frames, identifiability, robust fit, "
-        f"report): {t_cal:.2f} s; with 5-fold selection of the layers:")
-    cpu0 = time.process_time()
-    t_cv, res = best_time(lambda: calibrate(nominal, data, CalibrationOptions()), 1)
-    cpu = time.process_time() - cpu0
-    say(f"  {t_cv:.2f} s ({cpu:.2f} s of CPU time: what a loaded machine changes least), kept {', '.join(res.layers)}; "
-        f"goal (issue 17) <= {CV_GOAL_S:g} s: {'met' if t_cv <= CV_GOAL_S else 'NOT met'}")
+    report_whole_calibrate(say, nominal, data, args.repeats)
     report.write(RESULTS)
     return 0 if all(t < TARGET_S for _, t in rows[:1]) else 1
 
