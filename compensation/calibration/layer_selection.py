@@ -7,7 +7,12 @@ and never in place of a nominal model that predicts better (``select_layers``, w
 elimination of compensation.estimation.selection); the extension layers (EXTENSION_LAYERS) are
 judged first. How hard poorly identified parameters are pulled to nominal is chosen the same way
 (``choose_prior_strength``), and a GP residual layer over the joint angles is kept when it lowers
-the held-out error (``select_residual_gp``).
+the held-out error (``select_residual_gp``). A layer vetoed after the selection (a fitted value no
+structure can have) has the others judged again without it (``reselect_without``).
+
+Every fold of a combination is refitted from its all-rows fit with one shared linearisation (the
+torques, residuals and Jacobian of every row there; compensation.calibration.fitting's chord
+Gauss-Newton): a fold's optimum is a small step away.
 """
 from __future__ import annotations
 
@@ -30,8 +35,9 @@ if TYPE_CHECKING:
     from compensation.calibration.problem import CalibrationProblem
 
 
-# a fold's fit starts at the all-rows optimum and stops once a step gains less than this fraction of the cost:
-# its held-out errors then differ from the converged ones by a few parts per million
+# a fold's fit starts at the all-rows optimum (its frames too: the prior weighs against the scatter of the rows at
+# the start, which a model with other frames inflates) and stops once a step would gain less than this fraction of
+# the cost: its held-out errors then differ from the converged ones by a few parts per million
 FOLD_TOLERANCE = 1e-6
 
 
