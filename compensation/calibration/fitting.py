@@ -332,7 +332,7 @@ def _trimmed_start(state, data, params, sigma, active, threshold, max_iterations
             keep = np.zeros(len(data), dtype=bool)
             keep[chosen] = True
             state = fit(state, data, frames, sigma, loss="linear", robust=False, exclude=~keep,
-                        max_iterations=max_iterations).state
+                        max_iterations=max_iterations, final_jacobian=False, covariance=False).state
         e = pose_rows(state, data, [], None, jacobian=False)[0]
         u = np.linalg.norm(e[:, :3], axis=1) / sigma  # positions: their sigma is known
         new = idx[np.argsort(u[idx])[:h]]
