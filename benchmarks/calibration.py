@@ -124,28 +124,32 @@ def time_calibrate(nominal, data, repeats: int) -> dict:
     return _outcome(res, *best)
 
 
-def baseline_calibrate(data, repeats: int) -> dict | str:
-    """The same on the code of BASELINE_COMMIT (git archive into a temporary checkout, run in a subprocess
-    with this interpreter): its outcome, or why it could not run."""
-    with tempfile.TemporaryDirectory() as tmp:
-        tree = Path(tmp) / "baseline"
-        tree.mkdir()
-        archive = subprocess.run(["git", "-C", str(_bench.ROOT), "archive", BASELINE_COMMIT, "compensation", "robots",
-                                  "trajectories", "analysis", "benchmarks"], capture_output=True)
-        if archive.returncode != 0:
-            return f"git archive {BASELINE_COMMIT[:9]} failed: {archive.stderr.decode().strip()}"
-        untar = subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, capture_output=True)
-        if untar.returncode != 0:
-            return f"tar failed: {untar.stderr.decode().strip()}"
-        rows = Path(tmp) / "rows.npz"
-        np.savez(rows, q=data.q, p=data.p, tool=np.array(TOOL_XYZ))
-        script = "\n".join([_BASELINE_HEAD, inspect.getsource(_outcome), inspect.getsource(time_calibrate),
-                            "print(json.dumps(time_calibrate(nominal, data, int(sys.argv[3]))))"])
-        run = subprocess.run([sys.executable, "-c", script, str(tree), str(rows), str(repeats)],
-                             capture_output=True, text=True, cwd=tmp)
-        if run.returncode != 0:
-            return f"baseline run failed: {run.stderr.strip().splitlines()[-1] if run.stderr.strip() else '?'}"
-        return json.loads(run.stdout.strip().splitlines()[-1])
+def baseline_tree(tmp: Path) -> Path | str:
+    """The code of BASELINE_COMMIT in tmp/baseline (git archive of this checkout), or why it is not there."""
+    tree = tmp / "baseline"
+    tree.mkdir()
+    archive = subprocess.run(["git", "-C", str(_bench.ROOT), "archive", BASELINE_COMMIT, "compensation", "robots",
+                              "trajectories", "analysis", "benchmarks"], capture_output=True)
+    if archive.returncode != 0:
+        return f"git archive {BASELINE_COMMIT[:9]} failed: {archive.stderr.decode().strip()}"
+    untar = subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, capture_output=True)
+    if untar.returncode != 0:
+        return f"tar failed: {untar.stderr.decode().strip()}"
+    return tree
+
+
+def baseline_calibrate(tree: Path, data) -> dict | str:
+    """One timed calibrate on the baseline's code in tree, in a subprocess with this interpreter (time_calibrate
+    and _outcome of this file, their source passed along): its outcome, or why it could not run."""
+    rows = tree.parent / "rows.npz"
+    np.savez(rows, q=data.q, p=data.p, tool=np.array(TOOL_XYZ))
+    script = "\n".join([_BASELINE_HEAD, inspect.getsource(_outcome), inspect.getsource(time_calibrate),
+                        "print(json.dumps(time_calibrate(nominal, data, 1)))"])
+    run = subprocess.run([sys.executable, "-c", script, str(tree), str(rows)], capture_output=True, text=True,
+                         cwd=tree.parent)
+    if run.returncode != 0:
+        return f"baseline run failed: {run.stderr.strip().splitlines()[-1] if run.stderr.strip() else '?'}"
+    return json.loads(run.stdout.strip().splitlines()[-1])
 
 
 def compare_outcomes(ours: dict, base: dict) -> list[str]:
@@ -167,10 +171,17 @@ def report_whole_calibrate(say, nominal, data, repeats: int):
     """The whole calibrate, without and with its 5-fold layer selection, ours against the baseline's."""
     t_cal, _ = best_time(lambda: calibrate(nominal, data, CalibrationOptions(folds=0)), 1)
     say(f"whole `calibrate` without cross-validation (checks, closed-form frames, identifiability, robust fit, "
-        f"report): {t_cal:.2f} s; with 5-fold selection of the layers (best CPU time of {repeats} runs; CPU "
-        "time is what a loaded machine changes least):")
-    ours = time_calibrate(nominal, data, repeats)
-    base = baseline_calibrate(data, repeats)
+        f"report): {t_cal:.2f} s; with 5-fold selection of the layers (best CPU time of {repeats} runs each, ours and "
+        "the baseline's alternated; CPU time is what a loaded machine changes least):")
+    runs, base_runs = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = baseline_tree(Path(tmp))
+        for _ in range(repeats):  # alternated: a change of the machine's load reaches both
+            runs.append(time_calibrate(nominal, data, 1))
+            base_runs.append(tree if isinstance(tree, str) else baseline_calibrate(tree, data))
+    ours = min(runs, key=lambda r: r["cpu_s"])
+    failed = [b for b in base_runs if isinstance(b, str)]
+    base = failed[0] if failed else min(base_runs, key=lambda r: r["cpu_s"])
     say(f"  ours    : {ours['cpu_s']:.2f} s CPU ({ours['wall_s']:.2f} s wall)")
     if isinstance(base, str):
         say(f"  baseline: not run ({base})")
@@ -188,7 +199,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--poses", type=int, default=500)
     parser.add_argument("--seed", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=2, help="runs of the whole calibrate (best CPU time)")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of the whole calibrate (best CPU time)")
     args = parser.parse_args(argv)
     report = _bench.Report()
     say = report.say
