@@ -80,21 +80,43 @@ class _Whitening:
 
 
 class _DampedSolver:
-    """The damped Gauss-Newton iterations of one fit (its rows, parameters, weights, prior and counters)."""
+    """The damped Gauss-Newton iterations of one fit (its rows, parameters, weights, prior and counters).
+
+    With a linearisation given (the torques, residuals and Jacobian at the starting state, evaluated once
+    for several fits), the Jacobian is kept for every step (chord Gauss-Newton): each step re-evaluates
+    the residuals only. That is what a cross-validation fold's refit from the all-rows optimum needs: its
+    own optimum is a small step away, where the Jacobian differs from the start's by that step's size;
+    the fit stops when the model's next step would gain less than the tolerance (not evaluating it)."""
 
     def __init__(self, data: Measurements, params: list[Param], white: _Whitening, D: np.ndarray, dof: int, *,
-                 loss: str, loss_scale: float, tolerance: float, final_jacobian: bool, need_tau: bool):
+                 loss: str, loss_scale: float, tolerance: float, final_jacobian: bool, need_tau: bool,
+                 start: ModelState | None = None, linearisation: tuple | None = None):
         self.data, self.params, self.white, self.D, self.dof = data, params, white, D, dof
         self.loss, self.loss_scale, self.tolerance, self.final_jacobian = loss, loss_scale, tolerance, final_jacobian
         self.need_tau = need_tau
         self.iterations = self.jacobians = 0
         self._last: tuple | None = None  # (state, e, J) of the last evaluation
+        self.frozen = linearisation is not None
+        self._tau0 = None
+        if linearisation is not None:
+            tau0, e0, J0 = linearisation
+            self._last, self._tau0 = (start, e0, J0), (start, tau0)
+
+    def torques(self, state: ModelState):
+        if self._tau0 is not None and self._tau0[0] is state:
+            return self._tau0[1]
+        return _torques(state, self.data.q, self.need_tau)
 
     def rows(self, state: ModelState, tau):
         """Residuals and Jacobian at state; the last ones again when state is the state they were evaluated at
-        (the next stage of the fit starts where the last one ended: its torques are the same too)."""
+        (the next stage of the fit starts where the last one ended: its torques are the same too); with a
+        frozen Jacobian, the residuals at state and the linearisation's Jacobian."""
         if self._last is not None and self._last[0] is state:
             return self._last[1], self._last[2]
+        if self.frozen:
+            e = pose_rows(state, self.data, self.params, tau, jacobian=False)[0]
+            self._last = (state, e, self._last[2])
+            return e, self._last[2]
         self.jacobians += 1
         e, J = pose_rows(state, self.data, self.params, tau)
         self._last = (state, e, J)
@@ -106,12 +128,13 @@ class _DampedSolver:
         Each iteration re-weights the rows by the loss of their normalised residual norms, takes one damped
         step on the column-scaled weighted normal equations (Marquardt damping, the prior on the deviation
         from the start), and stops when the step is tiny or the cost stops falling."""
-        data, params, white, N, P = self.data, self.params, self.white, len(self.data), len(self.params)
-        tau = _torques(state, data.q, self.need_tau)
+        data, params, white, N = self.data, self.params, self.white, len(self.data)
+        tau = self.torques(state)
         lam = 1e-6
         e, J = self.rows(state, tau)
         white.balance(e, active)
         r, Jw = white.residuals(e), white.jacobian(J)
+        gram = None  # (Jw, w, As, cn, H): the scaled normal equations, kept while the Jacobian and weights stay
         # the prior weighs against the data at the data's actual scatter (robust variance factor),
         # not at the instrument's sigma alone
         Ds = self.D * (_robust_scale(np.linalg.norm(r, axis=1), active, self.dof) ** 2 if np.any(self.D) else 1.0)
@@ -122,12 +145,10 @@ class _DampedSolver:
             w = robust_weight(u / _robust_scale(u, active, self.dof), self.loss, self.loss_scale) if robust_on \
                 else np.ones(N)
             w[~active] = 0.0
-            A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
+            if gram is None or gram[0] is not Jw or not np.array_equal(gram[1], w):
+                gram = (Jw, w) + _scaled_normal_matrix(Jw, w, Ds)
+            As, cn, H = gram[2:]
             b = (np.sqrt(w)[:, None] * r).reshape(-1)
-            cn = np.linalg.norm(A, axis=0)
-            cn[cn == 0] = 1.0
-            As = A / cn
-            H = As.T @ As + np.diag(Ds / cn ** 2)
             g = As.T @ b - Ds * deviation / cn
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
 
@@ -139,16 +160,24 @@ class _DampedSolver:
 
             def try_step(step_s):
                 trial = apply_step(state, params, step_s / cn)
-                e_trial = pose_rows(trial, data, params, tau, jacobian=False)[0]
+                # a frozen Jacobian's trial has its own torques: accepted, its residuals are the next step's
+                tau_trial = _torques(trial, data.q, True) if self.frozen and tau is not None else tau
+                e_trial = pose_rows(trial, data, params, tau_trial, jacobian=False)[0]
                 dev_trial = deviation + step_s / cn
                 cost_trial = float(np.sum(w * np.sum(white.residuals(e_trial) ** 2, axis=1))) + \
                     float(np.sum(Ds * dev_trial ** 2))
-                return trial, cost_trial, e_trial, dev_trial
+                return trial, cost_trial, e_trial, dev_trial, tau_trial
 
+            if self.frozen and not robust_on:
+                # the model is the one iterated on: when its next step would gain less than the tolerance, the
+                # fit has converged without evaluating that step
+                step_s = solve_damped(lam)
+                if step_s is not None and float(step_s @ (2.0 * g - H @ step_s)) < self.tolerance * cost:
+                    break
             step_s, accepted, lam = damped_step(solve_damped, try_step, cost, lam, tries=12, raise_floor=1e-6)
             if step_s is None:
                 break
-            state, cost_trial, e_trial, deviation = accepted
+            state, cost_trial, e_trial, deviation, tau_trial = accepted
             converged = np.max(np.abs(step_s)) < 1e-4 or \
                 (not robust_on and cost - cost_trial < self.tolerance * cost) or \
                 (robust_on and abs(previous_cost - cost_trial) < 1e-6 * cost_trial)
@@ -156,20 +185,35 @@ class _DampedSolver:
             if converged and not self.final_jacobian:  # the caller wants the state alone: no Jacobian at the end
                 e = e_trial
                 break
-            if tau is not None:  # the torques follow the geometry and base (gravity direction)
+            if self.frozen:  # the trial's residuals, with its own torques
+                tau, self._last = tau_trial, (state, e_trial, J)
+            elif tau is not None:  # the torques follow the geometry and base (gravity direction)
                 tau = _torques(state, data.q, True)
+            J_before = J
             e, J = self.rows(state, tau)
-            r, Jw = white.residuals(e), white.jacobian(J)
+            r = white.residuals(e)
+            if J is not J_before:
+                Jw = white.jacobian(J)
             if converged:
                 break
         return state, e, J, deviation
+
+
+def _scaled_normal_matrix(Jw: np.ndarray, w: np.ndarray, Ds: np.ndarray):
+    """(As, cn, H) of whitened rows Jw (N, m, P) weighted by w (N,): the weighted rows (N m, P) with their
+    columns scaled to unit norm (by cn), and the scaled normal matrix with the prior Ds, As^T As + Ds / cn^2."""
+    A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, Jw.shape[-1])
+    cn = np.linalg.norm(A, axis=0)
+    cn[cn == 0] = 1.0
+    As = A / cn
+    return As, cn, As.T @ As + np.diag(Ds / cn ** 2)
 
 
 def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray, *,
         loss: str = "huber", loss_scale: float = 3.0, outlier_threshold: float = 5.0,
         max_iterations: int = 60, exclude: np.ndarray | None = None, robust: bool = True,
         prior: np.ndarray | None = None, high_breakdown: bool = False, tolerance: float = 1e-9,
-        final_jacobian: bool = True) -> Fit:
+        final_jacobian: bool = True, linearisation: tuple | None = None, covariance: bool = True) -> Fit:
     """Robust weighted Levenberg-Marquardt with analytic Jacobians, then an inlier fit with covariance.
 
     Rows are positions (sigma per axis) and, where measured, orientations (their own sigma,
@@ -186,6 +230,10 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     tolerance: the least-squares stage stops when a step lowers the cost by less than this fraction.
     final_jacobian: False when only the fitted state is wanted (a fold's fit): the Jacobian is not
     evaluated again at the last step, so the covariance is that of the step before (residuals are the last).
+    linearisation: (tau, residuals, Jacobian) of data's rows at state (pose_rows; tau: the gravity torques or
+    None), computed once for several fits from the same state (cross-validation folds): the fit keeps that
+    Jacobian for every step (chord Gauss-Newton, see _DampedSolver). covariance: False when the covariance
+    is not wanted (NaN then: a fold's fit).
     exclude: rows known to be bad (not used; reported as outliers). prior: (P,) 1-sigma of each
     parameter's deviation from its starting value (np.inf: none); poorly identified parameters
     stay near their start instead of wandering.
@@ -198,7 +246,7 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     dof = 6 if white.sigma_r is not None else 3
     D = np.zeros(P) if prior is None else np.where(np.isfinite(prior), 1.0 / np.maximum(prior, 1e-300) ** 2, 0.0)
     solver = _DampedSolver(data, params, white, D, dof, loss=loss, loss_scale=loss_scale, tolerance=tolerance,
-                           final_jacobian=final_jacobian, need_tau=need_tau)
+                           final_jacobian=final_jacobian, need_tau=need_tau, start=state, linearisation=linearisation)
     deviation = np.zeros(P)  # parameters minus their starting values, in the step chart
 
     active = ~exclude
@@ -224,7 +272,10 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
             break
         outliers = new
     inlier = base_active & ~outliers
-    cov, variance_factor = _inlier_covariance(white.jacobian(J), white.residuals(e), inlier, D)
+    if covariance:
+        cov, variance_factor = _inlier_covariance(white.jacobian(J), white.residuals(e), inlier, D)
+    else:
+        cov, variance_factor = np.full((P, P), np.nan), np.nan
     u = np.linalg.norm(e[:, :3], axis=1) / sigma
     z = u / _robust_scale(u, inlier, 3)
     w = np.where(inlier, 1.0, 0.0)
@@ -281,7 +332,7 @@ def _trimmed_start(state, data, params, sigma, active, threshold, max_iterations
             keep = np.zeros(len(data), dtype=bool)
             keep[chosen] = True
             state = fit(state, data, frames, sigma, loss="linear", robust=False, exclude=~keep,
-                        max_iterations=max_iterations).state
+                        max_iterations=max_iterations, final_jacobian=False, covariance=False).state
         e = pose_rows(state, data, [], None, jacobian=False)[0]
         u = np.linalg.norm(e[:, :3], axis=1) / sigma  # positions: their sigma is known
         new = idx[np.argsort(u[idx])[:h]]
