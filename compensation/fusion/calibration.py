@@ -7,7 +7,7 @@ camera poses), the encoder stream and the boards' poses (levelled world frame) a
 guesses of the hand-eye and the board -> base transform come from OpenCV's hand-eye and
 robot-world solvers (compensation.vision.handeye, ``closed_form_frames``); the layers are chosen
 by compensation.estimation.selection (whole stops dealt to folds, backward elimination on the
-held-out tool-point RMS). ``FusionOptions`` holds every choice of the calibration and the floors
+held-out stops' residuals, normalised by their covariance). ``FusionOptions`` holds every choice of the calibration and the floors
 each observation gets beyond its camera covariance (``set_floors``).
 """
 from __future__ import annotations
@@ -28,10 +28,10 @@ from compensation.calibration.model import Param
 from compensation.calibration.options import say
 from compensation.estimation.selection import backward_elimination, group_folds
 from compensation.fusion.model import (NUISANCE_GROUPS, CameraDrift, FusionState, camera_poses, drift_parameters,
-                                       model_state, tool_point_errors)
+                                       model_state, pose_residual, tool_point_errors)
 from compensation.fusion.observations import FusionError, JointTrajectory, PoseObservations
 from compensation.fusion.parameters import camera_parameters
-from compensation.fusion.solve import FusionProblem, SolveResult, solve_program
+from compensation.fusion.solve import FusionProblem, SolveResult, mahalanobis, solve_program
 
 
 @dataclass
@@ -201,7 +201,16 @@ def _requested_layers(robot: Robot, options: FusionOptions, notes: list) -> tupl
 
 def _select_layers(program: _Program, full: SolveResult, requested: tuple[str, ...]):
     """(chosen layers, layer report): backward elimination over the layers on the k-fold held-out
-    tool-point RMS of the stops (whole stops to a fold; the full solve's outliers left out)."""
+    stops (whole stops to a fold; the full solve's outliers left out), scored by the RMS of the
+    held-out residuals' Mahalanobis norms in the program's own metric (each camera pose through its
+    covariance and floors, as the fit weighs it); the tool-point errors of the same held-out poses
+    are reported beside it.
+
+    Why not the tool point's mm: a camera pose's error carried to the tool point weighs its rotation
+    by the camera -> tool lever, and PnP's rotation about the image axes is its noisiest, correlated
+    part: on the quick demo's realistic log (30 stops, camera drift on) that noise hid the gear layer
+    (0.340 mm RMS without it, 0.349 with it) that the tracker's held-out poses need (0.209 -> 0.100 mm
+    mean); whitened, the same folds tell it apart (normalised RMS 30.1 without, 23.9 with)."""
     obs, options = program.obs, program.options
     fold = group_folds(obs.stop, options.folds, options.seed)  # whole stops; moving frames -1
     cache: dict = {}
@@ -216,6 +225,7 @@ def _select_layers(program: _Program, full: SolveResult, requested: tuple[str, .
         ps = [p for p in program.params_for(layers)[0] if p.group != "time"]
         s0 = _zero(full.state, layers)
         err = np.full(len(obs_s), np.nan)
+        norm = np.full(len(obs_s), np.nan)
         for k in range(options.folds):
             test = fold_s == k
             pr = FusionProblem(obs_s, None, ps, program.start, options.priors)
@@ -223,23 +233,25 @@ def _select_layers(program: _Program, full: SolveResult, requested: tuple[str, .
             T_pred = camera_poses(res.state, obs_s.q[test], obs_s.direction[test])
             T_meas = pr.measured_world(res.state)[test]
             err[test] = tool_point_errors(res.state, T_pred, T_meas)
+            norm[test] = mahalanobis(pose_residual(T_pred, T_meas), pr.information(res.state)[test])
         keep = ~reject_s
-        cache[layers] = (error_statistics(err[keep]), len(ps))
+        cache[layers] = (error_statistics(err[keep]), float(np.sqrt(np.mean(norm[keep] ** 2))), len(ps))
         return cache[layers]
 
     def score(layers):
-        return heldout(layers)[0]["rms_mm"]
+        return heldout(layers)[1]
 
     # backward elimination; geometry is always kept, and so is the last layer; a layer stays when
-    # removing it raises the held-out RMS at all
+    # removing it raises the held-out score at all
     chosen = backward_elimination(
         requested, score, lambda current, smaller, _: score(smaller) > score(current),
         admissible=lambda layers: len(layers) >= 1 and ("geometry" in layers or "geometry" not in requested))
-    layer_report = [{"layers": list(layers), "n_parameters": n_par, "heldout_stops": stats, "kept": layers == chosen}
-                    for layers, (stats, n_par) in cache.items()]
-    say(options, "held-out stops (k-fold), tool-point RMS (mm): " +
-         ", ".join(f"{'+'.join(r['layers'])} {r['heldout_stops']['rms_mm']:.4f}" for r in layer_report) +
-         f"; kept {'+'.join(chosen)}")
+    layer_report = [{"layers": list(layers), "n_parameters": n_par, "heldout_normalised_rms": norm,
+                     "heldout_stops": stats, "kept": layers == chosen}
+                    for layers, (stats, norm, n_par) in cache.items()]
+    say(options, "held-out stops (k-fold), normalised RMS (tool-point RMS mm): " +
+         ", ".join(f"{'+'.join(r['layers'])} {r['heldout_normalised_rms']:.3f} ({r['heldout_stops']['rms_mm']:.4f})"
+                   for r in layer_report) + f"; kept {'+'.join(chosen)}")
     return chosen, layer_report
 
 
