@@ -15,7 +15,7 @@ import pytest
 from compensation.fusion.board_poses import BoardPoseOptions, board_facing, view_poses
 from compensation.fusion.calibration import FusionOptions, calibrate_from_camera
 from compensation.fusion.frontend import inputs_from_log
-from compensation.fusion.model import FusionState, apply_fusion_step, camera_poses, model_state
+from compensation.fusion.model import FusionState, apply_fusion_step, camera_poses, model_state, tool_point_errors
 from compensation.fusion.observations import JointTrajectory, PoseObservations
 from compensation.fusion.parameters import camera_parameters
 from compensation.fusion.pipeline import fuse
@@ -59,7 +59,7 @@ def _truth(robot, Z, params, start, rng, scale=1.0):
     return apply_fusion_step(start, params, step), step
 
 
-def _synthetic(views, layers=("geometry",), seed=0, sigma=(0.0, 0.0)):
+def _synthetic(views, layers=("geometry",), seed=0, sigma=(0.0, 0.0), scale=1.0):
     robot, boards, q, board = views
     rng = np.random.default_rng(seed)
     Z = xyz_rpy_to_transform(np.array([0.4, -2.5, 3.8]), np.array([2.6, -1.0, 0.6]))
@@ -69,7 +69,7 @@ def _synthetic(views, layers=("geometry",), seed=0, sigma=(0.0, 0.0)):
     probe = PoseObservations(np.zeros(len(q)), board, np.broadcast_to(np.eye(4), (len(q), 4, 4)).copy(),
                              np.broadcast_to(np.eye(6) * 1e-10, (len(q), 6, 6)).copy(), np.arange(len(q)), q, direction)
     params, _, _ = camera_parameters(start, probe, layers, estimate_time=False)
-    truth, step = _truth(robot, Z, params, start, rng)
+    truth, step = _truth(robot, Z, params, start, rng, scale)
     T = camera_poses(truth, q, direction)
     T_board_cam = invert_transform(B[board]) @ T
     s = np.array([sigma[0]] * 3 + [sigma[1]] * 3)
@@ -87,6 +87,14 @@ def _deviations(result, truth, params):
     from compensation.fusion.solve import FusionProblem
     pr = FusionProblem(result.obs, None, params, result.start)
     return pr.prior(result.state), pr.prior(truth)
+
+
+def _pose_error_mm(res, truth, cases):
+    """Largest tool-point error (mm) of a result's camera poses against the truth's, at configurations
+    near the views."""
+    q = cases[2][::3] + 0.02
+    d = np.ones_like(q)
+    return 1e3 * float(np.max(tool_point_errors(truth, camera_poses(res.state, q, d), camera_poses(truth, q, d))))
 
 
 def test_exact_poses_recover_the_parameters(views):
@@ -127,8 +135,9 @@ def test_noisy_poses_within_three_sigma(views):
 
 def test_layer_selection_over_the_stops_keeps_the_true_layers(views):
     """k-fold selection over 60 stops (compensation.estimation.selection): the truth has geometry and
-    compliance errors, the request adds gear; gear is dropped (its removal lowers the held-out RMS)
-    and compliance kept (without it the held-out error is 2 mm instead of 0.04 mm)."""
+    compliance errors, the request adds gear; gear is dropped (its removal lowers the held-out score,
+    the normalised RMS: 2.69 against 2.78) and compliance kept (without it the held-out tool-point
+    error is 2 mm instead of 0.04 mm)."""
     robot, obs, B, truth, params, _ = _synthetic(views, ("geometry", "compliance"), seed=2, sigma=(20e-6, 2e-5))
     res = calibrate_from_camera(robot, obs, None, B, FusionOptions(layers=("geometry", "compliance", "gear"), folds=3))
     assert res.layers == ("geometry", "compliance")
@@ -138,8 +147,34 @@ def test_layer_selection_over_the_stops_keeps_the_true_layers(views):
                          ("geometry",)]
     expected = [0.0391894, 0.998267, 0.0367469, 2.10587]
     assert np.allclose(list(rms.values()), expected, rtol=1e-5)
+    score = [r["heldout_normalised_rms"] for r in res.layer_report]  # what the elimination compares
+    assert np.allclose(score, [2.77920, 75.8348, 2.68718, 158.624], rtol=1e-5)
     assert [r["kept"] for r in res.layer_report] == [False, False, True, False]
     assert [d["name"] for d in res.dropped if d.get("kind") == "layer"] == ["gear"]
+
+
+def test_layer_selection_judges_the_stops_in_the_programs_metric(views):
+    """The selection scores the held-out stops by their residuals' Mahalanobis norms, not by the tool
+    point's mm. Here the camera's positions are noisy (0.2 mm) and its rotations precise (3 urad), as a
+    PnP pose's roll about the optical axis is against its depth; the truth has gear errors at 0.2 of
+    their data-sheet size, which the rotations see: the held-out tool-point RMS cannot tell the layers
+    apart (0.3547 mm with gear, 0.3546 without: that rule dropped the layer) and the normalised RMS
+    can (2.08 with, 10.7 without). The kept gear layer predicts the true camera poses better than the
+    geometry alone (0.128 against 0.153 mm); and with the same noise and a truth without gear errors,
+    the gear layer is dropped (2.11 without it, 2.16 with)."""
+    robot, obs, B, truth, params, _ = _synthetic(views, ("geometry", "gear"), seed=2, sigma=(2e-4, 3e-6), scale=0.2)
+    res = calibrate_from_camera(robot, obs, None, B, FusionOptions(layers=("geometry", "gear"), folds=3))
+    assert res.layers == ("geometry", "gear")
+    rep = {tuple(r["layers"]): r for r in res.layer_report}
+    tool = {k: r["heldout_stops"]["rms_mm"] for k, r in rep.items()}
+    norm = {k: r["heldout_normalised_rms"] for k, r in rep.items()}
+    assert tool[("geometry",)] < tool[("geometry", "gear")] < 1.001 * tool[("geometry",)]
+    assert norm[("geometry",)] > 4 * norm[("geometry", "gear")]
+    geometry_only = calibrate_from_camera(robot, obs, None, B, FusionOptions(layers=("geometry",), folds=0))
+    assert _pose_error_mm(res, truth, views) < 0.9 * _pose_error_mm(geometry_only, truth, views)
+    robot, obs, B, truth, params, _ = _synthetic(views, ("geometry",), seed=2, sigma=(2e-4, 3e-6))
+    res = calibrate_from_camera(robot, obs, None, B, FusionOptions(layers=("geometry", "gear"), folds=3))
+    assert res.layers == ("geometry",)
 
 
 def test_folds_are_dealt_by_whole_groups():

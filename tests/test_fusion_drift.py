@@ -13,13 +13,12 @@ import numpy as np
 import pytest
 
 from compensation.fusion.calibration import FusionOptions, calibrate_from_camera
-from compensation.fusion.model import camera_poses, tool_point_errors
 from compensation.fusion.observations import PoseObservations
 from compensation.vision.camera import CameraModel
 from compensation.vision.pnp import solve_pnp
 from robots.transforms import invert_transform
 
-from tests.test_fusion import _synthetic, views  # noqa: F401  (the module's fixture)
+from tests.test_fusion import _pose_error_mm, _synthetic, views  # noqa: F401  (the module's fixture)
 
 GRID = np.array([[x, y, 0.0] for x in np.linspace(-0.12, 0.12, 7) for y in np.linspace(-0.08, 0.08, 5)])
 
@@ -54,12 +53,6 @@ def _pnp_log(cases, drift_px, seed=4, pixel_sigma=0.05):
 def _calibrate(robot, log, B, cam, drift: bool):
     return calibrate_from_camera(robot, log, None, B, FusionOptions(layers=("geometry",), folds=5, camera_drift=drift,
                                                                    focal_px=cam.fx))
-
-
-def _pose_error_mm(res, truth, cases):
-    q = cases[2][::3] + 0.02
-    d = np.ones_like(q)
-    return 1e3 * float(np.max(tool_point_errors(truth, camera_poses(res.state, q, d), camera_poses(truth, q, d))))
 
 
 def test_a_drifting_camera_is_selected_and_its_drift_recovered(views):  # noqa: F811
