@@ -73,12 +73,12 @@ class Optics:
 
     @classmethod
     def realistic(cls) -> "Optics":
-        """Every effect on at its REFERENCE_CELL.md size, but the camera's warm-up drift: the fusion
-        holds one set of intrinsics per run, and 0.3 px of drift costs the quick demo's camera
-        calibration 0.097 -> 0.260 mm (docs/realistic_cell.md); switch it on with
-        ``cell: {optics: {focal_drift_px: 0.3, principal_drift_px: 0.3}}``."""
+        """Every effect on at its REFERENCE_CELL.md size, the camera's warm-up drift included (0.3 px
+        in fx, fy and in the principal point over a run; the fusion estimates it,
+        docs/realistic_cell.md); ``cell: {optics: {focal_drift_px: 0, principal_drift_px: 0}}``
+        switches the drift off."""
         return cls(defocus=True, exposure_s=2e-3, vignetting_corner=0.30, gradient=0.10, sensor=True,
-                   readout_s=15e-3)
+                   readout_s=15e-3, focal_drift_px=0.3, principal_drift_px=0.3)
 
     @property
     def drifts(self) -> bool:

@@ -18,8 +18,8 @@ overrides one::
       bow_mm: 0.1                # each true board bows by this at its centre (seeded sign)
       lens_extra_px: 0.3         # true lens: k3 + thin prism moving the image corners this much
       optics: {...}              # compensation.cell.optics.Optics fields (realistic: Optics.realistic(),
-                                 # with a 15 ms rolling-shutter readout; the camera's warm-up drift is
-                                 # off there: {focal_drift_px: 0.3, principal_drift_px: 0.3} switches it on)
+                                 # with a 15 ms rolling-shutter readout and the camera's warm-up drift,
+                                 # 0.3 px over the run: {focal_drift_px: 0, principal_drift_px: 0} drops it)
       robot: true                # realistic: errors.sources gear_high, bending, thermal default on
 
 Draws: the cell's truth (survey errors, print scales, bows, lens) from the errors seed, the
@@ -68,7 +68,17 @@ class CellRealism:
                 "survey": {"mode": self.survey_mode, "position_mm": self.survey_position_mm,
                            "angle_deg": self.survey_angle_deg},
                 "print_scale_sigma": self.print_scale_sigma, "bow_mm": self.bow_mm,
-                "lens_extra_px": self.lens_extra_px, "optics": dict(self.optics), "robot": self.robot}
+                "lens_extra_px": self.lens_extra_px, "optics": self.optics_written(), "robot": self.robot}
+
+    def optics_written(self) -> dict:
+        """The imaging as a scenario writes it: every field of the resolved Optics that differs from
+        the ideal cell's or from the preset's, so a written scenario says what was drawn (and reads
+        back the same), and a run made before a preset changed is not taken for one of the new preset."""
+        from compensation.cell.optics import Optics  # noqa: PLC0415
+        resolved, ideal = self.optics_model(), Optics()
+        base = Optics.realistic() if self.preset == "realistic" else ideal
+        return {f.name: getattr(resolved, f.name) for f in dataclasses.fields(Optics)
+                if getattr(resolved, f.name) != getattr(ideal, f.name) or getattr(resolved, f.name) != getattr(base, f.name)}
 
     @classmethod
     def from_dict(cls, data, where: str = "cell") -> "CellRealism":
@@ -118,6 +128,8 @@ class CellRealism:
                 out.optics_model()
             except (TypeError, ValueError) as exc:
                 raise RealismError(f"{where}.optics: {exc}") from None
+            base = Optics.realistic() if real else Optics()  # keep only what overrides the preset (a written
+            out.optics = {k: v for k, v in out.optics.items() if getattr(base, k) != v}  # scenario reads back equal)
         if "robot" in data:
             if not isinstance(data["robot"], bool):
                 raise RealismError(f"{where}.robot: expected true or false")
