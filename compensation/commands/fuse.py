@@ -21,7 +21,8 @@ from compensation.io.results import write_fusion_outputs
               help="Output directory: model.yaml, fusion.json, residuals.csv, corrected_poses.tum.")
 @click.option("--terms", default=None, metavar="LAYERS",
               help="Error layers to consider (geometry, compliance, gear, backlash). Default: all; k-fold "
-                   "validation over the stops drops a layer that does not lower the held-out error.")
+                   "validation over the stops drops a layer that does not lower the held-out error (the "
+                   "held-out camera poses' residuals normalised by their covariance).")
 @click.option("--folds", default=5, show_default=True, type=click.IntRange(min=0),
               help="k of the k-fold validation over the stops (0: keep every requested layer).")
 @click.option("--free-boards/--fixed-boards", default=None,
