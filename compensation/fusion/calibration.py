@@ -207,11 +207,11 @@ def _select_layers(program: _Program, full: SolveResult, requested: tuple[str, .
     are reported beside it.
 
     Why not the tool point's mm: it weighs a held-out pose's position and hardly its rotation (the
-    camera sits 87 mm from the KR 210's tool point), while the camera measures its roll about the
+    camera sits 88 mm from the KR 210's tool point), while the camera measures its roll about the
     optical axis best. On the quick demo's realistic log with the camera drift on (30 stops, 3 folds)
-    the gear layer shows there: held-out roll 20.6 arcsec RMS with it, 45.2 without (stated sigma
-    about 3), while the positions (0.16-0.24 mm RMS an axis, 7-9 stated sigmas) went slightly the
-    other way; the tool-point RMS dropped the layer (0.349 mm with it, 0.340 without) that the
+    the gear layer shows there: held-out roll 20.5 arcsec RMS with it, 45.2 without (stated sigma
+    about 3), while the positions (0.16-0.24 mm RMS an axis, 7-9 stated sigmas) were mixed; the
+    tool-point RMS dropped the layer (0.349 mm with it, 0.340 without) that the
     tracker's held-out poses need (0.209 -> 0.100 mm mean), the normalised RMS keeps it (23.9 with,
     30.1 without)."""
     obs, options = program.obs, program.options
