@@ -370,3 +370,20 @@ def test_the_charuco_calibration_is_unbiased_within_its_stated_sigma():
     r = calibrate_intrinsics(views, (cam.width, cam.height))
     for k in ("fx", "fy", "cx", "cy"):
         assert abs(r.values[k] - getattr(cam, k)) < 2 * r.std[k] + 0.05, (k, r.values[k], r.std[k])
+
+
+def test_a_written_scenario_states_its_imaging_and_reads_back_the_same():
+    """The scenario's cell section as written (and as the demo's run-reuse key holds it) is the resolved
+    imaging: the realistic preset's drift (0.3 px) and readout are in it, so a run made under another
+    preset is not reused; an override that switches the drift off reads back off."""
+    from compensation.cell.scenario import parse_scenario
+    real = parse_scenario({"robot": "kuka_kr210_r2700", "cell": {"preset": "realistic"}}, "<test>")
+    written = real.to_dict()["cell"]["optics"]
+    assert written["focal_drift_px"] == 0.3 and written["principal_drift_px"] == 0.3 and written["readout_s"] == 0.015
+    assert parse_scenario(real.to_dict(), "<again>").realism == real.realism
+    cold = parse_scenario({"robot": "kuka_kr210_r2700", "cell": {"preset": "realistic", "optics": {
+        "focal_drift_px": 0, "principal_drift_px": 0}}}, "<test>")
+    again = parse_scenario(cold.to_dict(), "<again>")
+    assert not again.realism.optics_model().drifts and again.realism.optics_model().defocus
+    assert cold.to_dict()["cell"] != real.to_dict()["cell"]
+    assert parse_scenario({"robot": "kuka_kr210_r2700"}, "<test>").to_dict()["cell"]["optics"] == {}
