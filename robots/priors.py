@@ -19,7 +19,10 @@ their own ``ParameterPriors``:
 - thermal expansion of the arm's lengths: 25e-6 /K (aluminium 23e-6, steel 12e-6 /K);
 - the camera mount: 5 mm and 1 deg (what a mount drawing leaves unknown);
 - the camera clock offset: 5 ms (unsynchronised camera, IMU and encoder streams);
-- a board survey: 1 mm and 0.1 deg per board.
+- a board survey: 1 mm and 0.1 deg per board;
+- a printed board's scale: 0.1 % (printers and plotters scale a sheet by a few tenths of a
+  millimetre over 300 mm; OpenCV's and Kalibr's calibration guides tell users to measure the
+  printed target for this reason).
 """
 from __future__ import annotations
 
@@ -50,6 +53,7 @@ class ParameterPriors:
     time: float = 5e-3                # camera clock offset
     board_length: float = 1e-3        # board survey
     board_angle: float = 0.1 * DEG
+    board_scale: float = 1e-3         # a printed board's scale (relative)
     focal: float = 1e-3               # relative focal length of a ChArUco calibration (its stated std is 0.02-0.03 %)
 
     def __post_init__(self):

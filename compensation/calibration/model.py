@@ -30,7 +30,10 @@ class CalibrationError(ValueError):
 
 
 LAYERS = ("geometry", "compliance", "gear", "gear_high", "backlash", "thermal")
-CORE_LAYERS = ("geometry", "compliance", "gear", "backlash")  # the camera + IMU fusion's (compensation.fusion)
+CORE_LAYERS = ("geometry", "compliance", "gear", "backlash")  # the layers without extensions
+# the camera + IMU fusion's candidate layers (compensation.fusion): the core ones and the higher gear harmonics
+# (its k-fold selection over the stops keeps them only when they lower the held-out error)
+FUSION_LAYERS = ("geometry", "compliance", "gear", "gear_high", "backlash")
 # layers that extend others (gear_high: gear; thermal: the lengths): the layer selection judges them first
 EXTENSION_LAYERS = ("gear_high", "thermal")
 # layers let go first when the data cannot support the whole requested model

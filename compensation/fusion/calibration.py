@@ -23,12 +23,12 @@ from robots.priors import DEFAULT_PRIORS, ParameterPriors
 from robots.transforms import invert_transform
 
 from compensation.calibration.identification import error_statistics
-from compensation.calibration.model import CORE_LAYERS as LAYERS  # the fusion's layers (no extensions)
+from compensation.calibration.model import FUSION_LAYERS as LAYERS  # the fusion's candidate layers
 from compensation.calibration.model import Param
 from compensation.calibration.options import say
 from compensation.estimation.selection import backward_elimination, group_folds
-from compensation.fusion.model import (NUISANCE_GROUPS, CameraDrift, FusionState, camera_poses, drift_parameters,
-                                       model_state, tool_point_errors)
+from compensation.fusion.model import (NUISANCE_GROUPS, CameraDrift, FusionState, board_scale_parameters, camera_poses,
+                                       drift_parameters, model_state, tool_point_errors)
 from compensation.fusion.observations import FusionError, JointTrajectory, PoseObservations
 from compensation.fusion.parameters import camera_parameters
 from compensation.fusion.solve import FusionProblem, SolveResult, solve_program
@@ -49,6 +49,10 @@ class FusionOptions:
     # ISPRS Archives XXXVIII-5, 2010), not a figure of our cell
     camera_drift: bool = True
     drift_prior_px: float = 1.0
+    # each board's print scale (issue 13: a sheet printed 0.05 % large puts the camera 0.05 % too far from it, 0.4 mm
+    # at 0.8 m), a candidate layer "board_scale" of the k-fold selection, prior priors.board_scale (data-sheet-style
+    # 0.1 %); every board's, the first's too: the metric scale then rests on the robot's nominal geometry and priors
+    board_scale: bool = True
     focal_px: float | None = None
     estimate_time: bool | None = None  # None: when frames taken while moving are given
     solver: str = "clarabel"
@@ -107,10 +111,14 @@ def _zero(state: FusionState, layers) -> FusionState:
         t.compliance[:] = 0.0
     if "gear" not in layers:
         t.gear[:] = 0.0
+    if "gear_high" not in layers:
+        t.gear_high[:] = 0.0
     if "backlash" not in layers and getattr(t, "backlash", None) is not None:
         t.backlash[:] = 0.0
     if "drift" not in layers:
         out.drift = None
+    if "board_scale" not in layers:
+        out.board_scale = None
     return out
 
 
@@ -155,6 +163,8 @@ class _Program:
                                                    o.rank_tolerance, o.priors, focal=o.estimate_focal)
         if "drift" in layers:
             params = params + drift_parameters()
+        if "board_scale" in layers:
+            params = params + board_scale_parameters(len(self.start.boards))
         return params, dropped, ident
 
     def solve(self, params: list[Param], state: FusionState) -> SolveResult:
@@ -258,9 +268,12 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
     free = tuple(range(1, len(boards))) if options.free_boards else ()
     requested = _requested_layers(robot, options, notes)
     can_select = options.folds >= 2 and n_stops >= 2 * options.folds
-    if "drift" in requested and not can_select:  # a nuisance layer only when the held-out stops can judge it
-        requested = tuple(x for x in requested if x != "drift")
-        notes.append(f"camera drift not considered: {n_stops} stops are too few for {options.folds}-fold selection")
+    if options.board_scale and (options.layers is None or "board_scale" in options.layers) and (obs.board >= 0).any():
+        requested = requested + ("board_scale",)  # the boards' print scale: a nuisance layer like the drift
+    for layer, what in (("drift", "camera drift"), ("board_scale", "boards' print scale")):
+        if layer in requested and not can_select:  # a nuisance layer only when the held-out stops can judge it
+            requested = tuple(x for x in requested if x != layer)
+            notes.append(f"{what} not considered: {n_stops} stops are too few for {options.folds}-fold selection")
     say(options, f"{len(obs)} camera observations ({n_stops} stops, {int(obs.moving.sum())} moving frames), "
                   f"{len(boards)} boards; hand-eye and board -> base first guesses: {init_method}")
     program = _Program(obs, traj, start, free, estimate_time, options)

@@ -39,10 +39,11 @@ from compensation.io.measurements import Measurements
 BOUNDS = {
     "length": (-3e-3, 3e-3), "angle": (-0.5 * DEG, 0.5 * DEG), "beta": (-0.5 * DEG, 0.5 * DEG),
     "compliance": (0.0, 1e-5), "gear": (-5 * 60 * ARCSEC, 5 * 60 * ARCSEC), "backlash": (0.0, 0.05 * DEG),
-    "time": (-0.05, 0.05), "handeye_length": (-0.05, 0.05),
+    "time": (-0.05, 0.05), "handeye_length": (-0.05, 0.05), "board_scale": (-0.01, 0.01),
 }
 
-NUISANCE_GROUPS = ("handeye", "time", "board", "focal", "drift")  # the decision variables that are not the robot's
+NUISANCE_GROUPS = ("handeye", "time", "board", "focal", "drift", "board_scale")  # the decision variables that are not
+# the robot's
 
 
 @dataclass
@@ -57,13 +58,19 @@ class FusionState:
     focal: float = 0.0  # relative depth correction of the camera's board poses (FusionOptions.estimate_focal)
     drift: np.ndarray | None = None  # (3,) px over the run: focal length (fx = fy), cx, cy (layer "drift")
     drift_model: "CameraDrift | None" = None  # how the drift enters (None: no drift in this program)
+    board_scale: np.ndarray | None = None  # (B,) each board's print scale - 1 (layer "board_scale"; None: as drawn)
 
     def copy(self) -> "FusionState":
         return FusionState(self.model.copy(), self.T_flange_cam.copy(), float(self.time_offset), self.boards.copy(),
-                           float(self.focal), None if self.drift is None else self.drift.copy(), self.drift_model)
+                           float(self.focal), None if self.drift is None else self.drift.copy(), self.drift_model,
+                           None if self.board_scale is None else self.board_scale.copy())
 
     def drift_px(self) -> np.ndarray:
         return np.zeros(3) if self.drift is None else self.drift
+
+    def scales(self) -> np.ndarray:
+        """(B,) each board's print scale - 1 (zeros: the boards as drawn)."""
+        return np.zeros(len(self.boards)) if self.board_scale is None else self.board_scale
 
 
 @dataclass(frozen=True)
@@ -89,6 +96,12 @@ def drift_parameters() -> list[Param]:
     return [Param(f"drift_{a}", "drift", "drift", k, "drift", 1e6) for k, a in enumerate(("focal", "cx", "cy"))]
 
 
+def board_scale_parameters(n_boards: int) -> list[Param]:
+    """The print-scale layer's decision variables (group board_scale): each board's scale - 1, the first's too
+    (the metric scale then rests on the robot's nominal geometry and its priors)."""
+    return [Param(f"board{j}_scale", "board_scale", "boards", j, "scale", 1e6) for j in range(n_boards)]
+
+
 def nuisance_parameters(n_boards: int, free_boards=()) -> list[Param]:
     """The hand-eye, the time offset and the free boards as Params (groups handeye, time, board)."""
     out = []
@@ -107,6 +120,8 @@ def prior_sigma(p: Param, priors: ParameterPriors = DEFAULT_PRIORS) -> float:
         return priors.beta if p.name.startswith("beta") else priors.of_kind(p.kind)
     if p.group in ("compliance", "gear", "backlash"):
         return priors.of_kind(p.group)
+    if p.group == "gear_high":  # each higher harmonic term: the reducer data sheet's size, as orders 1 and 2
+        return priors.gear
     if p.group == "handeye":
         return priors.handeye_length if p.kind == "length" else priors.handeye_angle
     if p.group == "time":
@@ -115,6 +130,8 @@ def prior_sigma(p: Param, priors: ParameterPriors = DEFAULT_PRIORS) -> float:
         return priors.board_length if p.kind == "length" else priors.board_angle
     if p.group == "focal":
         return priors.focal
+    if p.group == "board_scale":
+        return priors.board_scale
     return np.inf  # the base: no prior (anywhere in the board frame)
 
 
@@ -123,6 +140,10 @@ def parameter_bounds(p: Param) -> tuple[float, float]:
         return BOUNDS["beta" if p.name.startswith("beta") else p.kind]
     if p.group in ("compliance", "gear", "backlash", "time"):
         return BOUNDS[p.group]
+    if p.group == "gear_high":
+        return BOUNDS["gear"]
+    if p.group == "board_scale":
+        return BOUNDS["board_scale"]
     if p.group == "handeye" and p.kind == "length":
         return BOUNDS["handeye_length"]
     return (-np.inf, np.inf)
@@ -146,6 +167,9 @@ def apply_fusion_step(state: FusionState, params: list[Param], step: np.ndarray)
         elif p.group == "drift":
             out.drift = out.drift_px().copy()
             out.drift[p.index] += d
+        elif p.group == "board_scale":
+            out.board_scale = out.scales().copy()
+            out.board_scale[p.index] += d
     rot = np.zeros(3)
     for p, d in zip(params, step):
         if p.group == "handeye" and p.index >= 3:
@@ -178,11 +202,12 @@ def backlash_widths(model: ModelState) -> np.ndarray:
     return np.zeros(model.robot.n_joints) if b is None else b
 
 
-def _effective(model: ModelState, q: np.ndarray, direction: np.ndarray, need_tau: bool):
+def _effective(model: ModelState, q: np.ndarray, direction: np.ndarray, need_tau: bool, high: bool = False):
+    """(effective angles, gear basis (high: with the higher harmonics' columns), gravity torques or None)."""
     tau = gravity_torques(model.robot, q) if need_tau and (model.robot.has_masses or model.robot.payload_mass > 0) \
         else None
     data = Measurements(q, np.zeros((len(q), 3)), direction=direction)
-    q_eff, basis = model.effective_angles(data, tau)
+    q_eff, basis = model.effective_angles(data, tau, high=high)
     return q_eff, basis, tau
 
 
@@ -202,7 +227,7 @@ def camera_pose_jacobian(state: FusionState, q: np.ndarray, direction: np.ndarra
     robot = model.robot
     n = robot.n_joints
     need = any(p.group == "compliance" for p in params) or bool(np.any(model.terms.compliance))
-    q_eff, basis, tau = _effective(model, q, direction, need)
+    q_eff, basis, tau = _effective(model, q, direction, need, high=any(p.group == "gear_high" for p in params))
     cam_robot = robot.replace(tool=state.T_flange_cam)
     J_chart = identification_jacobian(cam_robot, q_eff)
     T = link_frames(robot, q_eff)[:, -1] @ state.T_flange_cam

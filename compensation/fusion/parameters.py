@@ -18,7 +18,7 @@ from robots.description import Robot
 from robots.priors import DEFAULT_PRIORS, ParameterPriors
 
 from compensation.calibration.identification import analyse_identifiability
-from compensation.calibration.model import CORE_LAYERS as LAYERS  # the fusion's layers (no extensions)
+from compensation.calibration.model import FUSION_LAYERS as LAYERS  # the fusion's candidate layers
 from compensation.calibration.model import Param, candidate_parameters
 from compensation.fusion.model import FusionState, camera_pose_jacobian, model_state, nuisance_parameters, prior_sigma
 from compensation.fusion.observations import PoseObservations

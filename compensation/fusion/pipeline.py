@@ -84,7 +84,8 @@ def _calibrated_model(robot: Robot, calib: CameraCalibration, report: FrontendRe
     how it was made, and its nominal robot."""
     state = calib.state
     dummy = Measurements(np.zeros((1, robot.n_joints)), np.zeros((1, 3)))
-    robot_layers = tuple(x for x in calib.layers if x != "drift")  # the camera's drift is not the robot's
+    robot_layers = tuple(x for x in calib.layers if x not in ("drift", "board_scale"))  # the camera's and the boards'
+    # layers are not the robot's
     model = calibrated_robot(state.model, dummy, robot_layers)
     model.hand_eye = state.T_flange_cam.copy()  # its own key of the schema (robots.description.hand_eye_of)
     model.extras["calibration"] = {

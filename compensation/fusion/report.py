@@ -10,7 +10,7 @@ from robots.error_model import ARCSEC
 from robots.transforms import transform_to_xyz_rpy
 
 from compensation.calibration.identification import error_statistics, parameter_table
-from compensation.calibration.model import CORE_LAYERS as LAYERS  # the fusion's layers (no extensions)
+from compensation.calibration.model import FUSION_LAYERS as LAYERS  # the fusion's candidate layers
 from compensation.calibration.model import ModelState, Param
 from compensation.fusion.calibration import CameraCalibration, FusionOptions
 from compensation.fusion.frontend import FrontendReport, FusionInputs
@@ -66,6 +66,11 @@ def nuisance_report(calib: CameraCalibration) -> dict:
         out["focal_scale"] = {"value": float(state.focal), "std": float(std["focal_scale"]),
                               "meaning": "relative correction of the camera's board distances (depth x (1 + value)): "
                                          "the calibration's focal-length error seen by the robot's geometry"}
+    if "board0_scale" in std:
+        out["board_scale"] = {"ppm": [float(v) * 1e6 for v in state.scales()],
+                              "std_ppm": [float(std.get(f"board{j}_scale", np.nan)) * 1e6 for j in range(len(state.boards))],
+                              "meaning": "each board's print scale - 1 (the size of the printed sheet over the drawn one), "
+                                         "kept by the k-fold selection over the stops"}
     if "drift_focal" in std:
         out["camera_drift"] = {"px_over_run": [float(v) for v in state.drift_px()],
                                "std_px": [float(std[f"drift_{a}"]) for a in ("focal", "cx", "cy")],

@@ -68,11 +68,19 @@ class FusionProblem:
         obs = self.obs
         Tb = np.where((obs.board >= 0)[:, None, None], state.boards[np.clip(obs.board, 0, None)], np.eye(4))
         drift = state.drift_model is not None and bool(np.any(state.drift_px()))
-        if state.focal == 0.0 and not drift:
+        scaled = state.board_scale is not None and bool(np.any(state.board_scale))
+        if state.focal == 0.0 and not drift and not scaled:
             return Tb @ obs.T_board_cam
+        T = obs.T_board_cam.copy()
+        if scaled:  # a board printed (1 + s) times its drawn size: PnP on the drawn corners puts the camera at
+            # 1 / (1 + s) of its true position in the board's frame (the projection of (1 + s) X from t equals
+            # that of X from t / (1 + s)); the poses in the world itself (board -1) have no board
+            k = np.where(obs.board >= 0, 1.0 + state.board_scale[np.clip(obs.board, 0, None)], 1.0)
+            T[:, :3, 3] *= k[:, None]
+        if state.focal == 0.0 and not drift:
+            return Tb @ T
         # a focal length off by -focal (relative) puts every board that much too far or near along the
         # optical axis: the board origin's depth t_z (camera frame) becomes t_z (1 + focal)
-        T = obs.T_board_cam.copy()
         scale = np.full(len(T), state.focal)
         if drift:  # the warm-up drift at each stamp: fx = fy grown by d_f s px, the principal point moved
             # by (d_cx, d_cy) s px, s the fraction of the run; a principal point moved by du px reads as
@@ -115,6 +123,13 @@ class FusionProblem:
                     J[:, :3, c] = (s * t_z)[:, None] * T_meas[:, :3, 2]
                 else:  # r_rot = rotvec(R_pred R_meas^T), R_meas <- R_meas exp(w_cam): dr = -R_meas dw_cam
                     J[:, 3:, c] = (-1.0 if p.index == 1 else 1.0) * s[:, None] * T_meas[:, :3, 2 - p.index]
+                continue
+            if p.group == "board_scale":  # p_meas = o_board + R_board (1 + s) t_board_cam: d p_meas / d s =
+                # (p_meas - o_board) / (1 + s); r = pred - meas
+                rows = obs.board == p.index
+                if rows.any():
+                    lever = T_meas[rows, :3, 3] - state.boards[p.index][:3, 3]
+                    J[rows, :3, c] = -lever / (1.0 + state.scales()[p.index])
                 continue
             if p.group == "focal":  # d p_meas / d focal = -t_z x the camera's axis (world); r = pred - meas
                 z_axis = T_meas[:, :3, 2]
@@ -161,6 +176,8 @@ class FusionProblem:
                 dev[c] = s.model.terms.compliance[p.index] - s0.model.terms.compliance[p.index]
             elif p.group == "gear":
                 dev[c] = s.model.terms.gear.flat[p.index] - s0.model.terms.gear.flat[p.index]
+            elif p.group == "gear_high":
+                dev[c] = s.model.terms.gear_high.flat[p.index] - s0.model.terms.gear_high.flat[p.index]
             elif p.group == "backlash":
                 dev[c] = backlash_widths(s.model)[p.index] - backlash_widths(s0.model)[p.index]
             elif p.group == "handeye":
@@ -171,6 +188,8 @@ class FusionProblem:
                 dev[c] = s.focal - s0.focal
             elif p.group == "drift":
                 dev[c] = s.drift_px()[p.index] - s0.drift_px()[p.index]
+            elif p.group == "board_scale":
+                dev[c] = s.scales()[p.index] - s0.scales()[p.index]
             elif p.group == "board":
                 j, k = divmod(p.index, 6)
                 Tb, Tb0 = s.boards[j], s0.boards[j]
