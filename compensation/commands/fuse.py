@@ -20,8 +20,9 @@ from compensation.io.results import write_fusion_outputs
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), metavar="DIR",
               help="Output directory: model.yaml, fusion.json, residuals.csv, corrected_poses.tum.")
 @click.option("--terms", default=None, metavar="LAYERS",
-              help="Error layers to consider (geometry, compliance, gear, backlash). Default: all; k-fold "
-                   "validation over the stops drops a layer that does not lower the held-out error.")
+              help="Error layers to consider (geometry, compliance, gear, gear_high, backlash; and the boards' "
+                   "print scale, board_scale). Default: all; k-fold validation over the stops drops a layer that "
+                   "does not lower the held-out error.")
 @click.option("--folds", default=5, show_default=True, type=click.IntRange(min=0),
               help="k of the k-fold validation over the stops (0: keep every requested layer).")
 @click.option("--free-boards/--fixed-boards", default=None,

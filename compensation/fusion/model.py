@@ -7,7 +7,9 @@ offset, the boards' poses and a relative focal (depth) correction. The decision 
 compensation.calibration.model.Param rows: the robot's calibration layers and base, then the
 nuisances of ``nuisance_parameters`` (groups handeye, time, board, focal) and the camera's warm-up drift
 (``drift_parameters``, group drift: fx = fy and the principal point linear in time over the run, px;
-``CameraDrift`` says how it enters the measured poses, compensation.fusion.solve.FusionProblem). They live in a local
+``CameraDrift`` says how it enters the measured poses, compensation.fusion.solve.FusionProblem) and each board's print
+scale (``board_scale_parameters``, group board_scale: a board printed 1 + s times its drawn size puts the camera's
+PnP position in its frame at 1 / (1 + s) of the true one). They live in a local
 chart around the current estimate: ``apply_fusion_step`` composes rotation-vector perturbations
 onto the current frames, so every rotation stays a rotation. Each has a prior (``prior_sigma``:
 robots.priors.ParameterPriors, shared with the tracker calibration; FusionOptions.priors

@@ -1,9 +1,10 @@
 """The program's decision variables: which robot parameters camera poses can identify.
 
-The candidates are the calibration layers of compensation.calibration (geometric DH deviations
-with Hayati beta, joint compliance under gravity, gear harmonics, backlash) and the base (the
-board -> robot base transform), never the tool point (the camera does not see it), then the
-nuisances (hand-eye, time offset, free boards, focal). The same identifiability analysis as the
+The candidates are the calibration layers of compensation.calibration (FUSION_LAYERS: geometric DH
+deviations with Hayati beta, joint compliance under gravity, gear harmonics of orders 1-2 and
+3-4, backlash) and the base (the board -> robot base transform), never the tool point (the camera
+does not see it), then the nuisances (hand-eye, time offset, free boards, focal; the drift and
+the boards' print scale are added by compensation.fusion.calibration). The same identifiability analysis as the
 tracker calibration (compensation.calibration.identification.analyse_identifiability: pivoted QR
 with "absorbed by" explanations) runs twice: on random configurations (what camera poses can
 separate at all) and on the observed configurations weighted by their noise (what these data
