@@ -106,5 +106,8 @@ def test_printed_board_scales_are_selected_and_recovered_from_pnp_poses(views): 
     assert np.all(sig < 2e-4), sig  # measured, not held by the 0.1 % prior
     plain = calibrate_from_camera(robot, log, None, B, FusionOptions(**{**opts, "board_scale": False}))
     assert plain.state.board_scale is None
+    named = calibrate_from_camera(robot, log, None, B, FusionOptions(**{**opts, "folds": 0}))  # asked for by name
+    assert named.layers == ("geometry", "board_scale")
+    assert np.allclose(named.state.scales(), res.state.scales(), atol=1e-6)  # the same program, no selection
     e_scaled, e_plain = _predicted_error_mm(res, truth, views), _predicted_error_mm(plain, truth, views)
     assert e_scaled < 0.5 * e_plain, (e_scaled, e_plain)

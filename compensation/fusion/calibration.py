@@ -271,7 +271,8 @@ def calibrate_from_camera(robot: Robot, obs: PoseObservations, traj: JointTrajec
     if options.board_scale and (options.layers is None or "board_scale" in options.layers) and (obs.board >= 0).any():
         requested = requested + ("board_scale",)  # the boards' print scale: a nuisance layer like the drift
     for layer, what in (("drift", "camera drift"), ("board_scale", "boards' print scale")):
-        if layer in requested and not can_select:  # a nuisance layer only when the held-out stops can judge it
+        named = layer == "board_scale" and options.layers is not None  # asked for by name: kept without a selection
+        if layer in requested and not can_select and not named:  # else only when the held-out stops can judge it
             requested = tuple(x for x in requested if x != layer)
             notes.append(f"{what} not considered: {n_stops} stops are too few for {options.folds}-fold selection")
     say(options, f"{len(obs)} camera observations ({n_stops} stops, {int(obs.moving.sum())} moving frames), "
