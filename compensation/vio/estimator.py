@@ -49,19 +49,22 @@ from dataclasses import replace
 import numpy as np
 
 from compensation.vio.camera_residual import camera_residual, predicted_image_velocity
-from compensation.vio.frames import Frame, ImuFactor, ImuStream, frame_pnp, inflated
+from compensation.vio.frames import Frame, ImuFactor, ImuStream, frame_pnp, inflated, stack_preintegrated
 from compensation.vio.imu_residual import imu_sqrt_information
 from compensation.vio.initialisation import Init, choose_tilt, initialise
 from compensation.vio.landmarks import LandmarkTracks
 from compensation.vio.marginalization import (MarginalPrior, drop_second_newest, marginalize_oldest,
                                               second_newest_if_not_keyframe)
+from compensation.vio.preintegration import Preintegrated
 from compensation.vio.options import FLAG_BITS, FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions, VioResult
 from compensation.vio.report import covariance_inflation, pose_covariances, reanchor, run_summary
 from compensation.vio.solve import covariance, factorize, solve_window
 from compensation.vio.window import Window
 from compensation.vision.corner_noise import reprojection_scale
-from compensation.vision.frontend import FrameObservations, board_corners, detect_log, observations
+from compensation.vision.frontend import FrameObservations, board_corners, detect_log, observations_of_frames
 from robots.transforms import invert_transform, make_transform
+
+_OBS_BATCH = 32   # frames whose observations are built in one batch
 
 
 def run_vio(log, options: VioOptions | None = None, progress: Callable[[str], None] | None = None,
@@ -140,6 +143,7 @@ class _Run:
         self.win.p_bc, self.win.R_bc = self.T_ic0[:3, 3].copy(), self.T_ic0[:3, :3].copy()
         self.win.td = float(o.time_offset_s)
         self._chunk: dict[int, ImuFactor] = {}
+        self._obs_batch: dict[int, FrameObservations] = {}
         self._chunk_td = None
         self.tilt_choice = None      # estimate_gravity auto: the test's figures once made
         self.result = self._pass()
@@ -170,7 +174,15 @@ class _Run:
         return self._detections[i] or {}
 
     def _observations(self, i) -> FrameObservations:
-        return observations(self.log.camera, self.detections_of(i), self.known)
+        """Frame i's observations, built with those of the next frames in one batch (the frames
+        are asked for in order; a batch is held until its frames are asked for: bounded memory)."""
+        got = self._obs_batch.pop(i, None)
+        if got is None:
+            batch = range(i, min(i + _OBS_BATCH, self.n))
+            built = observations_of_frames(self.log.camera, [self.detections_of(k) for k in batch], self.known)
+            self._obs_batch = dict(zip(batch, built))
+            got = self._obs_batch.pop(i)
+        return got
 
     # --- frames out -----------------------------------------------------------------
     def emit(self, slots, factor):
@@ -435,17 +447,22 @@ class _Run:
         bg0 = np.array([f.pre.bg for f in win.factors])
         far = ((np.abs(win.x.ba[:-1] - ba0).max(axis=1) > o.repropagate_ba)
                | (np.abs(win.x.bg[:-1] - bg0).max(axis=1) > o.repropagate_bg))
-        for k in np.nonzero(far)[0]:
+        far = np.nonzero(far)[0]
+        batch = [k for k in far if win.factors[k].pre._steps is not None]
+        if batch:   # re-integrated in one batch
+            pres = Preintegrated.reintegrate_all([win.factors[k].pre for k in batch], win.x.bg[batch], win.x.ba[batch])
+            infl = [win.factors[k].inflation for k in batch]
+            L = imu_sqrt_information(stack_preintegrated([inflated(p, x) for p, x in zip(pres, infl)]))
+            for k, pre, x, Lk in zip(batch, pres, infl, L):
+                win.set_factor(k, ImuFactor(pre, Lk, x, win.factors[k].flags))
+        for k in far:
             fac = win.factors[k]
-            if fac.pre._steps is not None:
-                pre = fac.pre.reintegrate(win.x.bg[k], win.x.ba[k])
-                new = ImuFactor(pre, imu_sqrt_information(inflated(pre, fac.inflation)), fac.inflation, fac.flags)
-            else:   # a composed interval: integrate its samples again
+            if fac.pre._steps is None:   # a composed interval: integrate its samples again
                 fr_i, fr_j = win.frames[k], win.frames[k + 1]
                 f2 = self.imu.factor(fr_i.t, fr_j.t, win.x.bg[k], win.x.ba[k])
                 new = ImuFactor(f2.pre, imu_sqrt_information(inflated(f2.pre, fac.inflation)), fac.inflation,
-                                 fac.flags | f2.flags)
-            win.set_factor(k, new)
+                                fac.flags | f2.flags)
+                win.set_factor(k, new)
 
     def _pass(self) -> VioResult:
         o, bits = self.o, self.bits

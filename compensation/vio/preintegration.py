@@ -151,6 +151,20 @@ class _Steps:
     def __getitem__(self, index) -> "_Steps":
         return _Steps(self.h[index], self.gyro[index], self.accel[index], self.w[index])
 
+    @staticmethod
+    def stack(steps: list["_Steps"]) -> "_Steps":
+        """The sub-steps of single intervals as a batch, padded with zero-length steps (identity
+        transitions with no input: the padded intervals integrate to the same numbers)."""
+        M = max(s.h.shape[-1] for s in steps)
+
+        def pad(name, tail):
+            out = np.zeros((len(steps), M) + tail)
+            for k, s in enumerate(steps):
+                a = getattr(s, name)
+                out[k, :a.shape[0]] = a
+            return out
+        return _Steps(pad("h", ()), pad("gyro", (3,)), pad("accel", (3,)), pad("w", (2,)))
+
 
 def _build_steps(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, frame_times: np.ndarray):
     """The sub-steps of the consecutive intervals [T_k, T_k+1], vectorised over k."""
@@ -365,6 +379,18 @@ class Preintegrated:
         dR, dv, dp, cov, J = out
         return replace(self, dR=dR, dv=dv, dp=dp, cov=cov, bias_jacobian=J,
                        bg=bg.copy(), ba=ba.copy())
+
+    @staticmethod
+    def reintegrate_all(pres: list["Preintegrated"], bg: np.ndarray, ba: np.ndarray) -> list["Preintegrated"]:
+        """``reintegrate`` of single intervals pres[k] at biases (bg[k], ba[k]) (m, 3), in one batch
+        (intervals of one noise model and sample period)."""
+        p0 = pres[0]
+        bg = np.asarray(bg, float).reshape(-1, 3)
+        ba = np.asarray(ba, float).reshape(-1, 3)
+        dR, dv, dp, cov, J = _integrate(_Steps.stack([p._steps for p in pres]), bg, ba,
+                                        p0.noise.sample_variances(p0.sample_period))
+        return [replace(p, dR=dR[k], dv=dv[k], dp=dp[k], cov=cov[k], bias_jacobian=J[k], bg=bg[k].copy(),
+                        ba=ba[k].copy()) for k, p in enumerate(pres)]
 
     def error(self, dR, dv, dp) -> np.ndarray:
         """The error state [p, v, theta] of deltas (dR, dv, dp) against these:

@@ -107,21 +107,35 @@ def observations(camera: CameraModel, detections: dict[int, np.ndarray], known: 
                  ) -> FrameObservations:
     """The observations of one frame's detections {tag id: (4, 2) px}; ``known`` maps the
     ids of the known boards' tags to their (4, 3) world corners."""
-    if not detections:
-        return FrameObservations.empty()
-    ids = np.array(sorted(detections), dtype=int)
-    px = np.stack([np.asarray(detections[i], dtype=float).reshape(4, 2) for i in ids]).reshape(-1, 2)
-    tag = np.repeat(ids, 4)
-    corner = np.tile(np.arange(4), len(ids))
-    z = undistort_pixels(camera, px)
-    D = distortion_jacobian(camera, z)
-    known_id = [int(i) in known for i in ids]
-    known_ids = [int(i) for i, k in zip(ids, known_id) if k]
-    is_known = np.repeat(np.array(known_id, dtype=bool), 4)
-    P_w = np.full((len(tag), 3), np.nan)
-    if known_ids:
-        P_w[is_known] = np.stack([known[i] for i in known_ids]).reshape(-1, 3)
-    return FrameObservations(tag, corner, px, z, D, is_known, P_w, np.zeros((len(tag), 2)))
+    return observations_of_frames(camera, [detections], known)[0]
+
+
+def observations_of_frames(camera: CameraModel, detections: list[dict[int, np.ndarray]],
+                           known: dict[int, np.ndarray]) -> list[FrameObservations]:
+    """``observations`` of several frames at once: their corners undistorted in one call
+    (each point's iteration is its own: the same numbers as frame by frame)."""
+    ids = [np.array(sorted(d), dtype=int) if d else np.zeros(0, int) for d in detections]
+    counts = np.array([4 * len(i) for i in ids], dtype=int)
+    if not counts.sum():
+        return [FrameObservations.empty() for _ in detections]
+    px = np.concatenate([np.asarray(d[i], dtype=float).reshape(4, 2) for d, frame_ids in zip(detections, ids)
+                         for i in frame_ids])
+    z_all = undistort_pixels(camera, px)
+    D_all = distortion_jacobian(camera, z_all)
+    out = []
+    ends = np.cumsum(counts)
+    for frame_ids, a, b in zip(ids, ends - counts, ends):
+        if not len(frame_ids):
+            out.append(FrameObservations.empty())
+            continue
+        known_id = [int(i) in known for i in frame_ids]
+        is_known = np.repeat(np.array(known_id, dtype=bool), 4)
+        P_w = np.full((b - a, 3), np.nan)
+        if any(known_id):
+            P_w[is_known] = np.concatenate([known[int(i)] for i, k in zip(frame_ids, known_id) if k])
+        out.append(FrameObservations(np.repeat(frame_ids, 4), np.tile(np.arange(4), len(frame_ids)), px[a:b],
+                                     z_all[a:b], D_all[a:b], is_known, P_w, np.zeros((b - a, 2))))
+    return out
 
 
 # ------------------------------------------------------------------------------------
