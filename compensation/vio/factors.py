@@ -29,9 +29,9 @@ import numpy as np
 
 from compensation.estimation.robust import huber_cost, huber_sqrt_weights
 from compensation.vio.camera_residual import camera_jacobians, camera_residual
-from compensation.vio.frames import stack_preintegrated
 from compensation.vio.imu_residual import ImuState, imu_residual, whitened
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, GRAV, PERM
+from compensation.vio.preintegration import Preintegrated
 from robots.transforms import skew, so3_log_small, vee
 
 
@@ -63,12 +63,18 @@ class WindowFactors:
     def imu_residuals(self, fi: np.ndarray) -> np.ndarray:
         """Whitened residuals (m, 15) of the IMU factors fi (frame fi to fi + 1) at the current state."""
         x = self.x
-        pre = stack_preintegrated([self.factors[k].pre for k in fi])
-        L = np.stack([self.factors[k].sqrt_info for k in fi])
+        pre, L = self.preintegrated(fi)
         i, j = fi, fi + 1
         r = imu_residual(pre, ImuState(x.p[i], x.v[i], x.R[i], x.ba[i], x.bg[i]),
                          ImuState(x.p[j], x.v[j], x.R[j], x.ba[j], x.bg[j]), self.gravity)
         return np.einsum("...ij,...j->...i", L, r)     # whitened, as imu_residual.whitened (no Jacobians)
+
+    def preintegrated(self, fi: np.ndarray) -> tuple[Preintegrated, np.ndarray]:
+        """(a batched Preintegrated of the IMU factors fi, without covariance or sub-steps: for the
+        residual; their square-root informations (m, 15, 15)), from the window's factor rows."""
+        q, p0 = self.imu, self.factors[int(fi[0])].pre
+        return (Preintegrated(q.dR[fi], q.dv[fi], q.dp[fi], q.dt[fi], None, q.bias_jacobian[fi], q.bg[fi], q.ba[fi],
+                              p0.noise, p0.sample_period, None, None), q.sqrt_info[fi])
 
     # --- linearisation --------------------------------------------------------------
     def camera_poses(self, slots) -> tuple[np.ndarray, np.ndarray]:
@@ -186,8 +192,7 @@ class WindowFactors:
         todo = self._stale_imu(fi)
         if not len(todo):
             return
-        pre = stack_preintegrated([self.factors[k].pre for k in todo])
-        L = np.stack([self.factors[k].sqrt_info for k in todo])
+        pre, L = self.preintegrated(todo)
         i, j = todo, todo + 1
         xi = ImuState(x.p[i], x.v[i], x.R[i], x.ba[i], x.bg[i])
         xj = ImuState(x.p[j], x.v[j], x.R[j], x.ba[j], x.bg[j])

@@ -156,6 +156,14 @@ class MarginalPrior:
 # the window's bookkeeping: the states that leave it
 
 
+def _scatter(H: np.ndarray, g: np.ndarray, idx: np.ndarray, Hs: np.ndarray, gs: np.ndarray) -> None:
+    """H[idx[k], idx[k]] += Hs[k], g[idx[k]] += gs[k] over the terms k (one pass)."""
+    n = len(g)
+    flat = (idx[:, :, None] * n + idx[:, None, :]).ravel()
+    H += np.bincount(flat, Hs.ravel(), minlength=n * n).reshape(n, n)
+    g += np.bincount(idx.ravel(), gs.ravel(), minlength=n)
+
+
 def marginalize_oldest(win, n: int = 1) -> list[int]:
     """Schur the n oldest frames out of their factors (their corners, the IMU factors
     from them, the prior) into the new prior, linearised at the current values. The
@@ -194,26 +202,20 @@ def marginalize_oldest(win, n: int = 1) -> list[int]:
     if len(sv):
         Hv, gv, c = win.visual_terms(sv)
         cost += c
-        for k, sl in enumerate(sv):
-            idx = to_local[np.concatenate([FRAME_DIM * sl + np.arange(6), win.g0 + np.arange(7)])]
-            H[np.ix_(idx, idx)] += Hv[k]
-            g[idx] += gv[k]
+        idx = to_local[np.concatenate([FRAME_DIM * sv[:, None] + np.arange(6),
+                                       np.broadcast_to(win.g0 + np.arange(7), (len(sv), 7))], axis=1)]
+        _scatter(H, g, idx, Hv, gv)
     Hq, gq, c = win.imu_terms(fi)
     cost += c
     gg = win.g0 + np.arange(GRAV.start, GRAV.stop)
-    for k in fi:
-        idx = to_local[np.concatenate([FRAME_DIM * k + np.arange(2 * FRAME_DIM), gg])]
-        H[np.ix_(idx, idx)] += Hq[k]
-        g[idx] += gq[k]
+    idx = to_local[np.concatenate([FRAME_DIM * fi[:, None] + np.arange(2 * FRAME_DIM),
+                                   np.broadcast_to(gg, (len(fi), len(gg)))], axis=1)]
+    _scatter(H, g, idx, Hq, gq)
     if len(win.landmark_obs()["slot"]):
         t = win.landmark_terms(slots0)
         if t is not None:
             A, r, widx, c = t
-            idx = to_local[widx]
-            vals = np.einsum("nki,nkj->nij", A, A)
-            flat = (idx[:, :, None] * n_loc + idx[:, None, :]).ravel()
-            H += np.bincount(flat, vals.ravel(), minlength=n_loc * n_loc).reshape(n_loc, n_loc)
-            g += np.bincount(idx.ravel(), np.einsum("nki,nk->ni", A, r).ravel(), minlength=n_loc)
+            _scatter(H, g, to_local[widx], np.einsum("nki,nkj->nij", A, A), np.einsum("nki,nk->ni", A, r))
             cost += c
     if win.prior.keys:
         widx, d = win.prior_offsets()
@@ -226,9 +228,8 @@ def marginalize_oldest(win, n: int = 1) -> list[int]:
     Hn, gn, cn = schur_complement(H, g, np.arange(m), np.arange(m, n_loc), cost)
     x0 = {k: win.value(k) for k in keep_keys}
     win.prior = MarginalPrior(keep_keys, [size for _, size in blocks[n:]], Hn, gn, cn, x0)
-    for _ in range(n):
-        win.delete_factor(0)
-        win.remove(0)
+    win.delete_factor(0, n)
+    win.remove(0, n)
     return [k for k in win.lm_keys if k not in win.landmarks_seen(range(win.W))]
 
 

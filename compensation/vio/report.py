@@ -71,14 +71,15 @@ def covariance_inflation(tracks: list, imu_res: list, huber_threshold: float, wi
            "frame_factor": 1.0}
     k = huber_threshold
     if tracks:
-        frames = sorted({t[0] for t in tracks})
-        row = {f: i for i, f in enumerate(frames)}
-        keys = sorted({int(c) for t in tracks for c in t[1]})
-        col = {c: i for i, c in enumerate(keys)}
+        frames = np.unique([t[0] for t in tracks])
+        counts = [len(t[1]) for t in tracks]
+        ks = np.concatenate([np.asarray(t[1], dtype=np.int64) for t in tracks])
+        keys = np.unique(ks)
+        r = np.concatenate([t[2] for t in tracks])
+        n = np.linalg.norm(r, axis=1, keepdims=True)
         X = np.full((len(frames), len(keys), 2), np.nan)
-        for f, ks, r in tracks:
-            n = np.linalg.norm(r, axis=1, keepdims=True)
-            X[row[f], [col[int(c)] for c in ks]] = r * np.minimum(1.0, k / np.maximum(n, 1e-12))  # Huber-clipped
+        X[np.repeat(np.searchsorted(frames, [t[0] for t in tracks]), counts), np.searchsorted(keys, ks)] = \
+            r * np.minimum(1.0, k / np.maximum(n, 1e-12))   # Huber-clipped
         s2 = variance_factor(X[np.isfinite(X)])
         tau = integrated_autocorrelation_time(X)
         # a frame's smoothed pose averages the window's frames (tied by the IMU): min(tau, window)

@@ -26,6 +26,13 @@ def _log_any(R: np.ndarray) -> np.ndarray:
     return so3_log_small(R) if R[0, 0] + R[1, 1] + R[2, 2] > 2.97 else so3_log(R)
 
 
+def _factor_rows(factor: ImuFactor) -> dict:
+    """An IMU factor's entries of the window's factor rows (its preintegration, stacked)."""
+    p = factor.pre
+    return dict(dR=p.dR, dv=p.dv, dp=p.dp, dt=p.dt, bias_jacobian=p.bias_jacobian, bg=p.bg, ba=p.ba,
+                sqrt_info=factor.sqrt_info)
+
+
 class _Rows:
     """Named arrays with one row per window frame (or per IMU factor), in preallocated
     buffers: attribute access gives the view of the rows in use."""
@@ -58,11 +65,16 @@ class _Rows:
             b[n] = values[k] if k in values else 0
         object.__setattr__(self, "_n", n + 1)
 
-    def delete(self, i: int):
+    def set_row(self, i: int, **values):
+        for k, v in values.items():
+            self._buf[k][i] = v
+
+    def delete(self, i: int, count: int = 1):
+        """Rows i .. i + count - 1 out."""
         n = self._n
         for b in self._buf.values():
-            b[i:n - 1] = b[i + 1:n]
-        object.__setattr__(self, "_n", n - 1)
+            b[i:n - count] = b[i + count:n]
+        object.__setattr__(self, "_n", n - count)
 
 
 class Window(WindowFactors):
@@ -83,8 +95,10 @@ class Window(WindowFactors):
         self.vis = _Rows(cap, valid=(), pc0=(3,), Rc0=(3, 3), td0=(), H=(7, 7), g=(7,), c=())
         # IMU quadratic of each factor (k, k + 1) at its linearisation point
         self.factors: list[ImuFactor] = []
+        # and the factor's preintegration and square-root information, stacked (``preintegrated``)
         self.imu = _Rows(cap, valid=(), pi0=(3,), Ri0=(3, 3), vi0=(3,), bai0=(3,), bgi0=(3,), pj0=(3,), Rj0=(3, 3),
-                         vj0=(3,), baj0=(3,), bgj0=(3,), Rg0=(3, 3), H=(32, 32), g=(32,), c=())
+                         vj0=(3,), baj0=(3,), bgj0=(3,), Rg0=(3, 3), H=(32, 32), g=(32,), c=(),
+                         dR=(3, 3), dv=(3,), dp=(3,), dt=(), bias_jacobian=(9, 6), bg=(3,), ba=(3,), sqrt_info=(15, 15))
         self.p_bc = np.zeros(3)
         self.R_bc = np.eye(3)
         self.td = 0.0
@@ -193,26 +207,26 @@ class Window(WindowFactors):
     def append(self, frame: Frame, p, v, R, ba, bg, factor: ImuFactor | None):
         if self.frames:
             self.factors.append(factor)
-            self.imu.append()
+            self.imu.append(**_factor_rows(factor))
         self.frames.append(frame)
         self.x.append(p=p, R=R, v=v, ba=ba, bg=bg)
         self.vis.append()
         self._lm_cache = None
 
-    def remove(self, s: int):
-        """Remove frame s (its IMU factors are the caller's business)."""
-        del self.frames[s]
-        self.x.delete(s)
-        self.vis.delete(s)
+    def remove(self, s: int, count: int = 1):
+        """Remove frames s .. s + count - 1 (their IMU factors are the caller's business)."""
+        del self.frames[s:s + count]
+        self.x.delete(s, count)
+        self.vis.delete(s, count)
         self._lm_cache = None
 
     def set_factor(self, k: int, factor: ImuFactor):
         self.factors[k] = factor
-        self.imu.valid[k] = False
+        self.imu.set_row(k, valid=False, **_factor_rows(factor))
 
-    def delete_factor(self, k: int):
-        del self.factors[k]
-        self.imu.delete(k)
+    def delete_factor(self, k: int, count: int = 1):
+        del self.factors[k:k + count]
+        self.imu.delete(k, count)
 
     def add_landmark(self, key: int, P: np.ndarray, H_block: np.ndarray):
         self.lm_keys.append(key)

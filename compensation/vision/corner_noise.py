@@ -61,9 +61,10 @@ def reprojection_scale(camera, detections: list[dict], boards, min_tags: int = 4
         return None
     pick = np.unique(np.linspace(0, len(usable) - 1, min(max_frames, len(usable))).round().astype(int))
     res, views = [], 0
+    worlds = [b.corners_by_id() if hasattr(b, "corners_by_id") else {} for b in boards]
     for k in (usable[i] for i in pick):
-        for b in boards:   # the pose of handeye.board_pose, without its covariance (not needed here)
-            P, px, n_tags = tag_correspondences(detections[k], [b])
+        for b, world in zip(boards, worlds):   # the pose of handeye.board_pose, without its covariance
+            P, px, n_tags = tag_correspondences(detections[k], [b], world)
             if n_tags < max(1, min_tags) or len(P) < 4:
                 continue
             T = solve_pnp(P, px, camera.K, camera.dist)

@@ -62,12 +62,14 @@ class BoardPose:
     n_points: int
 
 
-def tag_correspondences(detections: dict, boards) -> tuple[np.ndarray, np.ndarray, int]:
-    """World points (n, 3) and pixels (n, 2) of the detected tags that belong to the boards."""
-    world = {}
-    for b in boards:
-        if hasattr(b, "corners_by_id"):
-            world.update(b.corners_by_id())
+def tag_correspondences(detections: dict, boards, world: dict | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """World points (n, 3) and pixels (n, 2) of the detected tags that belong to the boards
+    (world: their {tag id: (4, 3) corners} when the caller has them already)."""
+    if world is None:
+        world = {}
+        for b in boards:
+            if hasattr(b, "corners_by_id"):
+                world.update(b.corners_by_id())
     P, px, n = [], [], 0
     for tag_id, c in detections.items():
         if int(tag_id) in world:
