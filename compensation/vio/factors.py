@@ -135,14 +135,20 @@ class WindowFactors:
         if valid.any() and self._imu_epoch != self._epoch:
             i, j = fi, fi + 1
             m, r = o.relinearize_m, o.relinearize_rad
-            rel0 = np.swapaxes(q.Ri0[fi], 1, 2) @ q.Rj0[fi]
-            rel = np.swapaxes(x.R[i], 1, 2) @ x.R[j]
-            stale |= ((_rot_angle(rel0, rel) > r)                                       # relative rotation
-                      | (_rot_angle(q.Ri0[fi], x.R[i]) > 5 * r)                          # common rotation
-                      | (np.linalg.norm((x.p[j] - x.p[i]) - (q.pj0[fi] - q.pi0[fi]), axis=1) > m)
+            n = len(fi)
+            R, Ri0 = x.R, q.Ri0[fi]
+            rel0 = np.swapaxes(Ri0, 1, 2) @ q.Rj0[fi]
+            rel = np.swapaxes(R[i], 1, 2) @ R[j]
+            # the angles of the relative, common and tilt rotations since the linearisation, in one batch
+            ang = _rot_angle(np.concatenate([rel0, Ri0, q.Rg0[fi]]),
+                             np.concatenate([rel, R[i], np.broadcast_to(self.R_g, (n, 3, 3))]))
+            p = x.p
+            stale |= ((ang[:n] > r)                                                       # relative rotation
+                      | (ang[n:2 * n] > 5 * r)                                            # common rotation
+                      | (np.linalg.norm((p[j] - p[i]) - (q.pj0[fi] - q.pi0[fi]), axis=1) > m)
                       | (np.linalg.norm(x.v[i] - q.vi0[fi], axis=1) > 100 * m)
                       | (np.linalg.norm(x.bg[i] - q.bgi0[fi], axis=1) > 5 * r)
-                      | (_rot_angle(q.Rg0[fi], np.broadcast_to(self.R_g, (len(fi), 3, 3))) > 5 * r))  # tilt
+                      | (ang[2 * n:] > 5 * r))                                            # tilt
         return fi[stale]
 
     def exact_quadratic(self) -> bool:
@@ -230,11 +236,20 @@ class WindowFactors:
         [frame i (15), frame i + 1 (15), the gravity tilt (2)]."""
         x, q = self.x, self.imu
         i, j = fi, fi + 1
-        d = np.concatenate([x.p[i] - q.pi0[fi], so3_log_small(np.swapaxes(q.Ri0[fi], 1, 2) @ x.R[i]), x.v[i] - q.vi0[fi],
-                            x.ba[i] - q.bai0[fi], x.bg[i] - q.bgi0[fi],
-                            x.p[j] - q.pj0[fi], so3_log_small(np.swapaxes(q.Rj0[fi], 1, 2) @ x.R[j]), x.v[j] - q.vj0[fi],
-                            x.ba[j] - q.baj0[fi], x.bg[j] - q.bgj0[fi],
-                            so3_log_small(np.swapaxes(q.Rg0[fi], 1, 2) @ self.R_g)[:, :2]], axis=1)
+        m = len(fi)
+        R = x.R
+        # the three rotation offsets of every factor in one batch
+        th = so3_log_small(np.swapaxes(np.concatenate([q.Ri0[fi], q.Rj0[fi], q.Rg0[fi]]), 1, 2)
+                           @ np.concatenate([R[i], R[j], np.broadcast_to(self.R_g, (m, 3, 3))]))
+        d = np.empty((m, 32))
+        for off, k, p0, v0, ba0, bg0, t in ((0, i, q.pi0, q.vi0, q.bai0, q.bgi0, th[:m]),
+                                           (15, j, q.pj0, q.vj0, q.baj0, q.bgj0, th[m:2 * m])):
+            d[:, off:off + 3] = x.p[k] - p0[fi]
+            d[:, off + 3:off + 6] = t
+            d[:, off + 6:off + 9] = x.v[k] - v0[fi]
+            d[:, off + 9:off + 12] = x.ba[k] - ba0[fi]
+            d[:, off + 12:off + 15] = x.bg[k] - bg0[fi]
+        d[:, 30:32] = th[2 * m:, :2]
         Hq = q.H[fi]
         Hd = np.einsum("nij,nj->ni", Hq, d)
         cost = float(np.sum(q.c[fi]) + np.sum(d * (2.0 * q.g[fi] + Hd)))

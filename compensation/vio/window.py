@@ -293,16 +293,17 @@ class Window(WindowFactors):
     def retract(self, dx: np.ndarray):
         W, x = self.W, self.x
         F = dx[:FRAME_DIM * W].reshape(W, FRAME_DIM)
+        gx = dx[self.g0:self.g0 + GLOBAL_DIM]
+        E = so3_exp(np.concatenate([F[:, 3:6], gx[None, 3:6], [[gx[7], gx[8], 0.0]]]))   # one batch
         x.p = x.p + F[:, 0:3]
-        x.R = x.R @ so3_exp(F[:, 3:6])
+        x.R = x.R @ E[:W]
         x.v = x.v + F[:, 6:9]
         x.ba = x.ba + F[:, 9:12]
         x.bg = x.bg + F[:, 12:15]
-        gx = dx[self.g0:self.g0 + GLOBAL_DIM]
         self.p_bc = self.p_bc + gx[:3]
-        self.R_bc = self.R_bc @ so3_exp(gx[3:6])
+        self.R_bc = self.R_bc @ E[W]
         self.td = self.td + float(gx[6])
-        self.R_g = self.R_g @ so3_exp(np.array([gx[7], gx[8], 0.0]))
+        self.R_g = self.R_g @ E[W + 1]
         if self.lm_keys:
             self.L = self.L + dx[self.g0 + GLOBAL_DIM:].reshape(-1, 3)
         self._epoch += 1
