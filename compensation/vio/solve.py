@@ -9,10 +9,18 @@ import numpy as np
 import scipy.linalg
 
 
+def _damped(H, lam: float) -> np.ndarray:
+    """H + diag(lam diag(H) + 1e-15), a new array (the factorisation overwrites it)."""
+    A = H.copy()
+    d = np.einsum("ii->i", A)       # a view of the diagonal
+    d += lam * d + 1e-15
+    return A
+
+
 def factorize(H):
     """Cholesky factor of H (a tiny relative damping for rank-deficient directions), or None."""
     try:
-        return scipy.linalg.cho_factor(H + np.diag(1e-12 * np.diag(H) + 1e-15), check_finite=False)
+        return scipy.linalg.cho_factor(_damped(H, 1e-12), overwrite_a=True, check_finite=False)
     except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
         return None
 
@@ -28,7 +36,7 @@ def solve_window(win):
     fresh = False          # factor is of the current H (up to the tiny damping)
     for _ in range(win.o.max_iterations):
         try:
-            factor = scipy.linalg.cho_factor(H + np.diag(lam * np.diag(H) + 1e-15), check_finite=False)
+            factor = scipy.linalg.cho_factor(_damped(H, lam), overwrite_a=True, check_finite=False)
         except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
             lam = max(lam * 100.0, 1e-6)
             factor = None

@@ -177,6 +177,21 @@ class Window(WindowFactors):
             return FRAME_DIM * self.slot_of(ident), FRAME_DIM
         return self.g0 + GLOBAL_DIM + 3 * self.lm_keys.index(ident), 3
 
+    def _current(self, key):
+        """``value`` without the copies (read only)."""
+        if key == "ext":
+            return (self.p_bc, self.R_bc)
+        if key == "td":
+            return self.td
+        if key == "grav":
+            return self.R_g
+        kind, ident = key
+        if kind == "f":
+            s = self.slot_of(ident)
+            x = self.x
+            return (x.p[s], x.R[s], x.v[s], x.ba[s], x.bg[s])
+        return self.L[self.lm_keys.index(ident)]
+
     def value(self, key):
         if key == "ext":
             return (self.p_bc.copy(), self.R_bc.copy())
@@ -192,7 +207,7 @@ class Window(WindowFactors):
         return self.L[self.lm_keys.index(ident)].copy()
 
     def boxminus(self, key, x0) -> np.ndarray:
-        x = self.value(key)
+        x = self._current(key)
         if key == "ext":
             return np.concatenate([x[0] - x0[0], _log_any(x0[1].T @ x[1])])
         if key == "td":
@@ -273,12 +288,10 @@ class Window(WindowFactors):
 
     # --- prior and update -------------------------------------------------------------
     def prior_offsets(self):
-        idx, d = [], []
-        for key in self.prior.keys:
-            o, n = self.block(key)
-            idx.append(np.arange(o, o + n))
-            d.append(self.boxminus(key, self.prior.x0[key]))
-        return np.concatenate(idx), np.concatenate(d)
+        """(window indices of the prior's blocks, x boxminus x0 there)."""
+        blocks = [self.block(key) for key in self.prior.keys]
+        idx = np.concatenate([np.arange(o, o + n) for o, n in blocks])
+        return idx, np.concatenate([self.boxminus(key, self.prior.x0[key]) for key in self.prior.keys])
 
     def snapshot(self):
         x = self.x
