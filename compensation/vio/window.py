@@ -35,19 +35,20 @@ def _factor_rows(factor: ImuFactor) -> dict:
 
 class _Rows:
     """Named arrays with one row per window frame (or per IMU factor), in preallocated
-    buffers: attribute access gives the view of the rows in use."""
+    buffers: attribute access gives the view of the rows in use (kept as plain attributes,
+    renewed when the row count changes)."""
 
     def __init__(self, capacity: int, **shapes):
         object.__setattr__(self, "_shapes", shapes)
         object.__setattr__(self, "_n", 0)
         object.__setattr__(self, "_buf", {k: np.zeros((capacity,) + s, dtype=bool if k == "valid" else float)
                                           for k, s in shapes.items()})
+        self._views()
 
-    def __getattr__(self, k):
-        try:
-            return self._buf[k][:self._n]
-        except KeyError:
-            raise AttributeError(k) from None
+    def _views(self):
+        n = self._n
+        for k, b in self._buf.items():
+            object.__setattr__(self, k, b[:n])
 
     def __setattr__(self, k, value):
         self._buf[k][:self._n] = value
@@ -64,6 +65,7 @@ class _Rows:
         for k, b in self._buf.items():
             b[n] = values[k] if k in values else 0
         object.__setattr__(self, "_n", n + 1)
+        self._views()
 
     def set_row(self, i: int, **values):
         for k, v in values.items():
@@ -75,6 +77,7 @@ class _Rows:
         for b in self._buf.values():
             b[i:n - count] = b[i + count:n]
         object.__setattr__(self, "_n", n - count)
+        self._views()
 
 
 class Window(WindowFactors):
