@@ -139,7 +139,7 @@ def test_detect_log_with_tracking_follows_the_tags_of_the_full_search(frames, tm
         cv2.imwrite(str(paths[-1]), img)
     log = SimpleNamespace(root=tmp_path, camera=CAM, image_paths=paths, boards=[BOARD],
                           cam_stamps_ns=np.arange(6, dtype=np.int64) * 10_000_000)
-    full, _ = detect_log(log, FrontendOptions(workers=1))
+    full, _ = detect_log(log, FrontendOptions(workers=1, tracking=False))
     tracked, _ = detect_log(log, FrontendOptions(workers=1, tracking=True, full_every=4))
     assert [sorted(d) for d in tracked] == [sorted(d) for d in full] == [list(range(24))] * 6
     d = [max(np.abs(tracked[k][i] - full[k][i]).max() for i in full[k]) for k in range(6)]

@@ -15,11 +15,12 @@ estimator from the body's motion (``camera_residual.predicted_image_velocity``).
 
 Detection dominates the cost (benchmarks/camera_path.py); it runs in a process pool over
 chunks of frames (joblib, ``workers``) and can be cached in a file (``detections.npz``) so
-re-runs skip it. ``tracking``: within a chunk, ``vision.tracking.TagTracker`` follows the
-tags of the previous frames from their predicted corners (no quad search in between; the
-corners are the full search's to a fraction of their noise, as accurate against the
-rendered truth); a tag that comes into view is found at the next full search, every
-``full_every`` frames, at each chunk's first and after a lost track.
+re-runs skip it. ``tracking`` (the default): within a chunk, ``vision.tracking.TagTracker``
+follows the tags of the previous frames from their predicted corners (no quad search in
+between; the corners are the full search's to a fraction of their noise, as accurate
+against the rendered truth: benchmarks/camera_path.py, rms 0.0228 px both); a tag that
+comes into view is found at the next full search, every ``full_every`` frames, at each
+chunk's first and after a lost track. ``tracking=False``: every frame searched in full.
 """
 from __future__ import annotations
 
@@ -45,9 +46,9 @@ class FrontendOptions:
     corner_bias: CornerBias | None = None   # a bias the user measured for this camera and refiner (None: none)
     workers: int = 2                 # processes for detection (1: in this process)
     chunk: int = 32                  # frames per job
-    tracking: bool = False           # follow the tags of the previous frames between full searches
-    #                                  (vision.tracking.TagTracker; 2-3x faster, as accurate, but a tag that comes
-    #                                  into view waits for the next full search: off by default)
+    tracking: bool = True            # follow the tags of the previous frames between full searches
+    #                                  (vision.tracking.TagTracker; 2-3x faster, as accurate; a tag that comes
+    #                                  into view waits for the next full search); False: a full search every frame
     full_every: int = 10             # with tracking: a full-frame search every this many frames (and at each chunk)
 
 

@@ -13,9 +13,11 @@ last two corner sets carry both).
   corners are the full search's to a small fraction of their noise (the benchmark,
   benchmarks/camera_path.py, compares them and both against the rendered truth), and no
   quad search or decoding runs at all in these frames: the tag's identity is carried from
-  the frame that decoded it. A tag is kept when its four sides are fitted and its corners
+  the frame that decoded it. A tag is kept when its four sides are fitted, its corners
   land within ``gate_px`` of the prediction (the tag the prediction is about, not a
-  neighbour's edges); the refiner's one pass from such a close seed is usually its last.
+  neighbour's edges) and lie as far inside the image as the full search requires
+  (OpenCV's minDistanceToBorder: a tag leaving the view is dropped, not fitted on what is
+  left of its edges); the refiner's one pass from such a close seed is usually its last.
 - The other refiners (OpenCV's, cornersubpix): their corners come from the quads, so the
   quad search and decoding run on windows around the predicted tags only (each tag's size
   plus a margin, overlapping windows merged into rectangles, a board's tags into one;
@@ -163,6 +165,10 @@ class TagTracker:
         seeds = np.stack([predicted[i] for i in ids])
         c, ok = refine_corners_edges(self.camera, image, seeds, border_bits=self.border_bits)
         ok &= np.abs(c - seeds).max(axis=(1, 2)) <= self.o.gate_px
+        # and in the image as the full search requires (its minDistanceToBorder): a tag going out of
+        # view is dropped, not fitted on the part of its edges that is left
+        b = detector_parameters(self.refine, self.border_bits, self.thresholds).minDistanceToBorder
+        ok &= ((c.min(axis=1) >= b) & (c.max(axis=1) <= [self.camera.width - 1 - b, self.camera.height - 1 - b])).all(axis=1)
         return ids[ok], c[ok], 0.0
 
     def _windowed(self, image, predicted) -> tuple[np.ndarray, np.ndarray, float]:
