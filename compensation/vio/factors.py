@@ -151,21 +151,28 @@ class WindowFactors:
                       | (ang[2 * n:] > 5 * r))                                            # tilt
         return fi[stale]
 
-    def exact_quadratic(self) -> bool:
-        """True when every factor's quadratic is current (no state moved past the
+    def exact_quadratic(self) -> tuple[bool, tuple | None]:
+        """(True when every factor's quadratic is current (no state moved past the
         re-linearisation thresholds, no landmark term): the Gauss-Newton model is then the
-        cost itself to second order, and a step on it needs no new linearisation."""
+        cost itself to second order, and a step on it needs no new linearisation; else the
+        stale slots and IMU factors found, for ``linearize(stale=...)`` at this same state)."""
         W = self.W
-        if len(self.landmark_obs()["slot"]) or len(self._stale_visual(np.arange(W))):
-            return False
-        if len(self._stale_imu(np.arange(len(self.factors)))):
-            return False
+        if len(self.landmark_obs()["slot"]):
+            return False, None
+        sv = self._stale_visual(np.arange(W))
+        if len(sv):
+            return False, (sv, None)
+        fi = self._stale_imu(np.arange(len(self.factors)))
+        if len(fi):
+            return False, (sv, fi)
         self._vis_epoch = self._imu_epoch = self._epoch
-        return True
+        return True, None
 
-    def refresh_visual(self, slots: np.ndarray):
+    def refresh_visual(self, slots: np.ndarray, todo: np.ndarray | None = None):
+        """(Re)compute the visual quadratics of the stale slots among ``slots`` (todo: those,
+        when the caller has just found them)."""
         o, vis = self.o, self.vis
-        todo = self._stale_visual(slots)
+        todo = self._stale_visual(slots) if todo is None else todo
         if not len(todo):
             return
         fr = [self.frames[s] for s in todo]
@@ -193,9 +200,10 @@ class WindowFactors:
         vis.td0[todo] = self.td
         vis.valid[todo] = True
 
-    def refresh_imu(self, fi: np.ndarray):
+    def refresh_imu(self, fi: np.ndarray, todo: np.ndarray | None = None):
+        """(Re)compute the quadratics of the stale IMU factors among ``fi`` (todo: as refresh_visual)."""
         x, q = self.x, self.imu
-        todo = self._stale_imu(fi)
+        todo = self._stale_imu(fi) if todo is None else todo
         if not len(todo):
             return
         pre, L = self.preintegrated(todo)
@@ -276,15 +284,16 @@ class WindowFactors:
                               g0 + GLOBAL_DIM + 3 * li[:, None] + np.arange(3)[None]], axis=1)
         return A, J.r * w[:, None], idx, float(huber_cost(J.r, k).sum())
 
-    def linearize(self, slots=None, factors=None, prior: bool = True):
+    def linearize(self, slots=None, factors=None, prior: bool = True, stale: tuple | None = None):
         """(H, g, cost) of the window's cost at the current state (cost = ||r||^2, H = J^T J,
         g = J^T r): all terms, or the visual terms of ``slots``, the IMU factors ``factors``
-        and the prior."""
+        and the prior. stale: what ``exact_quadratic`` found at this state (all terms)."""
         W = self.W
         slots = np.arange(W) if slots is None else np.asarray(slots, int)
         fi = np.arange(len(self.factors)) if factors is None else np.asarray(factors, int)
-        self.refresh_visual(slots)
-        self.refresh_imu(fi)
+        sv_todo, fi_todo = stale if stale is not None else (None, None)
+        self.refresh_visual(slots, sv_todo)
+        self.refresh_imu(fi, fi_todo)
         if len(slots) == W:
             self._vis_epoch = self._epoch
         if len(fi) == len(self.factors):
@@ -325,13 +334,13 @@ class WindowFactors:
             Hb[i, :, j, :] += Hq[:, :15, 15:30]
             Hb[j, :, i, :] += Hq[:, 15:30, :15]
             Hb[j, :, j, :] += Hq[:, 15:30, 15:30]
-            np.add.at(gb, i, gq[:, :15])
-            np.add.at(gb, j, gq[:, 15:30])
+            gb[i] += gq[:, :15]          # the factors are distinct: no index repeats within i, or within j
+            gb[j] += gq[:, 15:30]
             # the gravity tilt: its cross terms with the frames, its own block
             gg = g0 + np.arange(GRAV.start, GRAV.stop)
             cross = np.zeros((W, FRAME_DIM, 2))
-            np.add.at(cross, i, Hq[:, :15, 30:])
-            np.add.at(cross, j, Hq[:, 15:30, 30:])
+            cross[i] += Hq[:, :15, 30:]
+            cross[j] += Hq[:, 15:30, 30:]
             H[:F, gg] += cross.reshape(F, 2)
             H[gg, :F] += cross.reshape(F, 2).T
             H[np.ix_(gg, gg)] += Hq[:, 30:, 30:].sum(axis=0)

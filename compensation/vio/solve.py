@@ -49,9 +49,12 @@ def solve_window(win):
         snap = win.snapshot()
         win.retract(dx)
         its += 1
-        if fresh and win.exact_quadratic():
-            break          # a Gauss-Newton step on the exact quadratic: converged, H unchanged
-        H2, g2, cost2 = win.linearize()
+        stale = None
+        if fresh:
+            exact, stale = win.exact_quadratic()
+            if exact:
+                break      # a Gauss-Newton step on the exact quadratic: converged, H unchanged
+        H2, g2, cost2 = win.linearize(stale=stale)
         if cost2 <= cost:
             H, g = win.fix(H2, g2)
             cost = cost2
