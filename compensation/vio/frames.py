@@ -179,45 +179,46 @@ class ImuStream:
         lo = max(int(np.searchsorted(self.t, times[0], side="right")) - 1, 0)
         hi = int(np.searchsorted(self.t, times[-1], side="left")) + 1
         pre = preintegrate_intervals(self.t[lo:hi], self.gyro[lo:hi], self.accel[lo:hi], times, bg, ba, self.noise)
-        out = []
         cov = pre.cov.copy()
-        infl = []
-        flags = []
-        for k in range(len(pre)):
-            f, x = self._quality(times[k], times[k + 1], float(pre.max_sample_gap[k]), float(pre.dt[k]))
-            flags.append(f)
-            infl.append(x)
+        flags, infl = self._quality(times[:-1], times[1:], pre.max_sample_gap, pre.dt)
+        for k, x in enumerate(infl):
             if x is not None:
                 cov[k] = cov[k] + x
         L = imu_sqrt_information(replace(pre, cov=cov))
-        for k in range(len(pre)):
-            out.append(ImuFactor(pre[k], L[k], infl[k], flags[k]))
-        return out
+        return [ImuFactor(pre[k], L[k], infl[k], int(flags[k])) for k in range(len(pre))]
 
     def factor(self, t_i: float, t_j: float, bg, ba) -> ImuFactor:
         return self.factors(np.array([t_i, t_j]), bg, ba)[0]
 
-    def _quality(self, t_i, t_j, gap, dt):
-        flags = 0
-        missing = 0.0
-        if gap > self.max_gap:
-            flags |= FLAG_BITS["imu_gap"]
-            missing += gap - self.period
+    def _quality(self, t_i, t_j, gap, dt) -> tuple[np.ndarray, list]:
+        """Flags (m,) and covariance inflations (9 x 9 or None each) of the intervals [t_i, t_j] (m,)
+        with their longest sample spacing gap (m,) and lengths dt (m,)."""
+        t_i, t_j, gap, dt = (np.atleast_1d(np.asarray(a, float)) for a in (t_i, t_j, gap, dt))
+        flags = np.zeros(len(t_i), np.int64)
+        missing = np.zeros(len(t_i))
+        wide = gap > self.max_gap
+        flags[wide] |= FLAG_BITS["imu_gap"]
+        missing[wide] += gap[wide] - self.period
         lo, hi = t_i - self.period, t_j + self.period
-        n_sat = int(np.count_nonzero((self.saturated_t > lo) & (self.saturated_t < hi)))
-        if n_sat:
-            flags |= FLAG_BITS["imu_saturated"]
-            missing += n_sat * self.period
-        n_rem = int(np.count_nonzero((self.removed_t > lo) & (self.removed_t < hi)))
-        if n_rem:
-            flags |= FLAG_BITS["imu_gap"]
-            missing += n_rem * self.period
-        if missing <= 0:
-            return flags, None
-        T = min(missing, dt)
+
+        def within(ts):
+            return ((ts[None, :] > lo[:, None]) & (ts[None, :] < hi[:, None])).sum(axis=1)
+        n_sat = within(self.saturated_t)
+        flags[n_sat > 0] |= FLAG_BITS["imu_saturated"]
+        missing += n_sat * self.period
+        n_rem = within(self.removed_t)
+        flags[n_rem > 0] |= FLAG_BITS["imu_gap"]
+        missing += n_rem * self.period
+        infl = []
         sa, sg = self.options.imu_gap_accel_sigma, self.options.imu_gap_gyro_sigma
-        inflation = np.zeros((9, 9))
-        inflation[0:3, 0:3] = np.eye(3) * (sa * T * dt) ** 2
-        inflation[3:6, 3:6] = np.eye(3) * (sa * T) ** 2
-        inflation[6:9, 6:9] = np.eye(3) * (sg * T) ** 2
-        return flags, inflation
+        for miss, d in zip(missing, dt):
+            if miss <= 0:
+                infl.append(None)
+                continue
+            T = min(float(miss), float(d))
+            inflation = np.zeros((9, 9))
+            inflation[0:3, 0:3] = np.eye(3) * (sa * T * d) ** 2
+            inflation[3:6, 3:6] = np.eye(3) * (sa * T) ** 2
+            inflation[6:9, 6:9] = np.eye(3) * (sg * T) ** 2
+            infl.append(inflation)
+        return flags, infl
