@@ -14,7 +14,7 @@ and a 200 Hz IMU:
   within float noise);
 - detection on 1280 x 1024 frames, ms of process time a frame (the CPU this process spent:
   other sessions' load slows it less than the wall clock; mean over consecutive frames, best of two
-  passes): ``camera.detect_tags`` (the full search, edge refiner), ``vision.tracking.TagTracker``
+  passes): ``camera.detect_tags`` (the full search, edge refiner), ``vision.tracking.TagTracker`` (the front end's default)
   (tags followed from their predicted corners; a full search every 10 frames and on loss),
   and the baseline's detect_tags; on the VIO log's frames (the ones the back end runs on) and
   on a rendered path of two 6 x 4 boards at 0.6-0.9 m (benchmarks/cell.py's), where the

@@ -7,7 +7,8 @@ On one core (OPENBLAS_NUM_THREADS=1 set below before numpy is imported: the wind
 solves are ~100 x 100, threaded BLAS only adds overhead and makes timings swing on a shared
 machine; OpenCV pinned to one thread), for a 100 Hz camera and a 200 Hz IMU:
 - detection (compensation.vision.frontend / camera.detect_tags with the edge refiner, no
-  bias correction): ms per frame on one core, excluded from the real-time target;
+  bias correction): ms per frame on one core, excluded from the real-time target; the
+  pooled front end with every frame searched in full and with its default tracking;
 - the back end (compensation.vio.estimator.run_vio with the detections given: corner
   observations, preintegration, the sliding-window solves, marginalisation, covariances,
   flags): ms per frame (process time, best of --repeat) and the real-time factor
@@ -113,9 +114,12 @@ def _time_detection(log, n: int, frames: int, say) -> list:
     say("detection (camera.detect_tags, edge refiner; excluded from the real-time target)")
     say(f"  one core        {np.median(per) * 1e3:7.2f} ms a frame (median of {len(k)}), "
         f"{np.mean(tags):.1f} tags a frame")
-    detections, stats = detect_log(log, FrontendOptions(workers=2))
+    detections, stats = detect_log(log, FrontendOptions(workers=2, tracking=False))
     say(f"  2 workers       {stats['seconds'] / n * 1e3:7.2f} ms a frame wall ({n / stats['seconds']:.0f} frames/s, "
-        f"image reading included)")
+        f"image reading included; every frame searched in full: the back end below runs on these)")
+    _, stats = detect_log(log, FrontendOptions(workers=2))
+    say(f"  2 workers       {stats['seconds'] / n * 1e3:7.2f} ms a frame wall ({n / stats['seconds']:.0f} frames/s, "
+        f"tags tracked between full searches: the front end's default)")
     say()
     try:  # the detection pool's idle workers out of the way of the timings
         from joblib.externals.loky import get_reusable_executor  # noqa: PLC0415
