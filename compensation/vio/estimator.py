@@ -314,10 +314,10 @@ class _Run:
         # observations, with the image velocity predicted from the body's motion
         self.set_velocity(f, pn, Rn, vn, x.bg[s])
         f.prepare()
-        n_known = f.obs.n_known_tags
+        n_known = int(stats["known_tags"][f.index])      # f.obs.n_known_tags, counted on arrival
         has_lm = bool(win.lm_keys) and bool(set(int(k) for k in f.ukeys) & set(win.lm_keys))
         f.vision = n_known > 0 or has_lm
-        if len(f.obs.tags) == 0:
+        if stats["tags"][f.index] == 0:
             f.flags |= FLAG_BITS["no_tags"]
         if 0 < n_known < o.min_tags:
             f.flags |= FLAG_BITS["few_tags"]
@@ -414,16 +414,19 @@ class _Run:
         if o.n == 0:
             return
         imu = self.imu
-        k = int(np.clip(np.searchsorted(imu.t, f.t), 1, len(imu.t) - 1))
+        k = min(max(int(np.searchsorted(imu.t, f.t)), 1), len(imu.t) - 1)
         w = (f.t - imu.t[k - 1]) / (imu.t[k] - imu.t[k - 1])
         omega = (1 - w) * imu.gyro[k - 1] + w * imu.gyro[k] - bg
+        if o.known.all():     # every corner on a known board (the usual case): no landmark to look up
+            if not unknown_only:
+                o.vel = predicted_image_velocity(p, R, v, omega, self.win.p_bc, self.win.R_bc, o.P_w)
+            return
         P = o.P_w.copy()
-        if (~o.known).any():
-            index = {key: i for i, key in enumerate(self.win.lm_keys)}
-            for j in np.nonzero(~o.known)[0]:
-                i = index.get(int(o.keys()[j]))
-                if i is not None:
-                    P[j] = self.win.L[i]
+        index = {key: i for i, key in enumerate(self.win.lm_keys)}
+        for j in np.nonzero(~o.known)[0]:
+            i = index.get(int(o.keys()[j]))
+            if i is not None:
+                P[j] = self.win.L[i]
         ok = np.all(np.isfinite(P), axis=1)
         if unknown_only:
             ok &= ~o.known
