@@ -1,7 +1,7 @@
 """Consistency of the VIO's reported covariance on seeded reference-cell logs (NEES).
 
     python benchmarks/vio_consistency.py [--seeds 1 2 3 4 5 6] [--tilt-deg 0] [--cache DIR] [--out FILE]
-                                         [--level-gravity] [--no-inflation]
+                                         [--level-gravity] [--no-inflation] [--full-search]
 
 For each seed: the short three-stop log of tests/test_vio.py rendered with that seed (true
 robot, noise; cached under --cache), the detections, and run_vio started from an extrinsic
@@ -56,7 +56,7 @@ def scenario(seed: int) -> dict:
             "boards": "default"}
 
 
-def make_log(seed: int, cache: Path):
+def make_log(seed: int, cache: Path, tracking: bool = True):
     """The seeded log and its detections (rendered and detected once, then cached)."""
     from compensation.cell.scenario import load_scenario  # noqa: PLC0415
     from compensation.cell.run import simulate_run  # noqa: PLC0415
@@ -67,7 +67,7 @@ def make_log(seed: int, cache: Path):
         (d / "scenario.yaml").write_text(yaml.safe_dump(scenario(seed)))
         simulate_run(load_scenario(d / "scenario.yaml"), d / "log")
     log = read_euroc(d / "log")
-    detections, _ = detect_log(log, FrontendOptions(workers=2), cache_dir=d / "log")
+    detections, _ = detect_log(log, FrontendOptions(workers=2, tracking=tracking), cache_dir=d / "log")
     return log, detections
 
 
@@ -151,6 +151,8 @@ def main(argv=None) -> int:
     ap.add_argument("--estimate-tilt", action="store_true",
                     help="estimate the boards' tilt to the end (default: the estimator's, chosen by the data)")
     ap.add_argument("--no-inflation", action="store_true", help="report the plain inverse-information covariance")
+    ap.add_argument("--full-search", action="store_true",
+                    help="detect every frame in full (the front end's default follows tags between full searches)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "vio_consistency.txt"))
     args = ap.parse_args(argv)
     fields = {f.name for f in dataclasses.fields(VioOptions)}
@@ -163,7 +165,7 @@ def main(argv=None) -> int:
     say(f"# {' '.join(['python benchmarks/vio_consistency.py'] + (argv if argv is not None else sys.argv[1:]))}")
     rows = []
     for seed in args.seeds:
-        log, det = make_log(seed, Path(args.cache))
+        log, det = make_log(seed, Path(args.cache), tracking=not args.full_search)
         rng = np.random.default_rng(1000 + seed)
         R_tilt = None
         if args.tilt_deg:
