@@ -446,8 +446,7 @@ class _Run:
         win, o = self.win, self.o
         if not win.factors:
             return
-        ba0 = np.array([f.pre.ba for f in win.factors])
-        bg0 = np.array([f.pre.bg for f in win.factors])
+        ba0, bg0 = win.imu.ba, win.imu.bg       # the factors' linearisation biases (their rows)
         far = ((np.abs(win.x.ba[:-1] - ba0).max(axis=1) > o.repropagate_ba)
                | (np.abs(win.x.bg[:-1] - bg0).max(axis=1) > o.repropagate_bg))
         far = np.nonzero(far)[0]
