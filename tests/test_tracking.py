@@ -144,3 +144,23 @@ def test_detect_log_with_tracking_follows_the_tags_of_the_full_search(frames, tm
     assert [sorted(d) for d in tracked] == [sorted(d) for d in full] == [list(range(24))] * 6
     d = [max(np.abs(tracked[k][i] - full[k][i]).max() for i in full[k]) for k in range(6)]
     assert d[0] == d[4] == 0.0 and 0.0 < max(d) < 0.08     # frames 0 and 4 searched in full
+
+
+def test_a_tag_leaving_the_view_is_dropped_not_fitted_on_what_is_left(frames):
+    """The image slides left 0.8 px a frame until the board's first column of tags leaves it: a
+    followed tag's corners stay as far inside the image as the full search requires (OpenCV's
+    minDistanceToBorder, 3 px), and every tag well inside is still followed."""
+    img = frames[0][1]
+    x0 = min(c[:, 0].min() for c in detect_tags(CAM, img).values())
+    tracker = TagTracker(CAM, options=TrackingOptions(full_every=100))
+    lo, hi = 3, np.array([CAM.width - 4, CAM.height - 4])
+    for k in range(14):
+        M = np.float32([[1, 0, 8 - x0 - 0.8 * k], [0, 1, 0]])
+        im = cv2.warpAffine(img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_REPLICATE)
+        trk = tracker.detect(im)
+        full = detect_tags(CAM, im)
+        assert all(c.min() >= lo and np.all(c.max(axis=0) <= hi) for c in trk.values()), k
+        inside = {i for i, c in full.items() if c[:, 0].min() > 20}
+        assert inside <= set(trk), k
+    assert tracker.stats["windowed"] >= 10 and len(trk) == 20    # followed; the first column has left
