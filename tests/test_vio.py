@@ -159,6 +159,33 @@ def test_composed_preintegration_matches_integrating_the_union():
     assert np.allclose(c.cov, ab.cov, rtol=0.1, atol=1e-12)
 
 
+def test_batched_re_integration_and_observations_give_the_one_by_one_numbers(rng):
+    """Preintegrated.reintegrate_all (intervals of different sub-step counts padded with
+    zero-length steps) against each interval's own reintegrate; observations_of_frames
+    against observations frame by frame."""
+    t = np.arange(0.0, 0.2001, 0.005)
+    gyro = np.column_stack([0.3 * np.sin(5 * t), 0.2 * np.cos(3 * t), 0.1 + 0 * t])
+    accel = np.column_stack([0.5 * np.cos(4 * t), 0.2 + 0 * t, 9.81 + 0.3 * np.sin(2 * t)])
+    noise = ImuNoise(1.7e-4, 2e-3, 2e-5, 3e-3, sample_period=0.005)
+    pres = [Preintegrated.from_samples(t, gyro, accel, a, b, np.zeros(3), np.zeros(3), noise)
+            for a, b in ((0.0125, 0.0225), (0.03, 0.0731), (0.1, 0.1041))]
+    assert len({p._steps.h.shape[-1] for p in pres}) == 3
+    bg, ba = rng.normal(0, 0.01, (3, 3)), rng.normal(0, 0.1, (3, 3))
+    for one, batch in zip((p.reintegrate(g, a) for p, g, a in zip(pres, bg, ba)),
+                          Preintegrated.reintegrate_all(pres, bg, ba)):
+        for name in ("dR", "dv", "dp", "cov", "bias_jacobian", "bg", "ba"):
+            assert np.allclose(getattr(batch, name), getattr(one, name), rtol=1e-14, atol=1e-18), name
+    from compensation.vision.camera import CameraModel
+    from compensation.vision.frontend import observations, observations_of_frames
+    cam = CameraModel()
+    known = {3: rng.normal(0, 0.1, (4, 3)), 5: rng.normal(0, 0.1, (4, 3))}
+    dets = [{3: rng.uniform(100, 900, (4, 2)), 7: rng.uniform(100, 900, (4, 2))}, {},
+            {5: rng.uniform(100, 900, (4, 2)), 3: rng.uniform(100, 900, (4, 2))}]
+    for one, batch in zip((observations(cam, d, known) for d in dets), observations_of_frames(cam, dets, known)):
+        for name in ("tag", "corner", "px", "z", "D", "known", "P_w", "vel"):
+            assert np.array_equal(getattr(batch, name), getattr(one, name), equal_nan=name == "P_w"), name
+
+
 def test_so3_helpers(rng):
     phi = rng.normal(0, 1, (20, 3))
     phi = phi / np.linalg.norm(phi, axis=1, keepdims=True) * rng.uniform(0, 3.0, (20, 1))
