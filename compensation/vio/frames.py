@@ -35,6 +35,9 @@ def frame_pnp(obs: FrameObservations) -> np.ndarray | None:
     return solve_pnp(obs.P_w[m], obs.z[m], np.eye(3), None, refine="iterative")
 
 
+_NO_CORNERS = (np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2, 2)))
+
+
 @dataclass
 class Frame:
     index: int                 # frame index in the log
@@ -72,6 +75,10 @@ class Frame:
 
     def prepare(self):
         o, m = self.obs, self.obs.known
+        if m.all():    # every corner on a known board (the usual case)
+            self.kP, self.kz, self.kvel, self.kS = o.P_w, o.z, o.vel, o.D / self.sigma
+            self.ukeys, self.uz, self.uvel, self.uD, self.uS = _NO_CORNERS
+            return
         self.kP, self.kz, self.kvel, self.kS = o.P_w[m], o.z[m], o.vel[m], o.D[m] / self.sigma
         u = ~m
         self.ukeys, self.uz, self.uvel, self.uD = o.keys()[u], o.z[u], o.vel[u], o.D[u]

@@ -358,13 +358,9 @@ class Preintegrated:
     # --- bias updates ---------------------------------------------------------------
     def corrected(self, bg, ba) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(dR, dv, dp) at biases (bg, ba), first order from the linearisation biases."""
-        dbg = np.asarray(bg, float) - self.bg
-        dba = np.asarray(ba, float) - self.ba
-        mv = lambda Jm, x: np.einsum("...ij,...j->...i", Jm, x)  # noqa: E731
-        dR = self.dR @ rotvec_to_matrix(mv(self.J_R_bg, dbg))
-        dv = self.dv + mv(self.J_v_bg, dbg) + mv(self.J_v_ba, dba)
-        dp = self.dp + mv(self.J_p_bg, dbg) + mv(self.J_p_ba, dba)
-        return dR, dv, dp
+        db = np.concatenate([np.asarray(ba, float) - self.ba, np.asarray(bg, float) - self.bg], axis=-1)
+        d = (self.bias_jacobian @ db[..., None])[..., 0]        # rows [p, v, theta], one product
+        return self.dR @ rotvec_to_matrix(d[..., THETA]), self.dv + d[..., V], self.dp + d[..., P]
 
     def reintegrate(self, bg, ba) -> "Preintegrated":
         """The same samples integrated again at new linearisation biases (bg, ba)."""
