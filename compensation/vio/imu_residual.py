@@ -67,16 +67,18 @@ def _T(M):
 
 
 def _parts(pre: Preintegrated, xi: ImuState, xj: ImuState, gravity):
+    """The residual and what its Jacobians reuse: R_i^T, R_i^T [dp_w, dv_w] (..., 2, 3), Xr, dt."""
     g = np.asarray(gravity, dtype=float)
     dt = np.asarray(pre.dt, dtype=float)[..., None]
     dR, dv, dp = pre.corrected(xi.bg, xi.ba)
     Rit = _T(xi.R)
     dp_w = xj.p - xi.p - xi.v * dt - 0.5 * g * dt**2
     dv_w = xj.v - xi.v - g * dt
+    Rd = _mv(Rit[..., None, :, :], np.stack([dp_w, dv_w], axis=-2))     # both rotated in one product
     Xr = _T(dR) @ Rit @ xj.R
-    r = np.concatenate([_mv(Rit, dp_w) - dp, _mv(Rit, dv_w) - dv, matrix_to_rotvec(Xr),
+    r = np.concatenate([Rd[..., 0, :] - dp, Rd[..., 1, :] - dv, matrix_to_rotvec(Xr),
                         xj.ba - xi.ba, xj.bg - xi.bg], axis=-1)
-    return r, Rit, dp_w, dv_w, Xr, dt
+    return r, Rit, Rd, Xr, dt
 
 
 def imu_residual(pre: Preintegrated, xi: ImuState, xj: ImuState, gravity=GRAVITY) -> np.ndarray:
@@ -87,37 +89,33 @@ def imu_residual(pre: Preintegrated, xi: ImuState, xj: ImuState, gravity=GRAVITY
 def imu_residual_jacobians(pre: Preintegrated, xi: ImuState, xj: ImuState, gravity=GRAVITY):
     """(r, J_i, J_j): the residual and its analytic Jacobians (..., 15, 15) with respect to
     the perturbations [d_p, d_v, d_theta, d_ba, d_bg] of x_i and of x_j."""
-    r, Rit, dp_w, dv_w, Xr, dt = _parts(pre, xi, xj, gravity)
+    r, Rit, Rd, Xr, dt = _parts(pre, xi, xj, gravity)
     shape = r.shape[:-1]
-    I3 = np.eye(3)
+    I6 = np.eye(6)
     dtm = dt[..., None]
     Ji = np.zeros(shape + (15, 15))
     Jj = np.zeros(shape + (15, 15))
     Jr_inv = so3_right_jacobian_inv(r[..., THETA])
     dbg = xi.bg - pre.bg
     J_R_bg = pre.J_R_bg
-    # position block
-    Ji[..., P, P] = -Rit
-    Ji[..., P, V] = -Rit * dtm
-    Ji[..., P, THETA] = skew(_mv(Rit, dp_w))
-    Ji[..., P, BA] = -pre.J_p_ba
-    Ji[..., P, BG] = -pre.J_p_bg
+    nRit = -Rit
+    S = skew(Rd)                                   # [R_i^T dp_w]x, [R_i^T dv_w]x
+    # position and velocity blocks
+    Ji[..., P, P] = nRit
+    Ji[..., P, V] = nRit * dtm
+    Ji[..., P, THETA] = S[..., 0, :, :]
+    Ji[..., V, V] = nRit
+    Ji[..., V, THETA] = S[..., 1, :, :]
+    Ji[..., 0:6, 9:15] = -pre.bias_jacobian[..., 0:6, :]    # [p, v] rows x [b_a, b_g]: -J_p_ba ... -J_v_bg
     Jj[..., P, P] = Rit
-    # velocity block
-    Ji[..., V, V] = -Rit
-    Ji[..., V, THETA] = skew(_mv(Rit, dv_w))
-    Ji[..., V, BA] = -pre.J_v_ba
-    Ji[..., V, BG] = -pre.J_v_bg
     Jj[..., V, V] = Rit
     # rotation block: r = Log(dR_c^T R_i^T R_j)
     Ji[..., THETA, THETA] = -Jr_inv @ _T(xj.R) @ xi.R
     Ji[..., THETA, BG] = -Jr_inv @ _T(Xr) @ so3_right_jacobian(_mv(J_R_bg, dbg)) @ J_R_bg
     Jj[..., THETA, THETA] = Jr_inv
     # bias random walks
-    Ji[..., BA, BA] = -I3
-    Jj[..., BA, BA] = I3
-    Ji[..., BG, BG] = -I3
-    Jj[..., BG, BG] = I3
+    Ji[..., 9:15, 9:15] = -I6
+    Jj[..., 9:15, 9:15] = I6
     return r, Ji, Jj
 
 
