@@ -29,9 +29,9 @@ import numpy as np
 
 from compensation.estimation.robust import huber_cost, huber_sqrt_weights
 from compensation.vio.camera_residual import camera_jacobians, camera_residual
-from compensation.vio.frames import stack_preintegrated
 from compensation.vio.imu_residual import ImuState, imu_residual, whitened
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, GRAV, PERM
+from compensation.vio.preintegration import Preintegrated
 from robots.transforms import skew, so3_log_small, vee
 
 
@@ -63,12 +63,18 @@ class WindowFactors:
     def imu_residuals(self, fi: np.ndarray) -> np.ndarray:
         """Whitened residuals (m, 15) of the IMU factors fi (frame fi to fi + 1) at the current state."""
         x = self.x
-        pre = stack_preintegrated([self.factors[k].pre for k in fi])
-        L = np.stack([self.factors[k].sqrt_info for k in fi])
+        pre, L = self.preintegrated(fi)
         i, j = fi, fi + 1
         r = imu_residual(pre, ImuState(x.p[i], x.v[i], x.R[i], x.ba[i], x.bg[i]),
                          ImuState(x.p[j], x.v[j], x.R[j], x.ba[j], x.bg[j]), self.gravity)
         return np.einsum("...ij,...j->...i", L, r)     # whitened, as imu_residual.whitened (no Jacobians)
+
+    def preintegrated(self, fi: np.ndarray) -> tuple[Preintegrated, np.ndarray]:
+        """(a batched Preintegrated of the IMU factors fi, without covariance or sub-steps: for the
+        residual; their square-root informations (m, 15, 15)), from the window's factor rows."""
+        q, p0 = self.imu, self.factors[int(fi[0])].pre
+        return (Preintegrated(q.dR[fi], q.dv[fi], q.dp[fi], q.dt[fi], None, q.bias_jacobian[fi], q.bg[fi], q.ba[fi],
+                              p0.noise, p0.sample_period, None, None), q.sqrt_info[fi])
 
     # --- linearisation --------------------------------------------------------------
     def camera_poses(self, slots) -> tuple[np.ndarray, np.ndarray]:
@@ -129,31 +135,44 @@ class WindowFactors:
         if valid.any() and self._imu_epoch != self._epoch:
             i, j = fi, fi + 1
             m, r = o.relinearize_m, o.relinearize_rad
-            rel0 = np.swapaxes(q.Ri0[fi], 1, 2) @ q.Rj0[fi]
-            rel = np.swapaxes(x.R[i], 1, 2) @ x.R[j]
-            stale |= ((_rot_angle(rel0, rel) > r)                                       # relative rotation
-                      | (_rot_angle(q.Ri0[fi], x.R[i]) > 5 * r)                          # common rotation
-                      | (np.linalg.norm((x.p[j] - x.p[i]) - (q.pj0[fi] - q.pi0[fi]), axis=1) > m)
+            n = len(fi)
+            R, Ri0 = x.R, q.Ri0[fi]
+            rel0 = np.swapaxes(Ri0, 1, 2) @ q.Rj0[fi]
+            rel = np.swapaxes(R[i], 1, 2) @ R[j]
+            # the angles of the relative, common and tilt rotations since the linearisation, in one batch
+            ang = _rot_angle(np.concatenate([rel0, Ri0, q.Rg0[fi]]),
+                             np.concatenate([rel, R[i], np.broadcast_to(self.R_g, (n, 3, 3))]))
+            p = x.p
+            stale |= ((ang[:n] > r)                                                       # relative rotation
+                      | (ang[n:2 * n] > 5 * r)                                            # common rotation
+                      | (np.linalg.norm((p[j] - p[i]) - (q.pj0[fi] - q.pi0[fi]), axis=1) > m)
                       | (np.linalg.norm(x.v[i] - q.vi0[fi], axis=1) > 100 * m)
                       | (np.linalg.norm(x.bg[i] - q.bgi0[fi], axis=1) > 5 * r)
-                      | (_rot_angle(q.Rg0[fi], np.broadcast_to(self.R_g, (len(fi), 3, 3))) > 5 * r))  # tilt
+                      | (ang[2 * n:] > 5 * r))                                            # tilt
         return fi[stale]
 
-    def exact_quadratic(self) -> bool:
-        """True when every factor's quadratic is current (no state moved past the
+    def exact_quadratic(self) -> tuple[bool, tuple | None]:
+        """(True when every factor's quadratic is current (no state moved past the
         re-linearisation thresholds, no landmark term): the Gauss-Newton model is then the
-        cost itself to second order, and a step on it needs no new linearisation."""
+        cost itself to second order, and a step on it needs no new linearisation; else the
+        stale slots and IMU factors found, for ``linearize(stale=...)`` at this same state)."""
         W = self.W
-        if len(self.landmark_obs()["slot"]) or len(self._stale_visual(np.arange(W))):
-            return False
-        if len(self._stale_imu(np.arange(len(self.factors)))):
-            return False
+        if len(self.landmark_obs()["slot"]):
+            return False, None
+        sv = self._stale_visual(np.arange(W))
+        if len(sv):
+            return False, (sv, None)
+        fi = self._stale_imu(np.arange(len(self.factors)))
+        if len(fi):
+            return False, (sv, fi)
         self._vis_epoch = self._imu_epoch = self._epoch
-        return True
+        return True, None
 
-    def refresh_visual(self, slots: np.ndarray):
+    def refresh_visual(self, slots: np.ndarray, todo: np.ndarray | None = None):
+        """(Re)compute the visual quadratics of the stale slots among ``slots`` (todo: those,
+        when the caller has just found them)."""
         o, vis = self.o, self.vis
-        todo = self._stale_visual(slots)
+        todo = self._stale_visual(slots) if todo is None else todo
         if not len(todo):
             return
         fr = [self.frames[s] for s in todo]
@@ -181,13 +200,13 @@ class WindowFactors:
         vis.td0[todo] = self.td
         vis.valid[todo] = True
 
-    def refresh_imu(self, fi: np.ndarray):
+    def refresh_imu(self, fi: np.ndarray, todo: np.ndarray | None = None):
+        """(Re)compute the quadratics of the stale IMU factors among ``fi`` (todo: as refresh_visual)."""
         x, q = self.x, self.imu
-        todo = self._stale_imu(fi)
+        todo = self._stale_imu(fi) if todo is None else todo
         if not len(todo):
             return
-        pre = stack_preintegrated([self.factors[k].pre for k in todo])
-        L = np.stack([self.factors[k].sqrt_info for k in todo])
+        pre, L = self.preintegrated(todo)
         i, j = todo, todo + 1
         xi = ImuState(x.p[i], x.v[i], x.R[i], x.ba[i], x.bg[i])
         xj = ImuState(x.p[j], x.v[j], x.R[j], x.ba[j], x.bg[j])
@@ -225,11 +244,20 @@ class WindowFactors:
         [frame i (15), frame i + 1 (15), the gravity tilt (2)]."""
         x, q = self.x, self.imu
         i, j = fi, fi + 1
-        d = np.concatenate([x.p[i] - q.pi0[fi], so3_log_small(np.swapaxes(q.Ri0[fi], 1, 2) @ x.R[i]), x.v[i] - q.vi0[fi],
-                            x.ba[i] - q.bai0[fi], x.bg[i] - q.bgi0[fi],
-                            x.p[j] - q.pj0[fi], so3_log_small(np.swapaxes(q.Rj0[fi], 1, 2) @ x.R[j]), x.v[j] - q.vj0[fi],
-                            x.ba[j] - q.baj0[fi], x.bg[j] - q.bgj0[fi],
-                            so3_log_small(np.swapaxes(q.Rg0[fi], 1, 2) @ self.R_g)[:, :2]], axis=1)
+        m = len(fi)
+        R = x.R
+        # the three rotation offsets of every factor in one batch
+        th = so3_log_small(np.swapaxes(np.concatenate([q.Ri0[fi], q.Rj0[fi], q.Rg0[fi]]), 1, 2)
+                           @ np.concatenate([R[i], R[j], np.broadcast_to(self.R_g, (m, 3, 3))]))
+        d = np.empty((m, 32))
+        for off, k, p0, v0, ba0, bg0, t in ((0, i, q.pi0, q.vi0, q.bai0, q.bgi0, th[:m]),
+                                           (15, j, q.pj0, q.vj0, q.baj0, q.bgj0, th[m:2 * m])):
+            d[:, off:off + 3] = x.p[k] - p0[fi]
+            d[:, off + 3:off + 6] = t
+            d[:, off + 6:off + 9] = x.v[k] - v0[fi]
+            d[:, off + 9:off + 12] = x.ba[k] - ba0[fi]
+            d[:, off + 12:off + 15] = x.bg[k] - bg0[fi]
+        d[:, 30:32] = th[2 * m:, :2]
         Hq = q.H[fi]
         Hd = np.einsum("nij,nj->ni", Hq, d)
         cost = float(np.sum(q.c[fi]) + np.sum(d * (2.0 * q.g[fi] + Hd)))
@@ -256,15 +284,16 @@ class WindowFactors:
                               g0 + GLOBAL_DIM + 3 * li[:, None] + np.arange(3)[None]], axis=1)
         return A, J.r * w[:, None], idx, float(huber_cost(J.r, k).sum())
 
-    def linearize(self, slots=None, factors=None, prior: bool = True):
+    def linearize(self, slots=None, factors=None, prior: bool = True, stale: tuple | None = None):
         """(H, g, cost) of the window's cost at the current state (cost = ||r||^2, H = J^T J,
         g = J^T r): all terms, or the visual terms of ``slots``, the IMU factors ``factors``
-        and the prior."""
+        and the prior. stale: what ``exact_quadratic`` found at this state (all terms)."""
         W = self.W
         slots = np.arange(W) if slots is None else np.asarray(slots, int)
         fi = np.arange(len(self.factors)) if factors is None else np.asarray(factors, int)
-        self.refresh_visual(slots)
-        self.refresh_imu(fi)
+        sv_todo, fi_todo = stale if stale is not None else (None, None)
+        self.refresh_visual(slots, sv_todo)
+        self.refresh_imu(fi, fi_todo)
         if len(slots) == W:
             self._vis_epoch = self._epoch
         if len(fi) == len(self.factors):
@@ -305,13 +334,13 @@ class WindowFactors:
             Hb[i, :, j, :] += Hq[:, :15, 15:30]
             Hb[j, :, i, :] += Hq[:, 15:30, :15]
             Hb[j, :, j, :] += Hq[:, 15:30, 15:30]
-            np.add.at(gb, i, gq[:, :15])
-            np.add.at(gb, j, gq[:, 15:30])
+            gb[i] += gq[:, :15]          # the factors are distinct: no index repeats within i, or within j
+            gb[j] += gq[:, 15:30]
             # the gravity tilt: its cross terms with the frames, its own block
             gg = g0 + np.arange(GRAV.start, GRAV.stop)
             cross = np.zeros((W, FRAME_DIM, 2))
-            np.add.at(cross, i, Hq[:, :15, 30:])
-            np.add.at(cross, j, Hq[:, 15:30, 30:])
+            cross[i] += Hq[:, :15, 30:]
+            cross[j] += Hq[:, 15:30, 30:]
             H[:F, gg] += cross.reshape(F, 2)
             H[gg, :F] += cross.reshape(F, 2).T
             H[np.ix_(gg, gg)] += Hq[:, 30:, 30:].sum(axis=0)

@@ -26,21 +26,29 @@ def _log_any(R: np.ndarray) -> np.ndarray:
     return so3_log_small(R) if R[0, 0] + R[1, 1] + R[2, 2] > 2.97 else so3_log(R)
 
 
+def _factor_rows(factor: ImuFactor) -> dict:
+    """An IMU factor's entries of the window's factor rows (its preintegration, stacked)."""
+    p = factor.pre
+    return dict(dR=p.dR, dv=p.dv, dp=p.dp, dt=p.dt, bias_jacobian=p.bias_jacobian, bg=p.bg, ba=p.ba,
+                sqrt_info=factor.sqrt_info)
+
+
 class _Rows:
     """Named arrays with one row per window frame (or per IMU factor), in preallocated
-    buffers: attribute access gives the view of the rows in use."""
+    buffers: attribute access gives the view of the rows in use (kept as plain attributes,
+    renewed when the row count changes)."""
 
     def __init__(self, capacity: int, **shapes):
         object.__setattr__(self, "_shapes", shapes)
         object.__setattr__(self, "_n", 0)
         object.__setattr__(self, "_buf", {k: np.zeros((capacity,) + s, dtype=bool if k == "valid" else float)
                                           for k, s in shapes.items()})
+        self._views()
 
-    def __getattr__(self, k):
-        try:
-            return self._buf[k][:self._n]
-        except KeyError:
-            raise AttributeError(k) from None
+    def _views(self):
+        n = self._n
+        for k, b in self._buf.items():
+            object.__setattr__(self, k, b[:n])
 
     def __setattr__(self, k, value):
         self._buf[k][:self._n] = value
@@ -57,12 +65,19 @@ class _Rows:
         for k, b in self._buf.items():
             b[n] = values[k] if k in values else 0
         object.__setattr__(self, "_n", n + 1)
+        self._views()
 
-    def delete(self, i: int):
+    def set_row(self, i: int, **values):
+        for k, v in values.items():
+            self._buf[k][i] = v
+
+    def delete(self, i: int, count: int = 1):
+        """Rows i .. i + count - 1 out."""
         n = self._n
         for b in self._buf.values():
-            b[i:n - 1] = b[i + 1:n]
-        object.__setattr__(self, "_n", n - 1)
+            b[i:n - count] = b[i + count:n]
+        object.__setattr__(self, "_n", n - count)
+        self._views()
 
 
 class Window(WindowFactors):
@@ -83,8 +98,10 @@ class Window(WindowFactors):
         self.vis = _Rows(cap, valid=(), pc0=(3,), Rc0=(3, 3), td0=(), H=(7, 7), g=(7,), c=())
         # IMU quadratic of each factor (k, k + 1) at its linearisation point
         self.factors: list[ImuFactor] = []
+        # and the factor's preintegration and square-root information, stacked (``preintegrated``)
         self.imu = _Rows(cap, valid=(), pi0=(3,), Ri0=(3, 3), vi0=(3,), bai0=(3,), bgi0=(3,), pj0=(3,), Rj0=(3, 3),
-                         vj0=(3,), baj0=(3,), bgj0=(3,), Rg0=(3, 3), H=(32, 32), g=(32,), c=())
+                         vj0=(3,), baj0=(3,), bgj0=(3,), Rg0=(3, 3), H=(32, 32), g=(32,), c=(),
+                         dR=(3, 3), dv=(3,), dp=(3,), dt=(), bias_jacobian=(9, 6), bg=(3,), ba=(3,), sqrt_info=(15, 15))
         self.p_bc = np.zeros(3)
         self.R_bc = np.eye(3)
         self.td = 0.0
@@ -163,6 +180,21 @@ class Window(WindowFactors):
             return FRAME_DIM * self.slot_of(ident), FRAME_DIM
         return self.g0 + GLOBAL_DIM + 3 * self.lm_keys.index(ident), 3
 
+    def _current(self, key):
+        """``value`` without the copies (read only)."""
+        if key == "ext":
+            return (self.p_bc, self.R_bc)
+        if key == "td":
+            return self.td
+        if key == "grav":
+            return self.R_g
+        kind, ident = key
+        if kind == "f":
+            s = self.slot_of(ident)
+            x = self.x
+            return (x.p[s], x.R[s], x.v[s], x.ba[s], x.bg[s])
+        return self.L[self.lm_keys.index(ident)]
+
     def value(self, key):
         if key == "ext":
             return (self.p_bc.copy(), self.R_bc.copy())
@@ -178,7 +210,7 @@ class Window(WindowFactors):
         return self.L[self.lm_keys.index(ident)].copy()
 
     def boxminus(self, key, x0) -> np.ndarray:
-        x = self.value(key)
+        x = self._current(key)
         if key == "ext":
             return np.concatenate([x[0] - x0[0], _log_any(x0[1].T @ x[1])])
         if key == "td":
@@ -193,26 +225,26 @@ class Window(WindowFactors):
     def append(self, frame: Frame, p, v, R, ba, bg, factor: ImuFactor | None):
         if self.frames:
             self.factors.append(factor)
-            self.imu.append()
+            self.imu.append(**_factor_rows(factor))
         self.frames.append(frame)
         self.x.append(p=p, R=R, v=v, ba=ba, bg=bg)
         self.vis.append()
         self._lm_cache = None
 
-    def remove(self, s: int):
-        """Remove frame s (its IMU factors are the caller's business)."""
-        del self.frames[s]
-        self.x.delete(s)
-        self.vis.delete(s)
+    def remove(self, s: int, count: int = 1):
+        """Remove frames s .. s + count - 1 (their IMU factors are the caller's business)."""
+        del self.frames[s:s + count]
+        self.x.delete(s, count)
+        self.vis.delete(s, count)
         self._lm_cache = None
 
     def set_factor(self, k: int, factor: ImuFactor):
         self.factors[k] = factor
-        self.imu.valid[k] = False
+        self.imu.set_row(k, valid=False, **_factor_rows(factor))
 
-    def delete_factor(self, k: int):
-        del self.factors[k]
-        self.imu.delete(k)
+    def delete_factor(self, k: int, count: int = 1):
+        del self.factors[k:k + count]
+        self.imu.delete(k, count)
 
     def add_landmark(self, key: int, P: np.ndarray, H_block: np.ndarray):
         self.lm_keys.append(key)
@@ -259,12 +291,10 @@ class Window(WindowFactors):
 
     # --- prior and update -------------------------------------------------------------
     def prior_offsets(self):
-        idx, d = [], []
-        for key in self.prior.keys:
-            o, n = self.block(key)
-            idx.append(np.arange(o, o + n))
-            d.append(self.boxminus(key, self.prior.x0[key]))
-        return np.concatenate(idx), np.concatenate(d)
+        """(window indices of the prior's blocks, x boxminus x0 there)."""
+        blocks = [self.block(key) for key in self.prior.keys]
+        idx = np.concatenate([np.arange(o, o + n) for o, n in blocks])
+        return idx, np.concatenate([self.boxminus(key, self.prior.x0[key]) for key in self.prior.keys])
 
     def snapshot(self):
         x = self.x
@@ -279,16 +309,17 @@ class Window(WindowFactors):
     def retract(self, dx: np.ndarray):
         W, x = self.W, self.x
         F = dx[:FRAME_DIM * W].reshape(W, FRAME_DIM)
+        gx = dx[self.g0:self.g0 + GLOBAL_DIM]
+        E = so3_exp(np.concatenate([F[:, 3:6], gx[None, 3:6], [[gx[7], gx[8], 0.0]]]))   # one batch
         x.p = x.p + F[:, 0:3]
-        x.R = x.R @ so3_exp(F[:, 3:6])
+        x.R = x.R @ E[:W]
         x.v = x.v + F[:, 6:9]
         x.ba = x.ba + F[:, 9:12]
         x.bg = x.bg + F[:, 12:15]
-        gx = dx[self.g0:self.g0 + GLOBAL_DIM]
         self.p_bc = self.p_bc + gx[:3]
-        self.R_bc = self.R_bc @ so3_exp(gx[3:6])
+        self.R_bc = self.R_bc @ E[W]
         self.td = self.td + float(gx[6])
-        self.R_g = self.R_g @ so3_exp(np.array([gx[7], gx[8], 0.0]))
+        self.R_g = self.R_g @ E[W + 1]
         if self.lm_keys:
             self.L = self.L + dx[self.g0 + GLOBAL_DIM:].reshape(-1, 3)
         self._epoch += 1

@@ -15,11 +15,12 @@ estimator from the body's motion (``camera_residual.predicted_image_velocity``).
 
 Detection dominates the cost (benchmarks/camera_path.py); it runs in a process pool over
 chunks of frames (joblib, ``workers``) and can be cached in a file (``detections.npz``) so
-re-runs skip it. ``tracking``: within a chunk, ``vision.tracking.TagTracker`` follows the
-tags of the previous frames from their predicted corners (no quad search in between; the
-corners are the full search's to a fraction of their noise, as accurate against the
-rendered truth); a tag that comes into view is found at the next full search, every
-``full_every`` frames, at each chunk's first and after a lost track.
+re-runs skip it. ``tracking`` (the default): within a chunk, ``vision.tracking.TagTracker``
+follows the tags of the previous frames from their predicted corners (no quad search in
+between; the corners are the full search's to a fraction of their noise, as accurate
+against the rendered truth: benchmarks/camera_path.py, rms 0.0228 px both); a tag that
+comes into view is found at the next full search, every ``full_every`` frames, at each
+chunk's first and after a lost track. ``tracking=False``: every frame searched in full.
 """
 from __future__ import annotations
 
@@ -45,9 +46,9 @@ class FrontendOptions:
     corner_bias: CornerBias | None = None   # a bias the user measured for this camera and refiner (None: none)
     workers: int = 2                 # processes for detection (1: in this process)
     chunk: int = 32                  # frames per job
-    tracking: bool = False           # follow the tags of the previous frames between full searches
-    #                                  (vision.tracking.TagTracker; 2-3x faster, as accurate, but a tag that comes
-    #                                  into view waits for the next full search: off by default)
+    tracking: bool = True            # follow the tags of the previous frames between full searches
+    #                                  (vision.tracking.TagTracker; 2-3x faster, as accurate; a tag that comes
+    #                                  into view waits for the next full search); False: a full search every frame
     full_every: int = 10             # with tracking: a full-frame search every this many frames (and at each chunk)
 
 
@@ -107,21 +108,35 @@ def observations(camera: CameraModel, detections: dict[int, np.ndarray], known: 
                  ) -> FrameObservations:
     """The observations of one frame's detections {tag id: (4, 2) px}; ``known`` maps the
     ids of the known boards' tags to their (4, 3) world corners."""
-    if not detections:
-        return FrameObservations.empty()
-    ids = np.array(sorted(detections), dtype=int)
-    px = np.stack([np.asarray(detections[i], dtype=float).reshape(4, 2) for i in ids]).reshape(-1, 2)
-    tag = np.repeat(ids, 4)
-    corner = np.tile(np.arange(4), len(ids))
-    z = undistort_pixels(camera, px)
-    D = distortion_jacobian(camera, z)
-    known_id = [int(i) in known for i in ids]
-    known_ids = [int(i) for i, k in zip(ids, known_id) if k]
-    is_known = np.repeat(np.array(known_id, dtype=bool), 4)
-    P_w = np.full((len(tag), 3), np.nan)
-    if known_ids:
-        P_w[is_known] = np.stack([known[i] for i in known_ids]).reshape(-1, 3)
-    return FrameObservations(tag, corner, px, z, D, is_known, P_w, np.zeros((len(tag), 2)))
+    return observations_of_frames(camera, [detections], known)[0]
+
+
+def observations_of_frames(camera: CameraModel, detections: list[dict[int, np.ndarray]],
+                           known: dict[int, np.ndarray]) -> list[FrameObservations]:
+    """``observations`` of several frames at once: their corners undistorted in one call
+    (each point's iteration is its own: the same numbers as frame by frame)."""
+    ids = [np.array(sorted(d), dtype=int) if d else np.zeros(0, int) for d in detections]
+    counts = np.array([4 * len(i) for i in ids], dtype=int)
+    if not counts.sum():
+        return [FrameObservations.empty() for _ in detections]
+    px = np.concatenate([np.asarray(d[i], dtype=float).reshape(4, 2) for d, frame_ids in zip(detections, ids)
+                         for i in frame_ids])
+    z_all = undistort_pixels(camera, px)
+    D_all = distortion_jacobian(camera, z_all)
+    out = []
+    ends = np.cumsum(counts)
+    for frame_ids, a, b in zip(ids, ends - counts, ends):
+        if not len(frame_ids):
+            out.append(FrameObservations.empty())
+            continue
+        known_id = [int(i) in known for i in frame_ids]
+        is_known = np.repeat(np.array(known_id, dtype=bool), 4)
+        P_w = np.full((b - a, 3), np.nan)
+        if any(known_id):
+            P_w[is_known] = np.concatenate([known[int(i)] for i, k in zip(frame_ids, known_id) if k])
+        out.append(FrameObservations(np.repeat(frame_ids, 4), np.tile(np.arange(4), len(frame_ids)), px[a:b],
+                                     z_all[a:b], D_all[a:b], is_known, P_w, np.zeros((b - a, 2))))
+    return out
 
 
 # ------------------------------------------------------------------------------------
