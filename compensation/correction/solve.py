@@ -30,6 +30,7 @@ from robots.ik import _pose_residual, _residual_and_jacobian, _soa_poses, _tool_
 from robots.kinematics import tool_pose
 
 from compensation.correction.models import CalibratedModel
+from compensation.correction.near import NearStart
 
 
 def smallest_singular_values(J: np.ndarray, iterations: int = 12) -> np.ndarray:
@@ -37,7 +38,7 @@ def smallest_singular_values(J: np.ndarray, iterations: int = 12) -> np.ndarray:
     by batched power iteration on J^-T J^-1 (near a singularity, where the value matters,
     the smallest singular value is well separated and the iteration converges in a few
     steps; where the two smallest are close it may overestimate, by up to their ratio). Singular rows give 0."""
-    return _smallest_singular_values(_inverse(J), iterations)
+    return _smallest_singular_values(inverse_soa(J), iterations)
 
 
 def _inverse(J: np.ndarray) -> np.ndarray:
@@ -47,22 +48,107 @@ def _inverse(J: np.ndarray) -> np.ndarray:
         return np.linalg.pinv(J)
 
 
-def _smallest_singular_values(Jinv: np.ndarray, iterations: int = 12, block: int = 8192) -> np.ndarray:
-    """smallest_singular_values() from the inverses (N, n, n), the power iteration held as
-    structure of arrays (A[i, j] a contiguous row), block by block of ``block`` rows so that
+def _mul3(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A B of 3 x 3 blocks held as structure of arrays (3, 3, m)."""
+    out = A[:, 0, None] * B[0]
+    out += A[:, 1, None] * B[1]
+    out += A[:, 2, None] * B[2]
+    return out
+
+
+def _inv3(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverses of 3 x 3 blocks (3, 3, m) in closed form (the adjugate over the determinant),
+    and how far each is from singular: |det| over the product of its columns' norms (1 for
+    orthogonal columns, 0 for a singular block)."""
+    (a, b, c), (d, e, f), (g, h, i) = A
+    out = np.empty_like(A)
+    np.subtract(e * i, f * h, out=out[0, 0])
+    np.subtract(c * h, b * i, out=out[0, 1])
+    np.subtract(b * f, c * e, out=out[0, 2])
+    np.subtract(f * g, d * i, out=out[1, 0])
+    np.subtract(a * i, c * g, out=out[1, 1])
+    np.subtract(c * d, a * f, out=out[1, 2])
+    np.subtract(d * h, e * g, out=out[2, 0])
+    np.subtract(b * g, a * h, out=out[2, 1])
+    np.subtract(a * e, b * d, out=out[2, 2])
+    det = a * out[0, 0]
+    det += b * out[1, 0]
+    det += c * out[2, 0]
+    norms = np.sqrt(a * a + d * d + g * g)
+    norms *= np.sqrt(b * b + e * e + h * h)
+    norms *= np.sqrt(c * c + f * f + i * i)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out /= det
+        return out, np.abs(det) / norms
+
+
+def inverse_soa(J: np.ndarray, well_conditioned: float = 1e-4, block: int = 2048,
+                row_scale: np.ndarray | None = None) -> np.ndarray:
+    """The inverses of square matrices J (N, n, n) as structure of arrays (n, n, N) (entry i, j
+    of every inverse a contiguous row); with row_scale (n,), of diag(row_scale) J. For n = 6 by
+    3 x 3 blocks, J = [[A, B], [C, D]]: with S = A - B D^-1 C (the Schur complement of D),
+    J^-1 = [[S^-1, -S^-1 B D^-1], [-D^-1 C S^-1, D^-1 + D^-1 C S^-1 B D^-1]], the 3 x 3 inverses
+    in closed form -- for the scaled Jacobian of an arm with a (near-)spherical wrist D holds
+    the wrist's axes and S is the wrist point's Jacobian, both well conditioned away from the
+    wrist and arm singularities, and det J = det D det S. Rows where D or S is nearer singular
+    than ``well_conditioned`` (see _inv3), and any other n, go through np.linalg.inv (LAPACK,
+    pinv where one is exactly singular): 2.5x faster than LAPACK's 100 000 small inverses, the
+    same to rounding (1e-14 relative at the 99.9th percentile of the benchmark's rows, 1e-12
+    at worst, next to singularities, where the rows are refused on their singular value)."""
+    N, n = J.shape[0], J.shape[1]
+    M = np.ascontiguousarray(J.transpose(1, 2, 0))  # (n, n, N)
+    if row_scale is not None:
+        M *= np.asarray(row_scale, dtype=float)[:, None, None]
+    if n != 6 or J.shape[2] != 6:
+        return np.ascontiguousarray(_inverse(M.transpose(2, 0, 1)).transpose(1, 2, 0))
+    P = np.empty((6, 6, N))
+    ok = np.empty(N, dtype=bool)
+    for start in range(0, N, block):
+        b = slice(start, min(start + block, N))
+        ok[b] = _inverse6_block(M[:3, :3, b], M[:3, 3:, b], M[3:, :3, b], M[3:, 3:, b], P[..., b], well_conditioned)
+    bad = np.nonzero(~ok)[0]
+    if bad.size:
+        P[..., bad] = _inverse(M[..., bad].transpose(2, 0, 1)).transpose(1, 2, 0)
+    return P
+
+
+def _inverse6_block(A, B, C, D, P, well_conditioned: float) -> np.ndarray:
+    """inverse_soa() of one block of 3 x 3 blocks (3, 3, m) each into P (6, 6, m); returns
+    the rows (m,) where it holds (else the caller inverts them by LAPACK)."""
+    Di, d_ok = _inv3(D)
+    DiC = _mul3(Di, C)
+    Si, s_ok = _inv3(A - _mul3(B, DiC))
+    BDi = _mul3(B, Di)
+    P[:3, :3] = Si
+    np.negative(_mul3(Si, BDi), out=P[:3, 3:])
+    P[3:, :3] = _mul3(DiC, Si)
+    np.negative(P[3:, :3], out=P[3:, :3])
+    P[3:, 3:] = Di
+    P[3:, 3:] -= _mul3(P[3:, :3], BDi)
+    return (d_ok >= well_conditioned) & (s_ok >= well_conditioned) & np.isfinite(P).all(axis=(0, 1))
+
+
+def _smallest_singular_values(P: np.ndarray, iterations: int = 12, block: int = 8192) -> np.ndarray:
+    """smallest_singular_values() from the inverses P (n, n, N) (inverse_soa), the power iteration
+    held as structure of arrays (A[i, j] a contiguous row), block by block of ``block`` rows so that
     a block's A stays in the cache over the iterations (the rows are independent: the same
-    numbers as one pass over all of them, 1.5x faster at 100 000 rows)."""
-    N, n = Jinv.shape[0], Jinv.shape[1]
+    numbers as one pass over all of them)."""
+    n, N = P.shape[0], P.shape[2]
     out = np.empty(N)
     for start in range(0, N, block):
-        Jb = Jinv[start:start + block]
-        m = Jb.shape[0]
-        A = np.ascontiguousarray((Jb.transpose(0, 2, 1) @ Jb).transpose(1, 2, 0))  # (n, n, m)
+        Pb = P[..., start:start + block]
+        m = Pb.shape[2]
+        A = Pb[0][:, None] * Pb[0][None]  # A = P^T P: A[i, j] = sum_k P[k, i] P[k, j]
+        for k in range(1, n):
+            A += Pb[k][:, None] * Pb[k][None]
         v = np.full((n, m), 1.0 / np.sqrt(n))
         lam = np.ones(m)
+        w = np.empty((n, m))
         for _ in range(iterations):
-            w = np.einsum("ijn,jn->in", A, v)
-            lam = np.sqrt(np.einsum("ij,ij->j", w, w))
+            np.multiply(A[:, 0], v[0], out=w)
+            for j in range(1, n):
+                w += A[:, j] * v[j]
+            lam = np.sqrt((w * w).sum(axis=0))
             np.divide(w, np.maximum(lam, 1e-300), out=v)
         with np.errstate(divide="ignore"):
             out[start:start + m] = np.where(np.isfinite(lam) & (lam > 0), 1.0 / np.sqrt(lam), 0.0)
@@ -155,76 +241,101 @@ def solve_nominal(robot: Robot, targets: np.ndarray, seeds: np.ndarray, *, toler
 
 def solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.ndarray, J_start: np.ndarray, *,
                      direction: np.ndarray | None = None, tolerance: float = 1e-7, rot_tolerance: float = 1e-6,
-                     orientation: bool = True, iterations: int = 6):
+                     orientation: bool = True, iterations: int = 6, reference: bool = False):
     """Quasi-Newton from q_start with the (rigid) Jacobian J_start there, factorised once;
-    gravity torques at q_start. Returns q, position error, orientation error, converged."""
-    return _solve_calibrated(cal, targets, q_start, _step_matrix(cal, J_start, orientation), direction=direction,
-                             tolerance=tolerance, rot_tolerance=rot_tolerance, orientation=orientation,
-                             iterations=iterations)
+    gravity torques at q_start. Returns q, position error, orientation error, converged.
+    reference: the same iteration with the full trigonometry in every evaluation and LAPACK's
+    inverse (the path the fast one is checked against)."""
+    return _solve_calibrated(cal, targets, q_start, _step_matrix(cal, J_start, orientation, reference),
+                             direction=direction, tolerance=tolerance, rot_tolerance=rot_tolerance,
+                             orientation=orientation, iterations=iterations, reference=reference)
 
 
-def _step_matrix(cal: CalibratedModel, J_start: np.ndarray, orientation: bool) -> np.ndarray:
-    """(N, n, 6 or 3): the scaled residual to the joint step (the inverse of the scaled
-    Jacobian, or the least-norm inverse of its position rows)."""
+def _step_matrix(cal: CalibratedModel, J_start: np.ndarray, orientation: bool, reference: bool = False) -> np.ndarray:
+    """(n, 6 or 3, N), structure of arrays: the scaled residual to the joint step (the inverse
+    of the scaled Jacobian, inverse_soa, or the least-norm inverse of its position rows).
+    reference: LAPACK's inverses."""
     L = max(cal.robot.reach(), 1e-3)
-    Js = _scaled(J_start, L)
     if not orientation:
         # position only: least-norm step from the position rows
-        Jp = Js[:, :3]
-        return Jp.transpose(0, 2, 1) @ np.linalg.inv(Jp @ Jp.transpose(0, 2, 1))
-    return np.linalg.inv(Js)
+        Jp = _scaled(J_start, L)[:, :3]
+        return np.ascontiguousarray((Jp.transpose(0, 2, 1) @ np.linalg.inv(Jp @ Jp.transpose(0, 2, 1))).transpose(1, 2, 0))
+    if reference:
+        return np.ascontiguousarray(_inverse(_scaled(J_start, L)).transpose(1, 2, 0))
+    return inverse_soa(J_start, row_scale=_row_scale(J_start.shape[1], L))
 
 
-def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.ndarray, pinv: np.ndarray, *,
+def _row_scale(rows: int, length: float) -> np.ndarray:
+    """The scaling of the Jacobian's rows (_scaled): the position rows over the length."""
+    scale = np.ones(rows)
+    scale[:3] = 1.0 / length
+    return scale
+
+
+def _evaluator(cal: CalibratedModel, q_start: np.ndarray, targets_soa: np.ndarray, reference: bool):
+    """f(rows, q, tau, direction) -> the calibrated model's residual (m, 6) at commands q (m, n) of
+    the given rows (slice(None) or indices): near.NearStart where it applies (and not reference),
+    else CalibratedModel.rigid_angles and robots.ik._tool_residual."""
+    if not reference and NearStart.applies(cal):
+        return NearStart(cal, q_start, targets_soa).residual
+
+    def evaluate(rows, q, tau, direction):
+        G = targets_soa if isinstance(rows, slice) else targets_soa[..., rows]
+        return _tool_residual(cal.rigid, cal.rigid_angles(q, tau, direction), G)
+    return evaluate
+
+
+def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.ndarray, P: np.ndarray, *,
                       direction: np.ndarray | None = None, tolerance: float = 1e-7, rot_tolerance: float = 1e-6,
-                      orientation: bool = True, iterations: int = 6, tau_start=False):
-    """solve_calibrated() with the step matrix given (_step_matrix). The residual of each
+                      orientation: bool = True, iterations: int = 6, tau_start=False, reference: bool = False):
+    """solve_calibrated() with the step matrix P given (_step_matrix). The residual of each
     row is kept from its last evaluation; only rows that stepped after it are evaluated again.
     tau_start: the gravity torques at q_start (False: computed here; None: no compliance)."""
     N, n = q_start.shape
     L = max(cal.robot.reach(), 1e-3)
-    k = pinv.shape[2]
-    pinvT = np.ascontiguousarray(pinv.transpose(1, 2, 0))  # (n, k, N): a contiguous row per entry
     tau = cal.torques(q_start) if tau_start is False else tau_start  # False: not given (None: no compliance)
     q = q_start.copy()
     conv = np.zeros(N, dtype=bool)
     pos = np.empty(N)
     rot = np.empty(N)
     fresh = np.zeros(N, dtype=bool)  # pos, rot hold the residual at the current q
-    targets_soa = _soa_poses(targets)
+    evaluate = _evaluator(cal, q_start, _soa_poses(targets), reference)
     everything = np.arange(N)
-
-    def step(active: np.ndarray, e: np.ndarray) -> None:
-        if active.size > N // 4:
-            E = np.zeros((k, N))
-            E[:, active] = e.T
-            q[active] += np.einsum("ijn,jn->in", pinvT, E)[:, active].T
-        else:
-            q[active] += (pinv[active] @ e[..., None])[..., 0]
 
     def iterate(tau_rows: np.ndarray | None, steps: int) -> None:
         active = everything
         for _ in range(steps):
             if active.size == 0:
                 return
-            rows = slice(None) if active.size == N else active
-            t_a = None if tau_rows is None else tau_rows[rows]
-            G = targets_soa if active.size == N else targets_soa[..., active]
-            d_a = None if direction is None else direction[rows]
-            e = _tool_residual(cal.rigid, cal.rigid_angles(q[rows], t_a, d_a), G)
+            dense = active.size > N // 4  # most rows: evaluate and step every row (no gathers), keep the active ones'
+            rows = slice(None) if dense else active
+            e = evaluate(rows, q[rows], None if tau_rows is None else tau_rows[rows],
+                         None if direction is None else direction[rows])
             p2 = np.einsum("ij,ij->i", e[:, :3], e[:, :3])
             r2 = np.einsum("ij,ij->i", e[:, 3:], e[:, 3:])
-            pos[rows], rot[rows] = np.sqrt(p2), np.sqrt(r2)
-            fresh[rows] = True
             c = p2 < tolerance ** 2
             if orientation:
                 c &= r2 < rot_tolerance ** 2
-            conv[active[c]] = True
-            active, e = active[~c], e[~c]
+            sel = slice(None)  # the active rows among those evaluated
+            if dense:
+                sel = np.zeros(N, dtype=bool)
+                sel[active] = True
+            pos[active], rot[active] = np.sqrt(p2[sel]), np.sqrt(r2[sel])
+            fresh[active] = True
+            conv[active] = c[sel]
+            if dense:
+                still = sel & ~c
+                active = np.nonzero(still)[0]
+            else:
+                active, e = active[~c], e[~c]
             if active.size == 0:
                 return
             e[:, :3] /= L
-            step(active, e if orientation else e[:, :3])
+            k = slice(None) if orientation else slice(0, 3)
+            if dense:
+                _dense_step(q, P, e[:, k], still)
+            else:
+                _step(q, P, active, e[:, k])
             fresh[active] = False
 
     iterate(tau, iterations)
@@ -241,3 +352,30 @@ def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.nda
         pos[stale] = np.linalg.norm(targets[stale, :3, 3] - T[:, :3, 3], axis=1)
         rot[stale] = np.linalg.norm(_pose_residual(targets[stale], T)[:, 3:], axis=1)
     return q, pos, rot, conv
+
+
+def _step(q: np.ndarray, P: np.ndarray, active: np.ndarray, e: np.ndarray) -> None:
+    """q[active] += P e row by row, in place: P (n, k, N) the step matrices, e (m, k) the scaled
+    residuals of the active rows."""
+    E = np.ascontiguousarray(e.T)
+    Pk = P[..., active]
+    dq = Pk[:, 0] * E[0]
+    for j in range(1, P.shape[1]):
+        dq += Pk[:, j] * E[j]
+    q[active] += dq.T
+
+
+def _dense_step(q: np.ndarray, P: np.ndarray, e: np.ndarray, still: np.ndarray, block: int = 4096) -> None:
+    """q += P e for the rows ``still`` (N,), the others unchanged (their step zero), in place:
+    e (N, k) the scaled residuals of every row; block by block, so that the products stay in
+    the cache and nothing is gathered."""
+    N = q.shape[0]
+    E = np.where(still, e.T, 0.0)
+    dq = np.empty((P.shape[0], N))
+    for start in range(0, N, block):
+        b = slice(start, min(start + block, N))
+        d = dq[:, b]
+        np.multiply(P[:, 0, b], E[0, b], out=d)
+        for j in range(1, P.shape[1]):
+            d += P[:, j, b] * E[j, b]
+    q += dq.T

@@ -55,7 +55,7 @@ def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np
                     limits: CorrectionLimits | None = None, collision_check=None,
                     orientation: bool = True, tolerance_m: float = 1e-7,
                     approach_direction: np.ndarray | None = None, q_nominal: np.ndarray | None = None,
-                    target: str | None = None) -> Correction:
+                    target: str | None = None, reference: bool = False) -> Correction:
     """Corrected joint commands for world target poses (N, 4, 4), from seeds (N, n) or (n,).
 
     nominal: the controller's model in the same world frame (see controller_model).
@@ -67,6 +67,9 @@ def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np
     backlash is not compensated.
     q_nominal: nominal solutions already known (a plan); skips the nominal solve.
     orientation: False corrects the position only (the tool axis as the nominal command has it).
+    reference: the calibrated solve with the full trigonometry in every evaluation and LAPACK's
+    inverses (compensation.correction.solve), the path the fast one is checked against: the
+    same numbers to rounding, 2-3x slower.
     """
     limits = limits or CorrectionLimits()
     targets = np.asarray(targets, dtype=float).reshape(-1, 4, 4)
@@ -75,21 +78,21 @@ def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np
     cal = CalibratedModel(model, target)
     direction, sequence = approach_states(cal.backlash, approach_direction, q_nom)
     tau_nom, J_nom = cal._torques_and_jacobian(q_nom)
-    pinv = _step_matrix(cal, J_nom, orientation)  # with orientation, also the inverse the singular values use
-    q_cor, res_pos, res_rot, conv = _solve_calibrated(cal, targets, q_nom, pinv, direction=direction,
+    P = _step_matrix(cal, J_nom, orientation, reference)  # with orientation, also the inverses the singular values use
+    q_cor, res_pos, res_rot, conv = _solve_calibrated(cal, targets, q_nom, P, direction=direction,
                                                       tolerance=tolerance_m, rot_tolerance=ROT_TOLERANCE,
-                                                      orientation=orientation, tau_start=tau_nom)
+                                                      orientation=orientation, tau_start=tau_nom, reference=reference)
     if sequence and direction is not None:
-        direction = _resolve_in_order(cal, targets, q_cor, res_pos, res_rot, conv, pinv, direction, tolerance_m,
-                                      orientation)
+        direction = _resolve_in_order(cal, targets, q_cor, res_pos, res_rot, conv, P, direction, tolerance_m,
+                                      orientation, reference)
     _finish_slow_rows(cal, targets, q_cor, res_pos, res_rot, np.nonzero(~conv & nom_ok)[0], direction,
-                      tolerance_m, orientation)
+                      tolerance_m, orientation, reference)
     cor_ok = (res_pos < 10 * tolerance_m) & ((res_rot < 10 * ROT_TOLERANCE) | (not orientation))
     virtual = tool_pose(nominal, q_cor)
     collides = np.zeros(N, dtype=bool) if collision_check is None else np.asarray(collision_check(q_cor), dtype=bool)
     checks = RowChecks(q_nominal=q_nom, nominal_ok=nom_ok, nominal_error_m=nom_pos, corrected_ok=cor_ok,
                        residual_m=res_pos, limit_gap_rad=np.minimum(q_cor - model.q_min, model.q_max - q_cor),
-                       singular_value=_singular_values(model, J_nom, pinv, orientation),
+                       singular_value=_singular_values(model, J_nom, P, orientation),
                        position_correction_m=np.linalg.norm(virtual[:, :3, 3] - targets[:, :3, 3], axis=1),
                        joint_correction_rad=np.abs(q_cor - q_nom).max(axis=1), in_collision=collides)
     unreachable, seed_only = unreachable_rows(nominal, targets, checks)
@@ -118,24 +121,24 @@ def _nominal_solution(nominal: Robot, targets: np.ndarray, seeds: np.ndarray, q_
 
 
 def _resolve_in_order(cal: CalibratedModel, targets: np.ndarray, q_cor: np.ndarray, res_pos: np.ndarray,
-                      res_rot: np.ndarray, conv: np.ndarray, pinv: np.ndarray, direction: np.ndarray,
-                      tolerance_m: float, orientation: bool) -> np.ndarray:
+                      res_rot: np.ndarray, conv: np.ndarray, P: np.ndarray, direction: np.ndarray,
+                      tolerance_m: float, orientation: bool, reference: bool = False) -> np.ndarray:
     """The backlash states of the corrected commands run in order (those of the nominal
     commands gave them), and the rows whose states they change solved again, in place;
     returns the states. The other rows keep their solution: the same states, the same answer."""
     states = backlash_sequence(q_cor, cal.backlash)
     rows = np.nonzero((states != direction).any(axis=1))[0]
     if rows.size:
-        q2, p2, r2, c2 = _solve_calibrated(cal, targets[rows], q_cor[rows], pinv[rows], direction=states[rows],
+        q2, p2, r2, c2 = _solve_calibrated(cal, targets[rows], q_cor[rows], P[..., rows], direction=states[rows],
                                            tolerance=tolerance_m, rot_tolerance=ROT_TOLERANCE,
-                                           orientation=orientation)
+                                           orientation=orientation, reference=reference)
         q_cor[rows], res_pos[rows], res_rot[rows], conv[rows] = q2, p2, r2, c2
     return states
 
 
 def _finish_slow_rows(cal: CalibratedModel, targets: np.ndarray, q_cor: np.ndarray, res_pos: np.ndarray,
                       res_rot: np.ndarray, slow: np.ndarray, direction: np.ndarray | None, tolerance_m: float,
-                      orientation: bool) -> None:
+                      orientation: bool, reference: bool = False) -> None:
     """The rows far from their nominal solution (a large error), in place: Newton with
     fresh Jacobians, four rounds at most."""
     for _ in range(4):
@@ -144,16 +147,17 @@ def _finish_slow_rows(cal: CalibratedModel, targets: np.ndarray, q_cor: np.ndarr
         d = None if direction is None else direction[slow]
         J = geometric_jacobian(cal.rigid, cal.rigid_angles(q_cor[slow], cal.torques(q_cor[slow]), d))
         q2, p2, r2, c2 = solve_calibrated(cal, targets[slow], q_cor[slow], J, direction=d, tolerance=tolerance_m,
-                                          rot_tolerance=ROT_TOLERANCE, orientation=orientation, iterations=4)
+                                          rot_tolerance=ROT_TOLERANCE, orientation=orientation, iterations=4,
+                                          reference=reference)
         q_cor[slow], res_pos[slow], res_rot[slow] = q2, p2, r2
         slow = slow[~c2]
 
 
-def _singular_values(model: Robot, J_nom: np.ndarray, pinv: np.ndarray, orientation: bool) -> np.ndarray:
+def _singular_values(model: Robot, J_nom: np.ndarray, P: np.ndarray, orientation: bool) -> np.ndarray:
     """Smallest singular values (N,) of the scaled Jacobian at the corrected commands: J_nom,
     within 1e-3 rad of them (the singular values differ by 1e-3 relative)."""
     if orientation and J_nom.shape[1] == J_nom.shape[2]:
-        return _smallest_singular_values(pinv)  # pinv = Js^-1, Js the scaled J_nom
+        return _smallest_singular_values(P)  # P = Js^-1 (structure of arrays), Js the scaled J_nom
     Js = _scaled(J_nom, max(model.reach(), 1e-3))
     if Js.shape[1] == Js.shape[2]:
         return smallest_singular_values(Js)

@@ -1,0 +1,151 @@
+"""The calibrated model's pose residual at commands near a start, without trigonometry.
+
+The calibrated solve (compensation.correction.solve) evaluates the residual of the
+calibrated model (gear, compliance, backlash, then the rigid chain) a few times per row,
+each time within a few 1e-3 rad of where it started. On this hardware numpy's tan costs
+22 ns an element against 0.5 ns for a multiply-add, so the cosines and sines of the DH
+angles, not the chain's products, dominated an evaluation (two tans per joint: the gear
+harmonics and the chain). Here the cosines and sines of the start's model angles are
+computed once (:class:`NearStart`), and every evaluation turns them by the small angle
+since the start (angle addition, cos and sin of the small angle by their Taylor series,
+exact to rounding for |u| <= SMALL_ANGLE): the gear harmonics come from the turned model
+angles, the chain's angles are those plus the deflection and the backlash offset, turned
+the same way. A row whose angle since the start is larger is evaluated with the full
+trigonometry (CalibratedModel.rigid_angles and robots.kinematics, the reference path).
+
+The numbers are those of the reference evaluation (robots.ik._tool_residual of
+CalibratedModel.rigid_angles) to rounding: 1e-16 in the cosines, 1e-15 m in the residual.
+Applies to a model whose joint map is diagonal and whose gear terms are of orders 1 and 2
+(``NearStart.applies``); the others take the reference path.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from robots.ik import _residual_block
+from robots.kinematics import _chain, _cos_sin, _model_theta
+
+from compensation.correction.models import CalibratedModel
+
+SMALL_ANGLE = 0.05  # rad: the Taylor series below are exact to rounding up to here
+_BLOCK = 4096  # rows per block
+
+
+def _cos_sin_small(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of |u| <= SMALL_ANGLE: the series to u^8 and u^7 (the first term left out is
+    below 3e-20 and 6e-18, under the rounding of the result)."""
+    u2 = u * u
+    s = u2 * (-1.0 / 42.0)
+    s += 1.0
+    s *= u2 * (-1.0 / 20.0)
+    s += 1.0
+    s *= u2 * (-1.0 / 6.0)
+    s += 1.0
+    s *= u
+    c = u2 * (-1.0 / 56.0)
+    c += 1.0
+    c *= u2 * (-1.0 / 30.0)
+    c += 1.0
+    c *= u2 * (-1.0 / 12.0)
+    c += 1.0
+    c *= u2 * (-0.5)
+    c += 1.0
+    return c, s
+
+
+def _turn(c0: np.ndarray, s0: np.ndarray, c: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of a + b from those of a (c0, s0) and of b (c, s)."""
+    return c0 * c - s0 * s, s0 * c + c0 * s
+
+
+class NearStart:
+    """The residual of the calibrated model at commands near a start q0 (N, n), for the
+    targets (3, 4, N) in the chain's layout (robots.ik._soa_poses)."""
+
+    @staticmethod
+    def applies(cal: CalibratedModel) -> bool:
+        return cal._diagonal and not cal.geared_high
+
+    def __init__(self, cal: CalibratedModel, q0: np.ndarray, targets_soa: np.ndarray):
+        self.cal = cal
+        self.targets_soa = targets_soa
+        self.q0 = q0
+        self.map = cal._map  # the diagonal of the joint map: model angle = map * controller angle
+        self.chain = _chain(cal.rigid, frames=False, tool=True)
+        self.c0, self.s0 = _cos_sin(np.ascontiguousarray((q0 * self.map).T))  # model angles (n, N)
+        offset = cal.rigid.theta_offset[:, None]
+        self.cc0, self.cs0 = _turn(self.c0, self.s0, np.cos(offset), np.sin(offset))  # the chain's angles
+        g = cal.terms.gear
+        self.gear = [g[:, k, None].copy() for k in range(4)] if cal.geared else None
+        self.compliance = cal.terms.compliance[:, None]
+        self.backlash = (0.5 * cal.backlash * self.map)[:, None] if np.any(cal.backlash) else None
+
+    def residual(self, rows, q: np.ndarray, tau: np.ndarray | None, direction: np.ndarray | None) -> np.ndarray:
+        """The residual (m, 6) at commands q (m, n) of the given rows (a slice(None) for all, or
+        indices), with their gravity torques and backlash states (m, n) or None."""
+        m = q.shape[0]
+        z = (q - self.q0[rows]) * self.map  # model angles since the start
+        z = np.ascontiguousarray(z.T)
+        tau_t = None if tau is None else np.ascontiguousarray(tau.T)
+        dir_t = None if direction is None or self.backlash is None else np.ascontiguousarray(direction.T)
+        everything = isinstance(rows, slice)
+        e = np.empty((m, 6))
+        far = np.zeros(m, dtype=bool)
+        for start in range(0, m, _BLOCK):
+            b = slice(start, min(start + _BLOCK, m))
+            cols = b if everything else rows[b]
+            c, s = self._chain_cos_sin(z[:, b], self.c0[:, cols], self.s0[:, cols], self.cc0[:, cols],
+                                       self.cs0[:, cols], None if tau_t is None else tau_t[:, b],
+                                       None if dir_t is None else dir_t[:, b], far[b])
+            _residual_block(self.chain.run(c, s), self.targets_soa[..., cols], e[b])
+        if far.any():  # rows far from the start: the reference evaluation
+            self._reference(np.nonzero(far)[0], rows, q, tau, direction, e)
+        return e
+
+    def _chain_cos_sin(self, z, c0, s0, cc0, cs0, tau, direction, far):
+        """cos and sin (n, m) of the chain's angles of one block, from the model angles since the start z;
+        far (m,) is set where an angle since the start's exceeds SMALL_ANGLE (those columns are
+        evaluated as if at the start, for the caller to evaluate them again)."""
+        np.greater(np.abs(z).max(axis=0), SMALL_ANGLE, out=far)
+        if far.any():
+            z = z.copy()
+            z[:, far] = 0.0
+        cz, sz = _cos_sin_small(z)
+        y = z.copy()
+        if self.gear is not None:
+            # the harmonics as CalibratedModel.rigid_angles has them: cos 2t = 2 cos^2 t - 1, sin 2t = 2 sin t cos t
+            cm, sm = _turn(c0, s0, cz, sz)
+            g0, g1, g2, g3 = self.gear
+            delta = sm * (2.0 * g3)
+            delta += g0
+            delta *= cm
+            sm *= g1
+            delta += sm
+            cm *= cm
+            cm *= 2.0
+            cm -= 1.0
+            cm *= g2
+            delta += cm
+            y += delta
+        if tau is not None:
+            y += self.compliance * tau
+        if direction is not None:
+            y -= self.backlash * direction
+        far_y = np.abs(y).max(axis=0) > SMALL_ANGLE
+        if far_y.any():
+            y[:, far_y] = 0.0
+            far |= far_y
+        cy, sy = _cos_sin_small(y)
+        return _turn(cc0, cs0, cy, sy)
+
+    def _reference(self, far: np.ndarray, rows, q, tau, direction, e: np.ndarray) -> None:
+        """The residual of the given rows (indices into q) by the full trigonometry, into e."""
+        cal = self.cal
+        q_eff = cal.rigid_angles(q[far], None if tau is None else tau[far],
+                                 None if direction is None else direction[far])
+        theta = _model_theta(cal.rigid, q_eff)
+        c, s = _cos_sin(theta)
+        cols = far if isinstance(rows, slice) else rows[far]
+        e_far = np.empty((far.size, 6))
+        _residual_block(self.chain.run(c, s), self.targets_soa[..., cols], e_far)
+        e[far] = e_far
