@@ -130,7 +130,11 @@ def main(argv=None) -> int:
         if label.startswith("seeds 0.6"):
             rate_off = rate
         else:
-            rate_nominal = rate
+            rate_nominal, corr_nominal = rate, corr
+    t_ref, ref = best_of(lambda: correct_targets(model, controller, targets, q_nominal, reference=True), 1)
+    lines.append(f"reference path (reference=True: full trigonometry in every evaluation, LAPACK's inverses), nominal "
+                 f"seeds: {t_ref:.3f} s CPU = {args.targets / t_ref:,.0f} targets/s (the fast path "
+                 f"{rate_nominal * t_ref / args.targets:.2f} x of it); " + agreement_text(corr_nominal, ref))
     widths = CalibratedModel(model).backlash
     for m in sorted({min(10_000, args.targets), args.targets}):
         t_plain, plain = best_of(lambda: correct_targets(model, controller, targets[:m], q_nominal[:m]), 1)
@@ -141,6 +145,9 @@ def main(argv=None) -> int:
                      f"backlash {m / t_plain:,.0f} targets/s ({t_plain / t_b:.2f} x of it); {seq.unreachable.sum()} "
                      f"unreachable rows checked against the candidate seeds in each call; " + residual_text(seq))
         rate_seq = m / t_b
+    ref_seq = correct_targets(model, controller, targets[:m], q_nominal[:m], approach_direction="sequence",
+                              reference=True)
+    lines.append(f"  the same against the reference path, {m} targets: " + agreement_text(seq, ref_seq))
     d_seq = np.abs(seq.q_corrected - plain.q_corrected).max(axis=1)[seq.ok & plain.ok]
     lines.append(f"  backlash changes the corrected joints by {np.rad2deg(np.median(d_seq)) * 3600:.2f} arcsec median, "
                  f"{np.rad2deg(d_seq.max()) * 3600:.2f} max "
@@ -166,6 +173,21 @@ def main(argv=None) -> int:
 
     lines += table_lines(model, args.table_nodes)
     return write_results(lines, args.out)
+
+
+def agreement_text(fast, ref) -> str:
+    """The fast correction against the reference path: rows passing, their joint corrections and residuals."""
+    both = fast.ok & ref.ok
+    dq = np.abs((fast.q_corrected - fast.q_nominal) - (ref.q_corrected - ref.q_nominal)).max(axis=1)
+    after_refused = np.zeros(len(dq), dtype=bool)
+    after_refused[1:] = ~fast.ok[:-1] | ~ref.ok[:-1]  # along the rows: a refused row's command before it
+    text = (f"same rows pass every check: {bool(np.array_equal(fast.ok, ref.ok))}, reached: "
+            f"{int((fast.reached != ref.reached).sum())} rows differ; joint corrections of the rows passing in both: "
+            f"max difference {dq[both].max():.1e} rad")
+    if (dq[both] > 1e-9).any():
+        text += (f" ({int((dq[both] > 1e-9).sum())} rows past 1e-9 rad, {int((dq[both & after_refused] > 1e-9).sum())} "
+                 f"of them right after a refused row; the others {dq[both & ~after_refused].max():.1e} rad)")
+    return text + f"; reference {residual_text(ref)}"
 
 
 def residual_text(corr) -> str:

@@ -151,3 +151,75 @@ def test_shoulder_reach_tells_poses_beyond_the_stretch_with_the_verdicts_of_ever
     assert got.tolist() == every_seed.tolist() and not got[12:15].any() and got[6:12].sum() >= 3
     wrist_offset = controller.replace(a=np.r_[controller.a[:4], 0.05, controller.a[5]])
     assert shoulder_reach(wrist_offset) is None
+
+
+def test_near_start_evaluation_is_the_reference_evaluation(setup):
+    """The calibrated solve's evaluation without trigonometry (near.NearStart: the start's
+    cosines turned by the angle since it) gives the residual of the reference evaluation
+    (CalibratedModel.rigid_angles, then the chain's full trigonometry) to 1e-13 m / rad, at
+    commands near the start and far from it (past SMALL_ANGLE: the reference evaluation), for
+    every row and for a subset, with gravity torques and backlash states. A gear harmonic or a
+    compliance term left out would be off by 1e-5 and more."""
+    from compensation.correction.near import SMALL_ANGLE, NearStart
+    from robots.ik import _soa_poses, _tool_residual
+    model, _, targets, q, directions = setup
+    cal = CalibratedModel(model)
+    assert NearStart.applies(cal)
+    rng = np.random.default_rng(7)
+    near = NearStart(cal, q, _soa_poses(targets))
+    tau = cal.torques(q)
+    qq = q + rng.normal(0.0, 3e-3, q.shape)
+    qq[::10] += 2 * SMALL_ANGLE  # every tenth row far from the start
+    for t, d in ((tau, directions), (None, None), (tau, None)):
+        ref = _tool_residual(cal.rigid, cal.rigid_angles(qq, t, d), _soa_poses(targets))
+        got = near.residual(slice(None), qq, t, d)
+        assert np.abs(got - ref).max() < 1e-13
+        rows = np.arange(3, len(q), 7)
+        sub = near.residual(rows, qq[rows], None if t is None else t[rows], None if d is None else d[rows])
+        assert np.abs(sub - ref[rows]).max() < 1e-13
+    without_gear = _tool_residual(cal.rigid, cal.rigid_angles(qq, tau, directions) - (cal.rigid_angles(qq, None, None) - qq),
+                                  _soa_poses(targets))
+    assert np.abs(without_gear - ref).max() > 1e-5  # the gear terms count at this size
+
+
+def test_block_inverses_are_lapacks(setup):
+    """solve.inverse_soa (3 x 3 blocks, Schur complement of the wrist's block) gives LAPACK's
+    inverses of the scaled Jacobians to 1e-10 relative, with a row at the wrist singularity (the
+    wrist's block singular: LAPACK's pseudo-inverse of it) and general matrices among them; the
+    smallest singular values from them are those from LAPACK's inverses, and bound the exact
+    ones from above (the power iteration's estimate)."""
+    from compensation.correction.solve import _smallest_singular_values, inverse_soa
+    from robots.kinematics import geometric_jacobian
+    model, _, _, q, _ = setup
+    qs = q[:60].copy()
+    qs[0, 4] = 0.0  # wrist singularity: axes 4 and 6 in line
+    J = geometric_jacobian(model, qs)
+    J[:, :3] /= model.reach()
+    J[-5:] = np.random.default_rng(3).normal(size=(5, 6, 6))
+    P = inverse_soa(J).transpose(2, 0, 1)
+    assert np.abs(P[1:] - np.linalg.inv(J[1:])).max() / np.abs(np.linalg.inv(J[1:])).max() < 1e-10
+    assert np.allclose(P[1:] @ J[1:], np.eye(6), atol=1e-9)
+    assert np.all(np.isfinite(P[0])) and np.allclose(J[0] @ P[0] @ J[0], J[0], atol=1e-6)
+    sv = _smallest_singular_values(inverse_soa(J))
+    lapack = _smallest_singular_values(np.ascontiguousarray(np.linalg.inv(J[1:]).transpose(1, 2, 0)))
+    assert np.abs(sv[1:] - lapack).max() < 1e-10 and sv[0] < 1e-3  # refused as near a singularity (< 0.01)
+    exact = np.linalg.svd(J[1:], compute_uv=False)[:, -1]  # power iteration: from above, mostly exact
+    assert np.all(sv[1:] >= exact * (1 - 1e-9)) and np.median(sv[1:] / exact - 1) < 1e-9
+
+
+@pytest.mark.parametrize("orientation", [True, False])
+def test_fast_correction_is_the_reference_path(setup, orientation):
+    """correct_targets (evaluations near the start, block inverses) against its reference path
+    (reference=True: full trigonometry in every evaluation, LAPACK's inverses): the same rows
+    pass, and the corrected joints agree to 1e-12 rad on them, with backlash states given and
+    along the row order."""
+    model, controller, targets, q, directions = setup
+    for d in (directions, "sequence"):
+        fast = correct_targets(model, controller, targets, q, approach_direction=d, orientation=orientation)
+        ref = correct_targets(model, controller, targets, q, approach_direction=d, orientation=orientation,
+                              reference=True)
+        assert np.array_equal(fast.ok, ref.ok) and fast.ok.mean() > 0.9
+        ok = fast.ok
+        assert np.abs(fast.q_corrected[ok] - ref.q_corrected[ok]).max() < 1e-12
+        assert np.abs(fast.residual_m[ok] - ref.residual_m[ok]).max() < 1e-13
+        assert np.abs(fast.singular_value - ref.singular_value).max() < 1e-10

@@ -28,34 +28,42 @@ from robots.kinematics import _chain, _cos_sin, _model_theta
 from compensation.correction.models import CalibratedModel
 
 SMALL_ANGLE = 0.05  # rad: the Taylor series below are exact to rounding up to here
-_BLOCK = 4096  # rows per block
+_BLOCK = 8192  # rows per block: above, the numbers of a block leave the L2 cache; below, numpy's call overhead counts
 
 
-def _cos_sin_small(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """cos and sin of |u| <= SMALL_ANGLE: the series to u^8 and u^7 (the first term left out is
-    below 3e-20 and 6e-18, under the rounding of the result)."""
-    u2 = u * u
-    s = u2 * (-1.0 / 42.0)
-    s += 1.0
-    s *= u2 * (-1.0 / 20.0)
-    s += 1.0
-    s *= u2 * (-1.0 / 6.0)
+_SIN = (-1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0)  # the series' coefficients of u^2, u^4, u^6 (sin u / u)
+_COS = (-1.0 / 2.0, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0)  # of u^2 .. u^8 (cos u)
+
+
+def _cos_sin_small(u: np.ndarray, u2: np.ndarray, c: np.ndarray, s: np.ndarray) -> None:
+    """cos and sin of |u| <= SMALL_ANGLE into c and s, u2 = u * u given: the series to u^8 and
+    u^7 (the first term left out is below 3e-20 and 6e-18, under the rounding of the result)."""
+    np.multiply(u2, _SIN[2], out=s)
+    s += _SIN[1]
+    s *= u2
+    s += _SIN[0]
+    s *= u2
     s += 1.0
     s *= u
-    c = u2 * (-1.0 / 56.0)
+    np.multiply(u2, _COS[3], out=c)
+    c += _COS[2]
+    c *= u2
+    c += _COS[1]
+    c *= u2
+    c += _COS[0]
+    c *= u2
     c += 1.0
-    c *= u2 * (-1.0 / 30.0)
-    c += 1.0
-    c *= u2 * (-1.0 / 12.0)
-    c += 1.0
-    c *= u2 * (-0.5)
-    c += 1.0
-    return c, s
 
 
-def _turn(c0: np.ndarray, s0: np.ndarray, c: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """cos and sin of a + b from those of a (c0, s0) and of b (c, s)."""
-    return c0 * c - s0 * s, s0 * c + c0 * s
+def _turn(c0: np.ndarray, s0: np.ndarray, c: np.ndarray, s: np.ndarray, out_c: np.ndarray, out_s: np.ndarray,
+          tmp: np.ndarray) -> None:
+    """cos and sin of a + b into out_c, out_s from those of a (c0, s0) and of b (c, s)."""
+    np.multiply(c0, c, out=out_c)
+    np.multiply(s0, s, out=tmp)
+    out_c -= tmp
+    np.multiply(s0, c, out=out_s)
+    np.multiply(c0, s, out=tmp)
+    out_s += tmp
 
 
 class NearStart:
@@ -74,7 +82,8 @@ class NearStart:
         self.chain = _chain(cal.rigid, frames=False, tool=True)
         self.c0, self.s0 = _cos_sin(np.ascontiguousarray((q0 * self.map).T))  # model angles (n, N)
         offset = cal.rigid.theta_offset[:, None]
-        self.cc0, self.cs0 = _turn(self.c0, self.s0, np.cos(offset), np.sin(offset))  # the chain's angles
+        self.cc0, self.cs0 = np.empty_like(self.c0), np.empty_like(self.c0)  # the chain's angles at the start
+        _turn(self.c0, self.s0, np.cos(offset), np.sin(offset), self.cc0, self.cs0, np.empty_like(self.c0))
         g = cal.terms.gear
         self.gear = [g[:, k, None].copy() for k in range(4)] if cal.geared else None
         self.compliance = cal.terms.compliance[:, None]
@@ -83,7 +92,7 @@ class NearStart:
     def residual(self, rows, q: np.ndarray, tau: np.ndarray | None, direction: np.ndarray | None) -> np.ndarray:
         """The residual (m, 6) at commands q (m, n) of the given rows (a slice(None) for all, or
         indices), with their gravity torques and backlash states (m, n) or None."""
-        m = q.shape[0]
+        m, n = q.shape
         z = (q - self.q0[rows]) * self.map  # model angles since the start
         z = np.ascontiguousarray(z.T)
         tau_t = None if tau is None else np.ascontiguousarray(tau.T)
@@ -91,32 +100,39 @@ class NearStart:
         everything = isinstance(rows, slice)
         e = np.empty((m, 6))
         far = np.zeros(m, dtype=bool)
+        buf = np.empty((9, n, min(m, _BLOCK)))
         for start in range(0, m, _BLOCK):
             b = slice(start, min(start + _BLOCK, m))
             cols = b if everything else rows[b]
             c, s = self._chain_cos_sin(z[:, b], self.c0[:, cols], self.s0[:, cols], self.cc0[:, cols],
                                        self.cs0[:, cols], None if tau_t is None else tau_t[:, b],
-                                       None if dir_t is None else dir_t[:, b], far[b])
+                                       None if dir_t is None else dir_t[:, b], far[b], buf[..., :b.stop - b.start])
             _residual_block(self.chain.run(c, s), self.targets_soa[..., cols], e[b])
         if far.any():  # rows far from the start: the reference evaluation
             self._reference(np.nonzero(far)[0], rows, q, tau, direction, e)
         return e
 
-    def _chain_cos_sin(self, z, c0, s0, cc0, cs0, tau, direction, far):
-        """cos and sin (n, m) of the chain's angles of one block, from the model angles since the start z;
-        far (m,) is set where an angle since the start's exceeds SMALL_ANGLE (those columns are
-        evaluated as if at the start, for the caller to evaluate them again)."""
-        np.greater(np.abs(z).max(axis=0), SMALL_ANGLE, out=far)
+    def _chain_cos_sin(self, z, c0, s0, cc0, cs0, tau, direction, far, buf):
+        """cos and sin (n, m) of the chain's angles of one block, from the model angles since the
+        start z, in buf (9, n, m); far (m,) is set where the angles since the start's may exceed
+        SMALL_ANGLE (their norm does: those columns are evaluated as if at the start, for the
+        caller to evaluate them again)."""
+        u2, c, s, cm, sm, y, tmp, cc, cs = buf
+        limit = SMALL_ANGLE ** 2
+        np.multiply(z, z, out=u2)
+        np.greater(u2.sum(axis=0), limit, out=far)
         if far.any():
             z = z.copy()
             z[:, far] = 0.0
-        cz, sz = _cos_sin_small(z)
-        y = z.copy()
+            u2[:, far] = 0.0
+        y[...] = z
         if self.gear is not None:
             # the harmonics as CalibratedModel.rigid_angles has them: cos 2t = 2 cos^2 t - 1, sin 2t = 2 sin t cos t
-            cm, sm = _turn(c0, s0, cz, sz)
+            _cos_sin_small(z, u2, c, s)
+            _turn(c0, s0, c, s, cm, sm, tmp)
             g0, g1, g2, g3 = self.gear
-            delta = sm * (2.0 * g3)
+            delta = c  # c and s are free again
+            np.multiply(sm, 2.0 * g3, out=delta)
             delta += g0
             delta *= cm
             sm *= g1
@@ -128,15 +144,20 @@ class NearStart:
             delta += cm
             y += delta
         if tau is not None:
-            y += self.compliance * tau
+            np.multiply(self.compliance, tau, out=tmp)
+            y += tmp
         if direction is not None:
-            y -= self.backlash * direction
-        far_y = np.abs(y).max(axis=0) > SMALL_ANGLE
+            np.multiply(self.backlash, direction, out=tmp)
+            y -= tmp
+        np.multiply(y, y, out=u2)
+        far_y = u2.sum(axis=0) > limit
         if far_y.any():
             y[:, far_y] = 0.0
+            u2[:, far_y] = 0.0
             far |= far_y
-        cy, sy = _cos_sin_small(y)
-        return _turn(cc0, cs0, cy, sy)
+        _cos_sin_small(y, u2, c, s)
+        _turn(cc0, cs0, c, s, cc, cs, tmp)
+        return cc, cs
 
     def _reference(self, far: np.ndarray, rows, q, tau, direction, e: np.ndarray) -> None:
         """The residual of the given rows (indices into q) by the full trigonometry, into e."""
