@@ -370,12 +370,18 @@ def _dense_step(q: np.ndarray, P: np.ndarray, e: np.ndarray, still: np.ndarray, 
     e (N, k) the scaled residuals of every row; block by block, so that the products stay in
     the cache and nothing is gathered."""
     N = q.shape[0]
-    E = np.where(still, e.T, 0.0)
-    dq = np.empty((P.shape[0], N))
+    n, k = P.shape[0], P.shape[1]
+    E = np.empty((k, min(N, block)))
+    d = np.empty((n, min(N, block)))
+    t = np.empty((n, min(N, block)))
     for start in range(0, N, block):
         b = slice(start, min(start + block, N))
-        d = dq[:, b]
-        np.multiply(P[:, 0, b], E[0, b], out=d)
-        for j in range(1, P.shape[1]):
-            d += P[:, j, b] * E[j, b]
-    q += dq.T
+        m = b.stop - b.start
+        Eb, db, tb = E[:, :m], d[:, :m], t[:, :m]
+        np.copyto(Eb, e[b].T)
+        Eb *= still[b]  # the rows that stay: their steps, the others zero (their residuals are finite: converged)
+        np.multiply(P[:, 0, b], Eb[0], out=db)
+        for j in range(1, k):
+            np.multiply(P[:, j, b], Eb[j], out=tb)
+            db += tb
+        q[b] += db.T
