@@ -16,10 +16,23 @@ Speed (100 000 targets a second is the target, benchmarks/correction.py):
   1e-3 of itself (a few 1e-9 rad); the final residual is evaluated with the torques at
   the corrected command;
 - the residuals come straight from the chain's structure-of-arrays blocks
-  (robots.ik._tool_residual), the torques and the Jacobian at the nominal solution
+  (robots.ik._residual_block), the torques and the Jacobian at the nominal solution
   from one pass down the chain, and the inverse of the scaled Jacobian serves both the
   quasi-Newton step and the singular values; each row keeps its residual from its last
-  evaluation.
+  evaluation;
+- every evaluation of the calibrated model is near its start (a few 1e-3 rad), so it turns
+  the start's cosines and sines by the angle since it instead of calling the trigonometry
+  (compensation.correction.near: numpy's tan was half an evaluation); the step matrices
+  are inverted by 3 x 3 blocks (inverse_soa), 2.5x faster than LAPACK's small inverses;
+  while most rows are active an iteration evaluates and steps every row, block by block,
+  the converged rows' steps zero (no gathers of the active rows).
+
+reference=True (solve_calibrated, correction.targets.correct_targets) runs the same
+iteration with the full trigonometry in every evaluation and LAPACK's inverses: the path
+the fast one is checked against (tests/test_correction_batched.py, benchmarks/correction.py),
+the same joints to rounding (5e-14 rad on the benchmark's rows that pass every check).
+Rows that diverge next to a singularity (refused there) are chaotic: rounding alone sends
+them elsewhere, in either path.
 """
 from __future__ import annotations
 
