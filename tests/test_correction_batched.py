@@ -160,26 +160,25 @@ def test_near_start_evaluation_is_the_reference_evaluation(setup):
     commands near the start and far from it (past SMALL_ANGLE: the reference evaluation), for
     every row and for a subset, with gravity torques and backlash states. A gear harmonic or a
     compliance term left out would be off by 1e-5 and more."""
-    from compensation.correction.near import SMALL_ANGLE, NearStart
-    from robots.ik import _soa_poses, _tool_residual
+    from compensation.correction.near import SMALL_ANGLE, NearStart, reference_residual
+    from robots.ik import _soa_poses
     model, _, targets, q, directions = setup
     cal = CalibratedModel(model)
     assert NearStart.applies(cal)
     rng = np.random.default_rng(7)
-    near = NearStart(cal, q, _soa_poses(targets))
+    G = _soa_poses(targets)
     tau = cal.torques(q)
     qq = q + rng.normal(0.0, 3e-3, q.shape)
     qq[::10] += 2 * SMALL_ANGLE  # every tenth row far from the start
-    for t, d in ((tau, directions), (None, None), (tau, None)):
-        ref = _tool_residual(cal.rigid, cal.rigid_angles(qq, t, d), _soa_poses(targets))
-        got = near.residual(slice(None), qq, t, d)
-        assert np.abs(got - ref).max() < 1e-13
-        rows = np.arange(3, len(q), 7)
-        sub = near.residual(rows, qq[rows], None if t is None else t[rows], None if d is None else d[rows])
-        assert np.abs(sub - ref[rows]).max() < 1e-13
-    without_gear = _tool_residual(cal.rigid, cal.rigid_angles(qq, tau, directions) - (cal.rigid_angles(qq, None, None) - qq),
-                                  _soa_poses(targets))
-    assert np.abs(without_gear - ref).max() > 1e-5  # the gear terms count at this size
+    rows = np.arange(3, len(q), 7)
+    for t, d in ((tau, directions), (None, None), (tau, None), (None, directions)):
+        near = NearStart(cal, q, G, d)
+        near.phase(t)
+        ref = reference_residual(cal, G, qq, t, d)
+        assert np.abs(near.residual(slice(None), qq.T) - ref).max() < 1e-13
+        assert np.abs(near.residual(rows, qq[rows].T) - ref[rows]).max() < 1e-13
+    assert np.abs(cal.rigid_angles(qq, None, None) - qq).max() > 1e-4  # the gear terms: 1e-4 rad, 1e-4 m at the tool
+    assert np.abs(cal.rigid_angles(q, tau, None) - cal.rigid_angles(q, None, None)).max() > 1e-4  # compliance
 
 
 def test_block_inverses_are_lapacks(setup):

@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from robots.ik import _residual_block
-from robots.kinematics import _chain, _cos_sin, _model_theta
+from robots.ik import _residual_block, _tool_residual
+from robots.kinematics import _chain, _cos_sin
 
 from compensation.correction.models import CalibratedModel
 
@@ -68,35 +68,46 @@ def _turn(c0: np.ndarray, s0: np.ndarray, c: np.ndarray, s: np.ndarray, out_c: n
 
 class NearStart:
     """The residual of the calibrated model at commands near a start q0 (N, n), for the
-    targets (3, 4, N) in the chain's layout (robots.ik._soa_poses)."""
+    targets (3, 4, N) in the chain's layout (robots.ik._soa_poses) and the backlash states
+    (N, n) (None: not compensated); commands held as structure of arrays (n, m), the gravity
+    torques set for each pass (``phase``)."""
 
     @staticmethod
     def applies(cal: CalibratedModel) -> bool:
         return cal._diagonal and not cal.geared_high
 
-    def __init__(self, cal: CalibratedModel, q0: np.ndarray, targets_soa: np.ndarray):
+    def __init__(self, cal: CalibratedModel, q0: np.ndarray, targets_soa: np.ndarray, direction: np.ndarray | None):
         self.cal = cal
         self.targets_soa = targets_soa
-        self.q0 = q0
-        self.map = cal._map  # the diagonal of the joint map: model angle = map * controller angle
+        self.direction = direction
+        self.tau = None
+        self.map = cal._map[:, None]  # the diagonal of the joint map: model angle = map * controller angle
+        self.q0 = np.ascontiguousarray(q0.T)  # (n, N)
         self.chain = _chain(cal.rigid, frames=False, tool=True)
-        self.c0, self.s0 = _cos_sin(np.ascontiguousarray((q0 * self.map).T))  # model angles (n, N)
+        self.c0, self.s0 = _cos_sin(self.q0 * self.map)  # the model angles at the start
         offset = cal.rigid.theta_offset[:, None]
         self.cc0, self.cs0 = np.empty_like(self.c0), np.empty_like(self.c0)  # the chain's angles at the start
         _turn(self.c0, self.s0, np.cos(offset), np.sin(offset), self.cc0, self.cs0, np.empty_like(self.c0))
         g = cal.terms.gear
         self.gear = [g[:, k, None].copy() for k in range(4)] if cal.geared else None
         self.compliance = cal.terms.compliance[:, None]
-        self.backlash = (0.5 * cal.backlash * self.map)[:, None] if np.any(cal.backlash) else None
+        self.offset = None  # (n, N): compliance x torques - backlash, model angles
+        self.backlash = None
+        if direction is not None and np.any(cal.backlash):
+            self.backlash = -(0.5 * cal.backlash[:, None] * self.map) * direction.T
 
-    def residual(self, rows, q: np.ndarray, tau: np.ndarray | None, direction: np.ndarray | None) -> np.ndarray:
-        """The residual (m, 6) at commands q (m, n) of the given rows (a slice(None) for all, or
-        indices), with their gravity torques and backlash states (m, n) or None."""
-        m, n = q.shape
-        z = (q - self.q0[rows]) * self.map  # model angles since the start
-        z = np.ascontiguousarray(z.T)
-        tau_t = None if tau is None else np.ascontiguousarray(tau.T)
-        dir_t = None if direction is None or self.backlash is None else np.ascontiguousarray(direction.T)
+    def phase(self, tau: np.ndarray | None) -> None:
+        """The gravity torques (N, n) of the evaluations to come (None: no compliance)."""
+        self.tau = tau
+        self.offset = None if tau is None else self.compliance * tau.T
+        if self.backlash is not None:
+            self.offset = self.backlash.copy() if self.offset is None else self.offset + self.backlash
+
+    def residual(self, rows, qT: np.ndarray) -> np.ndarray:
+        """The residual (m, 6) at commands qT (n, m) of the given rows (a slice(None) for all, or indices)."""
+        n, m = qT.shape
+        z = qT - self.q0[:, rows]
+        z *= self.map  # model angles since the start
         everything = isinstance(rows, slice)
         e = np.empty((m, 6))
         far = np.zeros(m, dtype=bool)
@@ -105,14 +116,18 @@ class NearStart:
             b = slice(start, min(start + _BLOCK, m))
             cols = b if everything else rows[b]
             c, s = self._chain_cos_sin(z[:, b], self.c0[:, cols], self.s0[:, cols], self.cc0[:, cols],
-                                       self.cs0[:, cols], None if tau_t is None else tau_t[:, b],
-                                       None if dir_t is None else dir_t[:, b], far[b], buf[..., :b.stop - b.start])
+                                       self.cs0[:, cols], None if self.offset is None else self.offset[:, cols],
+                                       far[b], buf[..., :b.stop - b.start])
             _residual_block(self.chain.run(c, s), self.targets_soa[..., cols], e[b])
         if far.any():  # rows far from the start: the reference evaluation
-            self._reference(np.nonzero(far)[0], rows, q, tau, direction, e)
+            k = np.nonzero(far)[0]
+            r = k if everything else rows[k]
+            e[k] = reference_residual(self.cal, self.targets_soa[..., r], qT[:, k].T,
+                                      None if self.tau is None else self.tau[r],
+                                      None if self.direction is None else self.direction[r])
         return e
 
-    def _chain_cos_sin(self, z, c0, s0, cc0, cs0, tau, direction, far, buf):
+    def _chain_cos_sin(self, z, c0, s0, cc0, cs0, offset, far, buf):
         """cos and sin (n, m) of the chain's angles of one block, from the model angles since the
         start z, in buf (9, n, m); far (m,) is set where the angles since the start's may exceed
         SMALL_ANGLE (their norm does: those columns are evaluated as if at the start, for the
@@ -143,12 +158,8 @@ class NearStart:
             cm *= g2
             delta += cm
             y += delta
-        if tau is not None:
-            np.multiply(self.compliance, tau, out=tmp)
-            y += tmp
-        if direction is not None:
-            np.multiply(self.backlash, direction, out=tmp)
-            y -= tmp
+        if offset is not None:
+            y += offset
         np.multiply(y, y, out=u2)
         far_y = u2.sum(axis=0) > limit
         if far_y.any():
@@ -159,14 +170,24 @@ class NearStart:
         _turn(cc0, cs0, c, s, cc, cs, tmp)
         return cc, cs
 
-    def _reference(self, far: np.ndarray, rows, q, tau, direction, e: np.ndarray) -> None:
-        """The residual of the given rows (indices into q) by the full trigonometry, into e."""
-        cal = self.cal
-        q_eff = cal.rigid_angles(q[far], None if tau is None else tau[far],
-                                 None if direction is None else direction[far])
-        theta = _model_theta(cal.rigid, q_eff)
-        c, s = _cos_sin(theta)
-        cols = far if isinstance(rows, slice) else rows[far]
-        e_far = np.empty((far.size, 6))
-        _residual_block(self.chain.run(c, s), self.targets_soa[..., cols], e_far)
-        e[far] = e_far
+
+def reference_residual(cal: CalibratedModel, targets_soa: np.ndarray, q: np.ndarray, tau: np.ndarray | None,
+                       direction: np.ndarray | None) -> np.ndarray:
+    """The calibrated model's residual (m, 6) at commands q (m, n) with the full trigonometry:
+    CalibratedModel.rigid_angles, then robots.ik._tool_residual."""
+    return _tool_residual(cal.rigid, cal.rigid_angles(q, tau, direction), targets_soa)
+
+
+class Reference:
+    """NearStart's interface on reference_residual (the path the fast one is checked against)."""
+
+    def __init__(self, cal: CalibratedModel, targets_soa: np.ndarray, direction: np.ndarray | None):
+        self.cal, self.targets_soa, self.direction, self.tau = cal, targets_soa, direction, None
+
+    def phase(self, tau: np.ndarray | None) -> None:
+        self.tau = tau
+
+    def residual(self, rows, qT: np.ndarray) -> np.ndarray:
+        G = self.targets_soa if isinstance(rows, slice) else self.targets_soa[..., rows]
+        return reference_residual(self.cal, G, qT.T, None if self.tau is None else self.tau[rows],
+                                  None if self.direction is None else self.direction[rows])

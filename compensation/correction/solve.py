@@ -43,7 +43,7 @@ from robots.ik import _pose_residual, _residual_and_jacobian, _soa_poses, _tool_
 from robots.kinematics import tool_pose
 
 from compensation.correction.models import CalibratedModel
-from compensation.correction.near import NearStart
+from compensation.correction.near import NearStart, Reference
 
 
 def smallest_singular_values(J: np.ndarray, iterations: int = 12) -> np.ndarray:
@@ -285,17 +285,13 @@ def _row_scale(rows: int, length: float) -> np.ndarray:
     return scale
 
 
-def _evaluator(cal: CalibratedModel, q_start: np.ndarray, targets_soa: np.ndarray, reference: bool):
-    """f(rows, q, tau, direction) -> the calibrated model's residual (m, 6) at commands q (m, n) of
-    the given rows (slice(None) or indices): near.NearStart where it applies (and not reference),
-    else CalibratedModel.rigid_angles and robots.ik._tool_residual."""
+def _evaluator(cal: CalibratedModel, q_start: np.ndarray, targets_soa: np.ndarray, direction: np.ndarray | None,
+               reference: bool):
+    """The calibrated model's residuals at commands near q_start: near.NearStart where it applies
+    (and not reference), else near.Reference (the full trigonometry)."""
     if not reference and NearStart.applies(cal):
-        return NearStart(cal, q_start, targets_soa).residual
-
-    def evaluate(rows, q, tau, direction):
-        G = targets_soa if isinstance(rows, slice) else targets_soa[..., rows]
-        return _tool_residual(cal.rigid, cal.rigid_angles(q, tau, direction), G)
-    return evaluate
+        return NearStart(cal, q_start, targets_soa, direction)
+    return Reference(cal, targets_soa, direction)
 
 
 def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.ndarray, P: np.ndarray, *,
@@ -303,27 +299,28 @@ def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.nda
                       orientation: bool = True, iterations: int = 6, tau_start=False, reference: bool = False):
     """solve_calibrated() with the step matrix P given (_step_matrix). The residual of each
     row is kept from its last evaluation; only rows that stepped after it are evaluated again.
-    tau_start: the gravity torques at q_start (False: computed here; None: no compliance)."""
+    tau_start: the gravity torques at q_start (False: computed here; None: no compliance).
+    The commands are held as structure of arrays (n, N) while the iteration runs."""
     N, n = q_start.shape
     L = max(cal.robot.reach(), 1e-3)
     tau = cal.torques(q_start) if tau_start is False else tau_start  # False: not given (None: no compliance)
-    q = q_start.copy()
+    qT = np.ascontiguousarray(q_start.T)
     conv = np.zeros(N, dtype=bool)
     pos = np.empty(N)
     rot = np.empty(N)
     fresh = np.zeros(N, dtype=bool)  # pos, rot hold the residual at the current q
-    evaluate = _evaluator(cal, q_start, _soa_poses(targets), reference)
+    model = _evaluator(cal, q_start, _soa_poses(targets), direction, reference)
     everything = np.arange(N)
+    k = slice(None) if orientation else slice(0, 3)
 
-    def iterate(tau_rows: np.ndarray | None, steps: int) -> None:
+    def iterate(steps: int) -> None:
         active = everything
         for _ in range(steps):
             if active.size == 0:
                 return
             dense = active.size > N // 4  # most rows: evaluate and step every row (no gathers), keep the active ones'
             rows = slice(None) if dense else active
-            e = evaluate(rows, q[rows], None if tau_rows is None else tau_rows[rows],
-                         None if direction is None else direction[rows])
+            e = model.residual(rows, qT[:, rows])
             p2 = np.einsum("ij,ij->i", e[:, :3], e[:, :3])
             r2 = np.einsum("ij,ij->i", e[:, 3:], e[:, 3:])
             c = p2 < tolerance ** 2
@@ -344,20 +341,22 @@ def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.nda
             if active.size == 0:
                 return
             e[:, :3] /= L
-            k = slice(None) if orientation else slice(0, 3)
             if dense:
-                _dense_step(q, P, e[:, k], still)
+                _dense_step(qT, P, e[:, k], still)
             else:
-                _step(q, P, active, e[:, k])
+                _step(qT, P, active, e[:, k])
             fresh[active] = False
 
-    iterate(tau, iterations)
+    model.phase(tau)
+    iterate(iterations)
     if tau is not None:
         # the torques at the converged command, and the last few nanometres with them; the
         # command moves by ~1e-6 rad more, which changes the torques by ~1e-6 of themselves
-        tau = cal.torques(q)
+        tau = cal.torques(qT.T)
+        model.phase(tau)
         conv[:] = False
-        iterate(tau, iterations)
+        iterate(iterations)
+    q = np.ascontiguousarray(qT.T)
     stale = np.nonzero(~fresh)[0]
     if stale.size:
         T = tool_pose(cal.rigid, cal.rigid_angles(q[stale], None if tau is None else tau[stale],
@@ -367,23 +366,23 @@ def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.nda
     return q, pos, rot, conv
 
 
-def _step(q: np.ndarray, P: np.ndarray, active: np.ndarray, e: np.ndarray) -> None:
-    """q[active] += P e row by row, in place: P (n, k, N) the step matrices, e (m, k) the scaled
-    residuals of the active rows."""
+def _step(qT: np.ndarray, P: np.ndarray, active: np.ndarray, e: np.ndarray) -> None:
+    """qT[:, active] += P e row by row, in place: qT (n, N) the commands, P (n, k, N) the step
+    matrices, e (m, k) the scaled residuals of the active rows."""
     E = np.ascontiguousarray(e.T)
     Pk = P[..., active]
     dq = Pk[:, 0] * E[0]
     for j in range(1, P.shape[1]):
         dq += Pk[:, j] * E[j]
-    q[active] += dq.T
+    qT[:, active] += dq
 
 
-def _dense_step(q: np.ndarray, P: np.ndarray, e: np.ndarray, still: np.ndarray, block: int = 4096) -> None:
-    """q += P e for the rows ``still`` (N,), the others unchanged (their step zero), in place:
-    e (N, k) the scaled residuals of every row; block by block, so that the products stay in
-    the cache and nothing is gathered."""
-    N = q.shape[0]
-    n, k = P.shape[0], P.shape[1]
+def _dense_step(qT: np.ndarray, P: np.ndarray, e: np.ndarray, still: np.ndarray, block: int = 4096) -> None:
+    """qT += P e for the rows ``still`` (N,), the others unchanged (their step zero), in place:
+    qT (n, N) the commands, e (N, k) the scaled residuals of every row; block by block, so
+    that the products stay in the cache and nothing is gathered."""
+    n, N = qT.shape
+    k = P.shape[1]
     E = np.empty((k, min(N, block)))
     d = np.empty((n, min(N, block)))
     t = np.empty((n, min(N, block)))
@@ -397,4 +396,4 @@ def _dense_step(q: np.ndarray, P: np.ndarray, e: np.ndarray, still: np.ndarray, 
         for j in range(1, k):
             np.multiply(P[:, j, b], Eb[j], out=tb)
             db += tb
-        q[b] += db.T
+        qT[:, b] += db
