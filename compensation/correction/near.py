@@ -82,7 +82,7 @@ class NearStart:
         self.direction = direction
         self.tau = None
         self.map = cal._map[:, None]  # the diagonal of the joint map: model angle = map * controller angle
-        self.q0 = np.ascontiguousarray(q0.T)  # (n, N)
+        self.q0 = np.array(q0.T, order="C")  # (n, N), a copy
         self.chain = _chain(cal.rigid, frames=False, tool=True)
         self.c0, self.s0 = _cos_sin(self.q0 * self.map)  # the model angles at the start
         offset = cal.rigid.theta_offset[:, None]

@@ -304,7 +304,7 @@ def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.nda
     N, n = q_start.shape
     L = max(cal.robot.reach(), 1e-3)
     tau = cal.torques(q_start) if tau_start is False else tau_start  # False: not given (None: no compliance)
-    qT = np.ascontiguousarray(q_start.T)
+    qT = np.array(q_start.T, order="C")  # a copy (for one row the transpose is contiguous already)
     conv = np.zeros(N, dtype=bool)
     pos = np.empty(N)
     rot = np.empty(N)
