@@ -12,6 +12,13 @@ In one run, on the KUKA KR 210 R2700 of the reference cell with a calibrated-sty
   kinds of seeds: the nominal program's joints (the usual case: the targets come from the
   controller's program) and seeds 0.6 deg off on every joint; and the estimates (mean and
   largest corrections, rows refused), to be seen unchanged from run to run;
+- the same correction by its reference path (correct_targets(reference=True): the same iteration
+  with the full trigonometry in every evaluation and LAPACK's inverses, the path before the
+  evaluations near the start), timed on the nominal seeds, and the agreement: the rows passing
+  every check, the largest difference of the joint corrections on the rows passing in both (the
+  rows right after a refused row counted apart with backlash along the rows: a refused row next
+  to a singularity diverges chaotically in either path, and the next row's play state follows
+  its command), the reference's residuals;
 - the same with backlash compensated along the row order (approach_direction="sequence":
   robots.error_model.backlash_sequence, vectorised), on the first 10 000 targets (the figure
   of earlier runs) and on all N, each against the same targets without backlash;

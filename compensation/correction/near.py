@@ -10,13 +10,16 @@ computed once (:class:`NearStart`), and every evaluation turns them by the small
 since the start (angle addition, cos and sin of the small angle by their Taylor series,
 exact to rounding for |u| <= SMALL_ANGLE): the gear harmonics come from the turned model
 angles, the chain's angles are those plus the deflection and the backlash offset, turned
-the same way. A row whose angle since the start is larger is evaluated with the full
-trigonometry (CalibratedModel.rigid_angles and robots.kinematics, the reference path).
+the same way. A row whose angles since the start are larger (their norm over the joints
+past SMALL_ANGLE) is evaluated with the full trigonometry (reference_residual:
+CalibratedModel.rigid_angles, then robots.ik._tool_residual; :class:`Reference` gives it
+NearStart's interface, for the reference path of the solve).
 
-The numbers are those of the reference evaluation (robots.ik._tool_residual of
-CalibratedModel.rigid_angles) to rounding: 1e-16 in the cosines, 1e-15 m in the residual.
-Applies to a model whose joint map is diagonal and whose gear terms are of orders 1 and 2
-(``NearStart.applies``); the others take the reference path.
+The numbers are those of the reference evaluation to rounding: 1e-16 in the cosines, 3e-15 m
+in the residual (tests/test_correction_batched.py). An evaluation of 100 000 rows takes 43 ms
+against 65 ms (this 2-core machine, loaded): the chain's products (robots.kinematics) and the
+residual's log map are now most of it. Applies to a model whose joint map is diagonal and
+whose gear terms are of orders 1 and 2 (``NearStart.applies``); the others take the reference.
 """
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ from robots.kinematics import _chain, _cos_sin
 from compensation.correction.models import CalibratedModel
 
 SMALL_ANGLE = 0.05  # rad: the Taylor series below are exact to rounding up to here
-_BLOCK = 8192  # rows per block: above, the numbers of a block leave the L2 cache; below, numpy's call overhead counts
+_BLOCK = 8192  # rows per block: numpy's cost per call falls with it (1024: 66 ms an evaluation of 100 000 rows, 8192: 43)
 
 
 _SIN = (-1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0)  # the series' coefficients of u^2, u^4, u^6 (sin u / u)
