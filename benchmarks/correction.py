@@ -144,9 +144,9 @@ def main(argv=None) -> int:
                  f"{rate_nominal * t_ref / args.targets:.2f} x of it); " + agreement_text(corr_nominal, ref))
     widths = CalibratedModel(model).backlash
     for m in sorted({min(10_000, args.targets), args.targets}):
-        t_plain, plain = best_of(lambda: correct_targets(model, controller, targets[:m], q_nominal[:m]), 1)
+        t_plain, plain = best_of(lambda: correct_targets(model, controller, targets[:m], q_nominal[:m]), args.repeats)
         t_b, seq = best_of(lambda: correct_targets(model, controller, targets[:m], q_nominal[:m],
-                                                   approach_direction="sequence"), 1)
+                                                   approach_direction="sequence"), args.repeats)
         lines.append(f"with backlash compensated along the row order (play model, robots.error_model.backlash_sequence, "
                      f"vectorised), {m} targets: {t_b:.3f} s CPU = {m / t_b:,.0f} targets/s; the same targets without "
                      f"backlash {m / t_plain:,.0f} targets/s ({t_plain / t_b:.2f} x of it); {seq.unreachable.sum()} "

@@ -15,11 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from robots.description import Robot
-from robots.error_model import backlash_sequence
 from robots.ik import _pose_residual
 from robots.kinematics import geometric_jacobian, tool_pose
 
-from compensation.correction.backlash import approach_states
+from compensation.correction.backlash import approach_states, states_in_order
 from compensation.correction.checks import CorrectionLimits, RowChecks, refusals, unreachable_rows
 from compensation.correction.models import CalibratedModel
 from compensation.correction.solve import _scaled, _smallest_singular_values, _solve_calibrated, _step_matrix, \
@@ -126,7 +125,7 @@ def _resolve_in_order(cal: CalibratedModel, targets: np.ndarray, q_cor: np.ndarr
     """The backlash states of the corrected commands run in order (those of the nominal
     commands gave them), and the rows whose states they change solved again, in place;
     returns the states. The other rows keep their solution: the same states, the same answer."""
-    states = backlash_sequence(q_cor, cal.backlash)
+    states = states_in_order(q_cor, cal.backlash)
     rows = np.nonzero((states != direction).any(axis=1))[0]
     if rows.size:
         q2, p2, r2, c2 = _solve_calibrated(cal, targets[rows], q_cor[rows], P[..., rows], direction=states[rows],
