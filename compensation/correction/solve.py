@@ -254,14 +254,14 @@ def solve_nominal(robot: Robot, targets: np.ndarray, seeds: np.ndarray, *, toler
 
 def solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.ndarray, J_start: np.ndarray, *,
                      direction: np.ndarray | None = None, tolerance: float = 1e-7, rot_tolerance: float = 1e-6,
-                     orientation: bool = True, iterations: int = 6, reference: bool = False):
+                     orientation: bool = True, iterations: int = 6, reference: bool = False, tau_start=False):
     """Quasi-Newton from q_start with the (rigid) Jacobian J_start there, factorised once;
-    gravity torques at q_start. Returns q, position error, orientation error, converged.
-    reference: the same iteration with the full trigonometry in every evaluation and LAPACK's
-    inverse (the path the fast one is checked against)."""
+    gravity torques at q_start (tau_start if the caller has them). Returns q, position error,
+    orientation error, converged. reference: the same iteration with the full trigonometry in
+    every evaluation and LAPACK's inverse (the path the fast one is checked against)."""
     return _solve_calibrated(cal, targets, q_start, _step_matrix(cal, J_start, orientation, reference),
                              direction=direction, tolerance=tolerance, rot_tolerance=rot_tolerance,
-                             orientation=orientation, iterations=iterations, reference=reference)
+                             orientation=orientation, iterations=iterations, tau_start=tau_start, reference=reference)
 
 
 def _step_matrix(cal: CalibratedModel, J_start: np.ndarray, orientation: bool, reference: bool = False) -> np.ndarray:

@@ -144,10 +144,11 @@ def _finish_slow_rows(cal: CalibratedModel, targets: np.ndarray, q_cor: np.ndarr
         if slow.size == 0:
             break
         d = None if direction is None else direction[slow]
-        J = geometric_jacobian(cal.rigid, cal.rigid_angles(q_cor[slow], cal.torques(q_cor[slow]), d))
+        tau = cal.torques(q_cor[slow])
+        J = geometric_jacobian(cal.rigid, cal.rigid_angles(q_cor[slow], tau, d))
         q2, p2, r2, c2 = solve_calibrated(cal, targets[slow], q_cor[slow], J, direction=d, tolerance=tolerance_m,
                                           rot_tolerance=ROT_TOLERANCE, orientation=orientation, iterations=4,
-                                          reference=reference)
+                                          reference=reference, tau_start=tau)
         q_cor[slow], res_pos[slow], res_rot[slow] = q2, p2, r2
         slow = slow[~c2]
 
