@@ -124,7 +124,24 @@ class ShoulderReach:
         return np.hypot(r - self.radius, z - self.height) - self.longest
 
 
+_REACH: dict = {}
+
+
 def shoulder_reach(robot: Robot, samples: int = 16, tol: float = 1e-9) -> ShoulderReach | None:
+    """_shoulder_reach(), kept for the next call with the same geometry (every correction with
+    unreachable rows asks for it, and it costs 27 ms); the key is the parameters' bytes, so an
+    edited robot gets its own."""
+    key = (robot.convention, samples, tol) + tuple(
+        np.asarray(v, dtype=float).tobytes() for v in (robot.a, robot.alpha, robot.d, robot.beta, robot.theta_offset,
+                                                       robot.joint_map, robot.base, robot.tool))
+    if key not in _REACH:
+        if len(_REACH) >= 64:
+            _REACH.clear()
+        _REACH[key] = _shoulder_reach(robot, samples, tol)
+    return _REACH[key]
+
+
+def _shoulder_reach(robot: Robot, samples: int = 16, tol: float = 1e-9) -> ShoulderReach | None:
     """The reach test of a six-axis arm with a spherical wrist (ShoulderReach), or None where
     its structure does not hold: the wrist point (origin of the frame after joint 5) fixed in
     the tool frame, the shoulder fixed relative to axis 1, and their distance a function of
