@@ -146,8 +146,12 @@ class NearStart:
         y[...] = z
         if self.gear is not None:
             # the harmonics as CalibratedModel.rigid_angles has them: cos 2t = 2 cos^2 t - 1, sin 2t = 2 sin t cos t
-            _cos_sin_small(z, u2, c, s)
-            _turn(c0, s0, c, s, cm, sm, tmp)
+            if z.any():
+                _cos_sin_small(z, u2, c, s)
+                _turn(c0, s0, c, s, cm, sm, tmp)
+            else:  # at the start itself (the first evaluation): its angles, bit for bit what the turn by 0 gives
+                np.copyto(cm, c0)
+                np.copyto(sm, s0)
             g0, g1, g2, g3 = self.gear
             delta = c  # c and s are free again
             np.multiply(sm, 2.0 * g3, out=delta)
