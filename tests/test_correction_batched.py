@@ -218,7 +218,9 @@ def test_fast_correction_is_the_reference_path(setup, orientation):
         ref = correct_targets(model, controller, targets, q, approach_direction=d, orientation=orientation,
                               reference=True)
         assert np.array_equal(fast.ok, ref.ok) and fast.ok.mean() > 0.9
-        ok = fast.ok
+        ok = fast.ok.copy()
+        if isinstance(d, str):  # along the rows, a row after a refused one takes its play state from that
+            ok[1:] &= fast.ok[:-1]  # row's command, which diverged next to a singularity: chaotic in either path
         assert np.abs(fast.q_corrected[ok] - ref.q_corrected[ok]).max() < 1e-12
         assert np.abs(fast.residual_m[ok] - ref.residual_m[ok]).max() < 1e-13
         assert np.abs(fast.singular_value - ref.singular_value).max() < 1e-10
