@@ -12,6 +12,13 @@ In one run, on the KUKA KR 210 R2700 of the reference cell with a calibrated-sty
   kinds of seeds: the nominal program's joints (the usual case: the targets come from the
   controller's program) and seeds 0.6 deg off on every joint; and the estimates (mean and
   largest corrections, rows refused), to be seen unchanged from run to run;
+- the same correction by its reference path (correct_targets(reference=True): the same iteration
+  with the full trigonometry in every evaluation and LAPACK's inverses, the path before the
+  evaluations near the start), timed on the nominal seeds, and the agreement: the rows passing
+  every check, the largest difference of the joint corrections on the rows passing in both (the
+  rows right after a refused row counted apart with backlash along the rows: a refused row next
+  to a singularity diverges chaotically in either path, and the next row's play state follows
+  its command), the reference's residuals;
 - the same with backlash compensated along the row order (approach_direction="sequence":
   robots.error_model.backlash_sequence, vectorised), on the first 10 000 targets (the figure
   of earlier runs) and on all N, each against the same targets without backlash;
@@ -130,17 +137,24 @@ def main(argv=None) -> int:
         if label.startswith("seeds 0.6"):
             rate_off = rate
         else:
-            rate_nominal = rate
+            rate_nominal, corr_nominal = rate, corr
+    t_ref, ref = best_of(lambda: correct_targets(model, controller, targets, q_nominal, reference=True), 1)
+    lines.append(f"reference path (reference=True: full trigonometry in every evaluation, LAPACK's inverses), nominal "
+                 f"seeds: {t_ref:.3f} s CPU = {args.targets / t_ref:,.0f} targets/s (the fast path "
+                 f"{rate_nominal * t_ref / args.targets:.2f} x of it); " + agreement_text(corr_nominal, ref))
     widths = CalibratedModel(model).backlash
     for m in sorted({min(10_000, args.targets), args.targets}):
-        t_plain, plain = best_of(lambda: correct_targets(model, controller, targets[:m], q_nominal[:m]), 1)
+        t_plain, plain = best_of(lambda: correct_targets(model, controller, targets[:m], q_nominal[:m]), args.repeats)
         t_b, seq = best_of(lambda: correct_targets(model, controller, targets[:m], q_nominal[:m],
-                                                   approach_direction="sequence"), 1)
+                                                   approach_direction="sequence"), args.repeats)
         lines.append(f"with backlash compensated along the row order (play model, robots.error_model.backlash_sequence, "
                      f"vectorised), {m} targets: {t_b:.3f} s CPU = {m / t_b:,.0f} targets/s; the same targets without "
                      f"backlash {m / t_plain:,.0f} targets/s ({t_plain / t_b:.2f} x of it); {seq.unreachable.sum()} "
                      f"unreachable rows checked against the candidate seeds in each call; " + residual_text(seq))
         rate_seq = m / t_b
+    ref_seq = correct_targets(model, controller, targets[:m], q_nominal[:m], approach_direction="sequence",
+                              reference=True)
+    lines.append(f"  the same against the reference path, {m} targets: " + agreement_text(seq, ref_seq))
     d_seq = np.abs(seq.q_corrected - plain.q_corrected).max(axis=1)[seq.ok & plain.ok]
     lines.append(f"  backlash changes the corrected joints by {np.rad2deg(np.median(d_seq)) * 3600:.2f} arcsec median, "
                  f"{np.rad2deg(d_seq.max()) * 3600:.2f} max "
@@ -166,6 +180,21 @@ def main(argv=None) -> int:
 
     lines += table_lines(model, args.table_nodes)
     return write_results(lines, args.out)
+
+
+def agreement_text(fast, ref) -> str:
+    """The fast correction against the reference path: rows passing, their joint corrections and residuals."""
+    both = fast.ok & ref.ok
+    dq = np.abs((fast.q_corrected - fast.q_nominal) - (ref.q_corrected - ref.q_nominal)).max(axis=1)
+    after_refused = np.zeros(len(dq), dtype=bool)
+    after_refused[1:] = ~fast.ok[:-1] | ~ref.ok[:-1]  # along the rows: a refused row's command before it
+    text = (f"same rows pass every check: {bool(np.array_equal(fast.ok, ref.ok))}, reached: "
+            f"{int((fast.reached != ref.reached).sum())} rows differ; joint corrections of the rows passing in both: "
+            f"max difference {dq[both].max():.1e} rad")
+    if (dq[both] > 1e-9).any():
+        text += (f" ({int((dq[both] > 1e-9).sum())} rows past 1e-9 rad, {int((dq[both & after_refused] > 1e-9).sum())} "
+                 f"of them right after a refused row; the others {dq[both & ~after_refused].max():.1e} rad)")
+    return text + f"; reference {residual_text(ref)}"
 
 
 def residual_text(corr) -> str:
