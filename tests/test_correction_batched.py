@@ -219,8 +219,26 @@ def test_fast_correction_is_the_reference_path(setup, orientation):
                               reference=True)
         assert np.array_equal(fast.ok, ref.ok) and fast.ok.mean() > 0.9
         ok = fast.ok.copy()
-        if isinstance(d, str):  # along the rows, a row after a refused one takes its play state from that
-            ok[1:] &= fast.ok[:-1]  # row's command, which diverged next to a singularity: chaotic in either path
         assert np.abs(fast.q_corrected[ok] - ref.q_corrected[ok]).max() < 1e-12
         assert np.abs(fast.residual_m[ok] - ref.residual_m[ok]).max() < 1e-13
         assert np.abs(fast.singular_value - ref.singular_value).max() < 1e-10
+
+
+def test_a_refused_row_sets_no_play_state_along_the_rows(setup):
+    """approach_direction='sequence': a row that cannot be reached (its target 3 m beyond the
+    arm) is refused and never run, so it must not set the play state of the rows after it:
+    every other row is corrected as on the same path without that row (to 1e-9 rad)."""
+    model, controller, _, q, _ = setup
+    t = np.linspace(0.0, 4 * np.pi, 300)[:, None]
+    path = q[0] + 0.05 * np.sin(t * np.array([1.0, 1.3, 0.7, 1.0, 1.0, 1.0]))
+    path[:, 4] = 1.0
+    targets = CalibratedModel(model).pose(path)
+    bad = 150
+    with_bad = targets.copy()
+    with_bad[bad, :3, 3] += [3.0, 0.0, 0.0]
+    seq = correct_targets(model, controller, with_bad, path, approach_direction="sequence", tolerance_m=1e-11)
+    keep = np.arange(len(path)) != bad
+    clean = correct_targets(model, controller, targets[keep], path[keep], approach_direction="sequence",
+                            tolerance_m=1e-11)
+    assert not seq.reached[bad] and clean.reached.all() and seq.reached[keep].all()
+    assert np.max(np.abs(seq.q_corrected[keep] - clean.q_corrected)) < 1e-9

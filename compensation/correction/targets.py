@@ -75,18 +75,21 @@ def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np
     N = targets.shape[0]
     q_nom, nom_ok, nom_pos = _nominal_solution(nominal, targets, seeds, q_nominal, tolerance_m, orientation)
     cal = CalibratedModel(model, target)
-    direction, sequence = approach_states(cal.backlash, approach_direction, q_nom)
+    direction, sequence = approach_states(cal.backlash, approach_direction, q_nom[_last_runnable_rows(nom_ok)])
     tau_nom, J_nom = cal._torques_and_jacobian(q_nom)
     P = _step_matrix(cal, J_nom, orientation, reference)  # with orientation, also the inverses the singular values use
     q_cor, res_pos, res_rot, conv = _solve_calibrated(cal, targets, q_nom, P, direction=direction,
                                                       tolerance=tolerance_m, rot_tolerance=ROT_TOLERANCE,
                                                       orientation=orientation, tau_start=tau_nom, reference=reference)
-    if sequence and direction is not None:
-        direction = _resolve_in_order(cal, targets, q_cor, res_pos, res_rot, conv, P, direction, tolerance_m,
-                                      orientation, reference)
     _finish_slow_rows(cal, targets, q_cor, res_pos, res_rot, np.nonzero(~conv & nom_ok)[0], direction,
                       tolerance_m, orientation, reference)
-    cor_ok = (res_pos < 10 * tolerance_m) & ((res_rot < 10 * ROT_TOLERANCE) | (not orientation))
+    if sequence and direction is not None:
+        reached = nom_ok & _on_target(res_pos, res_rot, tolerance_m, orientation)
+        direction, again = _resolve_in_order(cal, targets, q_cor, res_pos, res_rot, conv, P, direction,
+                                             reached, tolerance_m, orientation, reference)
+        _finish_slow_rows(cal, targets, q_cor, res_pos, res_rot, again[~conv[again]], direction,
+                          tolerance_m, orientation, reference)
+    cor_ok = _on_target(res_pos, res_rot, tolerance_m, orientation)
     virtual = tool_pose(nominal, q_cor)
     collides = np.zeros(N, dtype=bool) if collision_check is None else np.asarray(collision_check(q_cor), dtype=bool)
     checks = RowChecks(q_nominal=q_nom, nominal_ok=nom_ok, nominal_error_m=nom_pos, corrected_ok=cor_ok,
@@ -119,20 +122,35 @@ def _nominal_solution(nominal: Robot, targets: np.ndarray, seeds: np.ndarray, q_
     return q_nom, nom_ok, nom_pos
 
 
+def _on_target(res_pos: np.ndarray, res_rot: np.ndarray, tolerance_m: float, orientation: bool) -> np.ndarray:
+    """Rows (N,) whose corrected command puts the calibrated model on its target."""
+    return (res_pos < 10 * tolerance_m) & ((res_rot < 10 * ROT_TOLERANCE) | (not orientation))
+
+
+def _last_runnable_rows(runnable: np.ndarray) -> np.ndarray:
+    """Row indices (N,): each row itself where it can be run, else the last such row before it
+    (row 0 when none is)."""
+    return np.maximum.accumulate(np.where(runnable, np.arange(runnable.size), 0))
+
+
 def _resolve_in_order(cal: CalibratedModel, targets: np.ndarray, q_cor: np.ndarray, res_pos: np.ndarray,
                       res_rot: np.ndarray, conv: np.ndarray, P: np.ndarray, direction: np.ndarray,
-                      tolerance_m: float, orientation: bool, reference: bool = False) -> np.ndarray:
+                      reached: np.ndarray, tolerance_m: float, orientation: bool,
+                      reference: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The backlash states of the corrected commands run in order (those of the nominal
     commands gave them), and the rows whose states they change solved again, in place;
-    returns the states. The other rows keep their solution: the same states, the same answer."""
-    states = states_in_order(q_cor, cal.backlash)
+    returns the states and the rows solved again. The other rows keep their solution: the
+    same states, the same answer. A row not reached (refused: its solve diverged, next to a
+    singularity, or its target is beyond the arm) is never run, so the play carries on from
+    the last reached row before it; its command would otherwise set the next rows' states."""
+    states = states_in_order(q_cor[_last_runnable_rows(reached)], cal.backlash)
     rows = np.nonzero((states != direction).any(axis=1))[0]
     if rows.size:
         q2, p2, r2, c2 = _solve_calibrated(cal, targets[rows], q_cor[rows], P[..., rows], direction=states[rows],
                                            tolerance=tolerance_m, rot_tolerance=ROT_TOLERANCE,
                                            orientation=orientation, reference=reference)
         q_cor[rows], res_pos[rows], res_rot[rows], conv[rows] = q2, p2, r2, c2
-    return states
+    return states, rows
 
 
 def _finish_slow_rows(cal: CalibratedModel, targets: np.ndarray, q_cor: np.ndarray, res_pos: np.ndarray,
