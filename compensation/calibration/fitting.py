@@ -153,10 +153,10 @@ class _DampedSolver:
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
 
             def solve_damped(lam):  # Marquardt: the damping scales with the diagonal
-                try:
-                    return scipy.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g, assume_a="pos")
-                except (np.linalg.LinAlgError, scipy.linalg.LinAlgError, ValueError):
-                    return None
+                # LAPACK's Cholesky solve itself (what scipy.linalg.solve(assume_a="pos") runs, bitwise the same
+                # step, without its checks: a tenth of the cost at these sizes); None when not positive definite
+                _, step, info = scipy.linalg.lapack.dposv(H + lam * np.diag(np.diag(H) + 1e-12), g)
+                return step if info == 0 and np.all(np.isfinite(step)) else None
 
             def try_step(step_s):
                 trial = apply_step(state, params, step_s / cn)
