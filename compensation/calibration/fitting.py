@@ -134,7 +134,7 @@ class _DampedSolver:
         e, J = self.rows(state, tau)
         white.balance(e, active)
         r, Jw = white.residuals(e), white.jacobian(J)
-        gram = None  # (Jw, w, As, cn, H): the scaled normal equations, kept while the Jacobian and weights stay
+        gram = None  # (Jw, w, A, cn, H): the scaled normal equations, kept while the Jacobian and weights stay
         # the prior weighs against the data at the data's actual scatter (robust variance factor),
         # not at the instrument's sigma alone
         Ds = self.D * (_robust_scale(np.linalg.norm(r, axis=1), active, self.dof) ** 2 if np.any(self.D) else 1.0)
@@ -147,9 +147,9 @@ class _DampedSolver:
             w[~active] = 0.0
             if gram is None or gram[0] is not Jw or not np.array_equal(gram[1], w):
                 gram = (Jw, w) + _scaled_normal_matrix(Jw, w, Ds)
-            As, cn, H = gram[2:]
+            A, cn, H = gram[2:]
             b = (np.sqrt(w)[:, None] * r).reshape(-1)
-            g = As.T @ b - Ds * deviation / cn
+            g = (A.T @ b - Ds * deviation) / cn
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
 
             def solve_damped(lam):  # Marquardt: the damping scales with the diagonal
@@ -200,13 +200,14 @@ class _DampedSolver:
 
 
 def _scaled_normal_matrix(Jw: np.ndarray, w: np.ndarray, Ds: np.ndarray):
-    """(As, cn, H) of whitened rows Jw (N, m, P) weighted by w (N,): the weighted rows (N m, P) with their
-    columns scaled to unit norm (by cn), and the scaled normal matrix with the prior Ds, As^T As + Ds / cn^2."""
+    """(A, cn, H) of whitened rows Jw (N, m, P) weighted by w (N,): the weighted rows A (N m, P), their column
+    norms cn, and the normal matrix with the prior Ds scaled to unit columns, (A^T A + Ds) / (cn cn^T) (the
+    norms from its diagonal: one product over the rows, not three passes)."""
     A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, Jw.shape[-1])
-    cn = np.linalg.norm(A, axis=0)
+    G = A.T @ A
+    cn = np.sqrt(np.diag(G))
     cn[cn == 0] = 1.0
-    As = A / cn
-    return As, cn, As.T @ As + np.diag(Ds / cn ** 2)
+    return A, cn, (G + np.diag(Ds)) / np.outer(cn, cn)
 
 
 def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray, *,
