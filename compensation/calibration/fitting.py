@@ -20,7 +20,7 @@ import scipy.linalg
 from compensation.calibration.identification import Identifiability
 from compensation.calibration.model import ModelState, Param, _torques, apply_step, pose_rows
 from compensation.calibration.noise import orientation_sigma
-from compensation.estimation.damped import damped_step
+from compensation.estimation.damped import LAMBDA_MIN, damped_step
 from compensation.estimation.robust import robust_scale, robust_weight
 from compensation.io.measurements import Measurements  # the one measurements table (rows of q and p)
 
@@ -130,7 +130,9 @@ class _DampedSolver:
         from the start), and stops when the step is tiny or the cost stops falling."""
         data, params, white, N = self.data, self.params, self.white, len(self.data)
         tau = self.torques(state)
-        lam = 1e-6
+        # the damping starts small when the Jacobian is frozen at a nearby optimum (a fold's refit: its problem is
+        # that linearisation's quadratic, whose Gauss-Newton step lands on the optimum), else at 1e-6
+        lam = LAMBDA_MIN if self.frozen and not robust_on else 1e-6
         e, J = self.rows(state, tau)
         white.balance(e, active)
         r, Jw = white.residuals(e), white.jacobian(J)
