@@ -304,7 +304,7 @@ def select_residual_gp(problem: CalibrationProblem, sel: Selection, chosen: tupl
                        reject: np.ndarray):
     """A Gaussian-process residual layer over the joint angles on top of the chosen layers, kept only when it
     lowers the held-out error: (the GP or None, its report, the dropped-list entries)."""
-    from compensation.calibration.residual_gp import fit_residual_gp  # noqa: PLC0415
+    from compensation.calibration.residual_gp import fit_residual_gp, gp_hyperparameters, gp_posterior  # noqa: PLC0415
     options, data, sigma, cv = problem.options, problem.data, problem.sigma, sel.cv
     prior_c = prior_for(problem.params_for(chosen), sel.prior_strength, options.priors)
     key = (chosen, None if prior_c is None else tuple(np.round(prior_c, 12)))
@@ -322,12 +322,13 @@ def select_residual_gp(problem: CalibrationProblem, sel: Selection, chosen: tupl
     for kernel in options.gp_kernels:
         say(options, f"cross-validating a GP residual layer ({kernel} kernel) on {combo_name(chosen)}")
         # hyperparameters from all rows (seeded restarts), re-optimised in each fold from there
-        full_gp = fit_residual_gp(data.q[inl], e_base, sigma[inl], seed=seed, kernel=kernel)
-        if float(np.max(full_gp.signal)) <= full_gp.noise:  # no structure above the noise: nothing to validate
+        hyper = gp_hyperparameters(data.q[inl], e_base, sigma[inl], seed=seed, kernel=kernel)
+        if float(np.max(hyper.signal)) <= hyper.noise:  # no structure above the noise: nothing to validate
             gp_report["kernels"][kernel] = {"admissible": False, "signal_mm": [float(v) for v in
-                                            np.atleast_1d(full_gp.signal) * 1e3], "noise_mm": full_gp.noise * 1e3}
+                                            np.atleast_1d(hyper.signal) * 1e3], "noise_mm": hyper.noise * 1e3}
             say(options, f"GP residual layer ({kernel}): its signal is below its noise, not kept")
             continue
+        full_gp = gp_posterior(data.q[inl], e_base, hyper)
         with_gp = cv.residual_layer(chosen, prior_c, lambda q, e, sg, g0=full_gp: fit_residual_gp(
             q, e, sg, seed=seed, start=g0), lambda g, q: g.predict(q))
         a = np.concatenate([v[~reject] for v in with_gp.values()])

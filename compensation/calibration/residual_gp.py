@@ -176,13 +176,21 @@ def _nll(theta: np.ndarray, pairs: tuple, y: np.ndarray, floor: float, kernel: s
 HYPER_ROWS = 200  # rows (a seeded random subset) the hyperparameters are optimised on; the mean uses all rows
 
 
-def fit_residual_gp(q: np.ndarray, residuals: np.ndarray, sigma: np.ndarray | float, seed: int = 0,
-                    restarts: int = 6, start: "ResidualGP | None" = None, kernel: str = "ard",
-                    hyper_rows: int = HYPER_ROWS) -> ResidualGP:
-    """GP of residuals (N, 3) m (base frame) over controller angles q (N, n) rad; sigma: the
-    measurements' 1-sigma (m), a floor under the fitted noise. Hyperparameters by maximum marginal
-    likelihood (seeded restarts; given a start, one optimisation from its hyperparameters, as
-    cross-validation folds do)."""
+@dataclass
+class GPHyperparameters:
+    """A kernel and its hyperparameters (what the marginal likelihood chooses; ResidualGP adds the posterior)."""
+
+    kernel: str
+    length: np.ndarray  # (n,) rad
+    signal: np.ndarray  # (1,) m for "ard", (n,) m for "additive"
+    noise: float  # m
+
+
+def gp_hyperparameters(q: np.ndarray, residuals: np.ndarray, sigma: np.ndarray | float, seed: int = 0,
+                       restarts: int = 6, start: "ResidualGP | GPHyperparameters | None" = None, kernel: str = "ard",
+                       hyper_rows: int = HYPER_ROWS) -> GPHyperparameters:
+    """The hyperparameters of a GP of residuals (N, 3) m over controller angles q (N, n) rad by maximum marginal
+    likelihood (fit_residual_gp): seeded restarts; given a start, one optimisation from its hyperparameters."""
     if start is not None:
         kernel = start.kernel
     if kernel not in KERNELS:
@@ -215,12 +223,31 @@ def fit_residual_gp(q: np.ndarray, residuals: np.ndarray, sigma: np.ndarray | fl
         if best is None or res.fun < best.fun:
             best = res
     theta = best.x
-    gp = ResidualGP(q.copy(), np.zeros((N, 3)), np.exp(theta[:n]), np.exp(theta[n:n + ns]),
-                    float(np.exp(theta[-1]) + floor), np.eye(1), q.min(axis=0), q.max(axis=0), kernel)
+    return GPHyperparameters(kernel, np.exp(theta[:n]), np.exp(theta[n:n + ns]), float(np.exp(theta[-1]) + floor))
+
+
+def gp_posterior(q: np.ndarray, residuals: np.ndarray, hyper: GPHyperparameters) -> ResidualGP:
+    """The GP of residuals (N, 3) m at controller angles q (N, n) rad with these hyperparameters: its weights
+    K^-1 y over all rows, the factor of K, the rows' joint ranges as its region."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    y = np.asarray(residuals, dtype=float)
+    N = len(q)
+    gp = ResidualGP(q.copy(), np.zeros((N, 3)), hyper.length, hyper.signal, hyper.noise, np.eye(1), q.min(axis=0),
+                    q.max(axis=0), hyper.kernel)
     K = sum(gp._components(q, q)) + gp.noise ** 2 * np.eye(N)
     gp.chol = np.linalg.cholesky(K)
     gp.alpha = scipy.linalg.cho_solve((gp.chol, True), y)
     return gp
+
+
+def fit_residual_gp(q: np.ndarray, residuals: np.ndarray, sigma: np.ndarray | float, seed: int = 0,
+                    restarts: int = 6, start: "ResidualGP | GPHyperparameters | None" = None, kernel: str = "ard",
+                    hyper_rows: int = HYPER_ROWS) -> ResidualGP:
+    """GP of residuals (N, 3) m (base frame) over controller angles q (N, n) rad; sigma: the
+    measurements' 1-sigma (m), a floor under the fitted noise. Hyperparameters by maximum marginal
+    likelihood (gp_hyperparameters: seeded restarts; given a start, one optimisation from its
+    hyperparameters, as cross-validation folds do), then the posterior over all rows (gp_posterior)."""
+    return gp_posterior(q, residuals, gp_hyperparameters(q, residuals, sigma, seed, restarts, start, kernel, hyper_rows))
 
 
 def base_rotation(robot) -> np.ndarray:
