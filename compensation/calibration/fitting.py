@@ -95,6 +95,7 @@ class _DampedSolver:
         self.loss, self.loss_scale, self.tolerance, self.final_jacobian = loss, loss_scale, tolerance, final_jacobian
         self.need_tau = need_tau
         self.iterations = self.jacobians = 0
+        self.lam: float | None = None  # the damping the last solve ended with
         self._last: tuple | None = None  # (state, e, J) of the last evaluation
         self.frozen = linearisation is not None
         self._tau0 = None
@@ -131,8 +132,9 @@ class _DampedSolver:
         data, params, white, N = self.data, self.params, self.white, len(self.data)
         tau = self.torques(state)
         # the damping starts small when the Jacobian is frozen at a nearby optimum (a fold's refit: its problem is
-        # that linearisation's quadratic, whose Gauss-Newton step lands on the optimum), else at 1e-6
-        lam = LAMBDA_MIN if self.frozen and not robust_on else 1e-6
+        # that linearisation's quadratic, whose Gauss-Newton step lands on the optimum); a later stage of the same
+        # fit (from where the last one ended) starts at the damping that one ended with; else at 1e-6
+        lam = LAMBDA_MIN if self.frozen and not robust_on else (self.lam if self.lam is not None else 1e-6)
         e, J = self.rows(state, tau)
         white.balance(e, active)
         r, Jw = white.residuals(e), white.jacobian(J)
@@ -198,6 +200,7 @@ class _DampedSolver:
                 Jw = white.jacobian(J)
             if converged:
                 break
+        self.lam = lam
         return state, e, J, deviation
 
 
