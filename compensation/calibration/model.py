@@ -14,6 +14,7 @@ calibration's pipeline (compensation.calibration.pipeline) use it; the fusion
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -180,16 +181,36 @@ def _with_tool(robot: Robot, offset: np.ndarray) -> Robot:
     return dataclasses.replace(robot, tool=T, payload_com=com)
 
 
+_BASIS_MEMO: dict = {}  # (the rows' angles, joint_map, orders) -> their gear basis, the last _BASIS_MEMO_SIZE
+_BASIS_MEMO_SIZE = 8
+
+
+def _gear_basis_of(robot: Robot, q: np.ndarray, orders: tuple[int, ...]) -> np.ndarray:
+    """gear_basis of the model angles at controller angles q (N, n), read-only: remembered for the last few sets of
+    rows (by their bytes: a fit and its folds predict the same rows at every step, and the basis depends on the
+    angles and the joint_map alone)."""
+    q = np.ascontiguousarray(q, dtype=float)
+    key = (q.shape, hashlib.blake2b(q.tobytes(), digest_size=16).digest(), np.asarray(robot.joint_map).tobytes(),
+           tuple(orders))
+    basis = _BASIS_MEMO.pop(key, None)
+    if basis is None:
+        basis = gear_basis(robot.model_angles(q), orders)
+        basis.setflags(write=False)
+        if len(_BASIS_MEMO) >= _BASIS_MEMO_SIZE:
+            _BASIS_MEMO.pop(next(iter(_BASIS_MEMO)))
+    _BASIS_MEMO[key] = basis  # the most recent last
+    return basis
+
+
 def _deflection(state: ModelState, q: np.ndarray, tau: np.ndarray | None, high: bool = False):
     """Model-space joint deflection (N, n) and the gear basis (N, n, 4) at commanded angles q, or
     (N, n, 8) with the higher harmonics (orders 3 and 4) when the model has them or high is set."""
-    theta = state.robot.model_angles(q)
     if high or np.any(state.terms.gear_high):
-        basis = gear_basis(theta, GEAR_ORDERS + GEAR_HIGH_ORDERS)
+        basis = _gear_basis_of(state.robot, q, GEAR_ORDERS + GEAR_HIGH_ORDERS)
         delta = np.einsum("nik,ik->ni", basis[..., :4], state.terms.gear) + \
             np.einsum("nik,ik->ni", basis[..., 4:], state.terms.gear_high)
     else:
-        basis = gear_basis(theta)
+        basis = _gear_basis_of(state.robot, q, GEAR_ORDERS)
         delta = np.einsum("nik,ik->ni", basis, state.terms.gear)
     if tau is not None:
         delta = delta + state.terms.compliance * tau
