@@ -298,18 +298,14 @@ def _inlier_covariance(Jw: np.ndarray, r: np.ndarray, inlier: np.ndarray, D: np.
     inliers, and the variance factor s^2 (their weighted residual sum of squares over its degrees of freedom)."""
     P = Jw.shape[-1]
     w = np.where(inlier, 1.0, 0.0)
-    A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
     b = (np.sqrt(w)[:, None] * r).reshape(-1)
     dof_fit = max(r.shape[1] * int(inlier.sum()) - P, 1)
     variance_factor = float(b @ b) / dof_fit
-    cn = np.linalg.norm(A, axis=0)
-    cn[cn == 0] = 1.0
-    As = A / cn
-    Dv = D * variance_factor
+    _, cn, H = _scaled_normal_matrix(Jw, w, D * variance_factor)
     try:
-        cov_s = np.linalg.inv(As.T @ As + np.diag(Dv / cn ** 2))
+        cov_s = np.linalg.inv(H)
     except np.linalg.LinAlgError:
-        cov_s = np.linalg.pinv(As.T @ As + np.diag(Dv / cn ** 2))
+        cov_s = np.linalg.pinv(H)
     return variance_factor * cov_s / np.outer(cn, cn), variance_factor
 
 
