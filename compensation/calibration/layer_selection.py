@@ -96,19 +96,21 @@ class CrossValidator:
             out = np.full(len(data), np.nan)
             for k in range(o.folds):
                 test, train = fold == k, fold != k
-                linearisation = None
+                kw = dict(loss=o.loss, loss_scale=o.loss_scale, outlier_threshold=o.outlier_threshold,
+                          max_iterations=o.max_iterations, prior=prior, robust=False, tolerance=FOLD_TOLERANCE,
+                          final_jacobian=False, covariance=False)
+                # the rows were judged on all data (reject): a fold refits the others by least squares
                 if shared is not None:
-                    s0, tau, e, J = shared
-                    linearisation = (None if tau is None else tau[train], e[train], J[train])
+                    # every row evaluated, the test rows left out of the fit (excluded): each trial carries its own
+                    # torques, so the fit's residuals of its test rows are their held-out errors at its optimum
+                    f = fit(shared[0], data, params, self.sigma, exclude=self.reject | test,
+                            linearisation=shared[1:], **kw)
+                    out[test] = np.linalg.norm(f.residuals[test], axis=1)
                 else:
                     s0 = self.fold_start(kind, k).copy()
                     zero_layers(s0, off)
-                # the rows were judged on all data (reject): a fold refits the others by least squares
-                f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
-                        outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
-                        exclude=self.reject[train], prior=prior, robust=False, tolerance=FOLD_TOLERANCE,
-                        final_jacobian=False, linearisation=linearisation, covariance=False)
-                out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
+                    f = fit(s0, data.subset(train), params, self.sigma[train], exclude=self.reject[train], **kw)
+                    out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
                 self.states[key, kind, k] = f.state
             result[kind] = out
         self.cache[key] = result
