@@ -412,3 +412,22 @@ def test_apply_step_refuses_a_parameter_of_no_model_group():
     stray = Param("handeye_x", "handeye", "frames", 0, "length")
     with pytest.raises(ValueError, match="handeye"):
         apply_step(state, [stray], np.array([1e-3]))
+
+
+def test_the_remembered_gear_basis_follows_the_rows_values_and_the_joint_map():
+    # the fit remembers the gear basis of the rows it predicts (calibration.model._gear_basis_of, by their bytes):
+    # rows changed in place, or a robot whose joint_map couples the joints, must get their own basis
+    from compensation.calibration.model import _gear_basis_of  # noqa: PLC0415
+    from robots.error_model import GEAR_ORDERS, gear_basis  # noqa: PLC0415
+
+    robot = kr210()
+    q = np.random.default_rng(3).uniform(-2.0, 2.0, (20, 6))
+    first = _gear_basis_of(robot, q, GEAR_ORDERS)
+    np.testing.assert_array_equal(first, gear_basis(robot.model_angles(q)))
+    q[3, 2] += 0.5  # the same array, another value
+    again = _gear_basis_of(robot, q, GEAR_ORDERS)
+    np.testing.assert_array_equal(again, gear_basis(robot.model_angles(q)))
+    assert abs(again[3, 2, 0] - first[3, 2, 0]) > 0.1  # cos q3 moved with it
+    coupled = robot.replace(joint_map=np.eye(6) + np.diag([0.0, 1.0, 0.0, 0.0, 0.0], -1))  # FANUC-like: J3 + J2
+    np.testing.assert_array_equal(_gear_basis_of(coupled, q, GEAR_ORDERS), gear_basis(coupled.model_angles(q)))
+    assert not np.array_equal(_gear_basis_of(coupled, q, GEAR_ORDERS)[:, 2], again[:, 2])
