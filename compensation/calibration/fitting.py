@@ -200,7 +200,7 @@ class _DampedSolver:
                 Jw = white.jacobian(J)
             if converged:
                 break
-        self.lam = lam
+        self.lam = min(lam, 1e-6)  # never above the default start (a stage that ended on rejected steps)
         return state, e, J, deviation
 
 
