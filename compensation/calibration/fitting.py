@@ -128,7 +128,8 @@ class _DampedSolver:
 
         Each iteration re-weights the rows by the loss of their normalised residual norms, takes one damped
         step on the column-scaled weighted normal equations (Marquardt damping, the prior on the deviation
-        from the start), and stops when the step is tiny or the cost stops falling."""
+        from the start), and stops when the step is tiny or the cost stops falling (IRLS: by 1e-4 of it; it
+        seeds the least-squares stage, whose optimum does not depend on it: parameters move by 1e-6 std)."""
         data, params, white, N = self.data, self.params, self.white, len(self.data)
         tau = self.torques(state)
         # the damping starts small when the Jacobian is frozen at a nearby optimum (a fold's refit: its problem is
@@ -184,7 +185,7 @@ class _DampedSolver:
             state, cost_trial, e_trial, deviation, tau_trial = accepted
             converged = np.max(np.abs(step_s)) < 1e-4 or \
                 (not robust_on and cost - cost_trial < self.tolerance * cost) or \
-                (robust_on and abs(previous_cost - cost_trial) < 1e-6 * cost_trial)
+                (robust_on and abs(previous_cost - cost_trial) < 1e-4 * cost_trial)
             previous_cost = cost_trial
             if converged and not self.final_jacobian:  # the caller wants the state alone: no Jacobian at the end
                 e = e_trial
