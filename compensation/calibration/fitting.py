@@ -20,7 +20,7 @@ import scipy.linalg
 from compensation.calibration.identification import Identifiability
 from compensation.calibration.model import ModelState, Param, _torques, apply_step, pose_rows
 from compensation.calibration.noise import orientation_sigma
-from compensation.estimation.damped import damped_step
+from compensation.estimation.damped import LAMBDA_MIN, damped_step
 from compensation.estimation.robust import robust_scale, robust_weight
 from compensation.io.measurements import Measurements  # the one measurements table (rows of q and p)
 
@@ -95,6 +95,7 @@ class _DampedSolver:
         self.loss, self.loss_scale, self.tolerance, self.final_jacobian = loss, loss_scale, tolerance, final_jacobian
         self.need_tau = need_tau
         self.iterations = self.jacobians = 0
+        self.lam: float | None = None  # the damping the last solve ended with
         self._last: tuple | None = None  # (state, e, J) of the last evaluation
         self.frozen = linearisation is not None
         self._tau0 = None
@@ -127,14 +128,18 @@ class _DampedSolver:
 
         Each iteration re-weights the rows by the loss of their normalised residual norms, takes one damped
         step on the column-scaled weighted normal equations (Marquardt damping, the prior on the deviation
-        from the start), and stops when the step is tiny or the cost stops falling."""
+        from the start), and stops when the step is tiny or the cost stops falling (IRLS: by 1e-4 of it; it
+        seeds the least-squares stage, whose optimum does not depend on it: parameters move by 1e-6 std)."""
         data, params, white, N = self.data, self.params, self.white, len(self.data)
         tau = self.torques(state)
-        lam = 1e-6
+        # the damping starts small when the Jacobian is frozen at a nearby optimum (a fold's refit: its problem is
+        # that linearisation's quadratic, whose Gauss-Newton step lands on the optimum); a later stage of the same
+        # fit (from where the last one ended) starts at the damping that one ended with; else at 1e-6
+        lam = LAMBDA_MIN if self.frozen and not robust_on else (self.lam if self.lam is not None else 1e-6)
         e, J = self.rows(state, tau)
         white.balance(e, active)
         r, Jw = white.residuals(e), white.jacobian(J)
-        gram = None  # (Jw, w, As, cn, H): the scaled normal equations, kept while the Jacobian and weights stay
+        gram = None  # (Jw, w, A, cn, H): the scaled normal equations, kept while the Jacobian and weights stay
         # the prior weighs against the data at the data's actual scatter (robust variance factor),
         # not at the instrument's sigma alone
         Ds = self.D * (_robust_scale(np.linalg.norm(r, axis=1), active, self.dof) ** 2 if np.any(self.D) else 1.0)
@@ -147,16 +152,16 @@ class _DampedSolver:
             w[~active] = 0.0
             if gram is None or gram[0] is not Jw or not np.array_equal(gram[1], w):
                 gram = (Jw, w) + _scaled_normal_matrix(Jw, w, Ds)
-            As, cn, H = gram[2:]
+            A, cn, H = gram[2:]
             b = (np.sqrt(w)[:, None] * r).reshape(-1)
-            g = As.T @ b - Ds * deviation / cn
+            g = (A.T @ b - Ds * deviation) / cn
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
 
             def solve_damped(lam):  # Marquardt: the damping scales with the diagonal
-                try:
-                    return scipy.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), g, assume_a="pos")
-                except (np.linalg.LinAlgError, scipy.linalg.LinAlgError, ValueError):
-                    return None
+                # LAPACK's Cholesky solve itself (what scipy.linalg.solve(assume_a="pos") runs, bitwise the same
+                # step, without its checks: a tenth of the cost at these sizes); None when not positive definite
+                _, step, info = scipy.linalg.lapack.dposv(H + lam * np.diag(np.diag(H) + 1e-12), g)
+                return step if info == 0 and np.all(np.isfinite(step)) else None
 
             def try_step(step_s):
                 trial = apply_step(state, params, step_s / cn)
@@ -180,7 +185,7 @@ class _DampedSolver:
             state, cost_trial, e_trial, deviation, tau_trial = accepted
             converged = np.max(np.abs(step_s)) < 1e-4 or \
                 (not robust_on and cost - cost_trial < self.tolerance * cost) or \
-                (robust_on and abs(previous_cost - cost_trial) < 1e-6 * cost_trial)
+                (robust_on and abs(previous_cost - cost_trial) < 1e-4 * cost_trial)
             previous_cost = cost_trial
             if converged and not self.final_jacobian:  # the caller wants the state alone: no Jacobian at the end
                 e = e_trial
@@ -196,17 +201,19 @@ class _DampedSolver:
                 Jw = white.jacobian(J)
             if converged:
                 break
+        self.lam = min(lam, 1e-6)  # never above the default start (a stage that ended on rejected steps)
         return state, e, J, deviation
 
 
 def _scaled_normal_matrix(Jw: np.ndarray, w: np.ndarray, Ds: np.ndarray):
-    """(As, cn, H) of whitened rows Jw (N, m, P) weighted by w (N,): the weighted rows (N m, P) with their
-    columns scaled to unit norm (by cn), and the scaled normal matrix with the prior Ds, As^T As + Ds / cn^2."""
+    """(A, cn, H) of whitened rows Jw (N, m, P) weighted by w (N,): the weighted rows A (N m, P), their column
+    norms cn, and the normal matrix with the prior Ds scaled to unit columns, (A^T A + Ds) / (cn cn^T) (the
+    norms from its diagonal: one product over the rows, not three passes)."""
     A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, Jw.shape[-1])
-    cn = np.linalg.norm(A, axis=0)
+    G = A.T @ A
+    cn = np.sqrt(np.diag(G))
     cn[cn == 0] = 1.0
-    As = A / cn
-    return As, cn, As.T @ As + np.diag(Ds / cn ** 2)
+    return A, cn, (G + np.diag(Ds)) / np.outer(cn, cn)
 
 
 def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray, *,
@@ -292,18 +299,14 @@ def _inlier_covariance(Jw: np.ndarray, r: np.ndarray, inlier: np.ndarray, D: np.
     inliers, and the variance factor s^2 (their weighted residual sum of squares over its degrees of freedom)."""
     P = Jw.shape[-1]
     w = np.where(inlier, 1.0, 0.0)
-    A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
     b = (np.sqrt(w)[:, None] * r).reshape(-1)
     dof_fit = max(r.shape[1] * int(inlier.sum()) - P, 1)
     variance_factor = float(b @ b) / dof_fit
-    cn = np.linalg.norm(A, axis=0)
-    cn[cn == 0] = 1.0
-    As = A / cn
-    Dv = D * variance_factor
+    _, cn, H = _scaled_normal_matrix(Jw, w, D * variance_factor)
     try:
-        cov_s = np.linalg.inv(As.T @ As + np.diag(Dv / cn ** 2))
+        cov_s = np.linalg.inv(H)
     except np.linalg.LinAlgError:
-        cov_s = np.linalg.pinv(As.T @ As + np.diag(Dv / cn ** 2))
+        cov_s = np.linalg.pinv(H)
     return variance_factor * cov_s / np.outer(cn, cn), variance_factor
 
 

@@ -96,19 +96,21 @@ class CrossValidator:
             out = np.full(len(data), np.nan)
             for k in range(o.folds):
                 test, train = fold == k, fold != k
-                linearisation = None
+                kw = dict(loss=o.loss, loss_scale=o.loss_scale, outlier_threshold=o.outlier_threshold,
+                          max_iterations=o.max_iterations, prior=prior, robust=False, tolerance=FOLD_TOLERANCE,
+                          final_jacobian=False, covariance=False)
+                # the rows were judged on all data (reject): a fold refits the others by least squares
                 if shared is not None:
-                    s0, tau, e, J = shared
-                    linearisation = (None if tau is None else tau[train], e[train], J[train])
+                    # every row evaluated, the test rows left out of the fit (excluded): each trial carries its own
+                    # torques, so the fit's residuals of its test rows are their held-out errors at its optimum
+                    f = fit(shared[0], data, params, self.sigma, exclude=self.reject | test,
+                            linearisation=shared[1:], **kw)
+                    out[test] = np.linalg.norm(f.residuals[test], axis=1)
                 else:
                     s0 = self.fold_start(kind, k).copy()
                     zero_layers(s0, off)
-                # the rows were judged on all data (reject): a fold refits the others by least squares
-                f = fit(s0, data.subset(train), params, self.sigma[train], loss=o.loss, loss_scale=o.loss_scale,
-                        outlier_threshold=o.outlier_threshold, max_iterations=o.max_iterations,
-                        exclude=self.reject[train], prior=prior, robust=False, tolerance=FOLD_TOLERANCE,
-                        final_jacobian=False, linearisation=linearisation, covariance=False)
-                out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
+                    f = fit(s0, data.subset(train), params, self.sigma[train], exclude=self.reject[train], **kw)
+                    out[test] = np.linalg.norm(data.p[test] - predict(f.state, data.subset(test)), axis=1)
                 self.states[key, kind, k] = f.state
             result[kind] = out
         self.cache[key] = result
@@ -304,7 +306,7 @@ def select_residual_gp(problem: CalibrationProblem, sel: Selection, chosen: tupl
                        reject: np.ndarray):
     """A Gaussian-process residual layer over the joint angles on top of the chosen layers, kept only when it
     lowers the held-out error: (the GP or None, its report, the dropped-list entries)."""
-    from compensation.calibration.residual_gp import fit_residual_gp  # noqa: PLC0415
+    from compensation.calibration.residual_gp import fit_residual_gp, gp_hyperparameters, gp_posterior  # noqa: PLC0415
     options, data, sigma, cv = problem.options, problem.data, problem.sigma, sel.cv
     prior_c = prior_for(problem.params_for(chosen), sel.prior_strength, options.priors)
     key = (chosen, None if prior_c is None else tuple(np.round(prior_c, 12)))
@@ -322,12 +324,13 @@ def select_residual_gp(problem: CalibrationProblem, sel: Selection, chosen: tupl
     for kernel in options.gp_kernels:
         say(options, f"cross-validating a GP residual layer ({kernel} kernel) on {combo_name(chosen)}")
         # hyperparameters from all rows (seeded restarts), re-optimised in each fold from there
-        full_gp = fit_residual_gp(data.q[inl], e_base, sigma[inl], seed=seed, kernel=kernel)
-        if float(np.max(full_gp.signal)) <= full_gp.noise:  # no structure above the noise: nothing to validate
+        hyper = gp_hyperparameters(data.q[inl], e_base, sigma[inl], seed=seed, kernel=kernel)
+        if float(np.max(hyper.signal)) <= hyper.noise:  # no structure above the noise: nothing to validate
             gp_report["kernels"][kernel] = {"admissible": False, "signal_mm": [float(v) for v in
-                                            np.atleast_1d(full_gp.signal) * 1e3], "noise_mm": full_gp.noise * 1e3}
+                                            np.atleast_1d(hyper.signal) * 1e3], "noise_mm": hyper.noise * 1e3}
             say(options, f"GP residual layer ({kernel}): its signal is below its noise, not kept")
             continue
+        full_gp = gp_posterior(data.q[inl], e_base, hyper)
         with_gp = cv.residual_layer(chosen, prior_c, lambda q, e, sg, g0=full_gp: fit_residual_gp(
             q, e, sg, seed=seed, start=g0), lambda g, q: g.predict(q))
         a = np.concatenate([v[~reject] for v in with_gp.values()])
