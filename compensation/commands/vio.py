@@ -33,10 +33,14 @@ import numpy as np
 @click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True,
               help="Processes for the tag detection (excluded from the back end's real-time figure).")
 @click.option("--no-cache", is_flag=True, help="Detect again even when DIR/detections.npz holds this log's tags.")
+@click.option("--layout", type=click.Choice(["estimate", "stated"]), default="estimate", show_default=True,
+              help="estimate: the boards' layout from the still frames (the robot at rest by joints/data.csv) when "
+                   "the log has two boards or more and states a survey (a prior) or no layout; the first board is "
+                   "the datum. stated: hold the boards at cam0/sensor.yaml's layout.")
 @click.option("--corner-sigma-px", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="PX",
               help="Corner noise per axis, px (default: estimated from the log's per-board PnP residuals).")
 def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, level_boards, estimate_tilt, keyframes, output,
-            workers, no_cache, corner_sigma_px):
+            workers, no_cache, layout, corner_sigma_px):
     """Visual-inertial estimation of the tool pose (the seed paper's sliding-window estimator,
     after VINS-Mono): AprilTag corners of the log's boards and the IMU, fused with the
     camera-IMU extrinsic and time offset estimated online.
@@ -55,7 +59,9 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, level_boards
       summary.json         tracking quality (tags per frame, reprojection rms, frames without tags),
                            extrinsic, time offset and the boards' tilt with their std (scaled by the
                            residuals' variance factor and time correlation: covariance_inflation),
-                           back-end speed, and with ground truth in the log: ATE / RPE against it
+                           back-end speed, the boards' layout estimate (board_layout: shifts and
+                           turns from the stated layout, their sigmas, corner sigma, frames used;
+                           or why it was held), and with ground truth in the log: ATE / RPE against it
       detections.npz       the tag detections (a re-run skips detection)
 
     \b
@@ -68,6 +74,7 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, level_boards
     from compensation.io.euroc import read_euroc  # noqa: PLC0415
     from compensation.vio.estimator import run_vio  # noqa: PLC0415
     from compensation.vio.options import VioOptions  # noqa: PLC0415
+    from compensation.vision.board_layout import layout_from_images  # noqa: PLC0415
     from compensation.vision.frontend import CACHE_NAME, FrontendOptions, detect_log  # noqa: PLC0415
     from robots.io import check_writable  # noqa: PLC0415
 
@@ -89,13 +96,17 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, level_boards
     if no_cache and (out / CACHE_NAME).exists():
         (out / CACHE_NAME).unlink()
     detections, det = detect_log(log, FrontendOptions(workers=workers), cache_dir=out, progress=click.echo)
+    if layout == "estimate":
+        log, layout_info = layout_from_images(log, detections, progress=lambda m: click.echo(f"vio: {m}"))
+    else:
+        layout_info = {"estimated": False, "note": "--layout stated: the boards held at cam0/sensor.yaml's layout"}
     options = VioOptions(window=window, estimate_extrinsic=not no_extrinsic, estimate_time_offset=not no_time_offset,
                          estimate_gravity=False if level_boards else True if estimate_tilt else "auto",
                          keyframes=keyframes, output=output, frames_per_solve=min(5, window - 1),
                          corner_sigma_px=corner_sigma_px)
     res = run_vio(log, options, progress=click.echo, detections=detections)
 
-    gtm = _write_outputs(out, log, res, det)
+    gtm = _write_outputs(out, log, res, det, layout_info)
     _report(res, det, gtm, len(log.cam_stamps_ns))
     click.echo(f"wrote poses.tum, camera_poses.tum, covariance.csv, flags.csv, summary.json to {out} "
                f"in {time.perf_counter() - start:.1f} s")
@@ -104,7 +115,7 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, level_boards
         raise UserInputError(f"{log.root}: no frame could be estimated (see {out / 'flags.csv'})")
 
 
-def _write_outputs(out: Path, log, res, det: dict):
+def _write_outputs(out: Path, log, res, det: dict, layout_info: dict):
     """poses.tum, camera_poses.tum, covariance.csv, camera_covariance.csv, flags.csv and
     summary.json of a run, written together into out. Returns the ground-truth metrics (or None)."""
     import pandas as pd  # noqa: PLC0415
@@ -125,6 +136,7 @@ def _write_outputs(out: Path, log, res, det: dict):
     summary["log"] = str(log.root)
     summary["detection"] = {k: v for k, v in det.items() if k != "unreadable_frames"}
     summary["detection"]["unreadable_frames"] = len(det.get("unreadable_frames", []))
+    summary["board_layout"] = layout_info
     gtm = ground_truth_metrics(log, res)
     if gtm is not None:
         summary["ground_truth"] = gtm

@@ -70,7 +70,8 @@ from robots.io import atomic_directory, atomic_write_csv, atomic_write_text
 from robots.transforms import invert_transform, mean_pose
 from trajectories.stops import find_stops, stop_index
 from compensation.studies.table1_estimators import (extras_matrix, trajectory_error, detect_windows,
-                                                   layout_from_images, pnp_estimate, vio_estimate)
+                                                   frames_inside, pnp_estimate, vio_estimate)
+from compensation.vision.board_layout import layout_from_images
 
 RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "table1.json"
 SCENARIO = "paper_table1"
@@ -395,7 +396,8 @@ def analyse_run(run_dir: str | Path, estimators=("vio",), options: Table1Options
     detections = _detect(run_dir, v, estimators, options, info, progress)
     log = v.log
     if _estimates_layout(log, options):
-        log, info["board_layout"] = layout_from_images(log, v.windows, detections, say)
+        log, info["board_layout"] = layout_from_images(log, detections, frames_inside(log.cam_stamps_ns, v.windows),
+                                                       say)
     tables, all_moves, figs, trajectories = {}, {}, {}, {}
     for name in estimators:
         say(f"table1: estimator {name}")

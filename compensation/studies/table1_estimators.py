@@ -1,6 +1,7 @@
 """The estimators of the Table I study (compensation.studies.table1): the camera-only PnP
-baseline, the camera + IMU VIO, the tag detections at the stops, the boards' layout estimated
-from them, and the VIO's trajectory error against the log's ground truth."""
+baseline, the camera + IMU VIO, the tag detections at the stops and the VIO's trajectory error
+against the log's ground truth (the boards' layout from the stops' frames:
+compensation.vision.board_layout.layout_from_images)."""
 from __future__ import annotations
 
 import time
@@ -71,30 +72,6 @@ def detect_windows(log, windows_ns: np.ndarray, refine: str = "edges", workers: 
             if n % max(1, len(frames) // 10) == 0 or n == len(frames):
                 say(f"  detection: {n}/{len(frames)} frames at the stops")
     return out
-
-
-def layout_from_images(log, windows_ns: np.ndarray, detections: list[dict],
-                       progress: Callable[[str], None] | None = None) -> tuple[object, dict]:
-    """The log with its boards' layout estimated from the still frames at the stops
-    (compensation.vision.board_layout: the first board the datum, the log's survey a prior;
-    no prior when the log states no layout), and what the estimate says. Both estimators then
-    use that layout instead of the survey's."""
-    import dataclasses  # noqa: PLC0415
-    from compensation.vision.board_layout import estimate_board_layout  # noqa: PLC0415
-    from compensation.vision.boards import boards_to_dict  # noqa: PLC0415
-    say = progress or (lambda _m: None)
-    stated = log.cam_extras.get("boards_layout") or {}
-    survey = stated.get("source") == "survey"
-    pos = float(stated["position_mm_1sigma"]) * 1e-3 if survey else None
-    ang = np.deg2rad(float(stated["angle_deg_1sigma"])) if survey else None
-    still = [detections[int(k)] for k in frames_inside(log.cam_stamps_ns, windows_ns)]
-    layout = estimate_board_layout(log.camera, still, log.boards, prior_position_m=pos, prior_angle_rad=ang)
-    say(f"table1: board layout estimated from {layout.frames} still frames (sigma {layout.sigma_px:.3f} px): "
-        + ", ".join(f"board {b + 1} moved {s:.3f} mm / {a:.4f} deg" for b, (s, a) in
-                    enumerate(zip(layout.shift_mm, layout.turn_deg)) if b != layout.datum))
-    extras = {**log.cam_extras, "boards": boards_to_dict(layout.boards),
-              "boards_layout": {**stated, "estimated": "from the images at the stops (table1)"}}
-    return dataclasses.replace(log, cam_extras=extras), layout.as_dict()
 
 
 def vio_estimate(log, progress: Callable[[str], None] | None = None, options=None, detections=None) -> dict:

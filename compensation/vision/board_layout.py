@@ -16,10 +16,17 @@ camera, whitened by a pixel sigma estimated from the residuals (robust scale), r
 the Huber loss of compensation.estimation.robust; the survey a Gaussian prior per axis. Solved
 with scipy's sparse trust-region least squares. The metric scale is the datum board's printed
 size; the datum's pose stays as stated (the world frame of the log).
+
+``layout_from_images`` is the step on a log (``compensate vio`` and the Table I study call it):
+the still frames of the log (the robot at rest by its own encoder stream,
+compensation.vision.handeye.frames_at_rest) whenever the log states its layout as a survey or
+not at all, and a log whose boards then carry the estimate.
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,9 +34,16 @@ from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 
 from compensation.estimation.robust import huber_sqrt_weights, robust_scale
+from compensation.io.euroc import boards_layout_source
+from compensation.vision.boards import boards_to_dict
 from compensation.vision.camera import distort_normalized
+from compensation.vision.handeye import frames_at_rest
 from compensation.vision.pnp import solve_pnp
 from robots.transforms import invert_transform, make_transform, matrix_to_rotvec, mean_pose, rotvec_to_matrix
+
+
+class LayoutNotObservable(ValueError):
+    """No frame sees two boards: the images do not tell the layout."""
 
 
 @dataclass
@@ -136,10 +150,11 @@ def estimate_board_layout(camera, detections: list[dict], boards, prior_position
     """The boards' layout from the detections ({tag id: (4, 2) corners} per frame) of the log's
     camera: every board but ``datum`` estimated, the stated poses a prior of prior_position_m
     per axis and prior_angle_rad per axis (both None: no prior; the start is then the boards'
-    poses seen from the datum's). Raises ValueError when no frame sees two boards."""
+    poses seen from the datum's). Raises LayoutNotObservable (a ValueError) when no frame sees
+    two boards."""
     chosen, f, bb, P, uv = _observations(detections, boards, min_tags, max_frames)
     if not chosen:
-        raise ValueError("the board layout cannot be estimated: no frame sees two boards")
+        raise LayoutNotObservable("the board layout cannot be estimated: no frame sees two boards")
     surveyed = prior_position_m is not None and prior_angle_rad is not None
     T_boards0 = np.stack(_initial_boards(camera, boards, datum, f, bb, P, uv, use_stated=surveyed))
     free = [b for b in range(len(boards)) if b != datum]
@@ -224,3 +239,61 @@ def _layout(boards, datum, free, T_boards0, x, sol, n_b, sigma, e, weights, n_f,
     return BoardLayout(boards=out, datum=datum, shift_mm=shift, turn_deg=turn, sigma_position_mm=sd_p,
                        sigma_angle_deg=sd_a, sigma_px=float(sigma), rms_px=rms, frames=int(n_f), corners=int(len(e)),
                        prior="survey" if surveyed else "none")
+
+
+# ------------------------------------------------------------------------------------
+# the step on a log
+
+
+def layout_held_reason(log) -> str | None:
+    """Why the log's stated layout is kept as it is (one board; a layout the log states as known,
+    cam0/sensor.yaml ``boards_layout.source`` not survey or none), or None: estimate it."""
+    if len(log.boards) < 2:
+        return f"{len(log.boards)} board(s) in the log: no layout to estimate"
+    source = boards_layout_source(log.cam_extras)
+    if source not in ("survey", "none"):
+        return "the log states its boards' layout as known (cam0/sensor.yaml boards_layout.source is not survey|none)"
+    return None
+
+
+def still_frames(log) -> np.ndarray:
+    """Indices of the log's frames taken while the robot stands still, by the log's own encoder
+    stream (joints/data.csv; compensation.vision.handeye.frames_at_rest); none without it."""
+    if log.joints is None or len(log.cam_stamps_ns) < 3:
+        return np.zeros(0, int)
+    return np.nonzero(frames_at_rest(log.joints, np.asarray(log.cam_stamps_ns, dtype=np.int64)))[0]
+
+
+def layout_from_images(log, detections: list[dict], frames: np.ndarray | None = None,
+                       progress: Callable[[str], None] | None = None) -> tuple[object, dict]:
+    """The log with its boards' layout estimated from the still frames (frames: indices into the
+    log's frames; None: still_frames(log)) and what the estimate found: the first board the
+    datum, the log's survey a prior (no prior when the log states no layout). When the layout is
+    kept (layout_held_reason, no still frame, no frame seeing two boards) the log comes back as
+    it is, with {"estimated": False, "note": why}. One progress line either way."""
+    say = progress or (lambda _m: None)
+    frames = still_frames(log) if frames is None else np.asarray(frames, dtype=int)
+    note = layout_held_reason(log)
+    if note is None and not len(frames):
+        note = "no still frame in the log (the layout is estimated from frames taken at rest, by joints/data.csv)"
+    layout = None
+    if note is None:
+        stated = log.cam_extras.get("boards_layout") or {}
+        survey = stated.get("source") == "survey"
+        pos = float(stated["position_mm_1sigma"]) * 1e-3 if survey else None
+        ang = np.deg2rad(float(stated["angle_deg_1sigma"])) if survey else None
+        try:
+            layout = estimate_board_layout(log.camera, [detections[int(k)] or {} for k in frames], log.boards,
+                                           prior_position_m=pos, prior_angle_rad=ang)
+        except LayoutNotObservable as exc:
+            note = f"{exc} among the {len(frames)} still frames"
+    if layout is None:
+        say(f"board layout held as stated: {note}")
+        return log, {"estimated": False, "note": note}
+    say(f"board layout estimated from {layout.frames} still frames (sigma {layout.sigma_px:.3f} px): "
+        + ", ".join(f"board {b + 1} moved {s:.3f} mm / {a:.4f} deg" for b, (s, a) in
+                    enumerate(zip(layout.shift_mm, layout.turn_deg)) if b != layout.datum))
+    extras = {**log.cam_extras, "boards": boards_to_dict(layout.boards),
+              "boards_layout": {**stated, "estimated": "from the images of the still frames (board_layout)"}}
+    return dataclasses.replace(log, cam_extras=extras), {"estimated": True, "still_frames": int(len(frames)),
+                                                         **layout.as_dict()}
