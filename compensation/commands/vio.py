@@ -37,10 +37,12 @@ import numpy as np
               help="estimate: the boards' layout from the still frames (the robot at rest by joints/data.csv) when "
                    "the log has two boards or more and states a survey (a prior) or no layout; the first board is "
                    "the datum. stated: hold the boards at cam0/sensor.yaml's layout.")
+@click.option("--layout-frames", type=click.IntRange(min=1), default=200, show_default=True, metavar="N",
+              help="At most N still frames seeing two boards (evenly spread) in the layout estimate.")
 @click.option("--corner-sigma-px", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="PX",
               help="Corner noise per axis, px (default: estimated from the log's per-board PnP residuals).")
 def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, level_boards, estimate_tilt, keyframes, output,
-            workers, no_cache, layout, corner_sigma_px):
+            workers, no_cache, layout, layout_frames, corner_sigma_px):
     """Visual-inertial estimation of the tool pose (the seed paper's sliding-window estimator,
     after VINS-Mono): AprilTag corners of the log's boards and the IMU, fused with the
     camera-IMU extrinsic and time offset estimated online.
@@ -97,7 +99,8 @@ def command(log_dir, out_dir, window, no_extrinsic, no_time_offset, level_boards
         (out / CACHE_NAME).unlink()
     detections, det = detect_log(log, FrontendOptions(workers=workers), cache_dir=out, progress=click.echo)
     if layout == "estimate":
-        log, layout_info = layout_from_images(log, detections, progress=lambda m: click.echo(f"vio: {m}"))
+        log, layout_info = layout_from_images(log, detections, progress=lambda m: click.echo(f"vio: {m}"),
+                                              max_frames=layout_frames)
     else:
         layout_info = {"estimated": False, "note": "--layout stated: the boards held at cam0/sensor.yaml's layout"}
     options = VioOptions(window=window, estimate_extrinsic=not no_extrinsic, estimate_time_offset=not no_time_offset,

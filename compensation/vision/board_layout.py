@@ -265,12 +265,13 @@ def still_frames(log) -> np.ndarray:
 
 
 def layout_from_images(log, detections: list[dict], frames: np.ndarray | None = None,
-                       progress: Callable[[str], None] | None = None) -> tuple[object, dict]:
+                       progress: Callable[[str], None] | None = None, max_frames: int = 200) -> tuple[object, dict]:
     """The log with its boards' layout estimated from the still frames (frames: indices into the
     log's frames; None: still_frames(log)) and what the estimate found: the first board the
     datum, the log's survey a prior (no prior when the log states no layout). When the layout is
     kept (layout_held_reason, no still frame, no frame seeing two boards) the log comes back as
-    it is, with {"estimated": False, "note": why}. One progress line either way."""
+    it is, with {"estimated": False, "note": why}. max_frames: of the frames seeing two boards,
+    at most this many (evenly thinned) go into the bundle adjustment. One progress line either way."""
     say = progress or (lambda _m: None)
     frames = still_frames(log) if frames is None else np.asarray(frames, dtype=int)
     note = layout_held_reason(log)
@@ -284,7 +285,7 @@ def layout_from_images(log, detections: list[dict], frames: np.ndarray | None = 
         ang = np.deg2rad(float(stated["angle_deg_1sigma"])) if survey else None
         try:
             layout = estimate_board_layout(log.camera, [detections[int(k)] or {} for k in frames], log.boards,
-                                           prior_position_m=pos, prior_angle_rad=ang)
+                                           prior_position_m=pos, prior_angle_rad=ang, max_frames=max_frames)
         except LayoutNotObservable as exc:
             note = f"{exc} among the {len(frames)} still frames"
     if layout is None:
