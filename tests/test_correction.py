@@ -25,10 +25,11 @@ from robots.kinematics import tool_pose
 from robots.transforms import make_transform, rotation_error, rotvec_to_matrix
 from trajectories.jobs import load_job, parse_job
 
-# the machining cell: KR 210 R2700, every error source of REFERENCE_CELL.md on; the tool
+# the machining cell: KR 210 R2700, the realistic cell (every error source of REFERENCE_CELL.md on,
+# and the robot beyond the fitted family: gear harmonics 3-5, link bending, thermal growth); the tool
 # point (the tracker reflector, then the drill) 250 mm out and 36 mm off the flange axis
 CELL = {"robot": "kuka_kr210_r2700", "seed": 11, "errors": {"seed": 210, "sources": {}},
-        "tool": {"xyz_mm": [30, 20, 250], "rpy_deg": [0, 0, 0]}}
+        "tool": {"xyz_mm": [30, 20, 250], "rpy_deg": [0, 0, 0]}, "cell": {"preset": "realistic"}}
 
 
 @pytest.fixture(scope="module")
