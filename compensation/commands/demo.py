@@ -10,7 +10,7 @@ import click
 @click.option("--out", "out_dir", default="demo_out", show_default=True, type=click.Path(file_okay=False),
               help="Where the runs, models, corrected job, figures and report go.")
 @click.option("--quick", is_flag=True, help="A quarter of the calibration poses and 40 validation poses "
-                                             "(a few minutes instead of about fifteen).")
+                                             "(about 8 minutes here instead of about 27: most of it is rendering).")
 def command(out_dir, quick):
     """Run the whole chain in the simulated reference cell: a camera + IMU calibration
     run of the KR 210 (rendered images, real tag detection, IMU, encoders; the laser
