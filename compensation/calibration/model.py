@@ -31,8 +31,7 @@ class CalibrationError(ValueError):
 
 
 LAYERS = ("geometry", "compliance", "gear", "gear_high", "backlash", "thermal")
-CORE_LAYERS = ("geometry", "compliance", "gear", "backlash")  # the layers without extensions
-# the camera + IMU fusion's candidate layers (compensation.fusion): the core ones and the higher gear harmonics
+# the camera + IMU fusion's candidate layers (compensation.fusion): all but thermal
 # (its k-fold selection over the stops keeps them only when they lower the held-out error)
 FUSION_LAYERS = ("geometry", "compliance", "gear", "gear_high", "backlash")
 # layers that extend others (gear_high: gear; thermal: the lengths): the layer selection judges them first

@@ -71,7 +71,7 @@ from robots.transforms import invert_transform, mean_pose
 from trajectories.stops import find_stops, stop_index
 from compensation.studies.table1_estimators import (extras_matrix, trajectory_error, detect_windows,
                                                    frames_inside, pnp_estimate, vio_estimate)
-from compensation.vision.board_layout import layout_from_images
+from compensation.vision.board_layout import layout_from_images, layout_held_reason
 
 RESULTS = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "table1.json"
 SCENARIO = "paper_table1"
@@ -345,8 +345,7 @@ def _detect(run_dir: Path, v: _Visits, estimators, options: Table1Options, info:
 
 
 def _estimates_layout(log, options: Table1Options) -> bool:
-    from compensation.io.euroc import boards_layout_source  # noqa: PLC0415
-    return options.layout == "estimate" and boards_layout_source(log.cam_extras) in ("survey", "none")
+    return options.layout == "estimate" and layout_held_reason(log) is None
 
 
 def _lever(T_flange_sensor: np.ndarray, p_reflector: np.ndarray) -> np.ndarray:
