@@ -31,6 +31,8 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
+from compensation.calibration.kernels import se_gradient_pairs, se_kernel_pairs
+
 KERNELS = ("ard", "additive")
 
 
@@ -113,39 +115,34 @@ class ResidualGP:
         return gp
 
 
-def _pairwise_squares(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(n, M) squared differences, per column, of the M = N (N - 1) / 2 pairs of distinct rows of x (N, n)
-    (the strict upper triangle: the kernel matrix is symmetric with the signal on its diagonal; one row per
-    joint, so that scaling by the length scales and summing over joints run along contiguous rows), and the
-    pairs' flat indices i N + j (i < j) into an (N, N) matrix: what every evaluation of the likelihood
-    scales by its length scales (flat indices: a tenth of the cost of (i, j) index pairs)."""
-    N = len(x)
-    iu = np.triu_indices(N, 1)
-    return np.ascontiguousarray(((x[iu[0]] - x[iu[1]]) ** 2).T), iu[0] * N + iu[1]
+def _pairwise_squares(x: np.ndarray) -> np.ndarray:
+    """(M, n) squared differences, per column, of the M = N (N - 1) / 2 pairs of distinct rows of x (N, n), in the
+    order (i, then j > i) of the strict upper triangle (the kernel matrix is symmetric with the signal on its
+    diagonal): what every evaluation of the likelihood scales by its length scales (the compiled pair loops of
+    compensation.calibration.kernels walk them in that order)."""
+    iu = np.triu_indices(len(x), 1)
+    return np.ascontiguousarray((x[iu[0]] - x[iu[1]]) ** 2)
 
 
-def _nll(theta: np.ndarray, pairs: tuple, y: np.ndarray, floor: float, kernel: str):
+def _nll(theta: np.ndarray, pairs: np.ndarray, y: np.ndarray, floor: float, kernel: str):
     """Negative log marginal likelihood of y (N, 3) and its gradient w.r.t. theta (logs of the
     length scales, the signal size(s), the noise above the floor); pairs: _pairwise_squares of the inputs.
 
     The kernel matrix is written into one triangle only (LAPACK's Cholesky, solve and inverse read one):
-    pair (i < j) at flat index i N + j of a column-major matrix is its entry (j, i), below the diagonal."""
-    D2, upper = pairs
+    pair (i < j) at entry (i, j) of a row-major matrix, the lower triangle of its (column-major) transpose.
+    The pair loops (the kernel values, the gradient's sums) are compiled (kernels.se_kernel_pairs,
+    kernels.se_gradient_pairs)."""
+    D2 = pairs
     N, m = y.shape
-    n = D2.shape[0]
+    n = D2.shape[1]
+    additive = kernel != "ard"
     inv = np.exp(-2.0 * theta[:n])  # 1 / length^2
-    if kernel == "ard":
-        signal = np.exp(theta[n:n + 1])
-        ks = signal[0] ** 2 * np.exp(-0.5 * (inv @ D2))  # (M,) off-diagonal kernel values
-    else:
-        signal = np.exp(theta[n:2 * n])
-        E = D2 * (-0.5 * inv)[:, None]  # (n, M): one kernel per joint, exp(-d^2 / (2 l^2)), in place
-        np.exp(E, out=E)
-        ks = signal ** 2 @ E
+    signal = np.exp(theta[n:2 * n]) if additive else np.exp(theta[n:n + 1])
     noise = np.exp(theta[-1]) + floor
-    K = np.empty(N * N)
-    K[upper] = ks
-    K = K.reshape(N, N, order="F")  # its lower triangle holds the pairs; the upper one is never read
+    K = np.empty((N, N))
+    E = np.empty((len(D2), n if additive else 1))  # the pairs' kernel values (ard) or per-joint factors (additive)
+    se_kernel_pairs(D2, inv, signal ** 2, additive, K, E)
+    K = K.T  # column-major: its lower triangle holds the pairs; the upper one is never read
     K.flat[::N + 1] = float(np.sum(signal ** 2)) + noise ** 2
     L, info = scipy.linalg.lapack.dpotrf(K, lower=1, clean=0, overwrite_a=1)
     if info != 0:
@@ -156,19 +153,15 @@ def _nll(theta: np.ndarray, pairs: tuple, y: np.ndarray, floor: float, kernel: s
     if info != 0:
         return 1e30, np.zeros_like(theta)
     # d nll = -1/2 tr(W dK), W = alpha alpha^T - m K^-1: each pair stands for both of its (symmetric) entries
-    # (alpha alpha^T by one product, then its pairs: gathering the rows of alpha per pair costs ten times more)
-    w = 2.0 * (np.take(alpha @ alpha.T, upper) - m * np.take(Kinv.T, upper))
+    sums, sizes = se_gradient_pairs(D2, E, np.ascontiguousarray(alpha), Kinv.T, float(m), additive)
     trace = float(np.sum(alpha * alpha) - m * np.trace(Kinv))
     grad = np.empty_like(theta)
-    if kernel == "ard":  # dK / d log l_i = K d2_i (zero on the diagonal), dK / d log s = 2 K
-        wk = w * ks
-        grad[:n] = -0.5 * (D2 @ wk) * inv
-        grad[n] = -np.sum(wk) - trace * signal[0] ** 2
+    if not additive:  # dK / d log l_i = K d2_i (zero on the diagonal), dK / d log s = 2 K
+        grad[:n] = -0.5 * sums * inv
+        grad[n] = -sizes[0] - trace * signal[0] ** 2
     else:  # dK / d log l_i = s_i^2 E_i d2_i, dK / d log s_i = 2 s_i^2 E_i
-        Ew = E @ w
-        E *= D2
-        grad[:n] = -0.5 * signal ** 2 * (E @ w) * inv
-        grad[n:2 * n] = -signal ** 2 * (Ew + trace)
+        grad[:n] = -0.5 * signal ** 2 * sums * inv
+        grad[n:2 * n] = -signal ** 2 * (sizes + trace)
     grad[-1] = -0.5 * trace * 2.0 * noise * (noise - floor)
     return float(nll), grad
 

@@ -1,0 +1,82 @@
+"""The calibration's compiled inner loops (numba): where numpy's cost per call, not its arithmetic, dominates.
+
+Arrays in, arrays out (float64, C-contiguous); no Python objects. Compiled once per machine and cached
+(``cache=True``: the cold compile is paid on the first call of a clean checkout, then read from
+__pycache__); never ``parallel`` (the compensation table forks worker processes) and never ``fastmath``
+(the answers must not change).
+
+- The squared-exponential kernels of the GP residual layer's marginal likelihood
+  (compensation.calibration.residual_gp._nll): the kernel matrix over the pairs of distinct rows
+  (``se_kernel_pairs``) and the gradient's contractions over the same pairs (``se_gradient_pairs``),
+  one pass each instead of a dozen numpy calls with their (n, M) temporaries.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def se_kernel_pairs(D2: np.ndarray, inv: np.ndarray, signal2: np.ndarray, additive: bool, K: np.ndarray,
+                    E: np.ndarray) -> None:
+    """The off-diagonal kernel values of the pairs (i < j) of N rows, in pair order (i, then j > i).
+
+    D2 (M, n): the pairs' squared differences per joint; inv (n,): 1 / length^2; signal2: the squared
+    signal size(s), (1,) for the product ("ard") kernel, (n,) for the additive one. Writes K[i, j] (i < j)
+    of K (N, N) (its strict upper triangle: the lower one of its transpose, which LAPACK reads) and E: the
+    pairs' kernel values (M, 1) for ard, each joint's exp(-d^2 / (2 l^2)) (M, n) for additive (what the
+    gradient needs)."""
+    N = K.shape[0]
+    n = D2.shape[1]
+    m = 0
+    for i in range(N):
+        for j in range(i + 1, N):
+            if additive:
+                s = 0.0
+                for c in range(n):
+                    e = np.exp((-0.5 * inv[c]) * D2[m, c])
+                    E[m, c] = e
+                    s += signal2[c] * e
+                K[i, j] = s
+            else:
+                a = 0.0
+                for c in range(n):
+                    a += inv[c] * D2[m, c]
+                e = signal2[0] * np.exp(-0.5 * a)
+                E[m, 0] = e
+                K[i, j] = e
+            m += 1
+
+
+@numba.njit(cache=True)
+def se_gradient_pairs(D2: np.ndarray, E: np.ndarray, alpha: np.ndarray, Kinv: np.ndarray, outputs: float,
+                      additive: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The pair sums of the likelihood's gradient, with w_ij = 2 (alpha_i . alpha_j - outputs Kinv[i, j]) the
+    weight of pair (i < j) in -1/2 tr((alpha alpha^T - outputs K^-1) dK) (each pair stands for both entries).
+
+    D2, E: as se_kernel_pairs wrote them; alpha (N, m): K^-1 y; Kinv (N, N): K^-1 in its strict upper
+    triangle (Kinv[i, j], i < j). Returns (a, b): for ard a_c = sum D2_c w k, b_0 = sum w k (k the pair's
+    kernel value); for additive a_c = sum E_c D2_c w and b_c = sum E_c w, per joint c."""
+    N, mo = alpha.shape
+    n = D2.shape[1]
+    a = np.zeros(n)
+    b = np.zeros(E.shape[1])
+    m = 0
+    for i in range(N):
+        for j in range(i + 1, N):
+            dot = 0.0
+            for c in range(mo):
+                dot += alpha[i, c] * alpha[j, c]
+            w = 2.0 * (dot - outputs * Kinv[i, j])
+            if additive:
+                for c in range(n):
+                    ew = E[m, c] * w
+                    b[c] += ew
+                    a[c] += ew * D2[m, c]
+            else:
+                wk = w * E[m, 0]
+                b[0] += wk
+                for c in range(n):
+                    a[c] += D2[m, c] * wk
+            m += 1
+    return a, b
