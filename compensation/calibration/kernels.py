@@ -80,3 +80,40 @@ def se_gradient_pairs(D2: np.ndarray, E: np.ndarray, alpha: np.ndarray, Kinv: np
                     a[c] += D2[m, c] * wk
             m += 1
     return a, b
+
+
+COLUMN_ZERO, COLUMN_CHART, COLUMN_COMPLIANCE, COLUMN_GEAR, COLUMN_BACKLASH = 0, 1, 2, 3, 4  # parameter_columns' kinds
+
+
+@numba.njit(cache=True)
+def parameter_columns(J_chart: np.ndarray, kind: np.ndarray, index: np.ndarray, term: np.ndarray, tau: np.ndarray,
+                      basis: np.ndarray, direction: np.ndarray, joint_map: np.ndarray) -> np.ndarray:
+    """The Jacobian (N, m, P) of a pose quantity w.r.t. the model's parameters from the chart Jacobian J_chart
+    (N, m, C) (robots.kinematics' identification columns, 5 per joint, joint i's angle at 5 i + 3).
+
+    Per column c, by kind[c] (int64): COLUMN_CHART the chart's column index[c]; COLUMN_COMPLIANCE joint
+    index[c]'s angle column times its torque tau (N, n); COLUMN_GEAR joint index[c]'s angle column times its
+    gear basis term basis (N, n, k)[:, index[c], term[c]]; COLUMN_BACKLASH -1/2 the derivative w.r.t.
+    controller angle index[c] (the angle columns times joint_map (n, n)) times the direction (N, n) it last
+    moved; COLUMN_ZERO zero (columns the caller fills)."""
+    N, m = J_chart.shape[0], J_chart.shape[1]
+    P = kind.shape[0]
+    n = joint_map.shape[0]
+    J = np.zeros((N, m, P))
+    for r in range(N):
+        for a in range(m):
+            for c in range(P):
+                k = kind[c]
+                i = index[c]
+                if k == COLUMN_CHART:
+                    J[r, a, c] = J_chart[r, a, i]
+                elif k == COLUMN_COMPLIANCE:
+                    J[r, a, c] = J_chart[r, a, 5 * i + 3] * tau[r, i]
+                elif k == COLUMN_GEAR:
+                    J[r, a, c] = J_chart[r, a, 5 * i + 3] * basis[r, i, term[c]]
+                elif k == COLUMN_BACKLASH:
+                    s = 0.0
+                    for j in range(n):
+                        s += J_chart[r, a, 5 * j + 3] * joint_map[j, i]
+                    J[r, a, c] = -0.5 * s * direction[r, i]
+    return J

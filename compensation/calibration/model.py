@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from compensation.calibration.kernels import (COLUMN_BACKLASH, COLUMN_CHART, COLUMN_COMPLIANCE, COLUMN_GEAR,
+                                               parameter_columns)
 from compensation.io.measurements import Measurements  # the one measurements table (rows of q and p)
 from robots.description import Robot
 from robots.error_model import GEAR_HIGH_ORDERS, GEAR_HIGH_TERMS, GEAR_ORDERS, GEAR_TERMS, ErrorTerms, \
@@ -342,25 +344,27 @@ def model_parameter_columns(J_chart: np.ndarray, params: list[Param], robot: Rob
     through the joint angle (their columns are the theta column times the torque tau (N, n)
     or the gear basis (N, n, 4)); backlash shifts the controller angle by -width / 2 times
     the direction (N, n) each joint last moved."""
-    n = robot.n_joints
-    J = np.zeros(J_chart.shape[:2] + (len(params),))
-    groups = np.array([p.group for p in params])
-    index = np.array([p.index for p in params], dtype=int)
-    c = np.nonzero(np.isin(groups, ("joint", "base", "tool_rot")))[0]
-    J[:, :, c] = J_chart[:, :, index[c]]
-    c = np.nonzero(groups == "compliance")[0]
-    if c.size:
-        J[:, :, c] = J_chart[:, :, 5 * index[c] + 3] * (tau[:, None, index[c]] if tau is not None else 0.0)
-    for group, offset in (("gear", 0), ("gear_high", 4)):  # gear_high: basis columns 4..7, orders 3 and 4
-        c = np.nonzero(groups == group)[0]
-        if c.size:
-            i, term = np.divmod(index[c], 4)
-            J[:, :, c] = J_chart[:, :, 5 * i + 3] * basis[:, None, i, offset + term]
-    c = np.nonzero(groups == "backlash")[0]
-    if c.size:
-        J_ctrl = J_chart[:, :, 3:5 * n:5] @ robot.joint_map  # d (pose) / d controller angle
-        J[:, :, c] = -0.5 * J_ctrl[:, :, index[c]] * direction[:, None, index[c]]
-    return J
+    N, n = len(J_chart), robot.n_joints
+    kind = np.zeros(len(params), dtype=np.int64)
+    index = np.zeros(len(params), dtype=np.int64)
+    term = np.zeros(len(params), dtype=np.int64)
+    for c, p in enumerate(params):
+        if p.group in ("joint", "base", "tool_rot"):
+            kind[c], index[c] = COLUMN_CHART, p.index
+        elif p.group == "compliance":
+            kind[c], index[c] = COLUMN_COMPLIANCE, p.index
+        elif p.group in ("gear", "gear_high"):  # gear_high: basis columns 4..7, orders 3 and 4
+            kind[c] = COLUMN_GEAR
+            index[c], term[c] = divmod(p.index, 4)
+            term[c] += 4 if p.group == "gear_high" else 0
+        elif p.group == "backlash":
+            kind[c], index[c] = COLUMN_BACKLASH, p.index
+    f64 = np.float64
+    return parameter_columns(np.ascontiguousarray(J_chart, f64), kind, index, term,
+                             np.zeros((N, n)) if tau is None else np.ascontiguousarray(tau, f64),
+                             np.ascontiguousarray(basis, f64),
+                             np.zeros((N, n)) if direction is None else np.ascontiguousarray(direction, f64),
+                             np.ascontiguousarray(robot.joint_map, f64))
 
 
 def apply_step(state: ModelState, params: list[Param], step: np.ndarray) -> ModelState:
