@@ -79,6 +79,27 @@ class _Whitening:
             self.k = float(sr / sp)
 
 
+class Linearisation:
+    """The torques (or None), residuals and Jacobian of a fit's rows at its starting state (pose_rows), shared by
+    several fits from that state (cross-validation folds: fit(linearisation=...)), and what they compute from it
+    once: the whitened Jacobian and the Gram matrix of all its rows."""
+
+    def __init__(self, tau: np.ndarray | None, residuals: np.ndarray, jacobian: np.ndarray):
+        self.tau, self.residuals, self.jacobian = tau, residuals, jacobian
+        self._whitened: tuple | None = None  # (sigma, Jw, Jw^T Jw) for position rows
+
+    def whitened(self, white: "_Whitening") -> tuple[np.ndarray, np.ndarray | None]:
+        """(Jw, its Gram matrix over all rows) under white's sigma; with orientation rows (whose scale each fit
+        balances on its own) the whitened Jacobian alone, and None."""
+        if white.sigma_r is not None:
+            return white.jacobian(self.jacobian), None
+        if self._whitened is None or self._whitened[0] is not white.sigma:
+            Jw = white.jacobian(self.jacobian)
+            A = Jw.reshape(-1, Jw.shape[-1])
+            self._whitened = (white.sigma, Jw, A.T @ A)
+        return self._whitened[1], self._whitened[2]
+
+
 class _DampedSolver:
     """The damped Gauss-Newton iterations of one fit (its rows, parameters, weights, prior and counters).
 
@@ -90,7 +111,7 @@ class _DampedSolver:
 
     def __init__(self, data: Measurements, params: list[Param], white: _Whitening, D: np.ndarray, dof: int, *,
                  loss: str, loss_scale: float, tolerance: float, final_jacobian: bool, need_tau: bool,
-                 start: ModelState | None = None, linearisation: tuple | None = None):
+                 start: ModelState | None = None, linearisation: "Linearisation | None" = None):
         self.data, self.params, self.white, self.D, self.dof = data, params, white, D, dof
         self.loss, self.loss_scale, self.tolerance, self.final_jacobian = loss, loss_scale, tolerance, final_jacobian
         self.need_tau = need_tau
@@ -98,15 +119,24 @@ class _DampedSolver:
         self.lam: float | None = None  # the damping the last solve ended with
         self._last: tuple | None = None  # (state, e, J) of the last evaluation
         self.frozen = linearisation is not None
-        self._tau0 = None
+        self.linearisation = linearisation
+        self._tau: tuple | None = None  # (state, its torques): the last ones computed
         if linearisation is not None:
-            tau0, e0, J0 = linearisation
-            self._last, self._tau0 = (start, e0, J0), (start, tau0)
+            self._last, self._tau = (start, linearisation.residuals, linearisation.jacobian), (start, linearisation.tau)
 
     def torques(self, state: ModelState):
-        if self._tau0 is not None and self._tau0[0] is state:
-            return self._tau0[1]
-        return _torques(state, self.data.q, self.need_tau)
+        """The gravity torques at state (None when not needed); the last ones again when state is theirs (the next
+        stage of the fit starts where the last one ended)."""
+        if self._tau is None or self._tau[0] is not state:
+            self._tau = (state, _torques(state, self.data.q, self.need_tau))
+        return self._tau[1]
+
+    def whitened(self, J: np.ndarray):
+        """The whitened Jacobian of J and, for the linearisation's own Jacobian, the Gram matrix of all its rows
+        (Linearisation.whitened: computed once for the fits that share it), else None."""
+        if self.linearisation is not None and J is self.linearisation.jacobian:
+            return self.linearisation.whitened(self.white)
+        return self.white.jacobian(J), None
 
     def rows(self, state: ModelState, tau):
         """Residuals and Jacobian at state; the last ones again when state is the state they were evaluated at
@@ -138,8 +168,10 @@ class _DampedSolver:
         lam = LAMBDA_MIN if self.frozen and not robust_on else (self.lam if self.lam is not None else 1e-6)
         e, J = self.rows(state, tau)
         white.balance(e, active)
-        r, Jw = white.residuals(e), white.jacobian(J)
-        gram = None  # (Jw, w, A, cn, H): the scaled normal equations, kept while the Jacobian and weights stay
+        r = white.residuals(e)
+        Jw, gram_all = self.whitened(J)
+        reference = (Jw, gram_all)  # the Gram matrix of all rows of that whitened Jacobian, or None
+        gram = None  # (Jw, w, cn, H): the scaled normal equations, kept while the Jacobian and weights stay
         # the prior weighs against the data at the data's actual scatter (robust variance factor),
         # not at the instrument's sigma alone
         Ds = self.D * (_robust_scale(np.linalg.norm(r, axis=1), active, self.dof) ** 2 if np.any(self.D) else 1.0)
@@ -151,10 +183,11 @@ class _DampedSolver:
                 else np.ones(N)
             w[~active] = 0.0
             if gram is None or gram[0] is not Jw or not np.array_equal(gram[1], w):
-                gram = (Jw, w) + _scaled_normal_matrix(Jw, w, Ds)
-            A, cn, H = gram[2:]
-            b = (np.sqrt(w)[:, None] * r).reshape(-1)
-            g = (A.T @ b - Ds * deviation) / cn
+                gram = (Jw, w) + _scaled_normal_matrix(Jw, w, Ds, reference[1] if reference[0] is Jw else None)
+            cn, H = gram[2:]
+            sw = np.sqrt(w)[:, None]
+            b = (sw * r).reshape(-1)
+            g = (Jw.reshape(b.size, -1).T @ (sw * (sw * r)).reshape(-1) - Ds * deviation) / cn
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
 
             def solve_damped(lam):  # Marquardt: the damping scales with the diagonal
@@ -192,8 +225,10 @@ class _DampedSolver:
                 break
             if self.frozen:  # the trial's residuals, with its own torques
                 tau, self._last = tau_trial, (state, e_trial, J)
+                self._tau = (state, tau)
             elif tau is not None:  # the torques follow the geometry and base (gravity direction)
                 tau = _torques(state, data.q, True)
+                self._tau = (state, tau)
             J_before = J
             e, J = self.rows(state, tau)
             r = white.residuals(e)
@@ -205,22 +240,30 @@ class _DampedSolver:
         return state, e, J, deviation
 
 
-def _scaled_normal_matrix(Jw: np.ndarray, w: np.ndarray, Ds: np.ndarray):
-    """(A, cn, H) of whitened rows Jw (N, m, P) weighted by w (N,): the weighted rows A (N m, P), their column
-    norms cn, and the normal matrix with the prior Ds scaled to unit columns, (A^T A + Ds) / (cn cn^T) (the
-    norms from its diagonal: one product over the rows, not three passes)."""
-    A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, Jw.shape[-1])
-    G = A.T @ A
+def _scaled_normal_matrix(Jw: np.ndarray, w: np.ndarray, Ds: np.ndarray, gram_all: np.ndarray | None = None):
+    """(cn, H) of whitened rows Jw (N, m, P) weighted by w (N,): the column norms cn of the weighted rows A
+    (N m, P), and the normal matrix with the prior Ds scaled to unit columns, (A^T A + Ds) / (cn cn^T) (the
+    norms from its diagonal: one product over the rows, not three passes). gram_all: A^T A of all rows at
+    weight 1, when known (a cross-validation fold's rows are all rows but a fifth): A^T A from it and the rows
+    whose weight is not 1, when they are fewer than half."""
+    P = Jw.shape[-1]
+    changed = np.nonzero(w != 1.0)[0]
+    if gram_all is not None and 2 * len(changed) < len(w):
+        Jc = Jw[changed].reshape(-1, P)
+        G = gram_all + (Jc * np.repeat(w[changed] - 1.0, Jw.shape[1])[:, None]).T @ Jc
+    else:
+        A = (np.sqrt(w)[:, None, None] * Jw).reshape(-1, P)
+        G = A.T @ A
     cn = np.sqrt(np.diag(G))
     cn[cn == 0] = 1.0
-    return A, cn, (G + np.diag(Ds)) / np.outer(cn, cn)
+    return cn, (G + np.diag(Ds)) / np.outer(cn, cn)
 
 
 def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray, *,
         loss: str = "huber", loss_scale: float = 3.0, outlier_threshold: float = 5.0,
         max_iterations: int = 60, exclude: np.ndarray | None = None, robust: bool = True,
         prior: np.ndarray | None = None, high_breakdown: bool = False, tolerance: float = 1e-9,
-        final_jacobian: bool = True, linearisation: tuple | None = None, covariance: bool = True) -> Fit:
+        final_jacobian: bool = True, linearisation: Linearisation | None = None, covariance: bool = True) -> Fit:
     """Robust weighted Levenberg-Marquardt with analytic Jacobians, then an inlier fit with covariance.
 
     Rows are positions (sigma per axis) and, where measured, orientations (their own sigma,
@@ -237,9 +280,9 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     tolerance: the least-squares stage stops when a step lowers the cost by less than this fraction.
     final_jacobian: False when only the fitted state is wanted (a fold's fit): the Jacobian is not
     evaluated again at the last step, so the covariance is that of the step before (residuals are the last).
-    linearisation: (tau, residuals, Jacobian) of data's rows at state (pose_rows; tau: the gravity torques or
-    None), computed once for several fits from the same state (cross-validation folds): the fit keeps that
-    Jacobian for every step (chord Gauss-Newton, see _DampedSolver). covariance: False when the covariance
+    linearisation: a Linearisation (the torques, residuals and Jacobian of data's rows at state), made once for
+    several fits from the same state (cross-validation folds): the fit keeps that Jacobian for every step
+    (chord Gauss-Newton, see _DampedSolver). covariance: False when the covariance
     is not wanted (NaN then: a fold's fit).
     exclude: rows known to be bad (not used; reported as outliers). prior: (P,) 1-sigma of each
     parameter's deviation from its starting value (np.inf: none); poorly identified parameters
@@ -302,7 +345,7 @@ def _inlier_covariance(Jw: np.ndarray, r: np.ndarray, inlier: np.ndarray, D: np.
     b = (np.sqrt(w)[:, None] * r).reshape(-1)
     dof_fit = max(r.shape[1] * int(inlier.sum()) - P, 1)
     variance_factor = float(b @ b) / dof_fit
-    _, cn, H = _scaled_normal_matrix(Jw, w, D * variance_factor)
+    cn, H = _scaled_normal_matrix(Jw, w, D * variance_factor)
     try:
         cov_s = np.linalg.inv(H)
     except np.linalg.LinAlgError:

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from compensation.calibration.fitting import Fit, fit
+from compensation.calibration.fitting import Fit, Linearisation, fit
 from compensation.calibration.identification import error_statistics
 from compensation.calibration.model import (EXTENSION_LAYERS, LAYERS, ModelState, Param, _torques, initial_frames,
                                             pose_rows, predict)
@@ -90,7 +90,7 @@ class CrossValidator:
             zero_layers(s0, off)
             need_tau = any(p.group == "compliance" for p in params) or bool(np.any(s0.terms.compliance))
             tau = _torques(s0, data.q, need_tau)
-            shared = (s0, tau) + pose_rows(s0, data, params, tau)
+            shared = (s0, Linearisation(tau, *pose_rows(s0, data, params, tau)))
         result = {}
         for kind, fold in self.splits.items():
             out = np.full(len(data), np.nan)
@@ -104,7 +104,7 @@ class CrossValidator:
                     # every row evaluated, the test rows left out of the fit (excluded): each trial carries its own
                     # torques, so the fit's residuals of its test rows are their held-out errors at its optimum
                     f = fit(shared[0], data, params, self.sigma, exclude=self.reject | test,
-                            linearisation=shared[1:], **kw)
+                            linearisation=shared[1], **kw)
                     out[test] = np.linalg.norm(f.residuals[test], axis=1)
                 else:
                     s0 = self.fold_start(kind, k).copy()
