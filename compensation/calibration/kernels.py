@@ -117,3 +117,27 @@ def parameter_columns(J_chart: np.ndarray, kind: np.ndarray, index: np.ndarray, 
                         s += J_chart[r, a, 5 * j + 3] * joint_map[j, i]
                     J[r, a, c] = -0.5 * s * direction[r, i]
     return J
+
+
+@numba.njit(cache=True)
+def joint_deflection(basis: np.ndarray, gear: np.ndarray, gear_high: np.ndarray, compliance: np.ndarray,
+                     tau: np.ndarray) -> np.ndarray:
+    """Model-space joint deflection (N, n): the gear harmonics, basis (N, n, 4 or 8) times gear (n, 4) (and the
+    basis' columns 4..7 times gear_high (n, 4) when it has them), plus compliance (n,) times the torques tau
+    (N, n) (an empty (0, n) tau: none)."""
+    N, n, k = basis.shape
+    delta = np.empty((N, n))
+    for r in range(N):
+        for i in range(n):
+            s = 0.0
+            for t in range(4):
+                s += basis[r, i, t] * gear[i, t]
+            if k > 4:
+                h = 0.0
+                for t in range(4):
+                    h += basis[r, i, 4 + t] * gear_high[i, t]
+                s = s + h
+            if tau.shape[0] > 0:
+                s = s + compliance[i] * tau[r, i]
+            delta[r, i] = s
+    return delta

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from compensation.calibration.kernels import (COLUMN_BACKLASH, COLUMN_CHART, COLUMN_COMPLIANCE, COLUMN_GEAR,
-                                               parameter_columns)
+                                               joint_deflection, parameter_columns)
 from compensation.io.measurements import Measurements  # the one measurements table (rows of q and p)
 from robots.description import Robot
 from robots.error_model import GEAR_HIGH_ORDERS, GEAR_HIGH_TERMS, GEAR_ORDERS, GEAR_TERMS, ErrorTerms, \
@@ -187,6 +187,7 @@ def _with_tool(robot: Robot, offset: np.ndarray) -> Robot:
 
 _BASIS_MEMO: dict = {}  # (the rows' angles, joint_map, orders) -> their gear basis, the last _BASIS_MEMO_SIZE
 _BASIS_MEMO_SIZE = 8
+_BASIS_LAST: list = [None]  # (q, a copy of its values, joint_map, orders, basis) of the last call
 
 
 def _gear_basis_of(robot: Robot, q: np.ndarray, orders: tuple[int, ...]) -> np.ndarray:
@@ -194,8 +195,11 @@ def _gear_basis_of(robot: Robot, q: np.ndarray, orders: tuple[int, ...]) -> np.n
     rows (by their bytes: a fit and its folds predict the same rows at every step, and the basis depends on the
     angles and the joint_map alone)."""
     q = np.ascontiguousarray(q, dtype=float)
-    key = (q.shape, hashlib.blake2b(q.tobytes(), digest_size=16).digest(), np.asarray(robot.joint_map).tobytes(),
-           tuple(orders))
+    joint_map, orders = np.asarray(robot.joint_map).tobytes(), tuple(orders)
+    last = _BASIS_LAST[0]  # the same rows as the last call (the same array, its values unchanged): no hash
+    if last is not None and last[0] is q and last[2] == joint_map and last[3] == orders and np.array_equal(q, last[1]):
+        return last[4]
+    key = (q.shape, hashlib.blake2b(q.tobytes(), digest_size=16).digest(), joint_map, orders)
     basis = _BASIS_MEMO.pop(key, None)
     if basis is None:
         basis = gear_basis(robot.model_angles(q), orders)
@@ -203,21 +207,21 @@ def _gear_basis_of(robot: Robot, q: np.ndarray, orders: tuple[int, ...]) -> np.n
         if len(_BASIS_MEMO) >= _BASIS_MEMO_SIZE:
             _BASIS_MEMO.pop(next(iter(_BASIS_MEMO)))
     _BASIS_MEMO[key] = basis  # the most recent last
+    _BASIS_LAST[0] = (q, q.copy(), joint_map, orders, basis)
     return basis
 
 
 def _deflection(state: ModelState, q: np.ndarray, tau: np.ndarray | None, high: bool = False):
     """Model-space joint deflection (N, n) and the gear basis (N, n, 4) at commanded angles q, or
-    (N, n, 8) with the higher harmonics (orders 3 and 4) when the model has them or high is set."""
-    if high or np.any(state.terms.gear_high):
-        basis = _gear_basis_of(state.robot, q, GEAR_ORDERS + GEAR_HIGH_ORDERS)
-        delta = np.einsum("nik,ik->ni", basis[..., :4], state.terms.gear) + \
-            np.einsum("nik,ik->ni", basis[..., 4:], state.terms.gear_high)
-    else:
-        basis = _gear_basis_of(state.robot, q, GEAR_ORDERS)
-        delta = np.einsum("nik,ik->ni", basis, state.terms.gear)
-    if tau is not None:
-        delta = delta + state.terms.compliance * tau
+    (N, n, 8) with the higher harmonics (orders 3 and 4) when the model has them or high is set
+    (kernels.joint_deflection)."""
+    terms = state.terms
+    high = high or bool(np.any(terms.gear_high))
+    basis = _gear_basis_of(state.robot, q, GEAR_ORDERS + GEAR_HIGH_ORDERS if high else GEAR_ORDERS)
+    f64 = np.float64
+    delta = joint_deflection(basis, np.ascontiguousarray(terms.gear, f64), np.ascontiguousarray(terms.gear_high, f64),
+                             np.ascontiguousarray(terms.compliance, f64),
+                             np.zeros((0, basis.shape[1])) if tau is None else np.ascontiguousarray(tau, f64))
     return delta, basis
 
 
