@@ -19,32 +19,38 @@ import numpy as np
 @numba.njit(cache=True)
 def se_kernel_pairs(D2: np.ndarray, inv: np.ndarray, signal2: np.ndarray, additive: bool, K: np.ndarray,
                     E: np.ndarray) -> None:
-    """The off-diagonal kernel values of the pairs (i < j) of N rows, in pair order (i, then j > i).
+    """The off-diagonal kernel values of the M pairs (i < j) of N rows, in pair order (i, then j > i).
 
-    D2 (M, n): the pairs' squared differences per joint; inv (n,): 1 / length^2; signal2: the squared
+    D2 (n, M): the pairs' squared differences per joint; inv (n,): 1 / length^2; signal2: the squared
     signal size(s), (1,) for the product ("ard") kernel, (n,) for the additive one. Writes K[i, j] (i < j)
     of K (N, N) (its strict upper triangle: the lower one of its transpose, which LAPACK reads) and E: the
-    pairs' kernel values (M, 1) for ard, each joint's exp(-d^2 / (2 l^2)) (M, n) for additive (what the
-    gradient needs)."""
+    pairs' kernel values (1, M) for ard, each joint's exp(-d^2 / (2 l^2)) (n, M) for additive (what the
+    gradient needs). One joint at a time along the pairs (contiguous), then the pairs into K."""
     N = K.shape[0]
-    n = D2.shape[1]
+    n, M = D2.shape
+    ks = np.zeros(M)
+    if additive:
+        for c in range(n):
+            kc = -0.5 * inv[c]
+            for m in range(M):
+                E[c, m] = np.exp(kc * D2[c, m])
+        for c in range(n):
+            s2 = signal2[c]
+            for m in range(M):
+                ks[m] += s2 * E[c, m]
+    else:
+        for c in range(n):
+            ic = inv[c]
+            for m in range(M):
+                ks[m] += ic * D2[c, m]
+        s2 = signal2[0]
+        for m in range(M):
+            ks[m] = s2 * np.exp(-0.5 * ks[m])
+            E[0, m] = ks[m]
     m = 0
     for i in range(N):
         for j in range(i + 1, N):
-            if additive:
-                s = 0.0
-                for c in range(n):
-                    e = np.exp((-0.5 * inv[c]) * D2[m, c])
-                    E[m, c] = e
-                    s += signal2[c] * e
-                K[i, j] = s
-            else:
-                a = 0.0
-                for c in range(n):
-                    a += inv[c] * D2[m, c]
-                e = signal2[0] * np.exp(-0.5 * a)
-                E[m, 0] = e
-                K[i, j] = e
+            K[i, j] = ks[m]
             m += 1
 
 
@@ -54,31 +60,51 @@ def se_gradient_pairs(D2: np.ndarray, E: np.ndarray, alpha: np.ndarray, Kinv: np
     """The pair sums of the likelihood's gradient, with w_ij = 2 (alpha_i . alpha_j - outputs Kinv[i, j]) the
     weight of pair (i < j) in -1/2 tr((alpha alpha^T - outputs K^-1) dK) (each pair stands for both entries).
 
-    D2, E: as se_kernel_pairs wrote them; alpha (N, m): K^-1 y; Kinv (N, N): K^-1 in its strict upper
-    triangle (Kinv[i, j], i < j). Returns (a, b): for ard a_c = sum D2_c w k, b_0 = sum w k (k the pair's
-    kernel value); for additive a_c = sum E_c D2_c w and b_c = sum E_c w, per joint c."""
+    D2, E: as se_kernel_pairs took and wrote them; alpha (N, m): K^-1 y; Kinv (N, N): K^-1 in its strict
+    upper triangle (Kinv[i, j], i < j). Returns (a, b): for ard a_c = sum D2_c w k, b_0 = sum w k (k the
+    pair's kernel value); for additive a_c = sum E_c D2_c w and b_c = sum E_c w, per joint c."""
     N, mo = alpha.shape
-    n = D2.shape[1]
-    a = np.zeros(n)
-    b = np.zeros(E.shape[1])
+    n, M = D2.shape
+    w = np.empty(M)
     m = 0
     for i in range(N):
         for j in range(i + 1, N):
             dot = 0.0
             for c in range(mo):
                 dot += alpha[i, c] * alpha[j, c]
-            w = 2.0 * (dot - outputs * Kinv[i, j])
-            if additive:
-                for c in range(n):
-                    ew = E[m, c] * w
-                    b[c] += ew
-                    a[c] += ew * D2[m, c]
-            else:
-                wk = w * E[m, 0]
-                b[0] += wk
-                for c in range(n):
-                    a[c] += D2[m, c] * wk
+            w[m] = 2.0 * (dot - outputs * Kinv[i, j])
             m += 1
+    a = np.zeros(n)
+    b = np.zeros(E.shape[0])
+    if not additive:  # the kernel values once into the weights
+        for m in range(M):
+            w[m] *= E[0, m]
+    for c in range(n):
+        e = E[c if additive else 0]
+        # four partial sums (pairs m = 4 k + l into sum l): one chain of dependent additions would bound the loop
+        a0 = a1 = a2 = a3 = b0 = b1 = b2 = b3 = 0.0
+        d = D2[c]
+        for k in range(M // 4):
+            m = 4 * k
+            e0 = e[m] * w[m] if additive else w[m]
+            e1 = e[m + 1] * w[m + 1] if additive else w[m + 1]
+            e2 = e[m + 2] * w[m + 2] if additive else w[m + 2]
+            e3 = e[m + 3] * w[m + 3] if additive else w[m + 3]
+            b0 += e0
+            b1 += e1
+            b2 += e2
+            b3 += e3
+            a0 += e0 * d[m]
+            a1 += e1 * d[m + 1]
+            a2 += e2 * d[m + 2]
+            a3 += e3 * d[m + 3]
+        for m in range(4 * (M // 4), M):
+            ew = e[m] * w[m] if additive else w[m]
+            b0 += ew
+            a0 += ew * d[m]
+        a[c] = (a0 + a1) + (a2 + a3)
+        if additive or c == 0:
+            b[c] = (b0 + b1) + (b2 + b3)
     return a, b
 
 

@@ -116,12 +116,12 @@ class ResidualGP:
 
 
 def _pairwise_squares(x: np.ndarray) -> np.ndarray:
-    """(M, n) squared differences, per column, of the M = N (N - 1) / 2 pairs of distinct rows of x (N, n), in the
+    """(n, M) squared differences, per column, of the M = N (N - 1) / 2 pairs of distinct rows of x (N, n), in the
     order (i, then j > i) of the strict upper triangle (the kernel matrix is symmetric with the signal on its
-    diagonal): what every evaluation of the likelihood scales by its length scales (the compiled pair loops of
-    compensation.calibration.kernels walk them in that order)."""
+    diagonal), one row per joint: what every evaluation of the likelihood scales by its length scales (the
+    compiled loops of compensation.calibration.kernels walk each joint's row along the pairs)."""
     iu = np.triu_indices(len(x), 1)
-    return np.ascontiguousarray((x[iu[0]] - x[iu[1]]) ** 2)
+    return np.ascontiguousarray(((x[iu[0]] - x[iu[1]]) ** 2).T)
 
 
 def _nll(theta: np.ndarray, pairs: np.ndarray, y: np.ndarray, floor: float, kernel: str):
@@ -134,13 +134,13 @@ def _nll(theta: np.ndarray, pairs: np.ndarray, y: np.ndarray, floor: float, kern
     kernels.se_gradient_pairs)."""
     D2 = pairs
     N, m = y.shape
-    n = D2.shape[1]
+    n = D2.shape[0]
     additive = kernel != "ard"
     inv = np.exp(-2.0 * theta[:n])  # 1 / length^2
     signal = np.exp(theta[n:2 * n]) if additive else np.exp(theta[n:n + 1])
     noise = np.exp(theta[-1]) + floor
     K = np.empty((N, N))
-    E = np.empty((len(D2), n if additive else 1))  # the pairs' kernel values (ard) or per-joint factors (additive)
+    E = np.empty((n if additive else 1, D2.shape[1]))  # the pairs' kernel values (ard) or per-joint factors
     se_kernel_pairs(D2, inv, signal ** 2, additive, K, E)
     K = K.T  # column-major: its lower triangle holds the pairs; the upper one is never read
     K.flat[::N + 1] = float(np.sum(signal ** 2)) + noise ** 2
