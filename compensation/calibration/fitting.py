@@ -111,7 +111,8 @@ class _DampedSolver:
 
     def __init__(self, data: Measurements, params: list[Param], white: _Whitening, D: np.ndarray, dof: int, *,
                  loss: str, loss_scale: float, tolerance: float, final_jacobian: bool, need_tau: bool,
-                 start: ModelState | None = None, linearisation: "Linearisation | None" = None):
+                 start: ModelState | None = None, linearisation: "Linearisation | None" = None,
+                 start_rows: tuple | None = None):
         self.data, self.params, self.white, self.D, self.dof = data, params, white, D, dof
         self.loss, self.loss_scale, self.tolerance, self.final_jacobian = loss, loss_scale, tolerance, final_jacobian
         self.need_tau = need_tau
@@ -123,6 +124,9 @@ class _DampedSolver:
         self._tau: tuple | None = None  # (state, its torques): the last ones computed
         if linearisation is not None:
             self._last, self._tau = (start, linearisation.residuals, linearisation.jacobian), (start, linearisation.tau)
+        elif start_rows is not None:  # the first evaluation, made elsewhere (counted as this fit's)
+            tau0, e0, J0 = start_rows
+            self._last, self._tau, self.jacobians = (start, e0, J0), (start, tau0), 1
 
     def torques(self, state: ModelState):
         """The gravity torques at state (None when not needed); the last ones again when state is theirs (the next
@@ -263,7 +267,8 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
         loss: str = "huber", loss_scale: float = 3.0, outlier_threshold: float = 5.0,
         max_iterations: int = 60, exclude: np.ndarray | None = None, robust: bool = True,
         prior: np.ndarray | None = None, high_breakdown: bool = False, tolerance: float = 1e-9,
-        final_jacobian: bool = True, linearisation: Linearisation | None = None, covariance: bool = True) -> Fit:
+        final_jacobian: bool = True, linearisation: Linearisation | None = None, covariance: bool = True,
+        start_rows: tuple | None = None) -> Fit:
     """Robust weighted Levenberg-Marquardt with analytic Jacobians, then an inlier fit with covariance.
 
     Rows are positions (sigma per axis) and, where measured, orientations (their own sigma,
@@ -283,7 +288,8 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     linearisation: a Linearisation (the torques, residuals and Jacobian of data's rows at state), made once for
     several fits from the same state (cross-validation folds): the fit keeps that Jacobian for every step
     (chord Gauss-Newton, see _DampedSolver). covariance: False when the covariance
-    is not wanted (NaN then: a fold's fit).
+    is not wanted (NaN then: a fold's fit). start_rows: (tau, residuals, Jacobian) of data's rows at state
+    (pose_rows), already evaluated: the fit's first evaluation (CalibrationProblem.start_rows).
     exclude: rows known to be bad (not used; reported as outliers). prior: (P,) 1-sigma of each
     parameter's deviation from its starting value (np.inf: none); poorly identified parameters
     stay near their start instead of wandering.
@@ -296,7 +302,8 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     dof = 6 if white.sigma_r is not None else 3
     D = np.zeros(P) if prior is None else np.where(np.isfinite(prior), 1.0 / np.maximum(prior, 1e-300) ** 2, 0.0)
     solver = _DampedSolver(data, params, white, D, dof, loss=loss, loss_scale=loss_scale, tolerance=tolerance,
-                           final_jacobian=final_jacobian, need_tau=need_tau, start=state, linearisation=linearisation)
+                           final_jacobian=final_jacobian, need_tau=need_tau, start=state, linearisation=linearisation,
+                           start_rows=start_rows)
     deviation = np.zeros(P)  # parameters minus their starting values, in the step chart
 
     active = ~exclude

@@ -141,10 +141,11 @@ def _whitened_matrix(J: np.ndarray, sigma: np.ndarray, sigma_r: np.ndarray | Non
 
 
 def data_identifiability(state: ModelState, data: Measurements, params: list[Param], sigma: np.ndarray,
-                tolerance: float, robot: Robot, priors: ParameterPriors = DEFAULT_PRIORS
-                ) -> tuple[Identifiability, list[int]]:
-    """Identifiability of the (structurally identifiable) params with this data, and the ones it loses."""
-    _, J = pose_rows(state, data, params)
+                tolerance: float, robot: Robot, priors: ParameterPriors = DEFAULT_PRIORS,
+                jacobian: np.ndarray | None = None) -> tuple[Identifiability, list[int]]:
+    """Identifiability of the (structurally identifiable) params with this data, and the ones it loses;
+    jacobian: pose_rows' Jacobian of data's rows at state, when already evaluated."""
+    J = pose_rows(state, data, params)[1] if jacobian is None else jacobian
     A = _whitened_matrix(J, sigma, orientation_sigma(data))
     ident = analyse_identifiability(A, params, tolerance, len(np.unique(data.pose_ids())), robot, priors)
     lost = [j for j in range(len(params)) if j not in ident.kept]

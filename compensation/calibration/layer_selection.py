@@ -222,7 +222,8 @@ class _LayerScores:
             s0 = problem.start.copy()
             zero_layers(s0, [x for x in LAYERS if x not in combo])
             sel.fits[combo] = fit(s0, problem.data, ps, problem.sigma, exclude=reject,
-                                  prior=prior_for(ps, sel.prior_strength, options.priors), **problem.fit_kw)
+                                  prior=prior_for(ps, sel.prior_strength, options.priors),
+                                  start_rows=problem.start_rows(ps, s0), **problem.fit_kw)
         f = sel.fits[combo]
         helds = sel.cv.heldout(combo, ps, prior_for(ps, sel.prior_strength, options.priors), warm=f.state)
         held = helds["random"]

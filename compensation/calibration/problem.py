@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from compensation.calibration.identification import Identifiability, data_identifiability
-from compensation.calibration.model import REDUCTION_ORDER, CalibrationError, ModelState, Param, candidate_parameters
+from compensation.calibration.model import (REDUCTION_ORDER, CalibrationError, ModelState, Param, _torques,
+                                            candidate_parameters, pose_rows)
 from compensation.calibration.options import CalibrationOptions, combo_name
 from compensation.calibration.validation import pose_summary
 from compensation.io.measurements import Measurements  # the one measurements table (rows of q and p)
@@ -41,6 +42,9 @@ class CalibrationProblem:
     check_sigma: np.ndarray | None = None
     check_poses: int = 0
     support_cache: dict[tuple, str | None] = field(default_factory=dict)
+    check_rows: np.ndarray | None = None  # (N,) bool: the rows of check_data (None: all)
+    # (column of each kept parameter by name, tau, residuals, Jacobian) of every row at the starting model
+    _start_rows: tuple | None = None
 
     def __post_init__(self):
         self.check_data, self.check_sigma, self.check_poses = self.data, self.sigma, self.n_poses
@@ -59,8 +63,30 @@ class CalibrationProblem:
         """Judge the support of combinations on these rows (bool (N,)) from now on."""
         self.check_data = self.data.subset(rows)
         self.check_sigma = self.sigma[rows]
+        self.check_rows = np.asarray(rows, dtype=bool)
         self.check_poses = int(len(np.unique(self.check_data.pose_ids())))
         self.support_cache.clear()
+
+    def start_rows(self, params: list[Param], state: ModelState | None = None) -> tuple | None:
+        """(tau, residuals (N, m), Jacobian (N, m, P)) of every row at the starting model for params (pose_rows;
+        tau: the gravity torques, or None where params and the model do not need them): one evaluation for every
+        kept parameter, made once, its columns for each combination (every combination's fit and support check
+        starts there); None when a parameter is not among them, or when state (a start for a combination's fit)
+        is not the starting model with the same terms."""
+        start = self.start
+        if state is not None and not _same_terms(state, start):
+            return None
+        if self._start_rows is None:
+            ps = self.params_for(self.requested)
+            tau = _torques(start, self.data.q, True)
+            e, J = pose_rows(start, self.data, ps, tau)
+            self._start_rows = ({p.name: c for c, p in enumerate(ps)}, tau, e, J)
+        names, tau, e, J = self._start_rows
+        cols = [names.get(p.name) for p in params]
+        if None in cols:
+            return None
+        need_tau = any(p.group == "compliance" for p in params) or bool(np.any(start.terms.compliance))
+        return (tau if need_tau else None), e, np.ascontiguousarray(J[:, :, cols])
 
     def refusal(self, layers) -> str | None:
         """None if the data identifies this combination, else why not."""
@@ -74,8 +100,10 @@ class CalibrationProblem:
                    f"{len(ps)} poses" + (f" ({self.repeats} of the {len(self.data)} rows repeat a pose)"
                                          if self.repeats else ""))
         else:
+            rows = self.start_rows(ps)
+            J = None if rows is None else rows[2] if self.check_rows is None else rows[2][self.check_rows]
             ident, lost = data_identifiability(self.start, cd, ps, self.check_sigma, o.rank_tolerance, self.robot,
-                                               o.priors)
+                                               o.priors, jacobian=J)
             if lost:
                 reasons = "; ".join(d["reason"] for d in ident.dropped[:3])
                 why = (f"the {npo} poses identify only {ident.rank} of the {len(ps)} parameters of "
@@ -96,3 +124,13 @@ class CalibrationProblem:
         if self.refusal(reduced):
             raise CalibrationError(error_prefix + self.refusal(reduced))
         return reduced
+
+
+def _same_terms(a: ModelState, b: ModelState) -> bool:
+    """Whether two models have the same geometry, frames and error terms (the same values, as predictions see them)."""
+    ta, tb = a.terms, b.terms
+    return a.robot is b.robot and a.target_names == b.target_names and np.array_equal(a.offsets, b.offsets) and \
+        all(np.array_equal(getattr(ta, k), getattr(tb, k)) for k in ("compliance", "gear", "gear_high", "backlash")) \
+        and ta.cte == tb.cte and ta.reference_c == tb.reference_c and \
+        ((a.stations is None and b.stations is None) or
+         (a.stations is not None and b.stations is not None and np.array_equal(a.stations, b.stations)))
