@@ -21,6 +21,10 @@ selection (issue 17), against the code of BASELINE_COMMIT (before the fold refit
 linearisation) run in a subprocess on the same rows in the same run: CPU and wall time, their
 ratio, and what must not change: the layers kept, the prior strength, the residual-GP decision,
 the held-out CV error, and the final parameters (max difference over their standard deviations).
+Every time is of warm runs: the compiled kernels (compensation/calibration/kernels.py, numba, cached on disk)
+are compiled before the first timed run, and their compile time is excluded; it is printed separately, measured
+in a fresh process with an empty compile cache (NUMBA_CACHE_DIR, a temporary directory) as its first calibrate
+minus its second, on the same rows (what a clean clone's first run pays once).
 Results go to benchmarks/results/calibration.txt.
 
 Timings pin BLAS to one thread (OPENBLAS_NUM_THREADS=1, set by benchmarks/_bench.py before
@@ -37,6 +41,7 @@ from benchmarks import _bench  # noqa: E402  (first: BLAS on one thread before n
 import argparse  # noqa: E402
 import inspect  # noqa: E402
 import json  # noqa: E402
+import os  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -152,6 +157,31 @@ def baseline_calibrate(tree: Path, data) -> dict | str:
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
+# run by a subprocess with an empty numba cache: the first calibrate (the kernels compiled) and the second, CPU time
+_COLD_SCRIPT = _BASELINE_HEAD + """
+def once():
+    cpu0 = time.process_time()
+    calibrate(nominal, data, CalibrationOptions())
+    return time.process_time() - cpu0
+first = once()
+print(json.dumps({"first_s": first, "second_s": once()}))
+"""
+
+
+def cold_compile(data) -> dict | str:
+    """The kernels' compile time: a fresh process with an empty compile cache runs calibrate twice on the same
+    rows (CPU time of each); or why it could not run."""
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = Path(tmp) / "rows.npz"
+        np.savez(rows, q=data.q, p=data.p, tool=np.array(TOOL_XYZ))
+        env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba"))
+        run = subprocess.run([sys.executable, "-c", _COLD_SCRIPT, str(_bench.ROOT), str(rows)], capture_output=True,
+                             text=True, cwd=tmp, env=env)
+    if run.returncode != 0:
+        return f"cold run failed: {run.stderr.strip().splitlines()[-1] if run.stderr.strip() else '?'}"
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
 def compare_outcomes(ours: dict, base: dict) -> list[str]:
     """What must not change between the two runs of calibrate, one line each."""
     common = [k for k in ours["parameters"] if k in base["parameters"]]
@@ -206,11 +236,19 @@ def main(argv=None) -> int:
 
     nominal, data = make_problem(args.poses, args.seed)
     options = CalibrationOptions()
+    calibrate(nominal, data, options)  # every kernel compiled (or loaded from its cache) before anything is timed
     sigma = measurement_sigma(nominal, data, options)
     start = initial_frames(initial_state(nominal, data), data, sigma)
     say(f"Calibration benchmark: {nominal.vendor} {nominal.model}, full reference cell, {len(data)} tracker poses")
     for line in _bench.machine_lines():
         say(line)
+    cold = cold_compile(data)
+    if isinstance(cold, str):
+        say(f"compile time of the compiled kernels: not measured ({cold})")
+    else:
+        say(f"compile time of the compiled kernels (numba; compensation/calibration/kernels.py), excluded from every "
+            f"time below (warm runs): {cold['first_s'] - cold['second_s']:.2f} s CPU (a fresh process with an empty "
+            f"compile cache: first calibrate {cold['first_s']:.2f} s, second {cold['second_s']:.2f} s)")
     say()
 
     rows = []
