@@ -166,18 +166,15 @@ class _DampedSolver:
         seeds the least-squares stage, whose optimum does not depend on it: parameters move by 1e-6 std)."""
         data, params, white, N = self.data, self.params, self.white, len(self.data)
         tau = self.torques(state)
-        # the damping starts small when the Jacobian is frozen at a nearby optimum (a fold's refit: its problem is
-        # that linearisation's quadratic, whose Gauss-Newton step lands on the optimum); a later stage of the same
-        # fit (from where the last one ended) starts at the damping that one ended with; else at 1e-6
+        # the damping starts small when the Jacobian is frozen at a nearby optimum (a fold's refit: the problem is that
+        # quadratic, whose Gauss-Newton step lands on its optimum); a later stage at the one the last ended with
         lam = LAMBDA_MIN if self.frozen and not robust_on else (self.lam if self.lam is not None else 1e-6)
         e, J = self.rows(state, tau)
         white.balance(e, active)
         r = white.residuals(e)
-        Jw, gram_all = self.whitened(J)
-        reference = (Jw, gram_all)  # the Gram matrix of all rows of that whitened Jacobian, or None
+        Jw, gram_all = self.whitened(J)  # gram_all: the Gram matrix of all rows of Jw, when known
         gram = None  # (Jw, w, cn, H): the scaled normal equations, kept while the Jacobian and weights stay
-        # the prior weighs against the data at the data's actual scatter (robust variance factor),
-        # not at the instrument's sigma alone
+        # the prior weighs against the data's actual scatter (robust variance factor), not the instrument's sigma
         Ds = self.D * (_robust_scale(np.linalg.norm(r, axis=1), active, self.dof) ** 2 if np.any(self.D) else 1.0)
         previous_cost = np.inf
         for _ in range(iterations):
@@ -187,11 +184,10 @@ class _DampedSolver:
                 else np.ones(N)
             w[~active] = 0.0
             if gram is None or gram[0] is not Jw or not np.array_equal(gram[1], w):
-                gram = (Jw, w) + _scaled_normal_matrix(Jw, w, Ds, reference[1] if reference[0] is Jw else None)
+                gram = (Jw, w) + _scaled_normal_matrix(Jw, w, Ds, gram_all)
             cn, H = gram[2:]
-            sw = np.sqrt(w)[:, None]
-            b = (sw * r).reshape(-1)
-            g = (Jw.reshape(b.size, -1).T @ (sw * (sw * r)).reshape(-1) - Ds * deviation) / cn
+            b = (np.sqrt(w)[:, None] * r).reshape(-1)  # A^T b with A the weighted rows, sqrt(w) Jw (not formed):
+            g = (Jw.reshape(b.size, -1).T @ (np.sqrt(w).repeat(r.shape[1]) * b) - Ds * deviation) / cn
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
 
             def solve_damped(lam):  # Marquardt: the damping scales with the diagonal
@@ -229,15 +225,14 @@ class _DampedSolver:
                 break
             if self.frozen:  # the trial's residuals, with its own torques
                 tau, self._last = tau_trial, (state, e_trial, J)
-                self._tau = (state, tau)
             elif tau is not None:  # the torques follow the geometry and base (gravity direction)
                 tau = _torques(state, data.q, True)
-                self._tau = (state, tau)
+            self._tau = (state, tau)  # (None stays None: no torques needed, or no masses)
             J_before = J
             e, J = self.rows(state, tau)
             r = white.residuals(e)
             if J is not J_before:
-                Jw = white.jacobian(J)
+                Jw, gram_all = white.jacobian(J), None
             if converged:
                 break
         self.lam = min(lam, 1e-6)  # never above the default start (a stage that ended on rejected steps)

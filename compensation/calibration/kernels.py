@@ -8,7 +8,14 @@ __pycache__); never ``parallel`` (the compensation table forks worker processes)
 - The squared-exponential kernels of the GP residual layer's marginal likelihood
   (compensation.calibration.residual_gp._nll): the kernel matrix over the pairs of distinct rows
   (``se_kernel_pairs``) and the gradient's contractions over the same pairs (``se_gradient_pairs``),
-  one pass each instead of a dozen numpy calls with their (n, M) temporaries.
+  one pass each instead of a dozen numpy calls with their (n, M) temporaries (the GP tests check the
+  likelihood against the full matrix's, written out, and its gradient against central differences);
+- the calibration model's Jacobian columns from robots.kinematics' chart Jacobian (``parameter_columns``:
+  geometry, compliance, gear, backlash) and the joint deflection of the gear and compliance terms
+  (``joint_deflection``), called at every step of every fit (tests/test_calibration_kernels.py checks the
+  columns of every layer against central differences of the prediction).
+
+The kinematic chain itself is robots' (robots.kinematics); nothing here walks it.
 """
 from __future__ import annotations
 
