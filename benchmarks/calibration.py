@@ -242,6 +242,8 @@ def main(argv=None) -> int:
     say(f"Calibration benchmark: {nominal.vendor} {nominal.model}, full reference cell, {len(data)} tracker poses")
     for line in _bench.machine_lines():
         say(line)
+    say("load average (1, 5, 15 min) at the start: " + ", ".join(f"{v:.2f}" for v in os.getloadavg()) +
+        " (the machine is shared: the ratios against the baseline in the same run are what count)")
     cold = cold_compile(data)
     if isinstance(cold, str):
         say(f"compile time of the compiled kernels: not measured ({cold})")
@@ -299,6 +301,7 @@ def main(argv=None) -> int:
         rows.append((name, t_robust))
 
     report_whole_calibrate(say, nominal, data, args.repeats)
+    say("load average at the end: " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
     report.write(RESULTS)
     return 0 if all(t < TARGET_S for _, t in rows[:1]) else 1
 
