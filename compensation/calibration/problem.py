@@ -43,7 +43,8 @@ class CalibrationProblem:
     check_poses: int = 0
     support_cache: dict[tuple, str | None] = field(default_factory=dict)
     check_rows: np.ndarray | None = None  # (N,) bool: the rows of check_data (None: all)
-    # (column of each kept parameter by name, tau, residuals, Jacobian) of every row at the starting model
+    # (the starting model, a copy of its values, the column of each kept parameter by name, tau, residuals,
+    # Jacobian) of every row at the starting model
     _start_rows: tuple | None = None
 
     def __post_init__(self):
@@ -76,12 +77,12 @@ class CalibrationProblem:
         start = self.start
         if state is not None and not _same_terms(state, start):
             return None
-        if self._start_rows is None:
+        if self._start_rows is None or self._start_rows[0] is not start or not _same_terms(self._start_rows[1], start):
             ps = self.params_for(self.requested)
             tau = _torques(start, self.data.q, True)
             e, J = pose_rows(start, self.data, ps, tau)
-            self._start_rows = ({p.name: c for c, p in enumerate(ps)}, tau, e, J)
-        names, tau, e, J = self._start_rows
+            self._start_rows = (start, start.copy(), {p.name: c for c, p in enumerate(ps)}, tau, e, J)
+        names, tau, e, J = self._start_rows[2:]
         cols = [names.get(p.name) for p in params]
         if None in cols:
             return None
