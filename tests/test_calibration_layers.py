@@ -249,3 +249,22 @@ def test_fold_refits_from_the_shared_linearisation_reach_each_folds_own_optimum(
         np.testing.assert_allclose(held[kind], reference, rtol=0, atol=1e-8)
         # the all-rows fit has seen the held-out rows: its errors there are not the folds'
         assert np.max(np.abs(np.linalg.norm(data.p - predict(warm, data), axis=1) - reference)) > 1e-7
+
+
+def test_a_folds_normal_matrix_from_all_rows_gram_is_the_direct_one():
+    """A fold's normal matrix is made from the all-rows Gram matrix of the shared linearisation minus its left-out
+    rows (fitting._scaled_normal_matrix with gram_all): the same matrix and column norms as from its rows directly."""
+    from compensation.calibration.fitting import _scaled_normal_matrix  # noqa: PLC0415
+
+    rng = np.random.default_rng(3)
+    Jw = rng.normal(size=(200, 3, 12)) * np.logspace(-3, 3, 12)  # columns of very different sizes, as a model's
+    w = np.ones(200)
+    w[rng.choice(200, 45, replace=False)] = 0.0  # a fold's test rows and a few rejected ones
+    w[:3] = 0.5  # and rows of other weights
+    Ds = np.concatenate([np.zeros(6), rng.uniform(0.1, 1.0, 6)])
+    A = Jw.reshape(-1, 12)
+    cn, H = _scaled_normal_matrix(Jw, w, Ds, A.T @ A)
+    cn_direct, H_direct = _scaled_normal_matrix(Jw, w, Ds)
+    np.testing.assert_allclose(cn, cn_direct, rtol=1e-12)
+    np.testing.assert_allclose(H, H_direct, rtol=0, atol=1e-12)
+    assert not np.allclose(H, _scaled_normal_matrix(Jw, np.ones(200), Ds)[1], atol=1e-3)  # the rows' weights matter
