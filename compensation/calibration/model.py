@@ -234,12 +234,12 @@ def _torques(state: ModelState, q: np.ndarray, needed: bool) -> np.ndarray | Non
 
 def predict(state: ModelState, data: Measurements, tau: np.ndarray | None = None) -> np.ndarray:
     """Predicted positions of every row's target, (N, 3) m. tau: gravity torques if known."""
-    return predict_pose(state, data, tau)[0]
+    return predict_pose(state, data, tau, rotation=False)[0]
 
 
-def predict_pose(state: ModelState, data: Measurements, tau: np.ndarray | None = None):
+def predict_pose(state: ModelState, data: Measurements, tau: np.ndarray | None = None, rotation: bool = True):
     """Predicted positions (N, 3) m of every row's target, in its station's frame, and the tool
-    frame's orientation (N, 3, 3)."""
+    frame's orientation (N, 3, 3) (None when rotation is False: positions alone)."""
     robot = state.robot
     if tau is None:
         tau = _torques(state, data.q, bool(np.any(state.terms.compliance)))
@@ -247,11 +247,11 @@ def predict_pose(state: ModelState, data: Measurements, tau: np.ndarray | None =
     F = flange_pose(robot, q_eff)
     p = np.einsum("nij,nj->ni", F[:, :3, :3], state.offsets[state.target_index(data)]) + F[:, :3, 3]
     p = thermal_positions(robot, p, state.terms.thermal_scale(data.temperature))
-    R = F[:, :3, :3] @ robot.tool[:3, :3]
+    R = F[:, :3, :3] @ robot.tool[:3, :3] if rotation else None
     S = state.station_frames(data)
     if S is not None:
         p = np.einsum("nij,nj->ni", S[:, :3, :3], p) + S[:, :3, 3]
-        R = S[:, :3, :3] @ R
+        R = S[:, :3, :3] @ R if rotation else None
     return p, R
 
 
@@ -272,7 +272,7 @@ def pose_rows(state: ModelState, data: Measurements, params: list[Param], tau: n
     when the rows measure orientation (uses_orientation)."""
     six = uses_orientation(data)
     if not jacobian:
-        p, R = predict_pose(state, data, tau)
+        p, R = predict_pose(state, data, tau, rotation=six)
         e = data.p - p
         return (np.concatenate([e, _rotation_residual(data.orientation, R)], axis=1) if six else e), None
     if not six:
@@ -310,12 +310,12 @@ def predict_and_jacobian(state: ModelState, data: Measurements, params: list[Par
             J[:, :3, c] = (data.temperature - state.terms.reference_c)[:, None] * (positions - robot.base[:3, 3])
     # thermal growth (the other columns' own factor 1 + cte dT, a few 1e-5, is left out)
     positions = thermal_positions(robot, positions, state.terms.thermal_scale(data.temperature))
-    R = F[:, :3, :3] @ robot.tool[:3, :3]
+    R = F[:, :3, :3] @ robot.tool[:3, :3] if orientation else None
     S = state.station_frames(data)
     if S is not None:  # rows of other stations: everything seen through that station's frame
         Rs = S[:, :3, :3]
         positions = np.einsum("nij,nj->ni", Rs, positions) + S[:, :3, 3]
-        R = Rs @ R
+        R = Rs @ R if orientation else None
         J[:, :3] = np.einsum("nij,njp->nip", Rs, J[:, :3])
         if orientation:
             J[:, 3:] = np.einsum("nij,njp->nip", Rs, J[:, 3:])
