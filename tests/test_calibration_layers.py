@@ -268,3 +268,32 @@ def test_a_folds_normal_matrix_from_all_rows_gram_is_the_direct_one():
     np.testing.assert_allclose(cn, cn_direct, rtol=1e-12)
     np.testing.assert_allclose(H, H_direct, rtol=0, atol=1e-12)
     assert not np.allclose(H, _scaled_normal_matrix(Jw, np.ones(200), Ds)[1], atol=1e-3)  # the rows' weights matter
+
+
+def test_folds_from_the_fits_last_evaluation_are_the_folds_from_a_new_one():
+    """The folds of a combination start from its all-rows fit's last evaluation (Fit.final_rows) instead of
+    evaluating the rows at its optimum again: the same held-out errors, to the bit."""
+    from compensation.calibration.fitting import fit  # noqa: PLC0415
+    from compensation.calibration.identification import structural_identifiability  # noqa: PLC0415
+    from compensation.calibration.layer_selection import CrossValidator, final_rows_for, prior_for  # noqa: PLC0415
+    from compensation.calibration.model import candidate_parameters, initial_frames, initial_state  # noqa: PLC0415
+
+    nominal = ur10_with_tool()
+    data = measure(true_robot(nominal, 8), 120, 9)
+    options = CalibrationOptions()
+    sigma = measurement_sigma(nominal, data, options)
+    start = initial_frames(initial_state(nominal, data), data, sigma)
+    layers = ("geometry", "compliance")
+    cands = candidate_parameters(start.robot, data.target_names, layers)
+    params = [cands[j] for j in structural_identifiability(start, cands, 1, options.rank_tolerance).kept]
+    prior = prior_for(params, 1.0, options.priors)
+    f = fit(start, data, params, sigma, prior=prior)
+    assert final_rows_for(f, params) is not None and final_rows_for(f, params[:-1]) is None
+    reject = np.zeros(len(data), dtype=bool)
+    held = {}
+    for rows in (None, final_rows_for(f, params)):
+        cv = CrossValidator(start, data, sigma, options, reject, ("base", "tool"))
+        held[rows is None] = cv.heldout(layers, params, prior, warm=f.state, warm_rows=rows)
+    for kind in held[True]:
+        assert np.array_equal(held[True][kind], held[False][kind]), kind
+        assert 5e-6 < np.sqrt(np.mean(held[True][kind] ** 2)) < 200e-6

@@ -40,6 +40,9 @@ class Fit:
     identifiability: Identifiability | None = None
     orientation_residuals: np.ndarray | None = None  # (N, 3) rad, world rotation vectors, for 6-DoF rows
     orientation_scale: float = 1.0  # the orientation sigma's multiplier found by variance-component estimation
+    # (tau, residuals (N, m), Jacobian) of every row at state, as the fit evaluated them last (None when its last
+    # evaluation was not at state: a frozen Jacobian, or final_jacobian False): a Linearisation there
+    final_rows: tuple | None = None
 
     @property
     def std(self) -> np.ndarray:
@@ -134,6 +137,13 @@ class _DampedSolver:
         if self._tau is None or self._tau[0] is not state:
             self._tau = (state, _torques(state, self.data.q, self.need_tau))
         return self._tau[1]
+
+    def final_rows(self, state: ModelState) -> tuple | None:
+        """(tau, residuals, Jacobian) of the last evaluation when it was made at state with its own Jacobian."""
+        if self.frozen or self._last is None or self._last[0] is not state or self._tau is None or \
+                self._tau[0] is not state:
+            return None
+        return self._tau[1], self._last[1], self._last[2]
 
     def whitened(self, J: np.ndarray):
         """The whitened Jacobian of J and, for the linearisation's own Jacobian, the Gram matrix of all its rows
@@ -332,7 +342,7 @@ def fit(state: ModelState, data: Measurements, params: list[Param], sigma: np.nd
     z = u / _robust_scale(u, inlier, 3)
     w = np.where(inlier, 1.0, 0.0)
     out = Fit(state, params, e[:, :3], w / sigma ** 2, outliers | exclude, z, cov, variance_factor,
-              solver.iterations, solver.jacobians)
+              solver.iterations, solver.jacobians, final_rows=solver.final_rows(state))
     if white.sigma_r is not None:
         out.orientation_residuals = e[:, 3:]
         out.orientation_scale = white.k

@@ -24,7 +24,7 @@ import numpy as np
 from compensation.calibration.fitting import Fit, Linearisation, fit
 from compensation.calibration.identification import error_statistics
 from compensation.calibration.model import (EXTENSION_LAYERS, LAYERS, ModelState, Param, _torques, initial_frames,
-                                            pose_rows, predict)
+                                            pose_rows, predict, same_values)
 from compensation.calibration.options import CalibrationOptions, combo_name, say
 from compensation.estimation.selection import (backward_elimination, group_folds, heldout_score, significantly_better,
                                                spatial_blocks)
@@ -71,14 +71,15 @@ class CrossValidator:
         return self.starts[kind, k]
 
     def heldout(self, combo: tuple, params: list[Param], prior: np.ndarray | None = None,
-                warm: ModelState | None = None) -> dict:
+                warm: ModelState | None = None, warm_rows: tuple | None = None) -> dict:
         """Held-out position error (N,) m of every row per kind of fold, each predicted by the fit without its fold.
 
         warm: the same model fitted to all rows; every fold's fit starts from it and shares its linearisation
         (the torques, residuals and Jacobian of every row at warm, evaluated once): a fold's Gauss-Newton
         steps keep that Jacobian and re-evaluate the residuals (its optimum is a small step away, where
         the Jacobian differs by that step's size). Without warm, each fold starts from its own closed-form
-        frames and re-linearises at every step."""
+        frames and re-linearises at every step. warm_rows: (tau, residuals, Jacobian) of every row at warm for
+        params, when its fit evaluated them last (Fit.final_rows): that linearisation, not evaluated again."""
         key = (combo, None if prior is None else tuple(np.round(prior, 12)))
         if key in self.cache:
             return self.cache[key]
@@ -88,9 +89,12 @@ class CrossValidator:
         if warm is not None:
             s0 = warm.copy()
             zero_layers(s0, off)
-            need_tau = any(p.group == "compliance" for p in params) or bool(np.any(s0.terms.compliance))
-            tau = _torques(s0, data.q, need_tau)
-            shared = (s0, Linearisation(tau, *pose_rows(s0, data, params, tau)))
+            if warm_rows is not None and same_values(s0, warm):
+                shared = (s0, Linearisation(*warm_rows))
+            else:
+                need_tau = any(p.group == "compliance" for p in params) or bool(np.any(s0.terms.compliance))
+                tau = _torques(s0, data.q, need_tau)
+                shared = (s0, Linearisation(tau, *pose_rows(s0, data, params, tau)))
         result = {}
         for kind, fold in self.splits.items():
             out = np.full(len(data), np.nan)
@@ -135,6 +139,12 @@ class CrossValidator:
         return result
 
 
+def final_rows_for(f: Fit, params: list[Param]) -> tuple | None:
+    """The fit's last evaluation at its state (Fit.final_rows) when it was of these parameters, else None."""
+    same = [p.name for p in f.params] == [p.name for p in params]
+    return f.final_rows if same else None
+
+
 PRIOR_GROUPS = ("joint", "gear", "gear_high", "backlash")  # pulled to nominal; frames free, compliance and thermal physical
 
 
@@ -172,7 +182,8 @@ def choose_prior_strength(problem: CalibrationProblem, cv: CrossValidator, full:
     for strength in ((None,) + tuple(options.prior_strengths) if options.prior_strength == "auto"
                      else (options.prior_strength,)):
         ps = problem.params_for(full)
-        helds = cv.heldout(full, ps, prior_for(ps, strength, options.priors), warm=fit_full.state)
+        helds = cv.heldout(full, ps, prior_for(ps, strength, options.priors), warm=fit_full.state,
+                           warm_rows=final_rows_for(fit_full, ps))
         prior_scores[strength] = heldout_score(helds, reject) * 1e3
         prior_rows[strength] = np.concatenate([v[~reject] for v in helds.values()])
         say(options, f"priors {'none' if strength is None else f'{strength:g} x a-priori sizes'}: held-out RMS "
@@ -225,7 +236,8 @@ class _LayerScores:
                                   prior=prior_for(ps, sel.prior_strength, options.priors),
                                   start_rows=problem.start_rows(ps, s0), **problem.fit_kw)
         f = sel.fits[combo]
-        helds = sel.cv.heldout(combo, ps, prior_for(ps, sel.prior_strength, options.priors), warm=f.state)
+        helds = sel.cv.heldout(combo, ps, prior_for(ps, sel.prior_strength, options.priors), warm=f.state,
+                               warm_rows=final_rows_for(f, ps))
         held = helds["random"]
         inl = ~(f.outliers | reject)
         sel.layer_rows[combo] = {

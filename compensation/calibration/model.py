@@ -176,6 +176,17 @@ class ModelState:
         return q_eff, basis
 
 
+def same_values(a: ModelState, b: ModelState) -> bool:
+    """Whether two models have the same geometry (the same robot), targets, stations and error terms: the same
+    values, as predictions see them."""
+    ta, tb = a.terms, b.terms
+    return a.robot is b.robot and a.target_names == b.target_names and np.array_equal(a.offsets, b.offsets) and \
+        all(np.array_equal(getattr(ta, k), getattr(tb, k)) for k in ("compliance", "gear", "gear_high", "backlash")) \
+        and ta.cte == tb.cte and ta.reference_c == tb.reference_c and \
+        ((a.stations is None and b.stations is None) or
+         (a.stations is not None and b.stations is not None and np.array_equal(a.stations, b.stations)))
+
+
 def _with_tool(robot: Robot, offset: np.ndarray) -> Robot:
     """The robot with its tool point moved to offset (flange frame); the payload stays where it is on the flange
     (its centre of mass is given in the tool frame, so it is re-expressed)."""

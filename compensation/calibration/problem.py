@@ -10,7 +10,7 @@ import numpy as np
 
 from compensation.calibration.identification import Identifiability, data_identifiability
 from compensation.calibration.model import (REDUCTION_ORDER, CalibrationError, ModelState, Param, _torques,
-                                            candidate_parameters, pose_rows)
+                                            candidate_parameters, pose_rows, same_values)
 from compensation.calibration.options import CalibrationOptions, combo_name
 from compensation.calibration.validation import pose_summary
 from compensation.io.measurements import Measurements  # the one measurements table (rows of q and p)
@@ -75,9 +75,9 @@ class CalibrationProblem:
         starts there); None when a parameter is not among them, or when state (a start for a combination's fit)
         is not the starting model with the same terms."""
         start = self.start
-        if state is not None and not _same_terms(state, start):
+        if state is not None and not same_values(state, start):
             return None
-        if self._start_rows is None or self._start_rows[0] is not start or not _same_terms(self._start_rows[1], start):
+        if self._start_rows is None or self._start_rows[0] is not start or not same_values(self._start_rows[1], start):
             ps = self.params_for(self.requested)
             tau = _torques(start, self.data.q, True)
             e, J = pose_rows(start, self.data, ps, tau)
@@ -126,12 +126,3 @@ class CalibrationProblem:
             raise CalibrationError(error_prefix + self.refusal(reduced))
         return reduced
 
-
-def _same_terms(a: ModelState, b: ModelState) -> bool:
-    """Whether two models have the same geometry, frames and error terms (the same values, as predictions see them)."""
-    ta, tb = a.terms, b.terms
-    return a.robot is b.robot and a.target_names == b.target_names and np.array_equal(a.offsets, b.offsets) and \
-        all(np.array_equal(getattr(ta, k), getattr(tb, k)) for k in ("compliance", "gear", "gear_high", "backlash")) \
-        and ta.cte == tb.cte and ta.reference_c == tb.reference_c and \
-        ((a.stations is None and b.stations is None) or
-         (a.stations is not None and b.stations is not None and np.array_equal(a.stations, b.stations)))
