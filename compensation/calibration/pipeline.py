@@ -52,8 +52,8 @@ import numpy as np
 from compensation.calibration.fitting import Fit, fit
 from compensation.calibration.identification import (Identifiability, data_identifiability,
                                                      structural_identifiability, unseparated_frames)
-from compensation.calibration.layer_selection import (Selection, prior_for, reselect_without, select_layers,
-                                                      select_residual_gp, zero_layers)
+from compensation.calibration.layer_selection import (Selection, final_rows_for, prior_for, reselect_without,
+                                                      select_layers, select_residual_gp, zero_layers)
 from compensation.calibration.model import (DEG_PER_KNM, EXTENSION_LAYERS, GROUPS, LAYERS, CalibrationError,
                                             ModelState, candidate_parameters, initial_frames, initial_state, predict,
                                             uses_orientation)
@@ -129,8 +129,9 @@ def calibrate(robot: Robot, data: Measurements, options: CalibrationOptions | No
     if select and options.residual_gp and problem.check_poses >= 4 * options.folds:
         residual_gp, gp_report, gp_dropped = select_residual_gp(problem, sel, chosen, final, reject)
     final_params = problem.params_for(chosen)
+    last = final_rows_for(final, final_params)  # the fit's own last evaluation at its state, when of these parameters
     ident, _ = data_identifiability(final.state, data, final_params, problem.sigma, options.rank_tolerance, robot,
-                                    options.priors)
+                                    options.priors, jacobian=None if last is None else last[2])
     final.identifiability = ident
     summary, parts = result_summary(problem, sel, chosen, final, residual_gp, gp_report, gp_dropped, vetoes)
     return CalibrationResult(parts["robot"], final.state, final, chosen, parts["layers"], parts["parameters"],
