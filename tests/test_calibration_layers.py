@@ -214,26 +214,34 @@ def test_a_model_with_both_extensions_round_trips_and_every_command_predicts_wit
 # ------------------------------------------------------------------------------ the folds' refits
 
 
-def test_fold_refits_from_the_shared_linearisation_reach_each_folds_own_optimum():
-    """The layer selection refits each fold from the all-rows fit with that fit's Jacobian kept (one
-    linearisation for all folds, CrossValidator.heldout): its held-out errors are those of a fold fit that
-    re-linearises at every step and is converged to 1e-14, to a hundredth of a micrometre (the errors are
-    tens of micrometres; the all-rows fit itself, a fold that was not refitted, is ten micrometres off)."""
-    from compensation.calibration.fitting import fit  # noqa: PLC0415
+def _geometry_compliance_problem(robot_seed: int, n: int, seed: int):
+    """A UR10 measured at n poses, its closed-form start and the geometry + compliance parameters it identifies,
+    with the priors at 1 x their a-priori sizes: (data, options, sigma, start, layers, params, prior)."""
     from compensation.calibration.identification import structural_identifiability  # noqa: PLC0415
-    from compensation.calibration.layer_selection import CrossValidator, prior_for  # noqa: PLC0415
-    from compensation.calibration.model import (candidate_parameters, initial_frames, initial_state,  # noqa: PLC0415
-                                                predict)
+    from compensation.calibration.layer_selection import prior_for  # noqa: PLC0415
+    from compensation.calibration.model import candidate_parameters, initial_frames, initial_state  # noqa: PLC0415
 
     nominal = ur10_with_tool()
-    data = measure(true_robot(nominal, 5), 150, 6)
+    data = measure(true_robot(nominal, robot_seed), n, seed)
     options = CalibrationOptions()
     sigma = measurement_sigma(nominal, data, options)
     start = initial_frames(initial_state(nominal, data), data, sigma)
     layers = ("geometry", "compliance")
     cands = candidate_parameters(start.robot, data.target_names, layers)
     params = [cands[j] for j in structural_identifiability(start, cands, 1, options.rank_tolerance).kept]
-    prior = prior_for(params, 1.0, options.priors)
+    return data, options, sigma, start, layers, params, prior_for(params, 1.0, options.priors)
+
+
+def test_fold_refits_from_the_shared_linearisation_reach_each_folds_own_optimum():
+    """The layer selection refits each fold from the all-rows fit with that fit's Jacobian kept (one
+    linearisation for all folds, CrossValidator.heldout): its held-out errors are those of a fold fit that
+    re-linearises at every step and is converged to 1e-14, to a hundredth of a micrometre (the errors are
+    tens of micrometres; the all-rows fit itself, a fold that was not refitted, is ten micrometres off)."""
+    from compensation.calibration.fitting import fit  # noqa: PLC0415
+    from compensation.calibration.layer_selection import CrossValidator  # noqa: PLC0415
+    from compensation.calibration.model import predict  # noqa: PLC0415
+
+    data, options, sigma, start, layers, params, prior = _geometry_compliance_problem(5, 150, 6)
     warm = fit(start, data, params, sigma, prior=prior).state
     reject = np.zeros(len(data), dtype=bool)
     cv = CrossValidator(start, data, sigma, options, reject, ("base", "tool"))
@@ -274,19 +282,9 @@ def test_folds_from_the_fits_last_evaluation_are_the_folds_from_a_new_one():
     """The folds of a combination start from its all-rows fit's last evaluation (Fit.final_rows) instead of
     evaluating the rows at its optimum again: the same held-out errors, to the bit."""
     from compensation.calibration.fitting import fit  # noqa: PLC0415
-    from compensation.calibration.identification import structural_identifiability  # noqa: PLC0415
-    from compensation.calibration.layer_selection import CrossValidator, final_rows_for, prior_for  # noqa: PLC0415
-    from compensation.calibration.model import candidate_parameters, initial_frames, initial_state  # noqa: PLC0415
+    from compensation.calibration.layer_selection import CrossValidator, final_rows_for  # noqa: PLC0415
 
-    nominal = ur10_with_tool()
-    data = measure(true_robot(nominal, 8), 120, 9)
-    options = CalibrationOptions()
-    sigma = measurement_sigma(nominal, data, options)
-    start = initial_frames(initial_state(nominal, data), data, sigma)
-    layers = ("geometry", "compliance")
-    cands = candidate_parameters(start.robot, data.target_names, layers)
-    params = [cands[j] for j in structural_identifiability(start, cands, 1, options.rank_tolerance).kept]
-    prior = prior_for(params, 1.0, options.priors)
+    data, options, sigma, start, layers, params, prior = _geometry_compliance_problem(8, 120, 9)
     f = fit(start, data, params, sigma, prior=prior)
     assert final_rows_for(f, params) is not None and final_rows_for(f, params[:-1]) is None
     reject = np.zeros(len(data), dtype=bool)
