@@ -28,7 +28,8 @@ sigma_px): rho(s) = s for s = |r|^2 <= k^2, 2 k sqrt(s) - k^2 above, from
 ``compensation.estimation.robust`` (``huber_sqrt_weights`` gives sqrt(rho'(s)), the factor
 residual and Jacobian rows are scaled by; ``huber_cost`` gives rho).
 
-Every function is vectorised over observations (leading dimension n); no Python loop.
+Every function is vectorised over observations (leading dimension n): a compiled loop
+(``kernels``).
 """
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robots.transforms import cross3
+from compensation.vio import kernels
+from compensation.vio.kernels import as_rows
 
 
 @dataclass
@@ -51,11 +53,11 @@ class CameraJacobians:
     depth: np.ndarray      # (n,)       Z_c, m (<= 0: behind the camera)
 
 
-def _points(p, R, p_bc, R_bc, P_w):
-    d = P_w - p
-    P_b = np.einsum("nji,nj->ni", R, d)                   # R^T (P_w - p)
-    P_c = (P_b - p_bc) @ R_bc                              # R_bc^T (P_b - p_bc), rows
-    return P_b, P_c
+def _args(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info):
+    n = np.shape(P_w)[0]
+    return (as_rows(np.broadcast_to(p, (n, 3)), 3), as_rows(np.broadcast_to(R, (n, 3, 3)), 3, 3), as_rows(p_bc, 3)[0],
+            as_rows(R_bc, 3, 3)[0], float(td), as_rows(P_w, 3), as_rows(z, 2), as_rows(vel, 2),
+            as_rows(np.broadcast_to(td_ref, (n,))), as_rows(sqrt_info, 2, 2))
 
 
 def camera_residual(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info) -> np.ndarray:
@@ -64,36 +66,19 @@ def camera_residual(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info) -> np.
     p (n, 3), R (n, 3, 3): body pose of each observation's frame; p_bc (3,), R_bc (3, 3);
     td (): time offset; P_w (n, 3); z (n, 2) normalised observation; vel (n, 2) its image
     velocity (normalised units / s); td_ref (n,) the td of each frame's state time;
-    sqrt_info (n, 2, 2) = D / sigma_px."""
-    _, P_c = _points(p, R, p_bc, R_bc, P_w)
-    iz = 1.0 / P_c[:, 2]
-    e = P_c[:, :2] * iz[:, None] - (z - (td - td_ref)[:, None] * vel)
-    return np.einsum("nij,nj->ni", sqrt_info, e)
+    sqrt_info (n, 2, 2) = D / sigma_px. (Compiled: ``kernels.camera_jacobians``.)"""
+    return kernels.camera_jacobians(*_args(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info), False)[0]
 
 
 def camera_jacobians(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info) -> CameraJacobians:
-    """Residual and analytic Jacobians of n observations (arguments as ``camera_residual``)."""
-    P_b, P_c = _points(p, R, p_bc, R_bc, P_w)
-    X, Y, Z = P_c[:, 0], P_c[:, 1], P_c[:, 2]
-    iz = 1.0 / Z
-    e = np.stack([X * iz, Y * iz], axis=1) - (z - (td - td_ref)[:, None] * vel)
-    S = sqrt_info
-    r = np.einsum("nij,nj->ni", S, e)
-    # A = S d(pi)/dP_c, d(pi)/dP_c = [[1/Z, 0, -X/Z^2], [0, 1/Z, -Y/Z^2]]
-    A = np.empty((len(Z), 2, 3))
-    A[:, :, 0] = S[:, :, 0] * iz[:, None]
-    A[:, :, 1] = S[:, :, 1] * iz[:, None]
-    A[:, :, 2] = -(S[:, :, 0] * (X * iz * iz)[:, None] + S[:, :, 1] * (Y * iz * iz)[:, None])
-    B = A @ R_bc.T                                          # S dpi/dP_c R_bc^T = dr/dP_b
-    J_point = np.einsum("nkj,nij->nki", B, R)               # dr/dP_w = B R^T
-    pose = np.empty((len(Z), 2, 6))
-    pose[:, :, :3] = -J_point                               # d P_b / d p = -R^T
-    pose[:, :, 3:] = cross3(B, P_b[:, None, :])           # d P_b / d theta = [P_b]x
-    ext = np.empty((len(Z), 2, 6))
-    ext[:, :, :3] = -B                                      # d P_c / d p_bc = -R_bc^T
-    ext[:, :, 3:] = cross3(A, P_c[:, None, :])            # d P_c / d phi = [P_c]x
-    J_td = np.einsum("nij,nj->ni", S, vel)
-    return CameraJacobians(r, pose, ext, J_td, J_point, Z)
+    """Residual and analytic Jacobians of n observations (arguments as ``camera_residual``;
+    compiled: ``kernels.camera_jacobians``). With A = S d(pi)/dP_c, d(pi)/dP_c = [[1/Z, 0,
+    -X/Z^2], [0, 1/Z, -Y/Z^2]] and B = A R_bc^T (= dr/dP_b):
+
+        dr/dP_w = B R^T,  dr/d[d_p, d_theta] = [-B R^T, B [P_b]x],
+        dr/d[d_pbc, d_phi] = [-B, A [P_c]x],  dr/d td = S u."""
+    return CameraJacobians(*kernels.camera_jacobians(*_args(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info),
+                                                     True))
 
 
 def predicted_image_velocity(p, R, v, omega_b, p_bc, R_bc, P_w) -> np.ndarray:
@@ -105,10 +90,8 @@ def predicted_image_velocity(p, R, v, omega_b, p_bc, R_bc, P_w) -> np.ndarray:
     This is the velocity the time-offset term of the residual multiplies. (VINS-Mono
     differences a feature's positions in consecutive frames instead; with corners as
     precise as these, the difference is correlated with the corner's own noise and biases
-    td towards half a frame period, the errors-in-variables effect.)"""
-    P_b = (P_w - p) @ R                                    # R^T (P_w - p), rows
-    P_c = (P_b - p_bc) @ R_bc
-    dP_b = -cross3(omega_b, P_b) - R.T @ v
-    dP_c = dP_b @ R_bc
-    iz = 1.0 / P_c[:, 2]
-    return (dP_c[:, :2] - P_c[:, :2] * (dP_c[:, 2] * iz)[:, None]) * iz[:, None]
+    td towards half a frame period, the errors-in-variables effect.) Compiled:
+    ``kernels.predicted_image_velocity``."""
+    return kernels.predicted_image_velocity(as_rows(p, 3)[0], as_rows(R, 3, 3)[0], as_rows(v, 3)[0],
+                                            as_rows(omega_b, 3)[0], as_rows(p_bc, 3)[0], as_rows(R_bc, 3, 3)[0],
+                                            as_rows(P_w, 3))

@@ -28,11 +28,20 @@ from __future__ import annotations
 import numpy as np
 
 from compensation.estimation.robust import huber_cost, huber_sqrt_weights
+from compensation.vio import kernels
 from compensation.vio.camera_residual import camera_jacobians, camera_residual
-from compensation.vio.imu_residual import ImuState, imu_residual, whitened
-from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, GRAV, PERM
-from compensation.vio.preintegration import Preintegrated
-from robots.transforms import skew, so3_log_small, vee
+from compensation.vio.imu_residual import residual_rows
+from compensation.vio.kernels import as_rows
+from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, PERM
+from robots.transforms import vee
+
+
+def scatter_terms(H: np.ndarray, g: np.ndarray, idx: np.ndarray, Hs: np.ndarray, gs: np.ndarray) -> None:
+    """H[idx[k], idx[k]] += Hs[k], g[idx[k]] += gs[k] over the terms k (one pass)."""
+    n = len(g)
+    flat = (idx[:, :, None] * n + idx[:, None, :]).ravel()
+    H += np.bincount(flat, Hs.ravel(), minlength=n * n).reshape(n, n)
+    g += np.bincount(idx.ravel(), gs.ravel(), minlength=n)
 
 
 def _rot_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
@@ -62,19 +71,14 @@ class WindowFactors:
 
     def imu_residuals(self, fi: np.ndarray) -> np.ndarray:
         """Whitened residuals (m, 15) of the IMU factors fi (frame fi to fi + 1) at the current state."""
-        x = self.x
-        pre, L = self.preintegrated(fi)
-        i, j = fi, fi + 1
-        r = imu_residual(pre, ImuState(x.p[i], x.v[i], x.R[i], x.ba[i], x.bg[i]),
-                         ImuState(x.p[j], x.v[j], x.R[j], x.ba[j], x.bg[j]), self.gravity)
-        return np.einsum("...ij,...j->...i", L, r)     # whitened, as imu_residual.whitened (no Jacobians)
+        r = self._imu_rows(np.asarray(fi, int), False)[0]
+        return np.einsum("...ij,...j->...i", self.imu.sqrt_info[fi], r)     # whitened, as imu_residual.whitened
 
-    def preintegrated(self, fi: np.ndarray) -> tuple[Preintegrated, np.ndarray]:
-        """(a batched Preintegrated of the IMU factors fi, without covariance or sub-steps: for the
-        residual; their square-root informations (m, 15, 15)), from the window's factor rows."""
-        q, p0 = self.imu, self.factors[int(fi[0])].pre
-        return (Preintegrated(q.dR[fi], q.dv[fi], q.dp[fi], q.dt[fi], None, q.bias_jacobian[fi], q.bg[fi], q.ba[fi],
-                              p0.noise, p0.sample_period, None, None), q.sqrt_info[fi])
+    def _imu_rows(self, fi: np.ndarray, with_jacobians: bool):
+        """imu_residual.residual_rows of the IMU factors fi from the window's factor and state rows."""
+        q, x = self.imu, self.x
+        return residual_rows((q.dR, q.dv, q.dp, q.dt, q.bias_jacobian, q.bg, q.ba), fi, (x.p, x.v, x.R, x.ba, x.bg),
+                             fi, fi + 1, self.gravity, with_jacobians)
 
     # --- linearisation --------------------------------------------------------------
     def camera_poses(self, slots) -> tuple[np.ndarray, np.ndarray]:
@@ -107,17 +111,8 @@ class WindowFactors:
         evaluated at the first-estimate extrinsic and the body rotation R = R_wc R_bc^T it
         implies (first-estimate Jacobians, see set_fej): every factor of every frame sees
         the same null space (body and extrinsic moving together, the camera still), at every
-        time, whatever the estimate does along it meanwhile."""
-        m = len(R_wc)
-        R_lin = R_wc @ self.R_bc_fej.T
-        M = np.zeros((m, 7, 13))
-        M[:, 0:3, 0:3] = np.eye(3)
-        M[:, 0:3, 3:6] = -R_lin @ skew(self.p_bc_fej)
-        M[:, 0:3, 6:9] = R_lin
-        M[:, 3:6, 3:6] = self.R_bc_fej.T
-        M[:, 3:6, 9:12] = np.eye(3)
-        M[:, 6, 12] = 1.0
-        return M
+        time, whatever the estimate does along it meanwhile. (Compiled: ``kernels.camera_map``.)"""
+        return kernels.camera_map(as_rows(R_wc, 3, 3), self.R_bc_fej, self.p_bc_fej)
 
     def _stale_imu(self, fi: np.ndarray) -> np.ndarray:
         """The IMU factors to re-linearise. The residual is linear in p, v, b_a, b_g given the
@@ -185,16 +180,9 @@ class WindowFactors:
                              np.concatenate([f.kvel for f in fr]), np.repeat([f.td_ref for f in fr], counts),
                              np.concatenate([f.kS for f in fr]))
         k = o.huber_threshold
-        w = huber_sqrt_weights(J.r, k)
-        cost = huber_cost(J.r, k)
-        A = np.concatenate([J.pose, J.td[:, :, None]], axis=2) * w[:, None, None]
-        r = J.r * w[:, None]
-        ends = np.cumsum(counts)
-        for s, a, b in zip(todo, ends - counts, ends):
-            Af = A[a:b].reshape(-1, 7)
-            vis.H[s] = Af.T @ Af
-            vis.g[s] = Af.T @ r[a:b].ravel()
-            vis.c[s] = float(cost[a:b].sum())
+        starts = np.concatenate([[0], np.cumsum(counts)])
+        vis.H[todo], vis.g[todo] = kernels.frame_normal_equations(J.pose, J.td, J.r, huber_sqrt_weights(J.r, k), starts)
+        vis.c[todo] = np.add.reduceat(huber_cost(J.r, k), starts[:-1])
         vis.pc0[todo] = p_wc
         vis.Rc0[todo] = R_wc
         vis.td0[todo] = self.td
@@ -206,62 +194,29 @@ class WindowFactors:
         todo = self._stale_imu(fi) if todo is None else todo
         if not len(todo):
             return
-        pre, L = self.preintegrated(todo)
         i, j = todo, todo + 1
-        xi = ImuState(x.p[i], x.v[i], x.R[i], x.ba[i], x.bg[i])
-        xj = ImuState(x.p[j], x.v[j], x.R[j], x.ba[j], x.bg[j])
-        r, Ji, Jj = whitened(pre, xi, xj, self.gravity, L)
-        # gravity enters r_p as -1/2 R_i^T g dt^2 and r_v as -R_i^T g dt (imu_residual)
-        dt = np.asarray(pre.dt, float)[:, None, None]
-        RiT_G = np.swapaxes(x.R[i], 1, 2) @ self.gravity_jacobian()
-        Jg = L[:, :, 0:3] @ (-0.5 * dt ** 2 * RiT_G) + L[:, :, 3:6] @ (-dt * RiT_G)       # (m, 15, 2)
-        J = np.concatenate([Ji[..., PERM], Jj[..., PERM], Jg], axis=2)        # (m, 15, 32)
-        JT = np.swapaxes(J, 1, 2)
-        q.H[todo] = JT @ J
-        q.g[todo] = np.einsum("nij,nj->ni", JT, r)
-        q.c[todo] = np.sum(r * r, axis=1)
+        r, Ji, Jj = self._imu_rows(todo, True)
+        Lt = q.sqrt_info[todo]          # whitened (imu_residual.whitened), then the window's layout
+        q.H[todo], q.g[todo], q.c[todo] = kernels.imu_normal_equations(
+            np.einsum("nij,nj->ni", Lt, r), Lt @ Ji, Lt @ Jj, Lt, q.dt[todo], x.R[i],
+            np.ascontiguousarray(self.gravity_jacobian()), PERM)
         q.pi0[todo], q.Ri0[todo], q.vi0[todo], q.bai0[todo], q.bgi0[todo] = x.p[i], x.R[i], x.v[i], x.ba[i], x.bg[i]
         q.pj0[todo], q.Rj0[todo], q.vj0[todo], q.baj0[todo], q.bgj0[todo] = x.p[j], x.R[j], x.v[j], x.ba[j], x.bg[j]
         q.Rg0[todo] = self.R_g
         q.valid[todo] = True
 
-    def visual_terms(self, sv: np.ndarray):
-        """(Hv (m, 13, 13), gv (m, 13), cost) of the visual quadratics of slots sv (valid
-        caches) at the current state, over [d_p, d_theta of the frame, the 7 globals]."""
-        vis = self.vis
-        p_wc, R_wc = self.camera_poses(sv)
-        d = np.concatenate([p_wc - vis.pc0[sv], so3_log_small(np.swapaxes(vis.Rc0[sv], 1, 2) @ R_wc),
-                            (self.td - vis.td0[sv])[:, None]], axis=1)
-        Hc = vis.H[sv]
-        Hd = np.einsum("nij,nj->ni", Hc, d)
-        cost = float(np.sum(vis.c[sv]) + np.sum(d * (2.0 * vis.g[sv] + Hd)))
-        M = self.camera_map(R_wc)       # current camera rotations: one null space for all frames
-        MT = np.swapaxes(M, 1, 2)
-        return MT @ Hc @ M, np.einsum("nij,nj->ni", MT, vis.g[sv] + Hd), cost
-
-    def imu_terms(self, fi: np.ndarray):
-        """(Hq (m, 32, 32), gq (m, 32), cost) of the IMU quadratics fi at the current state, over
-        [frame i (15), frame i + 1 (15), the gravity tilt (2)]."""
-        x, q = self.x, self.imu
-        i, j = fi, fi + 1
-        m = len(fi)
-        R = x.R
-        # the three rotation offsets of every factor in one batch
-        th = so3_log_small(np.swapaxes(np.concatenate([q.Ri0[fi], q.Rj0[fi], q.Rg0[fi]]), 1, 2)
-                           @ np.concatenate([R[i], R[j], np.broadcast_to(self.R_g, (m, 3, 3))]))
-        d = np.empty((m, 32))
-        for off, k, p0, v0, ba0, bg0, t in ((0, i, q.pi0, q.vi0, q.bai0, q.bgi0, th[:m]),
-                                           (15, j, q.pj0, q.vj0, q.baj0, q.bgj0, th[m:2 * m])):
-            d[:, off:off + 3] = x.p[k] - p0[fi]
-            d[:, off + 3:off + 6] = t
-            d[:, off + 6:off + 9] = x.v[k] - v0[fi]
-            d[:, off + 9:off + 12] = x.ba[k] - ba0[fi]
-            d[:, off + 12:off + 15] = x.bg[k] - bg0[fi]
-        d[:, 30:32] = th[2 * m:, :2]
-        Hq = q.H[fi]
-        Hd = np.einsum("nij,nj->ni", Hq, d)
-        cost = float(np.sum(q.c[fi]) + np.sum(d * (2.0 * q.g[fi] + Hd)))
-        return Hq, q.g[fi] + Hd, cost
+    def add_terms(self, H: np.ndarray, g: np.ndarray, index: np.ndarray, sv: np.ndarray, fi: np.ndarray):
+        """Add the cached quadratics of the visual slots sv (valid caches) and the IMU factors fi
+        at the current state to H, g, window index w at index[w] (``kernels.normal_equations``:
+        each visual quadratic over [d_p, d_theta of the frame, the 7 globals] through
+        ``camera_map`` at the current camera rotation, one null space for all frames; each IMU
+        quadratic over [frame i (15), frame i + 1 (15), the gravity tilt (2)]). Returns
+        (visual cost, IMU cost)."""
+        x, vis, q = self.x, self.vis, self.imu
+        return kernels.normal_equations(
+            H, g, index, self.g0, sv, x.p, x.R, x.v, x.ba, x.bg, self.p_bc, self.R_bc, float(self.td), self.R_g,
+            vis.pc0, vis.Rc0, vis.td0, vis.H, vis.g, vis.c, self.R_bc_fej, self.p_bc_fej, fi, q.pi0, q.Ri0, q.vi0,
+            q.bai0, q.bgi0, q.pj0, q.Rj0, q.vj0, q.baj0, q.bgj0, q.Rg0, q.H, q.g, q.c)
 
     def landmark_terms(self, slots: np.ndarray):
         """(A (n, 2, 16) weighted Jacobians, r (n, 2) weighted residuals, window indices
@@ -298,53 +253,20 @@ class WindowFactors:
             self._vis_epoch = self._epoch
         if len(fi) == len(self.factors):
             self._imu_epoch = self._epoch
-        N, F, g0 = self.dim, FRAME_DIM * W, self.g0
+        N = self.dim
         H = np.zeros((N, N))
         g = np.zeros(N)
-        cost = 0.0
-        Hb = H[:F, :F].reshape(W, FRAME_DIM, W, FRAME_DIM)
-        gb = g[:F].reshape(W, FRAME_DIM)
-        # visual quadratics (known-board corners)
         sv = slots[self.vis.valid[slots]]
-        if len(sv):
-            Hv, gv, c = self.visual_terms(sv)
-            cost += c
-            Hb[sv, 0:6, sv, 0:6] += Hv[:, :6, :6]
-            H[:F, g0:g0 + 7].reshape(W, FRAME_DIM, 7)[sv, 0:6, :] += Hv[:, :6, 6:]
-            H[g0:g0 + 7, :F].reshape(7, W, FRAME_DIM)[:, sv, 0:6] += np.swapaxes(Hv[:, 6:, :6], 0, 1)
-            H[g0:g0 + 7, g0:g0 + 7] += Hv[:, 6:, 6:].sum(axis=0)
-            gb[sv, 0:6] += gv[:, :6]
-            g[g0:g0 + 7] += gv[:, 6:].sum(axis=0)
+        cost_v, cost_q = self.add_terms(H, g, np.arange(N), sv, fi)
+        cost = cost_v
         # landmark corners (exact every time: few)
         if len(self.landmark_obs()["slot"]):
             t = self.landmark_terms(slots)
             if t is not None:
                 A, r, idx, c = t
                 cost += c
-                vals = np.einsum("nki,nkj->nij", A, A)
-                flat = (idx[:, :, None] * N + idx[:, None, :]).ravel()
-                H += np.bincount(flat, vals.ravel(), minlength=N * N).reshape(N, N)
-                g += np.bincount(idx.ravel(), np.einsum("nki,nk->ni", A, r).ravel(), minlength=N)
-        # IMU quadratics
-        if len(fi):
-            Hq, gq, c = self.imu_terms(fi)
-            cost += c
-            i, j = fi, fi + 1
-            Hb[i, :, i, :] += Hq[:, :15, :15]
-            Hb[i, :, j, :] += Hq[:, :15, 15:30]
-            Hb[j, :, i, :] += Hq[:, 15:30, :15]
-            Hb[j, :, j, :] += Hq[:, 15:30, 15:30]
-            gb[i] += gq[:, :15]          # the factors are distinct: no index repeats within i, or within j
-            gb[j] += gq[:, 15:30]
-            # the gravity tilt: its cross terms with the frames, its own block
-            gg = g0 + np.arange(GRAV.start, GRAV.stop)
-            cross = np.zeros((W, FRAME_DIM, 2))
-            cross[i] += Hq[:, :15, 30:]
-            cross[j] += Hq[:, 15:30, 30:]
-            H[:F, gg] += cross.reshape(F, 2)
-            H[gg, :F] += cross.reshape(F, 2).T
-            H[np.ix_(gg, gg)] += Hq[:, 30:, 30:].sum(axis=0)
-            g[gg] += gq[:, 30:].sum(axis=0)
+                scatter_terms(H, g, idx, np.einsum("nki,nkj->nij", A, A), np.einsum("nki,nk->ni", A, r))
+        cost += cost_q
         # prior
         if prior and self.prior.keys:
             idx, d = self.prior_offsets()

@@ -32,7 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from compensation.vio.preintegration import Preintegrated
-from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, skew, so3_right_jacobian, so3_right_jacobian_inv
+from compensation.vio import kernels
+from compensation.vio.kernels import as_rows
+from robots.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 STATE_DIM = 15
@@ -66,57 +68,62 @@ def _T(M):
     return np.swapaxes(M, -1, -2)
 
 
-def _parts(pre: Preintegrated, xi: ImuState, xj: ImuState, gravity):
-    """The residual and what its Jacobians reuse: R_i^T, R_i^T [dp_w, dv_w] (..., 2, 3), Xr, dt."""
-    g = np.asarray(gravity, dtype=float)
-    dt = np.asarray(pre.dt, dtype=float)[..., None]
-    dR, dv, dp = pre.corrected(xi.bg, xi.ba)
-    Rit = _T(xi.R)
-    dp_w = xj.p - xi.p - xi.v * dt - 0.5 * g * dt**2
-    dv_w = xj.v - xi.v - g * dt
-    Rd = _mv(Rit[..., None, :, :], np.stack([dp_w, dv_w], axis=-2))     # both rotated in one product
-    Xr = _T(dR) @ Rit @ xj.R
-    r = np.concatenate([Rd[..., 0, :] - dp, Rd[..., 1, :] - dv, matrix_to_rotvec(Xr),
-                        xj.ba - xi.ba, xj.bg - xi.bg], axis=-1)
-    return r, Rit, Rd, Xr, dt
+def residual_rows(rows: tuple, k: np.ndarray, states: tuple, i: np.ndarray, j: np.ndarray, gravity,
+                  with_jacobians: bool):
+    """(r (m, 15), J_i, J_j (m, 15, 15) or zero-sized) of m intervals by
+    ``kernels.imu_residual_jacobians``: interval a is row k[a] of the preintegration rows
+    (dR, dv, dp, dt, bias_jacobian, bg, ba), between the states i[a] and j[a] of one table
+    (p, v, R, ba, bg); arrays of rows, float64 and C-contiguous (``kernels.as_rows``).
+    r_theta = Log(X_r) is robots.transforms.so3_log's closed form; where that function goes
+    to scipy instead (near pi, or X_r not quite a rotation) the kernel runs again with
+    so3_log's answer."""
+    m = len(k)
+    theta, use = np.zeros((m, 3)), np.zeros(m, bool)
+    g = np.array(gravity, dtype=float).reshape(3)
+    r, Ji, Jj, Xr, far = kernels.imu_residual_jacobians(*rows, k, *states, i, j, g, theta, use, with_jacobians)
+    if far.any():
+        theta[far], use[far] = matrix_to_rotvec(Xr[far]), True
+        r, Ji, Jj, _, _ = kernels.imu_residual_jacobians(*rows, k, *states, i, j, g, theta, use, with_jacobians)
+    return r, Ji, Jj
+
+
+def _evaluate(pre: Preintegrated, xi: ImuState, xj: ImuState, gravity, with_jacobians: bool):
+    """``residual_rows`` over the broadcast leading shape of pre, xi and xj."""
+    shape = np.broadcast_shapes(np.shape(pre.dt), np.shape(xi.p)[:-1], np.shape(xj.p)[:-1])
+
+    def rows(x, *tail):
+        return as_rows(np.broadcast_to(x, shape + tail), *tail)
+    pre_rows = (rows(pre.dR, 3, 3), rows(pre.dv, 3), rows(pre.dp, 3), rows(pre.dt), rows(pre.bias_jacobian, 9, 6),
+                rows(pre.bg, 3), rows(pre.ba, 3))
+    states = tuple(np.concatenate([rows(getattr(xi, f), *t), rows(getattr(xj, f), *t)])
+                   for f, t in (("p", (3,)), ("v", (3,)), ("R", (3, 3)), ("ba", (3,)), ("bg", (3,))))
+    n = len(pre_rows[0])
+    k = np.arange(n)
+    r, Ji, Jj = residual_rows(pre_rows, k, states, k, k + n, gravity, with_jacobians)
+    r = r.reshape(shape + (15,))
+    if not with_jacobians:
+        return r, None, None
+    return r, Ji.reshape(shape + (15, 15)), Jj.reshape(shape + (15, 15))
 
 
 def imu_residual(pre: Preintegrated, xi: ImuState, xj: ImuState, gravity=GRAVITY) -> np.ndarray:
     """r_B (..., 15) of the paper's equation 3, blocks [p, v, theta, b_a, b_g]."""
-    return _parts(pre, xi, xj, gravity)[0]
+    return _evaluate(pre, xi, xj, gravity, False)[0]
 
 
 def imu_residual_jacobians(pre: Preintegrated, xi: ImuState, xj: ImuState, gravity=GRAVITY):
     """(r, J_i, J_j): the residual and its analytic Jacobians (..., 15, 15) with respect to
-    the perturbations [d_p, d_v, d_theta, d_ba, d_bg] of x_i and of x_j."""
-    r, Rit, Rd, Xr, dt = _parts(pre, xi, xj, gravity)
-    shape = r.shape[:-1]
-    I6 = np.eye(6)
-    dtm = dt[..., None]
-    Ji = np.zeros(shape + (15, 15))
-    Jj = np.zeros(shape + (15, 15))
-    Jr_inv = so3_right_jacobian_inv(r[..., THETA])
-    dbg = xi.bg - pre.bg
-    J_R_bg = pre.J_R_bg
-    nRit = -Rit
-    S = skew(Rd)                                   # [R_i^T dp_w]x, [R_i^T dv_w]x
-    # position and velocity blocks
-    Ji[..., P, P] = nRit
-    Ji[..., P, V] = nRit * dtm
-    Ji[..., P, THETA] = S[..., 0, :, :]
-    Ji[..., V, V] = nRit
-    Ji[..., V, THETA] = S[..., 1, :, :]
-    Ji[..., 0:6, 9:15] = -pre.bias_jacobian[..., 0:6, :]    # [p, v] rows x [b_a, b_g]: -J_p_ba ... -J_v_bg
-    Jj[..., P, P] = Rit
-    Jj[..., V, V] = Rit
-    # rotation block: r = Log(dR_c^T R_i^T R_j)
-    Ji[..., THETA, THETA] = -Jr_inv @ _T(xj.R) @ xi.R
-    Ji[..., THETA, BG] = -Jr_inv @ _T(Xr) @ so3_right_jacobian(_mv(J_R_bg, dbg)) @ J_R_bg
-    Jj[..., THETA, THETA] = Jr_inv
-    # bias random walks
-    Ji[..., 9:15, 9:15] = -I6
-    Jj[..., 9:15, 9:15] = I6
-    return r, Ji, Jj
+    the perturbations [d_p, d_v, d_theta, d_ba, d_bg] of x_i and of x_j (compiled:
+    ``kernels.imu_residual_jacobians``). With dp_w = p_j - p_i - v_i dt - 1/2 g dt^2,
+    dv_w = v_j - v_i - g dt, X_r = dR_c^T R_i^T R_j, Jr^-1 = Jr^-1(r_theta):
+
+        J_i[p] = [-R_i^T, -R_i^T dt, [R_i^T dp_w]x, -J_p_ba, -J_p_bg]
+        J_i[v] = [0, -R_i^T, [R_i^T dv_w]x, -J_v_ba, -J_v_bg]
+        J_i[theta] = [0, 0, -Jr^-1 R_j^T R_i, 0, -Jr^-1 X_r^T Jr(J_R_bg db_g) J_R_bg]
+        J_j[p, p] = J_j[v, v] = R_i^T,  J_j[theta, theta] = Jr^-1
+        J_i[b, b] = -I, J_j[b, b] = I   (the bias random walks)
+    """
+    return _evaluate(pre, xi, xj, gravity, True)
 
 
 def imu_covariance(pre: Preintegrated) -> np.ndarray:

@@ -30,9 +30,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
+from compensation.vio.factors import scatter_terms
 from compensation.vio.frames import ImuFactor, compose_preintegrated, inflated
 from compensation.vio.imu_residual import imu_sqrt_information
-from compensation.vio.options import FRAME_DIM, GRAV, VioOptions
+from compensation.vio.options import FRAME_DIM, VioOptions
 from robots.transforms import so3_log
 
 
@@ -156,14 +157,6 @@ class MarginalPrior:
 # the window's bookkeeping: the states that leave it
 
 
-def _scatter(H: np.ndarray, g: np.ndarray, idx: np.ndarray, Hs: np.ndarray, gs: np.ndarray) -> None:
-    """H[idx[k], idx[k]] += Hs[k], g[idx[k]] += gs[k] over the terms k (one pass)."""
-    n = len(g)
-    flat = (idx[:, :, None] * n + idx[:, None, :]).ravel()
-    H += np.bincount(flat, Hs.ravel(), minlength=n * n).reshape(n, n)
-    g += np.bincount(idx.ravel(), gs.ravel(), minlength=n)
-
-
 def marginalize_oldest(win, n: int = 1) -> list[int]:
     """Schur the n oldest frames out of their factors (their corners, the IMU factors
     from them, the prior) into the new prior, linearised at the current values. The
@@ -199,23 +192,13 @@ def marginalize_oldest(win, n: int = 1) -> list[int]:
     win.refresh_imu(fi)
     cost = 0.0
     sv = slots0[win.vis.valid[slots0]]
-    if len(sv):
-        Hv, gv, c = win.visual_terms(sv)
-        cost += c
-        idx = to_local[np.concatenate([FRAME_DIM * sv[:, None] + np.arange(6),
-                                       np.broadcast_to(win.g0 + np.arange(7), (len(sv), 7))], axis=1)]
-        _scatter(H, g, idx, Hv, gv)
-    Hq, gq, c = win.imu_terms(fi)
-    cost += c
-    gg = win.g0 + np.arange(GRAV.start, GRAV.stop)
-    idx = to_local[np.concatenate([FRAME_DIM * fi[:, None] + np.arange(2 * FRAME_DIM),
-                                   np.broadcast_to(gg, (len(fi), len(gg)))], axis=1)]
-    _scatter(H, g, idx, Hq, gq)
+    cost_v, cost_q = win.add_terms(H, g, to_local, sv, fi)
+    cost += cost_v + cost_q
     if len(win.landmark_obs()["slot"]):
         t = win.landmark_terms(slots0)
         if t is not None:
             A, r, widx, c = t
-            _scatter(H, g, to_local[widx], np.einsum("nki,nkj->nij", A, A), np.einsum("nki,nk->ni", A, r))
+            scatter_terms(H, g, to_local[widx], np.einsum("nki,nkj->nij", A, A), np.einsum("nki,nk->ni", A, r))
             cost += c
     if win.prior.keys:
         widx, d = win.prior_offsets()

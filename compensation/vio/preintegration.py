@@ -61,7 +61,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, skew, so3_series_coefficients
+from compensation.vio import kernels
+from compensation.vio.kernels import as_rows
+from robots.transforms import matrix_to_rotvec
 
 # 9-dimensional error-state slices of a preintegrated delta (the residual's order)
 P, V, THETA = slice(0, 3), slice(3, 6), slice(6, 9)
@@ -75,27 +77,17 @@ BA, BG = slice(0, 3), slice(3, 6)
 
 def _gammas(phi: np.ndarray, a: np.ndarray):
     """Gamma1 = int_0^1 Exp(s phi) ds, Gamma2 = int_0^1 (1-s) Exp(s phi) ds, the right
-    Jacobian Jr(phi), and the derivatives d(Gamma1 a)/dphi, d(Gamma2 a)/dphi. Batched."""
-    k = so3_series_coefficients(np.linalg.norm(phi, axis=-1))
-    c2, c3, c4 = (k[n][..., None, None] for n in ("c2", "c3", "c4"))
-    d2, d3, d4 = (k[n][..., None, None] for n in ("d2", "d3", "d4"))
-    I = np.eye(3)
-    K = skew(phi)
-    KK = K @ K
-    G1 = I + c2 * K + c3 * KK
-    G2 = 0.5 * I + c3 * K + c4 * KK
-    Jr = I - c2 * K + c3 * KK
-    # d/dphi of  beta(theta) phi x a + gamma(theta) phi x (phi x a)
-    pxa = np.einsum("...ij,...j->...i", K, a)
-    pxpxa = np.einsum("...ij,...j->...i", K, pxa)
-    A = skew(a)
-    pa = np.einsum("...i,...i->...", phi, a)[..., None, None]
-    dquad = pa * I + phi[..., :, None] * a[..., None, :] - 2 * a[..., :, None] * phi[..., None, :]
-    outer_pxa = pxa[..., :, None] * phi[..., None, :]
-    outer_pxpxa = pxpxa[..., :, None] * phi[..., None, :]
-    D1 = -c2 * A + d2 * outer_pxa + c3 * dquad + d3 * outer_pxpxa
-    D2 = -c3 * A + d3 * outer_pxa + c4 * dquad + d4 * outer_pxpxa
-    return G1, G2, Jr, D1, D2
+    Jacobian Jr(phi), and the derivatives d(Gamma1 a)/dphi, d(Gamma2 a)/dphi. Batched
+    (compiled: ``kernels.gammas``).
+
+    With the series coefficients c_n, d_n of theta = |phi| (robots.transforms), K = [phi]x:
+    G1 = I + c2 K + c3 K^2, G2 = I/2 + c3 K + c4 K^2, Jr = I - c2 K + c3 K^2, and
+    d/dphi of beta(theta) phi x a + gamma(theta) phi x (phi x a) for D1 (beta, gamma =
+    c2, c3) and D2 (c3, c4)."""
+    phi, a = np.broadcast_arrays(np.asarray(phi, float), np.asarray(a, float))
+    shape = phi.shape[:-1]
+    out = kernels.gammas(as_rows(phi, 3), as_rows(a, 3))
+    return tuple(x.reshape(shape + (3, 3)) for x in out)
 
 
 # ---------------------------------------------------------------------------------------
@@ -216,62 +208,24 @@ def _build_steps(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, frame_times
 # ---------------------------------------------------------------------------------------
 
 def _integrate(steps: _Steps, bg: np.ndarray, ba: np.ndarray, q: np.ndarray):
-    """Deltas, 9x9 covariance and 9x6 bias Jacobian of a batch of intervals.
+    """Deltas, 9x9 covariance and 9x6 bias Jacobian of a batch of intervals (compiled:
+    ``kernels.integrate``).
 
     bg, ba (N, 3); q (6,) per-sample variances [accel, gyro]. The error-state transition
     of a sub-step is A (9x9, rows/cols [p, v, theta]) and its input matrix B (9x6, inputs
-    [accel, gyro]); the bias Jacobian follows J <- A J - B, and the covariance
+    [accel, gyro]), with the delta before the step (dR Exp(dth) x ~ dR x - dR [x]x dth):
+
+        A = I + h [P, V] - h^2 dR [Gamma2 a]x [P, THETA] - h dR [Gamma1 a]x [V, THETA],
+        A[THETA, THETA] = Exp(phi)^T
+        B[P] = [h^2 dR Gamma2, h^3 dR D2],  B[V] = [h dR Gamma1, h^2 dR D1],  B[THETA] = [0, h Jr]
+
+    the bias Jacobian follows J <- A J - B, and the covariance
     P <- A P A^T + w0 (A C B^T + B C^T A^T) + (w0^2 + w1^2) B Q B^T with C = Cov(delta,
     noise of the sample shared with the next step) <- w1 B Q.
     """
     N, M = steps.h.shape
-    I3 = np.eye(3)
-    dR = np.broadcast_to(I3, (N, 3, 3)).copy()
-    dv = np.zeros((N, 3))
-    dp = np.zeros((N, 3))
-    cov = np.zeros((N, 9, 9))
-    C = np.zeros((N, 9, 6))
-    J = np.zeros((N, 9, 6))
-    A = np.broadcast_to(np.eye(9), (N, 9, 9)).copy()
-    B = np.zeros((N, 9, 6))
-    Q = q[None, :]                                           # diagonal, as a row
-    for m in range(M):
-        h = steps.h[:, m]
-        hh = h[:, None, None]
-        w = steps.gyro[:, m] - bg
-        a = steps.accel[:, m] - ba
-        phi = w * h[:, None]
-        E = rotvec_to_matrix(phi)
-        G1, G2, Jr, D1, D2 = _gammas(phi, a)
-        RG1 = dR @ G1
-        RG2 = dR @ G2
-        G1a = np.einsum("nij,nj->ni", G1, a)                  # in the step's start frame
-        G2a = np.einsum("nij,nj->ni", G2, a)
-        # transition (uses the delta before the step): dR Exp(dth) x ~ dR x - dR [x]x dth
-        A[:, P, V] = hh * I3
-        A[:, P, THETA] = -(hh * hh) * (dR @ skew(G2a))
-        A[:, V, THETA] = -hh * (dR @ skew(G1a))
-        A[:, THETA, THETA] = np.swapaxes(E, 1, 2)
-        B[:, P, 0:3] = hh**2 * RG2
-        B[:, P, 3:6] = hh**3 * (dR @ D2)
-        B[:, V, 0:3] = hh * RG1
-        B[:, V, 3:6] = hh**2 * (dR @ D1)
-        B[:, THETA, 3:6] = hh * Jr
-        # the step itself
-        dp = dp + h[:, None] * dv + (h * h)[:, None] * np.einsum("nij,nj->ni", dR, G2a)
-        dv = dv + h[:, None] * np.einsum("nij,nj->ni", dR, G1a)
-        dR = dR @ E
-        # Jacobians and covariance
-        J = A @ J - B
-        w0 = steps.w[:, m, 0][:, None, None]
-        w1 = steps.w[:, m, 1][:, None, None]
-        BQ = B * Q[:, None, :]
-        ACB = A @ C @ np.swapaxes(B, 1, 2)
-        cov = (A @ cov @ np.swapaxes(A, 1, 2) + w0 * (ACB + np.swapaxes(ACB, 1, 2))
-               + (w0**2 + w1**2) * (BQ @ np.swapaxes(B, 1, 2)))
-        C = w1 * BQ
-    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-    return dR, dv, dp, cov, J
+    return kernels.integrate(as_rows(steps.h, M), as_rows(steps.gyro, M, 3), as_rows(steps.accel, M, 3),
+                             as_rows(steps.w, M, 2), as_rows(bg, 3), as_rows(ba, 3), as_rows(q, 6)[0])
 
 
 # ---------------------------------------------------------------------------------------
@@ -358,9 +312,11 @@ class Preintegrated:
     # --- bias updates ---------------------------------------------------------------
     def corrected(self, bg, ba) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(dR, dv, dp) at biases (bg, ba), first order from the linearisation biases."""
-        db = np.concatenate([np.asarray(ba, float) - self.ba, np.asarray(bg, float) - self.bg], axis=-1)
-        d = (self.bias_jacobian @ db[..., None])[..., 0]        # rows [p, v, theta], one product
-        return self.dR @ rotvec_to_matrix(d[..., THETA]), self.dv + d[..., V], self.dp + d[..., P]
+        shape = np.broadcast_shapes(np.shape(self.dt), np.shape(bg)[:-1], np.shape(ba)[:-1])
+        b = lambda x, *tail: as_rows(np.broadcast_to(x, shape + tail), *tail)  # noqa: E731
+        out = kernels.bias_corrected(b(self.dR, 3, 3), b(self.dv, 3), b(self.dp, 3), b(self.bias_jacobian, 9, 6),
+                                     b(self.bg, 3), b(self.ba, 3), b(bg, 3), b(ba, 3))
+        return out[0].reshape(shape + (3, 3)), out[1].reshape(shape + (3,)), out[2].reshape(shape + (3,))
 
     def reintegrate(self, bg, ba) -> "Preintegrated":
         """The same samples integrated again at new linearisation biases (bg, ba)."""

@@ -1,0 +1,810 @@
+"""The VIO's compiled inner loops (numba): the math of ``preintegration``, ``imu_residual``,
+``camera_residual`` and the window's quadratics (``factors``), for the small-matrix work
+that numpy spends its per-call overhead on (3 x 3 to 32 x 32, a few to a few hundred at a
+time).
+
+Each kernel is the one implementation of its formulas; the modules named above keep their
+documented, batched functions as thin wrappers (shapes checked and flattened, arrays made
+float64 and contiguous) and hold the derivations in their docstrings. Compiled with
+``numba.njit(cache=True)``: no ``parallel`` (the compensation table forks worker
+processes), no ``fastmath`` (the answers must not change: the same operations in the same
+order as the numpy they replace, up to the summation order inside dot products).
+
+SO(3) helpers compiled here for the kernels (the same formulas as ``robots.transforms``:
+``so3_exp``, ``so3_log`` (its closed form; the rows it hands to scipy are flagged and
+redone by the caller), ``so3_log_small``, the series coefficients ``_SERIES``, the right
+Jacobian and its inverse) take and fill 3-vectors and 3 x 3 matrices.
+
+Layouts: [p, v, theta, b_a, b_g] for the IMU residual and its Jacobians (``imu_residual``);
+[p, v, theta] rows x [b_a, b_g] columns for the bias Jacobian (``preintegration``); the
+window's frame order [d_p, d_theta, d_v, d_ba, d_bg] (``options.PERM``).
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from robots.transforms import _SERIES, _SERIES_BELOW
+
+
+
+def as_rows(x, *tail: int) -> np.ndarray:
+    """x as a writable C-contiguous float64 array of rows (-1, *tail): the one array type
+    the kernels are compiled for (a read-only or strided view would compile another)."""
+    x = np.ascontiguousarray(np.reshape(x, (-1,) + tail), dtype=np.float64)
+    return x if x.flags.writeable else x.copy()
+
+
+# ---------------------------------------------------------------------------------------
+# SO(3) on 3-vectors and 3 x 3 matrices
+
+
+@numba.njit(cache=True)
+def _exp(x, y, z, R):
+    """R = Exp([x, y, z]) (robots.transforms.so3_exp)."""
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-8:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        ths = np.sqrt(th2)
+        a = np.sin(ths) / ths
+        b = (1.0 - np.cos(ths)) / (ths * ths)
+    c = 1.0 - b * th2
+    bx, by, bz = b * x, b * y, b * z
+    ax, ay, az = a * x, a * y, a * z
+    R[0, 0] = c + bx * x
+    R[1, 1] = c + by * y
+    R[2, 2] = c + bz * z
+    R[0, 1] = bx * y - az
+    R[1, 0] = bx * y + az
+    R[0, 2] = bx * z + ay
+    R[2, 0] = bx * z - ay
+    R[1, 2] = by * z - ax
+    R[2, 1] = by * z + ax
+
+
+@numba.njit(cache=True)
+def _log_small(R, out, o):
+    """out[o:o + 3] = Log(R) within ~10 degrees of the identity (robots.transforms.so3_log_small)."""
+    w0 = 0.5 * (R[2, 1] - R[1, 2])
+    w1 = 0.5 * (R[0, 2] - R[2, 0])
+    w2 = 0.5 * (R[1, 0] - R[0, 1])
+    s2 = w0 * w0 + w1 * w1 + w2 * w2
+    f = 1.0 + s2 * (1.0 / 6.0 + s2 * (3.0 / 40.0 + s2 * (5.0 / 112.0 + s2 * 35.0 / 1152.0)))
+    out[o] = w0 * f
+    out[o + 1] = w1 * f
+    out[o + 2] = w2 * f
+
+
+@numba.njit(cache=True)
+def _log(R, out):
+    """out = Log(R) by robots.transforms.so3_log's closed form; returns True where that
+    function hands the matrix to scipy instead (near pi, or not quite a rotation)."""
+    w0 = 0.5 * (R[2, 1] - R[1, 2])
+    w1 = 0.5 * (R[0, 2] - R[2, 0])
+    w2 = 0.5 * (R[1, 0] - R[0, 1])
+    c = 0.5 * ((R[0, 0] + R[1, 1] + R[2, 2]) - 1.0)
+    c = min(max(c, -1.0), 1.0)
+    s = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    th = np.arctan2(s, c)
+    f = 1.0 + th * th / 6.0 if s < 1e-6 else th / s
+    out[0] = w0 * f
+    out[1] = w1 * f
+    out[2] = w2 * f
+    drift = 0.0
+    for i in range(3):
+        for k in range(3):
+            e = R[i, 0] * R[k, 0] + R[i, 1] * R[k, 1] + R[i, 2] * R[k, 2] - (1.0 if i == k else 0.0)
+            drift = max(drift, abs(e))
+    return c < -0.9 or drift > 1e-9
+
+
+@numba.njit(cache=True)
+def _skew(x, y, z, K):
+    K[0, 0] = 0.0
+    K[0, 1] = -z
+    K[0, 2] = y
+    K[1, 0] = z
+    K[1, 1] = 0.0
+    K[1, 2] = -x
+    K[2, 0] = -y
+    K[2, 1] = x
+    K[2, 2] = 0.0
+
+
+@numba.njit(cache=True)
+def _mm(A, B, out):
+    """out = A @ B (small dense matrices; out distinct from A and B)."""
+    n, k = A.shape
+    m = B.shape[1]
+    for i in range(n):
+        for j in range(m):
+            s = 0.0
+            for q in range(k):
+                s += A[i, q] * B[q, j]
+            out[i, j] = s
+
+
+@numba.njit(cache=True)
+def _mtm(A, B, out):
+    """out = A^T @ B."""
+    k, n = A.shape
+    m = B.shape[1]
+    for i in range(n):
+        for j in range(m):
+            s = 0.0
+            for q in range(k):
+                s += A[q, i] * B[q, j]
+            out[i, j] = s
+
+
+@numba.njit(cache=True)
+def _mmt(A, B, out):
+    """out = A @ B^T."""
+    n, k = A.shape
+    m = B.shape[0]
+    for i in range(n):
+        for j in range(m):
+            s = 0.0
+            for q in range(k):
+                s += A[i, q] * B[j, q]
+            out[i, j] = s
+
+
+@numba.njit(cache=True)
+def _series(theta, out):
+    """out = (c1, c2, c3, c4, d2, d3, d4) of robots.transforms.so3_series_coefficients."""
+    if theta < _SERIES_BELOW:
+        t2 = theta * theta
+        for col in range(7):
+            out[col] = 0.0
+        for k in range(_SERIES.shape[0]):
+            pk = t2 ** float(k)
+            for col in range(7):
+                out[col] += pk * _SERIES[k, col]
+        return
+    t = theta
+    s, c = np.sin(t), np.cos(t)
+    out[0] = s / t
+    out[1] = (1 - c) / (t * t)
+    out[2] = (t - s) / t ** 3.0
+    out[3] = (t * t / 2 - 1 + c) / t ** 4.0
+    out[4] = (t * s + 2 * c - 2) / t ** 4.0
+    out[5] = (3 * s - 2 * t - t * c) / t ** 5.0
+    out[6] = (4 - 4 * c - t * t - t * s) / t ** 6.0
+
+
+@numba.njit(cache=True)
+def _right_jacobian(x, y, z, out):
+    """out = Jr([x, y, z]) (robots.transforms.so3_right_jacobian)."""
+    k = np.empty(7)
+    _series(np.sqrt(x * x + y * y + z * z), k)
+    K = np.empty((3, 3))
+    _skew(x, y, z, K)
+    KK = np.empty((3, 3))
+    _mm(K, K, KK)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = (1.0 if i == j else 0.0) - k[1] * K[i, j] + k[2] * KK[i, j]
+
+
+@numba.njit(cache=True)
+def _right_jacobian_inv(x, y, z, out):
+    """out = Jr^-1([x, y, z]) (robots.transforms.so3_right_jacobian_inv)."""
+    th2 = x * x + y * y + z * z
+    theta = np.sqrt(th2)
+    if theta < 0.2:
+        th2 = theta * theta
+        e = 1 / 12 + th2 * (1 / 720 + th2 * (1 / 30240 + th2 * (1 / 1209600 + th2 / 47900160)))
+    else:
+        e = 1 / (theta * theta) - (1 + np.cos(theta)) / (2 * theta * np.sin(theta))
+    K = np.empty((3, 3))
+    _skew(x, y, z, K)
+    KK = np.empty((3, 3))
+    _mm(K, K, KK)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = (1.0 if i == j else 0.0) + 0.5 * K[i, j] + e * KK[i, j]
+
+
+# ---------------------------------------------------------------------------------------
+# preintegration: the Gamma functions of a sub-step and the integrator
+
+
+@numba.njit(cache=True)
+def _gammas_into(phi, a, G1, G2, Jr, D1, D2):
+    """Gamma1, Gamma2, Jr and d(Gamma1 a)/dphi, d(Gamma2 a)/dphi of one sub-step
+    (preintegration._gammas)."""
+    x, y, z = phi[0], phi[1], phi[2]
+    k = np.empty(7)
+    _series(np.sqrt(x * x + y * y + z * z), k)
+    c2, c3, c4, d2, d3, d4 = k[1], k[2], k[3], k[4], k[5], k[6]
+    K = np.empty((3, 3))
+    _skew(x, y, z, K)
+    KK = np.empty((3, 3))
+    _mm(K, K, KK)
+    pxa = np.empty(3)
+    for i in range(3):
+        pxa[i] = K[i, 0] * a[0] + K[i, 1] * a[1] + K[i, 2] * a[2]
+    pxpxa = np.empty(3)
+    for i in range(3):
+        pxpxa[i] = K[i, 0] * pxa[0] + K[i, 1] * pxa[1] + K[i, 2] * pxa[2]
+    A = np.empty((3, 3))
+    _skew(a[0], a[1], a[2], A)
+    pa = phi[0] * a[0] + phi[1] * a[1] + phi[2] * a[2]
+    for i in range(3):
+        for j in range(3):
+            I = 1.0 if i == j else 0.0
+            G1[i, j] = I + c2 * K[i, j] + c3 * KK[i, j]
+            G2[i, j] = 0.5 * I + c3 * K[i, j] + c4 * KK[i, j]
+            Jr[i, j] = I - c2 * K[i, j] + c3 * KK[i, j]
+            dquad = pa * I + phi[i] * a[j] - 2 * a[i] * phi[j]
+            opxa = pxa[i] * phi[j]
+            opxpxa = pxpxa[i] * phi[j]
+            D1[i, j] = -c2 * A[i, j] + d2 * opxa + c3 * dquad + d3 * opxpxa
+            D2[i, j] = -c3 * A[i, j] + d3 * opxa + c4 * dquad + d4 * opxpxa
+
+
+@numba.njit(cache=True)
+def gammas(phi, a):
+    """(G1, G2, Jr, D1, D2) (n, 3, 3) each of sub-steps phi, a (n, 3) (preintegration._gammas)."""
+    n = phi.shape[0]
+    G = np.empty((5, n, 3, 3))
+    for i in range(n):
+        _gammas_into(phi[i], a[i], G[0, i], G[1, i], G[2, i], G[3, i], G[4, i])
+    return G[0], G[1], G[2], G[3], G[4]
+
+
+@numba.njit(cache=True)
+def integrate(h, gyro, accel, w, bg, ba, q):
+    """(dR, dv, dp, cov, J) of N intervals of M sub-steps (preintegration._integrate): h (N, M),
+    gyro, accel (N, M, 3), w (N, M, 2), bg, ba (N, 3), q (6,) per-sample variances.
+
+    One linear pipeline per sub-step (its Gammas, the transition A and input B, the delta
+    update, J <- A J - B, the covariance with the shared-sample term): split, the steps
+    would pass a dozen small matrices between them."""
+    N, M = h.shape
+    dR_o = np.zeros((N, 3, 3))
+    dv_o = np.zeros((N, 3))
+    dp_o = np.zeros((N, 3))
+    cov_o = np.zeros((N, 9, 9))
+    J_o = np.zeros((N, 9, 6))
+    G = np.empty((5, 3, 3))          # Gamma1, Gamma2, Jr, D1, D2
+    E = np.empty((3, 3))
+    S1 = np.empty((3, 3))
+    S2 = np.empty((3, 3))
+    dRn = np.empty((3, 3))
+    A = np.empty((9, 9))
+    B = np.zeros((9, 6))
+    BQ = np.empty((9, 6))
+    C = np.empty((9, 6))
+    T96 = np.empty((9, 6))
+    ACB = np.empty((9, 9))
+    AP = np.empty((9, 9))
+    APA = np.empty((9, 9))
+    phi = np.empty(3)
+    a = np.empty(3)
+    G1a = np.empty(3)
+    G2a = np.empty(3)
+    for n in range(N):
+        dR, dv, dp, cov, J = dR_o[n], dv_o[n], dp_o[n], cov_o[n], J_o[n]
+        A[:] = 0.0
+        C[:] = 0.0
+        for i in range(9):
+            A[i, i] = 1.0
+        for i in range(3):
+            dR[i, i] = 1.0
+        for m in range(M):
+            hm = h[n, m]
+            h2 = hm * hm
+            for i in range(3):
+                phi[i] = (gyro[n, m, i] - bg[n, i]) * hm
+                a[i] = accel[n, m, i] - ba[n, i]
+            _exp(phi[0], phi[1], phi[2], E)
+            _gammas_into(phi, a, G[0], G[1], G[2], G[3], G[4])
+            for i in range(3):
+                G1a[i] = G[0, i, 0] * a[0] + G[0, i, 1] * a[1] + G[0, i, 2] * a[2]
+                G2a[i] = G[1, i, 0] * a[0] + G[1, i, 1] * a[1] + G[1, i, 2] * a[2]
+            _skew(G1a[0], G1a[1], G1a[2], S1)
+            _skew(G2a[0], G2a[1], G2a[2], S2)
+            # transition and input (the delta before the step): dR Exp(dth) x ~ dR x - dR [x]x dth
+            for i in range(3):
+                A[i, 3 + i] = hm
+                for j in range(3):
+                    s1 = s2 = g1 = g2 = e1 = e2 = 0.0
+                    for k in range(3):
+                        r = dR[i, k]
+                        s1 += r * S1[k, j]
+                        s2 += r * S2[k, j]
+                        g1 += r * G[0, k, j]
+                        g2 += r * G[1, k, j]
+                        e1 += r * G[3, k, j]
+                        e2 += r * G[4, k, j]
+                    A[i, 6 + j] = -h2 * s2
+                    A[3 + i, 6 + j] = -hm * s1
+                    A[6 + i, 6 + j] = E[j, i]
+                    B[i, j] = h2 * g2
+                    B[i, 3 + j] = hm ** 3.0 * e2
+                    B[3 + i, j] = hm * g1
+                    B[3 + i, 3 + j] = h2 * e1
+                    B[6 + i, 3 + j] = hm * G[2, i, j]
+            # the step itself
+            for i in range(3):
+                r2 = dR[i, 0] * G2a[0] + dR[i, 1] * G2a[1] + dR[i, 2] * G2a[2]
+                r1 = dR[i, 0] * G1a[0] + dR[i, 1] * G1a[1] + dR[i, 2] * G1a[2]
+                dp[i] = dp[i] + hm * dv[i] + h2 * r2
+                dv[i] = dv[i] + hm * r1
+            _mm(dR, E, dRn)
+            dR[:] = dRn
+            # Jacobians and covariance
+            _mm(A, J, T96)
+            for i in range(9):
+                for j in range(6):
+                    J[i, j] = T96[i, j] - B[i, j]
+                    BQ[i, j] = B[i, j] * q[j]
+            _mm(A, C, T96)
+            _mmt(T96, B, ACB)
+            _mm(A, cov, AP)
+            _mmt(AP, A, APA)
+            _mmt(BQ, B, AP)                     # B Q B^T
+            w0, w1 = w[n, m, 0], w[n, m, 1]
+            ww = w0 * w0 + w1 * w1
+            for i in range(9):
+                for j in range(9):
+                    cov[i, j] = APA[i, j] + w0 * (ACB[i, j] + ACB[j, i]) + ww * AP[i, j]
+                for j in range(6):
+                    C[i, j] = w1 * BQ[i, j]
+        for i in range(9):
+            for j in range(i + 1, 9):
+                s = 0.5 * (cov[i, j] + cov[j, i])
+                cov[i, j] = s
+                cov[j, i] = s
+    return dR_o, dv_o, dp_o, cov_o, J_o
+
+
+# ---------------------------------------------------------------------------------------
+# the IMU residual and its Jacobians
+
+
+@numba.njit(cache=True)
+def _corrected_into(dR, dv, dp, Jb, bg0, ba0, bg, ba, dRc, dvc, dpc, db):
+    """The deltas at biases (bg, ba), first order from the linearisation biases (bg0, ba0)
+    (preintegration.Preintegrated.corrected); db = [ba - ba0, bg - bg0] is filled too."""
+    for k in range(3):
+        db[k] = ba[k] - ba0[k]
+        db[3 + k] = bg[k] - bg0[k]
+    d = np.empty(9)
+    for i in range(9):
+        s = 0.0
+        for k in range(6):
+            s += Jb[i, k] * db[k]
+        d[i] = s
+    E = np.empty((3, 3))
+    _exp(d[6], d[7], d[8], E)
+    _mm(dR, E, dRc)
+    for k in range(3):
+        dvc[k] = dv[k] + d[3 + k]
+        dpc[k] = dp[k] + d[k]
+
+
+@numba.njit(cache=True)
+def bias_corrected(dR, dv, dp, Jb, bg0, ba0, bg, ba):
+    """(dR, dv, dp) of N intervals at biases (bg, ba) (N, 3) (Preintegrated.corrected)."""
+    N = dR.shape[0]
+    dRc = np.empty((N, 3, 3))
+    dvc = np.empty((N, 3))
+    dpc = np.empty((N, 3))
+    db = np.empty(6)
+    for n in range(N):
+        _corrected_into(dR[n], dv[n], dp[n], Jb[n], bg0[n], ba0[n], bg[n], ba[n], dRc[n], dvc[n], dpc[n], db)
+    return dRc, dvc, dpc
+
+
+@numba.njit(cache=True)
+def _imu_rj(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, bgj, gravity, th_in, use_th_in,
+            jac, r, Ji, Jj, Xr):
+    """One interval of imu_residual_jacobians: r (15,), and with jac J_i, J_j (15, 15, zeroed by
+    the caller), X_r; returns so3_log's far flag of X_r (see there)."""
+    dRc = np.empty((3, 3))
+    dvc = np.empty(3)
+    dpc = np.empty(3)
+    db = np.empty(6)
+    _corrected_into(dR, dv, dp, Jb, bg0, ba0, bgi, bai, dRc, dvc, dpc, db)
+    dpw = np.empty(3)
+    dvw = np.empty(3)
+    for k in range(3):
+        dpw[k] = pj[k] - pi[k] - vi[k] * t - 0.5 * gravity[k] * (t * t)
+        dvw[k] = vj[k] - vi[k] - gravity[k] * t
+    Rd0 = np.empty(3)
+    Rd1 = np.empty(3)
+    T = np.empty((3, 3))
+    for k in range(3):
+        Rd0[k] = Ri[0, k] * dpw[0] + Ri[1, k] * dpw[1] + Ri[2, k] * dpw[2]
+        Rd1[k] = Ri[0, k] * dvw[0] + Ri[1, k] * dvw[1] + Ri[2, k] * dvw[2]
+        for i in range(3):       # dR_c^T R_i^T
+            T[k, i] = dRc[0, k] * Ri[i, 0] + dRc[1, k] * Ri[i, 1] + dRc[2, k] * Ri[i, 2]
+    _mm(T, Rj, Xr)
+    th = np.empty(3)
+    far = False
+    if use_th_in:
+        th[:] = th_in
+    else:
+        far = _log(Xr, th)
+    for k in range(3):
+        r[k] = Rd0[k] - dpc[k]
+        r[3 + k] = Rd1[k] - dvc[k]
+        r[6 + k] = th[k]
+        r[9 + k] = baj[k] - bai[k]
+        r[12 + k] = bgj[k] - bgi[k]
+    if not jac:
+        return far
+    nJ = np.empty((3, 3))
+    _right_jacobian_inv(th[0], th[1], th[2], nJ)
+    for i in range(3):
+        for k in range(3):
+            Jj[6 + i, 6 + k] = nJ[i, k]
+            nJ[i, k] = -nJ[i, k]
+            Rt = Ri[k, i]                         # R_i^T
+            Ji[i, k] = -Rt
+            Ji[i, 3 + k] = -Rt * t
+            Ji[3 + i, 3 + k] = -Rt
+            Jj[i, k] = Rt
+            Jj[3 + i, 3 + k] = Rt
+    for o, u in ((0, Rd0), (3, Rd1)):             # [R_i^T dp_w]x, [R_i^T dv_w]x
+        Ji[o, 7], Ji[o, 8] = -u[2], u[1]
+        Ji[o + 1, 6], Ji[o + 1, 8] = u[2], -u[0]
+        Ji[o + 2, 6], Ji[o + 2, 7] = -u[1], u[0]
+    for i in range(6):
+        for k in range(6):
+            Ji[i, 9 + k] = -Jb[i, k]
+        Ji[9 + i, 9 + i] = -1.0
+        Jj[9 + i, 9 + i] = 1.0
+    # rotation block: r = Log(dR_c^T R_i^T R_j)
+    T2 = np.empty((3, 3))
+    _mmt(nJ, Rj, T)                               # -Jr^-1 R_j^T
+    _mm(T, Ri, T2)
+    JRbg = np.empty((3, 3))
+    for i in range(3):
+        for k in range(3):
+            Ji[6 + i, 6 + k] = T2[i, k]
+            JRbg[i, k] = Jb[6 + i, 3 + k]
+    x = JRbg[0, 0] * db[3] + JRbg[0, 1] * db[4] + JRbg[0, 2] * db[5]
+    y = JRbg[1, 0] * db[3] + JRbg[1, 1] * db[4] + JRbg[1, 2] * db[5]
+    z = JRbg[2, 0] * db[3] + JRbg[2, 1] * db[4] + JRbg[2, 2] * db[5]
+    Jrb = np.empty((3, 3))
+    _right_jacobian(x, y, z, Jrb)
+    _mmt(nJ, Xr, T)                               # -Jr^-1 X_r^T
+    _mm(T, Jrb, T2)
+    _mm(T2, JRbg, T)
+    for i in range(3):
+        for k in range(3):
+            Ji[6 + i, 12 + k] = T[i, k]
+    return far
+
+
+@numba.njit(cache=True)
+def imu_residual_jacobians(dR, dv, dp, dt, Jb, bg0, ba0, k, p, v, R, ba, bg, i, j, gravity, theta_in, use_theta_in,
+                           with_jacobians):
+    """(r (m, 15), J_i, J_j (m, 15, 15), X_r (m, 3, 3), far (m,)) of m intervals
+    (imu_residual.imu_residual_jacobians): interval a is row k[a] of the preintegration rows
+    (dR, dv, dp, dt, bias Jacobian Jb, linearisation biases bg0, ba0) between the states
+    i[a] and j[a] of one state table (p, v, R, ba, bg); gravity (3,). r_theta = Log(X_r) by
+    so3_log's closed form, or theta_in where use_theta_in (so3_log's answer where far flags
+    its scipy rows). Without with_jacobians J_i, J_j are zero-sized."""
+    m = k.shape[0]
+    r = np.empty((m, 15))
+    nj = m if with_jacobians else 0
+    Ji = np.zeros((nj, 15, 15))
+    Jj = np.zeros((nj, 15, 15))
+    Xr = np.empty((m, 3, 3))
+    far = np.zeros(m, np.bool_)
+    spare = np.zeros((2, 15, 15))
+    for a in range(m):
+        f, s, e = k[a], i[a], j[a]
+        Ja, Jb_ = (Ji[a], Jj[a]) if with_jacobians else (spare[0], spare[1])
+        far[a] = _imu_rj(dR[f], dv[f], dp[f], dt[f], Jb[f], bg0[f], ba0[f], p[s], v[s], R[s], ba[s], bg[s],
+                         p[e], v[e], R[e], ba[e], bg[e], gravity, theta_in[a], use_theta_in[a], with_jacobians,
+                         r[a], Ja, Jb_, Xr[a])
+    return r, Ji, Jj, Xr, far
+
+
+@numba.njit(cache=True)
+def imu_normal_equations(r, Ji, Jj, Lt, dt, Ri, G, perm):
+    """(H (m, 32, 32), g (m, 32), c (m,)) of whitened IMU factors over [frame i (15), frame
+    i + 1 (15), the gravity tilt (2)] in the window's frame order: r, Ji, Jj the whitened
+    residuals and Jacobians (L^T r, L^T J), Lt their square-root informations, dt (m,),
+    R_i (m, 3, 3), G (3, 2) = d gravity / d tilt, perm (15,) options.PERM. Gravity enters
+    r_p as -1/2 R_i^T g dt^2 and r_v as -R_i^T g dt."""
+    m = r.shape[0]
+    H = np.empty((m, 32, 32))
+    g = np.empty((m, 32))
+    c = np.empty(m)
+    J = np.empty((15, 32))
+    RG = np.empty((3, 2))
+    for n in range(m):
+        _mtm(Ri[n], G, RG)
+        t = dt[n]
+        cc = 0.0
+        for a in range(15):
+            for b in range(15):
+                J[a, b] = Ji[n, a, perm[b]]
+                J[a, 15 + b] = Jj[n, a, perm[b]]
+            for b in range(2):
+                sp = 0.0
+                sv = 0.0
+                for k in range(3):
+                    sp += Lt[n, a, k] * (-0.5 * (t * t) * RG[k, b])
+                    sv += Lt[n, a, 3 + k] * (-t * RG[k, b])
+                J[a, 30 + b] = sp + sv
+            cc += r[n, a] * r[n, a]
+        c[n] = cc
+        _mtm(J, J, H[n])
+        for a in range(32):
+            s = 0.0
+            for k in range(15):
+                s += J[k, a] * r[n, k]
+            g[n, a] = s
+    return H, g, c
+
+
+# ---------------------------------------------------------------------------------------
+# the camera residual and its Jacobians
+
+
+@numba.njit(cache=True)
+def camera_jacobians(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, S, with_jacobians):
+    """(r (n, 2), pose (n, 2, 6), extrinsic (n, 2, 6), td (n, 2), point (n, 2, 3), depth (n,))
+    of n observations (camera_residual.camera_jacobians; without with_jacobians only r and
+    depth, the Jacobians zero-sized)."""
+    n = P_w.shape[0]
+    nj = n if with_jacobians else 0
+    r = np.empty((n, 2))
+    pose = np.empty((nj, 2, 6))
+    ext = np.empty((nj, 2, 6))
+    Jtd = np.empty((nj, 2))
+    point = np.empty((nj, 2, 3))
+    depth = np.empty(n)
+    Pb = np.empty(3)
+    Pc = np.empty(3)
+    A = np.empty((2, 3))
+    for i in range(n):
+        d0, d1, d2 = P_w[i, 0] - p[i, 0], P_w[i, 1] - p[i, 1], P_w[i, 2] - p[i, 2]
+        for k in range(3):
+            Pb[k] = R[i, 0, k] * d0 + R[i, 1, k] * d1 + R[i, 2, k] * d2
+        for k in range(3):
+            Pc[k] = (Pb[0] - p_bc[0]) * R_bc[0, k] + (Pb[1] - p_bc[1]) * R_bc[1, k] + (Pb[2] - p_bc[2]) * R_bc[2, k]
+        X, Y, Z = Pc[0], Pc[1], Pc[2]
+        iz = 1.0 / Z
+        sh = td - td_ref[i]
+        e0 = X * iz - (z[i, 0] - sh * vel[i, 0])
+        e1 = Y * iz - (z[i, 1] - sh * vel[i, 1])
+        r[i, 0] = S[i, 0, 0] * e0 + S[i, 0, 1] * e1
+        r[i, 1] = S[i, 1, 0] * e0 + S[i, 1, 1] * e1
+        depth[i] = Z
+        if not with_jacobians:
+            continue
+        for k in range(2):
+            A[k, 0] = S[i, k, 0] * iz
+            A[k, 1] = S[i, k, 1] * iz
+            A[k, 2] = -(S[i, k, 0] * (X * iz * iz) + S[i, k, 1] * (Y * iz * iz))
+            B0 = A[k, 0] * R_bc[0, 0] + A[k, 1] * R_bc[0, 1] + A[k, 2] * R_bc[0, 2]    # B = A R_bc^T
+            B1 = A[k, 0] * R_bc[1, 0] + A[k, 1] * R_bc[1, 1] + A[k, 2] * R_bc[1, 2]
+            B2 = A[k, 0] * R_bc[2, 0] + A[k, 1] * R_bc[2, 1] + A[k, 2] * R_bc[2, 2]
+            for j in range(3):
+                jp = B0 * R[i, j, 0] + B1 * R[i, j, 1] + B2 * R[i, j, 2]              # B R^T
+                point[i, k, j] = jp
+                pose[i, k, j] = -jp
+            ext[i, k, 0], ext[i, k, 1], ext[i, k, 2] = -B0, -B1, -B2
+            pose[i, k, 3] = B1 * Pb[2] - B2 * Pb[1]
+            pose[i, k, 4] = B2 * Pb[0] - B0 * Pb[2]
+            pose[i, k, 5] = B0 * Pb[1] - B1 * Pb[0]
+            ext[i, k, 3] = A[k, 1] * Pc[2] - A[k, 2] * Pc[1]
+            ext[i, k, 4] = A[k, 2] * Pc[0] - A[k, 0] * Pc[2]
+            ext[i, k, 5] = A[k, 0] * Pc[1] - A[k, 1] * Pc[0]
+            Jtd[i, k] = S[i, k, 0] * vel[i, 0] + S[i, k, 1] * vel[i, 1]
+    return r, pose, ext, Jtd, point, depth
+
+
+@numba.njit(cache=True)
+def predicted_image_velocity(p, R, v, omega_b, p_bc, R_bc, P_w):
+    """Image velocity (n, 2) of world points (camera_residual.predicted_image_velocity)."""
+    n = P_w.shape[0]
+    out = np.empty((n, 2))
+    Pb = np.empty(3)
+    Pc = np.empty(3)
+    dPb = np.empty(3)
+    dPc = np.empty(3)
+    Rv = np.empty(3)
+    for k in range(3):
+        Rv[k] = R[0, k] * v[0] + R[1, k] * v[1] + R[2, k] * v[2]
+    for i in range(n):
+        d0, d1, d2 = P_w[i, 0] - p[0], P_w[i, 1] - p[1], P_w[i, 2] - p[2]
+        for k in range(3):
+            Pb[k] = d0 * R[0, k] + d1 * R[1, k] + d2 * R[2, k]
+        for k in range(3):
+            Pc[k] = (Pb[0] - p_bc[0]) * R_bc[0, k] + (Pb[1] - p_bc[1]) * R_bc[1, k] + (Pb[2] - p_bc[2]) * R_bc[2, k]
+        dPb[0] = -(omega_b[1] * Pb[2] - omega_b[2] * Pb[1]) - Rv[0]
+        dPb[1] = -(omega_b[2] * Pb[0] - omega_b[0] * Pb[2]) - Rv[1]
+        dPb[2] = -(omega_b[0] * Pb[1] - omega_b[1] * Pb[0]) - Rv[2]
+        for k in range(3):
+            dPc[k] = dPb[0] * R_bc[0, k] + dPb[1] * R_bc[1, k] + dPb[2] * R_bc[2, k]
+        iz = 1.0 / Pc[2]
+        f = dPc[2] * iz
+        out[i, 0] = (dPc[0] - Pc[0] * f) * iz
+        out[i, 1] = (dPc[1] - Pc[1] * f) * iz
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# the window's quadratics and normal equations
+
+
+@numba.njit(cache=True)
+def frame_normal_equations(pose, Jtd, r, w, starts):
+    """(H (m, 7, 7), g (m, 7)) per frame of the Huber-weighted corner rows over [camera pose
+    (6), td]: rows starts[s] .. starts[s + 1] - 1 are frame s's, each row's Jacobian and
+    residual scaled by its sqrt weight w."""
+    m = starts.shape[0] - 1
+    H = np.zeros((m, 7, 7))
+    g = np.zeros((m, 7))
+    a = np.empty(7)
+    for s in range(m):
+        Hs, gs = H[s], g[s]
+        for i in range(starts[s], starts[s + 1]):
+            wi = w[i]
+            for k in range(2):
+                for c in range(6):
+                    a[c] = pose[i, k, c] * wi
+                a[6] = Jtd[i, k] * wi
+                rk = r[i, k] * wi
+                for c in range(7):
+                    for c2 in range(7):
+                        Hs[c, c2] += a[c] * a[c2]
+                    gs[c] += a[c] * rk
+    return H, g
+
+
+@numba.njit(cache=True)
+def _camera_map_into(R_wc, R_bc_fej, p_bc_fej, M):
+    """M (7, 13) of window.WindowFactors.camera_map for one camera rotation."""
+    M[:] = 0.0
+    R_lin = np.empty((3, 3))
+    _mmt(R_wc, R_bc_fej, R_lin)
+    K = np.empty((3, 3))
+    _skew(p_bc_fej[0], p_bc_fej[1], p_bc_fej[2], K)
+    T = np.empty((3, 3))
+    _mm(R_lin, K, T)
+    for i in range(3):
+        M[i, i] = 1.0
+        M[3 + i, 9 + i] = 1.0
+        for j in range(3):
+            M[i, 3 + j] = -T[i, j]
+            M[i, 6 + j] = R_lin[i, j]
+            M[3 + i, 3 + j] = R_bc_fej[j, i]
+    M[6, 12] = 1.0
+
+
+@numba.njit(cache=True)
+def camera_map(R_wc, R_bc_fej, p_bc_fej):
+    """M (m, 7, 13) of window.WindowFactors.camera_map (see there)."""
+    m = R_wc.shape[0]
+    M = np.empty((m, 7, 13))
+    for s in range(m):
+        _camera_map_into(R_wc[s], R_bc_fej, p_bc_fej, M[s])
+    return M
+
+
+@numba.njit(cache=True)
+def _add_term(H, g, idx, Ht, gt, rows, cols, with_g):
+    """H[idx[a], idx[b]] += Ht[a, b] for a in rows, b in cols; with_g g[idx[a]] += gt[a] too."""
+    for a in rows:
+        ia = idx[a]
+        for b in cols:
+            H[ia, idx[b]] += Ht[a, b]
+        if with_g:
+            g[ia] += gt[a]
+
+
+@numba.njit(cache=True)
+def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, pc0, Rc0, td0, Hc, gc, cc,
+                     R_bc_fej, p_bc_fej, fi, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0, bgj0, Rg0, Hq, gq, cq):
+    """Add the cached quadratics at the current state to the normal equations H, g (in
+    place; window index w goes to index[w]); returns (visual cost, IMU cost).
+
+    Visual (factors.WindowFactors): each slot s of sv, its corner quadratic (Hc, gc, cc at
+    camera pose pc0, Rc0 and td0) at the camera pose (p + R p_bc, R R_bc) and td, offset
+    d = [p_wc - pc0, Log(Rc0^T R_wc), td - td0], mapped by camera_map onto [d_p, d_theta of
+    the frame, the 7 globals]: M^T Hc M, M^T (gc + Hc d), cc + d^T (2 gc + Hc d). IMU: each
+    factor f of fi (frames f, f + 1), its 32 x 32 quadratic at its linearisation states
+    (pi0 ... bgj0, tilt Rg0) and offset d over [frame f, frame f + 1, tilt]. The IMU terms
+    are added in two passes (each factor's frame-i block, then the rest) so that every sum
+    runs in the order of the numpy assembly it replaces."""
+    cost_v = 0.0
+    extra = 0.0
+    for a in range(sv.shape[0]):
+        cost_v += cc[sv[a]]
+    M = np.empty((7, 13))
+    MH = np.empty((13, 7))
+    Hv = np.empty((13, 13))
+    gv = np.empty(13)
+    Rwc = np.empty((3, 3))
+    T = np.empty((3, 3))
+    d = np.empty(32)
+    q = np.empty(32)
+    idx = np.empty(32, np.int64)
+    vis_rows = np.arange(13)
+    for a in range(sv.shape[0]):
+        s = sv[a]
+        _mm(R[s], R_bc, Rwc)
+        for k in range(3):
+            d[k] = p[s, k] + (R[s, k, 0] * p_bc[0] + R[s, k, 1] * p_bc[1] + R[s, k, 2] * p_bc[2]) - pc0[s, k]
+        _mtm(Rc0[s], Rwc, T)
+        _log_small(T, d, 3)
+        d[6] = td - td0[s]
+        for i in range(7):
+            acc = 0.0
+            for k in range(7):
+                acc += Hc[s, i, k] * d[k]
+            extra += d[i] * (2.0 * gc[s, i] + acc)
+            q[i] = gc[s, i] + acc
+        _camera_map_into(Rwc, R_bc_fej, p_bc_fej, M)
+        _mtm(M, Hc[s], MH)
+        _mm(MH, M, Hv)
+        for i in range(13):
+            acc = 0.0
+            for k in range(7):
+                acc += M[k, i] * q[k]
+            gv[i] = acc
+        for i in range(6):
+            idx[i] = index[15 * s + i]
+        for i in range(7):
+            idx[6 + i] = index[g0 + i]
+        _add_term(H, g, idx, Hv, gv, vis_rows, vis_rows, True)
+    cost_q = 0.0
+    for a in range(fi.shape[0]):
+        cost_q += cq[fi[a]]
+    extra_q = 0.0
+    gq_all = np.empty((fi.shape[0], 32))
+    for a in range(fi.shape[0]):
+        f = fi[a]
+        i, j = f, f + 1
+        for k in range(3):
+            d[k] = p[i, k] - pi0[f, k]
+            d[6 + k] = v[i, k] - vi0[f, k]
+            d[9 + k] = ba[i, k] - bai0[f, k]
+            d[12 + k] = bg[i, k] - bgi0[f, k]
+            d[15 + k] = p[j, k] - pj0[f, k]
+            d[21 + k] = v[j, k] - vj0[f, k]
+            d[24 + k] = ba[j, k] - baj0[f, k]
+            d[27 + k] = bg[j, k] - bgj0[f, k]
+        _mtm(Ri0[f], R[i], T)
+        _log_small(T, d, 3)
+        _mtm(Rj0[f], R[j], T)
+        _log_small(T, d, 18)
+        _mtm(Rg0[f], R_g, T)
+        _log_small(T, q, 0)
+        d[30], d[31] = q[0], q[1]
+        for r in range(32):
+            acc = 0.0
+            for k in range(32):
+                acc += Hq[f, r, k] * d[k]
+            extra_q += d[r] * (2.0 * gq[f, r] + acc)
+            gq_all[a, r] = gq[f, r] + acc
+    first = np.arange(15)
+    rest = np.arange(15, 32)
+    every = np.arange(32)
+    for two in range(2):
+        for a in range(fi.shape[0]):
+            f = fi[a]
+            for k in range(15):
+                idx[k] = index[15 * f + k]
+                idx[15 + k] = index[15 * (f + 1) + k]
+            idx[30] = index[g0 + 7]
+            idx[31] = index[g0 + 8]
+            if two == 0:
+                _add_term(H, g, idx, Hq[f], gq_all[a], first, first, True)
+            else:
+                _add_term(H, g, idx, Hq[f], gq_all[a], first, rest, False)
+                _add_term(H, g, idx, Hq[f], gq_all[a], rest, every, True)
+    return cost_v + extra, cost_q + extra_q
