@@ -33,7 +33,6 @@ from compensation.vio.camera_residual import camera_jacobians, camera_residual
 from compensation.vio.imu_residual import residual_rows
 from compensation.vio.kernels import as_rows
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, PERM
-from robots.transforms import vee
 
 
 def scatter_terms(H: np.ndarray, g: np.ndarray, idx: np.ndarray, Hs: np.ndarray, gs: np.ndarray) -> None:
@@ -42,11 +41,6 @@ def scatter_terms(H: np.ndarray, g: np.ndarray, idx: np.ndarray, Hs: np.ndarray,
     flat = (idx[:, :, None] * n + idx[:, None, :]).ravel()
     H += np.bincount(flat, Hs.ravel(), minlength=n * n).reshape(n, n)
     g += np.bincount(idx.ravel(), gs.ravel(), minlength=n)
-
-
-def _rot_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
-    """sin |Log(R_a^T R_b)| (the angle, for the small angles it is used on)."""
-    return np.linalg.norm(vee(np.swapaxes(R_a, -1, -2) @ R_b), axis=-1)
 
 
 class WindowFactors:
@@ -97,9 +91,9 @@ class WindowFactors:
         valid = vis.valid[slots]
         stale = ~valid
         if valid.any() and self._vis_epoch != self._epoch:
-            p_wc, R_wc = self.camera_poses(slots)
-            stale |= ((np.linalg.norm(p_wc - vis.pc0[slots], axis=1) > o.relinearize_m)
-                      | (_rot_angle(vis.Rc0[slots], R_wc) > o.relinearize_rad))
+            x = self.x
+            stale |= kernels.moved_cameras(x.p, x.R, self.p_bc, self.R_bc, slots, vis.pc0, vis.Rc0, o.relinearize_m,
+                                           o.relinearize_rad)
         return slots[stale]
 
     def camera_map(self, R_wc: np.ndarray) -> np.ndarray:
@@ -128,22 +122,8 @@ class WindowFactors:
         valid = q.valid[fi]
         stale = ~valid
         if valid.any() and self._imu_epoch != self._epoch:
-            i, j = fi, fi + 1
-            m, r = o.relinearize_m, o.relinearize_rad
-            n = len(fi)
-            R, Ri0 = x.R, q.Ri0[fi]
-            rel0 = np.swapaxes(Ri0, 1, 2) @ q.Rj0[fi]
-            rel = np.swapaxes(R[i], 1, 2) @ R[j]
-            # the angles of the relative, common and tilt rotations since the linearisation, in one batch
-            ang = _rot_angle(np.concatenate([rel0, Ri0, q.Rg0[fi]]),
-                             np.concatenate([rel, R[i], np.broadcast_to(self.R_g, (n, 3, 3))]))
-            p = x.p
-            stale |= ((ang[:n] > r)                                                       # relative rotation
-                      | (ang[n:2 * n] > 5 * r)                                            # common rotation
-                      | (np.linalg.norm((p[j] - p[i]) - (q.pj0[fi] - q.pi0[fi]), axis=1) > m)
-                      | (np.linalg.norm(x.v[i] - q.vi0[fi], axis=1) > 100 * m)
-                      | (np.linalg.norm(x.bg[i] - q.bgi0[fi], axis=1) > 5 * r)
-                      | (ang[2 * n:] > 5 * r))                                            # tilt
+            stale |= kernels.moved_intervals(x.p, x.R, x.v, x.bg, self.R_g, fi, q.pi0, q.Ri0, q.vi0, q.bgi0, q.pj0,
+                                             q.Rj0, q.Rg0, o.relinearize_m, o.relinearize_rad)
         return fi[stale]
 
     def exact_quadratic(self) -> tuple[bool, tuple | None]:

@@ -65,16 +65,14 @@ def _exp(x, y, z, R):
 
 
 @numba.njit(cache=True)
-def _log_small(R, out, o):
-    """out[o:o + 3] = Log(R) within ~10 degrees of the identity (robots.transforms.so3_log_small)."""
+def _log_small(R):
+    """Log(R) within ~10 degrees of the identity (robots.transforms.so3_log_small), as 3 floats."""
     w0 = 0.5 * (R[2, 1] - R[1, 2])
     w1 = 0.5 * (R[0, 2] - R[2, 0])
     w2 = 0.5 * (R[1, 0] - R[0, 1])
     s2 = w0 * w0 + w1 * w1 + w2 * w2
     f = 1.0 + s2 * (1.0 / 6.0 + s2 * (3.0 / 40.0 + s2 * (5.0 / 112.0 + s2 * 35.0 / 1152.0)))
-    out[o] = w0 * f
-    out[o + 1] = w1 * f
-    out[o + 2] = w2 * f
+    return w0 * f, w1 * f, w2 * f
 
 
 @numba.njit(cache=True)
@@ -336,7 +334,9 @@ def integrate(h, gyro, accel, w, bg, ba, q):
                 dp[i] = dp[i] + hm * dv[i] + h2 * r2
                 dv[i] = dv[i] + hm * r1
             _mm(dR, E, dRn)
-            dR[:] = dRn
+            for i in range(3):
+                for j in range(3):
+                    dR[i, j] = dRn[i, j]
             # Jacobians and covariance
             _mm(A, J, T96)
             for i in range(9):
@@ -428,7 +428,8 @@ def _imu_rj(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, 
     th = np.empty(3)
     far = False
     if use_th_in:
-        th[:] = th_in
+        for k in range(3):
+            th[k] = th_in[k]
     else:
         far = _log(Xr, th)
     for k in range(3):
@@ -451,10 +452,8 @@ def _imu_rj(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, 
             Ji[3 + i, 3 + k] = -Rt
             Jj[i, k] = Rt
             Jj[3 + i, 3 + k] = Rt
-    for o, u in ((0, Rd0), (3, Rd1)):             # [R_i^T dp_w]x, [R_i^T dv_w]x
-        Ji[o, 7], Ji[o, 8] = -u[2], u[1]
-        Ji[o + 1, 6], Ji[o + 1, 8] = u[2], -u[0]
-        Ji[o + 2, 6], Ji[o + 2, 7] = -u[1], u[0]
+    Ji[0, 7], Ji[0, 8], Ji[1, 6], Ji[1, 8], Ji[2, 6], Ji[2, 7] = -Rd0[2], Rd0[1], Rd0[2], -Rd0[0], -Rd0[1], Rd0[0]
+    Ji[3, 7], Ji[3, 8], Ji[4, 6], Ji[4, 8], Ji[5, 6], Ji[5, 7] = -Rd1[2], Rd1[1], Rd1[2], -Rd1[0], -Rd1[1], Rd1[0]
     for i in range(6):
         for k in range(6):
             Ji[i, 9 + k] = -Jb[i, k]
@@ -696,14 +695,12 @@ def camera_map(R_wc, R_bc_fej, p_bc_fej):
 
 
 @numba.njit(cache=True)
-def _add_term(H, g, idx, Ht, gt, rows, cols, with_g):
-    """H[idx[a], idx[b]] += Ht[a, b] for a in rows, b in cols; with_g g[idx[a]] += gt[a] too."""
+def _add_block(H, idx, Ht, rows, cols):
+    """H[idx[a], idx[b]] += Ht[a, b] for a in rows, b in cols."""
     for a in rows:
         ia = idx[a]
         for b in cols:
             H[ia, idx[b]] += Ht[a, b]
-        if with_g:
-            g[ia] += gt[a]
 
 
 @numba.njit(cache=True)
@@ -740,7 +737,7 @@ def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, 
         for k in range(3):
             d[k] = p[s, k] + (R[s, k, 0] * p_bc[0] + R[s, k, 1] * p_bc[1] + R[s, k, 2] * p_bc[2]) - pc0[s, k]
         _mtm(Rc0[s], Rwc, T)
-        _log_small(T, d, 3)
+        d[3], d[4], d[5] = _log_small(T)
         d[6] = td - td0[s]
         for i in range(7):
             acc = 0.0
@@ -760,7 +757,9 @@ def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, 
             idx[i] = index[15 * s + i]
         for i in range(7):
             idx[6 + i] = index[g0 + i]
-        _add_term(H, g, idx, Hv, gv, vis_rows, vis_rows, True)
+        _add_block(H, idx, Hv, vis_rows, vis_rows)
+        for i in range(13):
+            g[idx[i]] += gv[i]
     cost_q = 0.0
     for a in range(fi.shape[0]):
         cost_q += cq[fi[a]]
@@ -779,12 +778,11 @@ def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, 
             d[24 + k] = ba[j, k] - baj0[f, k]
             d[27 + k] = bg[j, k] - bgj0[f, k]
         _mtm(Ri0[f], R[i], T)
-        _log_small(T, d, 3)
+        d[3], d[4], d[5] = _log_small(T)
         _mtm(Rj0[f], R[j], T)
-        _log_small(T, d, 18)
+        d[18], d[19], d[20] = _log_small(T)
         _mtm(Rg0[f], R_g, T)
-        _log_small(T, q, 0)
-        d[30], d[31] = q[0], q[1]
+        d[30], d[31], _ = _log_small(T)
         for r in range(32):
             acc = 0.0
             for k in range(32):
@@ -803,8 +801,89 @@ def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, 
             idx[30] = index[g0 + 7]
             idx[31] = index[g0 + 8]
             if two == 0:
-                _add_term(H, g, idx, Hq[f], gq_all[a], first, first, True)
+                _add_block(H, idx, Hq[f], first, first)
+                for k in range(15):
+                    g[idx[k]] += gq_all[a, k]
             else:
-                _add_term(H, g, idx, Hq[f], gq_all[a], first, rest, False)
-                _add_term(H, g, idx, Hq[f], gq_all[a], rest, every, True)
+                _add_block(H, idx, Hq[f], first, rest)
+                _add_block(H, idx, Hq[f], rest, every)
+                for k in range(15, 32):
+                    g[idx[k]] += gq_all[a, k]
     return cost_v + extra, cost_q + extra_q
+
+
+# ---------------------------------------------------------------------------------------
+# the window's staleness tests and rotation offsets
+
+
+@numba.njit(cache=True)
+def _angle(Ra, Rb):
+    """sin |Log(Ra^T Rb)|: the angle, for the small angles it is tested on."""
+    T = np.empty((3, 3))
+    _mtm(Ra, Rb, T)
+    w0 = 0.5 * (T[2, 1] - T[1, 2])
+    w1 = 0.5 * (T[0, 2] - T[2, 0])
+    w2 = 0.5 * (T[1, 0] - T[0, 1])
+    return np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+
+
+@numba.njit(cache=True)
+def _dist(a, b):
+    d0, d1, d2 = a[0] - b[0], a[1] - b[1], a[2] - b[2]
+    return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
+@numba.njit(cache=True)
+def moved_cameras(p, R, p_bc, R_bc, slots, pc0, Rc0, max_m, max_rad):
+    """(m,) bool: the camera pose (p + R p_bc, R R_bc) of each slot moved more than max_m or
+    turned more than max_rad from its visual quadratic's (pc0, Rc0) (factors._stale_visual)."""
+    m = slots.shape[0]
+    out = np.zeros(m, np.bool_)
+    p_wc = np.empty(3)
+    R_wc = np.empty((3, 3))
+    for a in range(m):
+        s = slots[a]
+        for k in range(3):
+            p_wc[k] = p[s, k] + (R[s, k, 0] * p_bc[0] + R[s, k, 1] * p_bc[1] + R[s, k, 2] * p_bc[2])
+        _mm(R[s], R_bc, R_wc)
+        out[a] = _dist(p_wc, pc0[s]) > max_m or _angle(Rc0[s], R_wc) > max_rad
+    return out
+
+
+@numba.njit(cache=True)
+def moved_intervals(p, R, v, bg, R_g, fi, pi0, Ri0, vi0, bgi0, pj0, Rj0, Rg0, max_m, max_rad):
+    """(m,) bool: the IMU factors fi (frames f, f + 1) whose states moved past the
+    re-linearisation thresholds (factors._stale_imu): the relative rotation more than
+    max_rad, the common rotation, the tilt or b_g more than 5 max_rad, the relative
+    displacement more than max_m, the velocity more than 100 max_m."""
+    m = fi.shape[0]
+    out = np.zeros(m, np.bool_)
+    rel0 = np.empty((3, 3))
+    rel = np.empty((3, 3))
+    dp = np.empty(3)
+    dp0 = np.empty(3)
+    for a in range(m):
+        f = fi[a]
+        i, j = f, f + 1
+        _mtm(Ri0[f], Rj0[f], rel0)
+        _mtm(R[i], R[j], rel)
+        for k in range(3):
+            dp[k] = p[j, k] - p[i, k]
+            dp0[k] = pj0[f, k] - pi0[f, k]
+        out[a] = (_angle(rel0, rel) > max_rad or _angle(Ri0[f], R[i]) > 5 * max_rad or _dist(dp, dp0) > max_m
+                  or _dist(v[i], vi0[f]) > 100 * max_m or _dist(bg[i], bgi0[f]) > 5 * max_rad
+                  or _angle(Rg0[f], R_g) > 5 * max_rad)
+    return out
+
+
+@numba.njit(cache=True)
+def relative_log(R0, R):
+    """Log(R0^T R) by robots.transforms.so3_log_small when R0^T R is within ~10 degrees
+    (trace above 2.97): (True, 3-vector); else (False, zeros) (the caller takes so3_log)."""
+    T = np.empty((3, 3))
+    _mtm(R0, R, T)
+    out = np.zeros(3)
+    if T[0, 0] + T[1, 1] + T[2, 2] <= 2.97:
+        return False, out
+    out[0], out[1], out[2] = _log_small(T)
+    return True, out

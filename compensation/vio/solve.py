@@ -1,12 +1,31 @@
 """The window's solve: Levenberg-Marquardt on the dense normal equations (dimension
 15 W + 9, + 3 per landmark), assembled by ``factors.WindowFactors.linearize``, Cholesky
-(scipy.linalg.cho_factor), once per ``frames_per_solve`` new frames (their factors
+(LAPACK's dpotrf / dpotrs, what scipy.linalg.cho_factor / cho_solve call, without their
+per-call checks), once per ``frames_per_solve`` new frames (their factors
 linearised in one batch); and the marginal covariances from the final factor.
 """
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
+from scipy.linalg.lapack import dpotrf, dpotrs
+
+
+def cho_factor(A: np.ndarray) -> tuple[np.ndarray, bool]:
+    """scipy.linalg.cho_factor(A, overwrite_a=True, check_finite=False) (upper factor, the
+    other triangle left as it was) by LAPACK's dpotrf directly; LinAlgError when A is not
+    positive definite."""
+    c, info = dpotrf(A, lower=0, clean=0, overwrite_a=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dpotrf: info {info}")
+    return c, False
+
+
+def cho_solve(factor: tuple[np.ndarray, bool], b: np.ndarray) -> np.ndarray:
+    """scipy.linalg.cho_solve(factor, b, check_finite=False) by LAPACK's dpotrs directly."""
+    x, info = dpotrs(factor[0], b, lower=int(factor[1]))
+    if info != 0:
+        raise ValueError(f"dpotrs: info {info}")
+    return x
 
 
 def _damped(H, lam: float) -> np.ndarray:
@@ -20,8 +39,8 @@ def _damped(H, lam: float) -> np.ndarray:
 def factorize(H):
     """Cholesky factor of H (a tiny relative damping for rank-deficient directions), or None."""
     try:
-        return scipy.linalg.cho_factor(_damped(H, 1e-12), overwrite_a=True, check_finite=False)
-    except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+        return cho_factor(_damped(H, 1e-12))
+    except np.linalg.LinAlgError:
         return None
 
 
@@ -36,13 +55,13 @@ def solve_window(win):
     fresh = False          # factor is of the current H (up to the tiny damping)
     for _ in range(win.o.max_iterations):
         try:
-            factor = scipy.linalg.cho_factor(_damped(H, lam), overwrite_a=True, check_finite=False)
-        except (np.linalg.LinAlgError, scipy.linalg.LinAlgError):
+            factor = cho_factor(_damped(H, lam))
+        except np.linalg.LinAlgError:
             lam = max(lam * 100.0, 1e-6)
             factor = None
             continue
         fresh = lam <= 1e-8
-        dx = -scipy.linalg.cho_solve(factor, g, check_finite=False)
+        dx = -cho_solve(factor, g)
         pred = -float(g @ dx)
         if not np.isfinite(pred) or pred < win.o.stop_decrease:
             break
@@ -77,5 +96,5 @@ def covariance(factor, dim: int, index, length: int | None = None) -> np.ndarray
         return np.full((len(idx), len(idx)), np.nan)
     E = np.zeros((dim, len(idx)))
     E[idx, np.arange(len(idx))] = 1.0
-    C = scipy.linalg.cho_solve(factor, E, check_finite=False)[idx]
+    C = cho_solve(factor, E)[idx]
     return 0.5 * (C + C.T)

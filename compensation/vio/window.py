@@ -14,16 +14,19 @@ from __future__ import annotations
 
 import numpy as np
 
+from compensation.vio import kernels
 from compensation.vio.factors import WindowFactors
 from compensation.vio.frames import Frame, ImuFactor
 from compensation.vio.marginalization import MarginalPrior
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions
-from robots.transforms import skew, so3_exp, so3_log, so3_log_small
+from robots.transforms import skew, so3_exp, so3_log
 
 
-def _log_any(R: np.ndarray) -> np.ndarray:
-    """Log of one rotation: the series below 10 degrees, the general form above."""
-    return so3_log_small(R) if R[0, 0] + R[1, 1] + R[2, 2] > 2.97 else so3_log(R)
+def _log_rel(R0: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Log(R0^T R) of one pair: the series below 10 degrees (compiled:
+    ``kernels.relative_log``), the general form above."""
+    ok, w = kernels.relative_log(R0, R)
+    return w if ok else so3_log(R0.T @ R)
 
 
 def _factor_rows(factor: ImuFactor) -> dict:
@@ -212,13 +215,13 @@ class Window(WindowFactors):
     def boxminus(self, key, x0) -> np.ndarray:
         x = self._current(key)
         if key == "ext":
-            return np.concatenate([x[0] - x0[0], _log_any(x0[1].T @ x[1])])
+            return np.concatenate([x[0] - x0[0], _log_rel(x0[1], x[1])])
         if key == "td":
             return np.array([x - x0])
         if key == "grav":
-            return _log_any(x0.T @ x)[:2]
+            return _log_rel(x0, x)[:2]
         if key[0] == "f":
-            return np.concatenate([x[0] - x0[0], _log_any(x0[1].T @ x[1]), x[2] - x0[2], x[3] - x0[3], x[4] - x0[4]])
+            return np.concatenate([x[0] - x0[0], _log_rel(x0[1], x[1]), x[2] - x0[2], x[3] - x0[3], x[4] - x0[4]])
         return x - x0
 
     # --- membership -----------------------------------------------------------------
