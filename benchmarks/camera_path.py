@@ -11,7 +11,10 @@ and a 200 Hz IMU:
   imported into this process beside ours and timed in turns with ours frame by frame;
 - the back end (compensation.vio.estimator.run_vio with the detections given), process
   time, best of --repeat, ours vs the baseline's, and the estimates of both (they must agree
-  within float noise);
+  within float noise); warm runs: the compile time of the compiled kernels
+  (compensation/vio/kernels.py, numba) is excluded from these figures and printed on its own
+  line, measured in a child process on an empty numba cache (NUMBA_CACHE_DIR: the first
+  run_vio less a second one);
 - detection on 1280 x 1024 frames, ms of process time a frame (the CPU this process spent:
   other sessions' load slows it less than the wall clock; mean over consecutive frames, best of two
   passes): ``camera.detect_tags`` (the full search, edge refiner), ``vision.tracking.TagTracker`` (the front end's default)
@@ -86,6 +89,37 @@ if task == "backend":   # the only task
     from benchmarks.vio import _errors
     print(json.dumps({"seconds": best, "errors": _errors(log, res)}))
 """
+
+
+_COLD = r"""
+import os, sys, json, time
+for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[v] = "1"
+sys.path.insert(0, sys.argv[1])
+from compensation.io.euroc import read_euroc
+from compensation.vio.estimator import run_vio
+from compensation.vision.frontend import load_detections
+log, det = read_euroc(sys.argv[2]), load_detections(sys.argv[3])
+out = []
+for _ in range(2):
+    t0 = time.perf_counter()
+    run_vio(log, None, detections=det)
+    out.append(time.perf_counter() - t0)
+print(json.dumps(out))
+"""
+
+
+def _cold_compile(tmp: Path, log_dir: Path) -> float:
+    """Seconds the compiled kernels take to compile on an empty cache: run_vio's first run less
+    its second, in a child process whose numba cache (NUMBA_CACHE_DIR) starts empty."""
+    cache = tmp / "numba_cache"
+    cache.mkdir(exist_ok=True)
+    r = subprocess.run([sys.executable, "-c", _COLD, str(ROOT), str(log_dir), str(tmp / "det.npz")],
+                       capture_output=True, text=True, env={**os.environ, "NUMBA_CACHE_DIR": str(cache)})
+    if r.returncode != 0:
+        raise RuntimeError(f"cold-compile child failed: {r.stderr[-2000:]}")
+    first, second = json.loads(r.stdout.strip().splitlines()[-1])
+    return first - second
 
 
 def _child(base: Path, task: str, args: dict) -> dict:
@@ -249,7 +283,9 @@ def _backend(say, tmp: Path, log, log_dir: Path, det: dict, repeat: int) -> tupl
     ok = np.isfinite(Tc_b[:, 0, 3]) & np.isfinite(res.T_world_cam[:, 0, 3])
     dT = float(np.abs(res.T_world_cam[ok, :3, 3] - Tc_b[ok, :3, 3]).max()) if ok.any() else float("nan")
     et = _errors(log, run_vio(log, VioOptions(), detections=det["det_trk"]))
-    say(f"back end (run_vio, the full search's detections given), process time, best of {2 * repeat} runs a side")
+    compile_s = _cold_compile(tmp, log_dir)
+    say(f"back end (run_vio, the full search's detections given), process time, best of {2 * repeat} runs a side "
+        "(warm: the kernels' compile time excluded)")
     say(f"  baseline        {base / n * 1e3:7.3f} ms a frame   {span / base:6.1f}x real time")
     say(f"  ours            {ours / n * 1e3:7.3f} ms a frame   {span / ours:6.1f}x real time   "
         f"({base / ours:.2f}x the baseline)")
@@ -261,6 +297,8 @@ def _backend(say, tmp: Path, log, log_dir: Path, det: dict, repeat: int) -> tupl
         say(f"  {key:28s} {np.round(e[key], r).tolist()} | {np.round(eb[key], r).tolist()} | "
             f"{np.round(et[key], r).tolist()}")
     say(f"  camera positions, ours - baseline: max {dT * 1e6:.3g} um over {int(ok.sum())} frames")
+    say(f"  compile time of our kernels on an empty numba cache (once per clean checkout; excluded above): "
+        f"{compile_s:.1f} s (wall, run_vio's first run less its second)")
     say()
     return ours / n * 1e3, base / n * 1e3
 

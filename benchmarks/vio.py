@@ -11,7 +11,8 @@ machine; OpenCV pinned to one thread), for a 100 Hz camera and a 200 Hz IMU:
   pooled front end with every frame searched in full and with its default tracking;
 - the back end (compensation.vio.estimator.run_vio with the detections given: corner
   observations, preintegration, the sliding-window solves, marginalisation, covariances,
-  flags): ms per frame (process time, best of --repeat) and the real-time factor
+  flags): ms per frame (process time, best of --repeat warm runs: the compiled kernels'
+  compile time excluded, see benchmarks/camera_path.py for it) and the real-time factor
   log seconds / back-end seconds (target: at least 5);
 - the baseline, in the same run: the same estimator with every factor re-linearised at
   every iteration and one solve per frame (plain Gauss-Newton as VINS-Mono runs it);
@@ -75,7 +76,10 @@ def _make_log(tmp: Path) -> Path:
 
 
 def _backend(log, detections, options, repeat: int):
-    best, res = np.inf, None
+    """(best process time of ``repeat`` warm runs, the result): one run first, untimed, compiles
+    (or loads from the numba cache) the kernels of compensation/vio/kernels.py."""
+    res = run_vio(log, options, detections=detections)
+    best = np.inf
     for _ in range(repeat):
         c0 = time.process_time()
         res = run_vio(log, options, detections=detections)
@@ -183,7 +187,8 @@ def main(argv=None) -> int:
         t_ours, res = _backend(log, detections, options, args.repeat)
         t_base, res_b = _backend(log, detections, baseline, max(1, args.repeat // 2))
         load_end = os.getloadavg()
-        say("back end (run_vio with the detections given), process time, best of runs")
+        say("back end (run_vio with the detections given), process time, best of warm runs (kernel compile time "
+            "excluded)")
         say(f"  ours            {t_ours / n * 1e3:7.3f} ms a frame   {span / t_ours:6.1f}x real time   "
             f"(window {options.window}, {options.frames_per_solve} frames a solve, fluid re-linearisation)")
         say(f"  baseline        {t_base / n * 1e3:7.3f} ms a frame   {span / t_base:6.1f}x real time   "

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from compensation.vio import kernels
-from compensation.vio.kernels import as_rows
+from compensation.vio.kernels import as_array, as_rows
 
 
 @dataclass
@@ -55,8 +55,8 @@ class CameraJacobians:
 
 def _args(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info):
     n = np.shape(P_w)[0]
-    return (as_rows(np.broadcast_to(p, (n, 3)), 3), as_rows(np.broadcast_to(R, (n, 3, 3)), 3, 3), as_rows(p_bc, 3)[0],
-            as_rows(R_bc, 3, 3)[0], float(td), as_rows(P_w, 3), as_rows(z, 2), as_rows(vel, 2),
+    return (as_rows(np.broadcast_to(p, (n, 3)), 3), as_rows(np.broadcast_to(R, (n, 3, 3)), 3, 3),
+            as_rows(p_bc, 3)[0], as_rows(R_bc, 3, 3)[0], float(td), as_rows(P_w, 3), as_rows(z, 2), as_rows(vel, 2),
             as_rows(np.broadcast_to(td_ref, (n,))), as_rows(sqrt_info, 2, 2))
 
 
@@ -92,6 +92,5 @@ def predicted_image_velocity(p, R, v, omega_b, p_bc, R_bc, P_w) -> np.ndarray:
     precise as these, the difference is correlated with the corner's own noise and biases
     td towards half a frame period, the errors-in-variables effect.) Compiled:
     ``kernels.predicted_image_velocity``."""
-    return kernels.predicted_image_velocity(as_rows(p, 3)[0], as_rows(R, 3, 3)[0], as_rows(v, 3)[0],
-                                            as_rows(omega_b, 3)[0], as_rows(p_bc, 3)[0], as_rows(R_bc, 3, 3)[0],
-                                            as_rows(P_w, 3))
+    return kernels.predicted_image_velocity(as_array(p), as_array(R), as_array(v), as_array(omega_b), as_array(p_bc),
+                                            as_array(R_bc), as_rows(P_w, 3))

@@ -31,7 +31,18 @@ from robots.transforms import _SERIES, _SERIES_BELOW
 def as_rows(x, *tail: int) -> np.ndarray:
     """x as a writable C-contiguous float64 array of rows (-1, *tail): the one array type
     the kernels are compiled for (a read-only or strided view would compile another)."""
+    if (type(x) is np.ndarray and x.dtype == np.float64 and x.ndim == len(tail) + 1 and x.shape[1:] == tail
+            and x.flags.c_contiguous and x.flags.writeable):
+        return x
     x = np.ascontiguousarray(np.reshape(x, (-1,) + tail), dtype=np.float64)
+    return x if x.flags.writeable else x.copy()
+
+
+def as_array(x) -> np.ndarray:
+    """x as a writable C-contiguous float64 array of its own shape (see ``as_rows``)."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous and x.flags.writeable:
+        return x
+    x = np.ascontiguousarray(x, dtype=np.float64)
     return x if x.flags.writeable else x.copy()
 
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
+from scipy.linalg.lapack import dtrtrs
 
 from compensation.vio.factors import scatter_terms
 from compensation.vio.frames import ImuFactor, compose_preintegrated, inflated
@@ -49,6 +49,15 @@ def _pinv_sym(H: np.ndarray, rel_eps: float = 1e-10) -> np.ndarray:
     keep = w > rel_eps * max(float(w.max()), 0.0) if w.size else w > 0
     inv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
     return ((V * inv) @ V.T) / d[:, None] / d[None, :]
+
+
+def _solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """L^-1 B (scipy.linalg.solve_triangular(L, B, lower=True, check_finite=False)) by LAPACK's
+    dtrtrs directly."""
+    x, info = dtrtrs(L, B, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dtrtrs: info {info}")
+    return x
 
 
 def schur_complement(H: np.ndarray, g: np.ndarray, marg: np.ndarray, keep: np.ndarray,
@@ -74,8 +83,8 @@ def schur_complement(H: np.ndarray, g: np.ndarray, marg: np.ndarray, keep: np.nd
         L = np.linalg.cholesky(0.5 * (Hmm + Hmm.T))
         if not np.all(np.isfinite(L)) or np.min(np.diag(L)) <= 0:
             raise np.linalg.LinAlgError
-        Y = scipy.linalg.solve_triangular(L, Hmk, lower=True, check_finite=False)
-        y = scipy.linalg.solve_triangular(L, gm, lower=True, check_finite=False)
+        Y = _solve_lower(L, Hmk)
+        y = _solve_lower(L, gm)
         Hn = Hkk - Y.T @ Y
         gn = gk - Y.T @ y
         cn = float(c - y @ y)

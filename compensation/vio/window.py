@@ -65,8 +65,11 @@ class _Rows:
             for k in self._buf:
                 b = self._buf[k]
                 self._buf[k] = np.concatenate([b, np.zeros_like(b)])
-        for k, b in self._buf.items():
-            b[n] = values[k] if k in values else 0
+        for k, b in self._buf.items():   # the rows' other fields are set before they are read
+            if k in values:
+                b[n] = values[k]
+            elif b.dtype == bool:
+                b[n] = False
         object.__setattr__(self, "_n", n + 1)
         self._views()
 
