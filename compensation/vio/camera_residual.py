@@ -53,32 +53,35 @@ class CameraJacobians:
     depth: np.ndarray      # (n,)       Z_c, m (<= 0: behind the camera)
 
 
-def _args(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info):
+def _args(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info, pose_of):
     n = np.shape(P_w)[0]
-    return (as_rows(np.broadcast_to(p, (n, 3)), 3), as_rows(np.broadcast_to(R, (n, 3, 3)), 3, 3),
-            as_rows(p_bc, 3)[0], as_rows(R_bc, 3, 3)[0], float(td), as_rows(P_w, 3), as_rows(z, 2), as_rows(vel, 2),
+    if pose_of is None:
+        p, R, pose_of = np.broadcast_to(p, (n, 3)), np.broadcast_to(R, (n, 3, 3)), np.arange(n)
+    return (as_rows(p, 3), as_rows(R, 3, 3), np.asarray(pose_of, np.int64), as_rows(p_bc, 3)[0],
+            as_rows(R_bc, 3, 3)[0], float(td), as_rows(P_w, 3), as_rows(z, 2), as_rows(vel, 2),
             as_rows(np.broadcast_to(td_ref, (n,))), as_rows(sqrt_info, 2, 2))
 
 
-def camera_residual(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info) -> np.ndarray:
+def camera_residual(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info, pose_of=None) -> np.ndarray:
     """Whitened residual r (n, 2) of n observations.
 
-    p (n, 3), R (n, 3, 3): body pose of each observation's frame; p_bc (3,), R_bc (3, 3);
+    p (n, 3), R (n, 3, 3): body pose of each observation's frame (or, with pose_of (n,), the
+    poses (m, 3), (m, 3, 3) and the row of each observation's); p_bc (3,), R_bc (3, 3);
     td (): time offset; P_w (n, 3); z (n, 2) normalised observation; vel (n, 2) its image
     velocity (normalised units / s); td_ref (n,) the td of each frame's state time;
     sqrt_info (n, 2, 2) = D / sigma_px. (Compiled: ``kernels.camera_jacobians``.)"""
-    return kernels.camera_jacobians(*_args(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info), False)[0]
+    return kernels.camera_jacobians(*_args(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info, pose_of), False)[0]
 
 
-def camera_jacobians(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info) -> CameraJacobians:
+def camera_jacobians(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info, pose_of=None) -> CameraJacobians:
     """Residual and analytic Jacobians of n observations (arguments as ``camera_residual``;
     compiled: ``kernels.camera_jacobians``). With A = S d(pi)/dP_c, d(pi)/dP_c = [[1/Z, 0,
     -X/Z^2], [0, 1/Z, -Y/Z^2]] and B = A R_bc^T (= dr/dP_b):
 
         dr/dP_w = B R^T,  dr/d[d_p, d_theta] = [-B R^T, B [P_b]x],
         dr/d[d_pbc, d_phi] = [-B, A [P_c]x],  dr/d td = S u."""
-    return CameraJacobians(*kernels.camera_jacobians(*_args(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info),
-                                                     True))
+    return CameraJacobians(*kernels.camera_jacobians(
+        *_args(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, sqrt_info, pose_of), True))
 
 
 def predicted_image_velocity(p, R, v, omega_b, p_bc, R_bc, P_w) -> np.ndarray:

@@ -58,9 +58,9 @@ class WindowFactors:
         rep = np.repeat(np.asarray(slots, int), counts)
         x = self.x
         use = [f for f in fr if f.n_known]
-        r = camera_residual(x.p[rep], x.R[rep], self.p_bc, self.R_bc, self.td, np.concatenate([f.kP for f in use]),
+        r = camera_residual(x.p, x.R, self.p_bc, self.R_bc, self.td, np.concatenate([f.kP for f in use]),
                             np.concatenate([f.kz for f in use]), np.concatenate([f.kvel for f in use]),
-                            np.repeat([f.td_ref for f in fr], counts), np.concatenate([f.kS for f in use]))
+                            np.repeat([f.td_ref for f in fr], counts), np.concatenate([f.kS for f in use]), rep)
         return np.split(r, np.cumsum(counts)[:-1])
 
     def imu_residuals(self, fi: np.ndarray) -> np.ndarray:
@@ -155,10 +155,10 @@ class WindowFactors:
         rep = np.repeat(np.arange(len(todo)), counts)
         p_wc, R_wc = self.camera_poses(todo)
         # the camera pose as the "body" with an identity extrinsic: Jacobians w.r.t. the camera pose
-        J = camera_jacobians(p_wc[rep], R_wc[rep], np.zeros(3), np.eye(3), self.td,
+        J = camera_jacobians(p_wc, R_wc, np.zeros(3), np.eye(3), self.td,
                              np.concatenate([f.kP for f in fr]), np.concatenate([f.kz for f in fr]),
                              np.concatenate([f.kvel for f in fr]), np.repeat([f.td_ref for f in fr], counts),
-                             np.concatenate([f.kS for f in fr]))
+                             np.concatenate([f.kS for f in fr]), rep)
         k = o.huber_threshold
         starts = np.concatenate([[0], np.cumsum(counts)])
         vis.H[todo], vis.g[todo] = kernels.frame_normal_equations(J.pose, J.td, J.r, huber_sqrt_weights(J.r, k), starts)

@@ -563,10 +563,11 @@ def imu_normal_equations(r, Ji, Jj, Lt, dt, Ri, G, perm):
 
 
 @numba.njit(cache=True)
-def camera_jacobians(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, S, with_jacobians):
+def camera_jacobians(p, R, pose_of, p_bc, R_bc, td, P_w, z, vel, td_ref, S, with_jacobians):
     """(r (n, 2), pose (n, 2, 6), extrinsic (n, 2, 6), td (n, 2), point (n, 2, 3), depth (n,))
-    of n observations (camera_residual.camera_jacobians; without with_jacobians only r and
-    depth, the Jacobians zero-sized)."""
+    of n observations (camera_residual.camera_jacobians), observation i seen from the body
+    pose (p, R)[pose_of[i]]; without with_jacobians only r and depth, the Jacobians
+    zero-sized."""
     n = P_w.shape[0]
     nj = n if with_jacobians else 0
     r = np.empty((n, 2))
@@ -579,9 +580,10 @@ def camera_jacobians(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, S, with_jacobian
     Pc = np.empty(3)
     A = np.empty((2, 3))
     for i in range(n):
-        d0, d1, d2 = P_w[i, 0] - p[i, 0], P_w[i, 1] - p[i, 1], P_w[i, 2] - p[i, 2]
+        o = pose_of[i]
+        d0, d1, d2 = P_w[i, 0] - p[o, 0], P_w[i, 1] - p[o, 1], P_w[i, 2] - p[o, 2]
         for k in range(3):
-            Pb[k] = R[i, 0, k] * d0 + R[i, 1, k] * d1 + R[i, 2, k] * d2
+            Pb[k] = R[o, 0, k] * d0 + R[o, 1, k] * d1 + R[o, 2, k] * d2
         for k in range(3):
             Pc[k] = (Pb[0] - p_bc[0]) * R_bc[0, k] + (Pb[1] - p_bc[1]) * R_bc[1, k] + (Pb[2] - p_bc[2]) * R_bc[2, k]
         X, Y, Z = Pc[0], Pc[1], Pc[2]
@@ -602,7 +604,7 @@ def camera_jacobians(p, R, p_bc, R_bc, td, P_w, z, vel, td_ref, S, with_jacobian
             B1 = A[k, 0] * R_bc[1, 0] + A[k, 1] * R_bc[1, 1] + A[k, 2] * R_bc[1, 2]
             B2 = A[k, 0] * R_bc[2, 0] + A[k, 1] * R_bc[2, 1] + A[k, 2] * R_bc[2, 2]
             for j in range(3):
-                jp = B0 * R[i, j, 0] + B1 * R[i, j, 1] + B2 * R[i, j, 2]              # B R^T
+                jp = B0 * R[o, j, 0] + B1 * R[o, j, 1] + B2 * R[o, j, 2]              # B R^T
                 point[i, k, j] = jp
                 pose[i, k, j] = -jp
             ext[i, k, 0], ext[i, k, 1], ext[i, k, 2] = -B0, -B1, -B2
