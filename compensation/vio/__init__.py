@@ -20,5 +20,9 @@ equations), ``solve`` (Levenberg-Marquardt, covariances), ``initialisation`` (fi
 gravity), ``landmarks`` (tags not on a known board), ``report`` (pose covariances, their
 inflation, summary, ground-truth errors) and ``estimator`` (``run_vio``, one pass over a log).
 
+The small-matrix inner loops of these modules (preintegration, the residuals' Jacobians,
+the window's quadratics and normal equations, the staleness tests) are compiled with numba
+in ``kernels``; the modules keep their documented batched functions as thin wrappers.
+
 The math modules take arrays and return arrays; logs are read at the edges.
 """

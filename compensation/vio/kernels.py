@@ -267,12 +267,12 @@ def gammas(phi, a):
 
 @numba.njit(cache=True)
 def integrate(h, gyro, accel, w, bg, ba, q):
-    """(dR, dv, dp, cov, J) of N intervals of M sub-steps (preintegration._integrate): h (N, M),
-    gyro, accel (N, M, 3), w (N, M, 2), bg, ba (N, 3), q (6,) per-sample variances.
+    """Past 80 lines: one linear pipeline per sub-step (its Gammas, the transition A and input
+    B, the delta update, J <- A J - B, the covariance with the shared-sample term); split,
+    the steps would pass a dozen small work matrices between them.
 
-    One linear pipeline per sub-step (its Gammas, the transition A and input B, the delta
-    update, J <- A J - B, the covariance with the shared-sample term): split, the steps
-    would pass a dozen small matrices between them."""
+    (dR, dv, dp, cov, J) of N intervals of M sub-steps (preintegration._integrate): h (N, M),
+    gyro, accel (N, M, 3), w (N, M, 2), bg, ba (N, 3), q (6,) per-sample variances."""
     N, M = h.shape
     dR_o = np.zeros((N, 3, 3))
     dv_o = np.zeros((N, 3))
@@ -717,33 +717,22 @@ def _add_block(H, idx, Ht, rows, cols):
 
 
 @numba.njit(cache=True)
-def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, pc0, Rc0, td0, Hc, gc, cc,
-                     R_bc_fej, p_bc_fej, fi, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0, bgj0, Rg0, Hq, gq, cq):
-    """Add the cached quadratics at the current state to the normal equations H, g (in
-    place; window index w goes to index[w]); returns (visual cost, IMU cost).
-
-    Visual (factors.WindowFactors): each slot s of sv, its corner quadratic (Hc, gc, cc at
-    camera pose pc0, Rc0 and td0) at the camera pose (p + R p_bc, R R_bc) and td, offset
-    d = [p_wc - pc0, Log(Rc0^T R_wc), td - td0], mapped by camera_map onto [d_p, d_theta of
-    the frame, the 7 globals]: M^T Hc M, M^T (gc + Hc d), cc + d^T (2 gc + Hc d). IMU: each
-    factor f of fi (frames f, f + 1), its 32 x 32 quadratic at its linearisation states
-    (pi0 ... bgj0, tilt Rg0) and offset d over [frame f, frame f + 1, tilt]. The IMU terms
-    are added in two passes (each factor's frame-i block, then the rest) so that every sum
-    runs in the order of the numpy assembly it replaces."""
-    cost_v = 0.0
-    extra = 0.0
+def _visual_into(H, g, index, g0, sv, p, R, p_bc, R_bc, td, pc0, Rc0, td0, Hc, gc, cc, R_bc_fej, p_bc_fej):
+    """normal_equations' visual terms; returns their cost."""
+    cost = 0.0
     for a in range(sv.shape[0]):
-        cost_v += cc[sv[a]]
+        cost += cc[sv[a]]
+    extra = 0.0
     M = np.empty((7, 13))
     MH = np.empty((13, 7))
     Hv = np.empty((13, 13))
     gv = np.empty(13)
     Rwc = np.empty((3, 3))
     T = np.empty((3, 3))
-    d = np.empty(32)
-    q = np.empty(32)
-    idx = np.empty(32, np.int64)
-    vis_rows = np.arange(13)
+    d = np.empty(7)
+    q = np.empty(7)
+    idx = np.empty(13, np.int64)
+    rows = np.arange(13)
     for a in range(sv.shape[0]):
         s = sv[a]
         _mm(R[s], R_bc, Rwc)
@@ -770,15 +759,25 @@ def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, 
             idx[i] = index[15 * s + i]
         for i in range(7):
             idx[6 + i] = index[g0 + i]
-        _add_block(H, idx, Hv, vis_rows, vis_rows)
+        _add_block(H, idx, Hv, rows, rows)
         for i in range(13):
             g[idx[i]] += gv[i]
-    cost_q = 0.0
-    for a in range(fi.shape[0]):
-        cost_q += cq[fi[a]]
-    extra_q = 0.0
-    gq_all = np.empty((fi.shape[0], 32))
-    for a in range(fi.shape[0]):
+    return cost + extra
+
+
+@numba.njit(cache=True)
+def _imu_into(H, g, index, g0, fi, p, R, v, ba, bg, R_g, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0, bgj0, Rg0,
+              Hq, gq, cq):
+    """normal_equations' IMU terms; returns their cost."""
+    m = fi.shape[0]
+    cost = 0.0
+    for a in range(m):
+        cost += cq[fi[a]]
+    extra = 0.0
+    T = np.empty((3, 3))
+    d = np.empty(32)
+    gq_all = np.empty((m, 32))
+    for a in range(m):
         f = fi[a]
         i, j = f, f + 1
         for k in range(3):
@@ -800,13 +799,12 @@ def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, 
             acc = 0.0
             for k in range(32):
                 acc += Hq[f, r, k] * d[k]
-            extra_q += d[r] * (2.0 * gq[f, r] + acc)
+            extra += d[r] * (2.0 * gq[f, r] + acc)
             gq_all[a, r] = gq[f, r] + acc
-    first = np.arange(15)
-    rest = np.arange(15, 32)
-    every = np.arange(32)
+    idx = np.empty(32, np.int64)
+    first, rest, every = np.arange(15), np.arange(15, 32), np.arange(32)
     for two in range(2):
-        for a in range(fi.shape[0]):
+        for a in range(m):
             f = fi[a]
             for k in range(15):
                 idx[k] = index[15 * f + k]
@@ -822,7 +820,27 @@ def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, 
                 _add_block(H, idx, Hq[f], rest, every)
                 for k in range(15, 32):
                     g[idx[k]] += gq_all[a, k]
-    return cost_v + extra, cost_q + extra_q
+    return cost + extra
+
+
+@numba.njit(cache=True)
+def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, pc0, Rc0, td0, Hc, gc, cc,
+                     R_bc_fej, p_bc_fej, fi, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0, bgj0, Rg0, Hq, gq, cq):
+    """Add the cached quadratics at the current state to the normal equations H, g (in
+    place; window index w goes to index[w]); returns (visual cost, IMU cost).
+
+    Visual (factors.WindowFactors): each slot s of sv, its corner quadratic (Hc, gc, cc at
+    camera pose pc0, Rc0 and td0) at the camera pose (p + R p_bc, R R_bc) and td, offset
+    d = [p_wc - pc0, Log(Rc0^T R_wc), td - td0], mapped by camera_map onto [d_p, d_theta of
+    the frame, the 7 globals]: M^T Hc M, M^T (gc + Hc d), cc + d^T (2 gc + Hc d). IMU: each
+    factor f of fi (frames f, f + 1), its 32 x 32 quadratic at its linearisation states
+    (pi0 ... bgj0, tilt Rg0) and offset d over [frame f, frame f + 1, tilt]. The IMU terms
+    are added in two passes (each factor's frame-i block, then the rest) so that every sum
+    runs in the order of the numpy assembly it replaces."""
+    cost_v = _visual_into(H, g, index, g0, sv, p, R, p_bc, R_bc, td, pc0, Rc0, td0, Hc, gc, cc, R_bc_fej, p_bc_fej)
+    cost_q = _imu_into(H, g, index, g0, fi, p, R, v, ba, bg, R_g, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0,
+                       bgj0, Rg0, Hq, gq, cq)
+    return cost_v, cost_q
 
 
 # ---------------------------------------------------------------------------------------

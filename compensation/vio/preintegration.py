@@ -366,8 +366,8 @@ def preintegrate_intervals(t, gyro, accel, frame_times, bg, ba, noise: ImuNoise)
 
     t (K,), gyro (K, 3), accel (K, 3): one IMU stream covering the frames; frame_times
     (N+1,) strictly increasing; bg, ba (3,) or (N, 3) linearisation biases per interval.
-    Returns a batched ``Preintegrated`` of N intervals (index it for one). Vectorised over
-    the intervals: the Python loop runs over the sub-steps of the longest interval only.
+    Returns a batched ``Preintegrated`` of N intervals (index it for one). The sub-steps are
+    built vectorised over the intervals and integrated in one compiled loop (``kernels.integrate``).
     """
     steps, dt, gap = _build_steps(t, gyro, accel, frame_times)
     N = dt.shape[0]
