@@ -13,8 +13,8 @@ and a 200 Hz IMU:
   time, best of --repeat, ours vs the baseline's, and the estimates of both (they must agree
   within float noise); warm runs: the compile time of the compiled kernels
   (compensation/vio/kernels.py, numba) is excluded from these figures and printed on its own
-  line, measured in a child process on an empty numba cache (NUMBA_CACHE_DIR: the first
-  run_vio less a second one);
+  line, measured in a child process on an empty numba cache (NUMBA_CACHE_DIR: the process
+  time of the first run_vio less a second one's);
 - detection on 1280 x 1024 frames, ms of process time a frame (the CPU this process spent:
   other sessions' load slows it less than the wall clock; mean over consecutive frames, best of two
   passes): ``camera.detect_tags`` (the full search, edge refiner), ``vision.tracking.TagTracker`` (the front end's default)
@@ -102,16 +102,17 @@ from compensation.vision.frontend import load_detections
 log, det = read_euroc(sys.argv[2]), load_detections(sys.argv[3])
 out = []
 for _ in range(2):
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     run_vio(log, None, detections=det)
-    out.append(time.perf_counter() - t0)
+    out.append(time.process_time() - t0)
 print(json.dumps(out))
 """
 
 
 def _cold_compile(tmp: Path, log_dir: Path) -> float:
-    """Seconds the compiled kernels take to compile on an empty cache: run_vio's first run less
-    its second, in a child process whose numba cache (NUMBA_CACHE_DIR) starts empty."""
+    """CPU seconds the compiled kernels take to compile on an empty cache: run_vio's first run
+    less its second (process time), in a child process whose numba cache (NUMBA_CACHE_DIR)
+    starts empty."""
     cache = tmp / "numba_cache"
     cache.mkdir(exist_ok=True)
     r = subprocess.run([sys.executable, "-c", _COLD, str(ROOT), str(log_dir), str(tmp / "det.npz")],
@@ -298,7 +299,7 @@ def _backend(say, tmp: Path, log, log_dir: Path, det: dict, repeat: int) -> tupl
             f"{np.round(et[key], r).tolist()}")
     say(f"  camera positions, ours - baseline: max {dT * 1e6:.3g} um over {int(ok.sum())} frames")
     say(f"  compile time of our kernels on an empty numba cache (once per clean checkout; excluded above): "
-        f"{compile_s:.1f} s (wall, run_vio's first run less its second)")
+        f"{compile_s:.1f} s CPU (run_vio's first run less its second)")
     say()
     return ours / n * 1e3, base / n * 1e3
 

@@ -1,8 +1,10 @@
-"""The VIO's compiled window kernels (compensation/vio/kernels.py) against the numpy formulas
-they replaced: the normal-equation assembly, the IMU factors' quadratics (their tilt column
-by finite differences), the corner quadratics per frame and the staleness tests.
+"""The VIO's compiled kernels (compensation/vio/kernels.py) against the numpy formulas they
+carry: the integrator's sub-steps against preintegration._gammas, the IMU residual's bias
+correction against Preintegrated.corrected, the normal-equation assembly (with
+factors.camera_map), the IMU factors' quadratics (their tilt column by finite
+differences), the corner quadratics per frame and the staleness tests.
 
-(The residuals' Jacobians and the preintegration, compiled too, are checked against finite
+(The residuals' Jacobians and the preintegration are also checked against finite
 differences and exact motion in test_vio.py and test_preintegration.py.)"""
 from __future__ import annotations
 
@@ -10,10 +12,11 @@ import numpy as np
 import pytest
 
 from compensation.vio import kernels
-from compensation.vio.imu_residual import ImuState, imu_sqrt_information, whitened
+from compensation.vio.factors import camera_map
+from compensation.vio.imu_residual import ImuState, imu_residual, imu_sqrt_information, whitened
 from compensation.vio.options import PERM
-from compensation.vio.preintegration import ImuNoise, preintegrate_intervals
-from robots.transforms import rotvec_to_matrix, skew, so3_log_small
+from compensation.vio.preintegration import ImuNoise, _gammas, preintegrate_intervals
+from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, skew, so3_log_small
 
 
 @pytest.fixture
@@ -30,17 +33,59 @@ def _spd(rng, m, n):
     return np.swapaxes(A, 1, 2) @ A
 
 
-def _camera_map(R_wc, R_bc, p_bc):
-    """factors.WindowFactors.camera_map's formula in numpy."""
-    R_lin = R_wc @ R_bc.T
-    M = np.zeros((len(R_wc), 7, 13))
-    M[:, 0:3, 0:3] = np.eye(3)
-    M[:, 0:3, 3:6] = -R_lin @ skew(p_bc)
-    M[:, 0:3, 6:9] = R_lin
-    M[:, 3:6, 3:6] = R_bc.T
-    M[:, 3:6, 9:12] = np.eye(3)
-    M[:, 6, 12] = 1.0
-    return M
+def test_integrator_steps_and_bias_correction_match_their_numpy_references(rng):
+    """kernels.integrate against the scheme of preintegration._integrate's docstring written
+    with the numpy Gammas; the IMU residual (compiled bias correction) against the numpy
+    Preintegrated.corrected."""
+    N, M = 3, 4
+    h = rng.uniform(0.001, 0.006, (N, M))
+    h[0, -1] = 0.0                                     # a padded (zero-length) step
+    gyro, accel = rng.normal(0, 2.0, (N, M, 3)), rng.normal(0, 5.0, (N, M, 3)) + [0, 0, 9.81]
+    w = rng.uniform(0.2, 0.8, (N, M, 2))
+    bg, ba, q = rng.normal(0, 0.01, (N, 3)), rng.normal(0, 0.1, (N, 3)), rng.uniform(1e-6, 1e-3, 6)
+    dR, dv, dp, cov, J = kernels.integrate(h, gyro, accel, w, bg, ba, q)
+    for n in range(N):
+        R, v, pp, P, C, Jn = np.eye(3), np.zeros(3), np.zeros(3), np.zeros((9, 9)), np.zeros((9, 6)), np.zeros((9, 6))
+        for m in range(M):
+            hm, a = h[n, m], accel[n, m] - ba[n]
+            phi = (gyro[n, m] - bg[n]) * hm
+            G1, G2, Jr, D1, D2 = _gammas(phi, a)
+            A, B = np.eye(9), np.zeros((9, 6))
+            A[0:3, 3:6] = hm * np.eye(3)
+            A[0:3, 6:9] = -hm ** 2 * R @ skew(G2 @ a)
+            A[3:6, 6:9] = -hm * R @ skew(G1 @ a)
+            A[6:9, 6:9] = rotvec_to_matrix(phi).T
+            B[0:3] = np.hstack([hm ** 2 * R @ G2, hm ** 3 * R @ D2])
+            B[3:6] = np.hstack([hm * R @ G1, hm ** 2 * R @ D1])
+            B[6:9, 3:6] = hm * Jr
+            pp, v, R = pp + hm * v + hm ** 2 * R @ G2 @ a, v + hm * R @ G1 @ a, R @ rotvec_to_matrix(phi)
+            Jn = A @ Jn - B
+            w0, w1 = w[n, m]
+            ACB = A @ C @ B.T
+            P = A @ P @ A.T + w0 * (ACB + ACB.T) + (w0 ** 2 + w1 ** 2) * (B * q) @ B.T
+            C = w1 * (B * q)
+        for got, want in ((dR[n], R), (dv[n], v), (dp[n], pp), (J[n], Jn), (cov[n], 0.5 * (P + P.T))):
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14 * max(1.0, np.abs(want).max()))
+    # the residual's bias-corrected deltas: r_p, r_v, r_theta at biases away from the linearisation
+    t = np.arange(0.0, 0.1001, 0.005)
+    sig = np.column_stack([np.sin(7 * t), np.cos(5 * t), 0.3 + 0 * t])
+    pre = preintegrate_intervals(t, 0.4 * sig, 2.0 * sig + [0, 0, 9.81], np.array([0.011, 0.043, 0.092]),
+                                 np.zeros(3), np.zeros(3), ImuNoise(1.7e-4, 2e-3, 2e-5, 3e-3, sample_period=0.005))
+    m = len(pre)
+    xi = ImuState(rng.normal(0, 1, (m, 3)), rng.normal(0, 0.1, (m, 3)), rotvec_to_matrix(rng.normal(0, 1, (m, 3))),
+                  rng.normal(0, 0.2, (m, 3)), rng.normal(0, 0.02, (m, 3)))
+    xj = ImuState(xi.p + 0.01, xi.v + 0.02, _near(rng, xi.R, 0.01), xi.ba + 1e-3, xi.bg + 1e-4)
+    g = np.array([0.0, 0.0, -9.81])
+    r = imu_residual(pre, xi, xj, g)
+    dRc, dvc, dpc = pre.corrected(xi.bg, xi.ba)
+    dt = pre.dt[:, None]
+    Rit = np.swapaxes(xi.R, 1, 2)
+    np.testing.assert_allclose(r[:, 0:3], np.einsum("nij,nj->ni", Rit, xj.p - xi.p - xi.v * dt - 0.5 * g * dt ** 2)
+                               - dpc, rtol=1e-10, atol=1e-13)
+    np.testing.assert_allclose(r[:, 3:6], np.einsum("nij,nj->ni", Rit, xj.v - xi.v - g * dt) - dvc, rtol=1e-10,
+                               atol=1e-13)
+    np.testing.assert_allclose(r[:, 6:9], matrix_to_rotvec(np.swapaxes(dRc, 1, 2) @ Rit @ xj.R), rtol=1e-10,
+                               atol=1e-13)
 
 
 def test_window_normal_equations_match_the_numpy_assembly(rng):
@@ -75,7 +120,7 @@ def test_window_normal_equations_match_the_numpy_assembly(rng):
     d = np.concatenate([p_wc[sv] - pc0[sv], so3_log_small(np.swapaxes(Rc0[sv], 1, 2) @ R_wc[sv]),
                         (td - td0[sv])[:, None]], axis=1)
     Hd = np.einsum("nij,nj->ni", Hc[sv], d)
-    M = _camera_map(R_wc[sv], R_fej, p_fej)
+    M = camera_map(R_wc[sv], R_fej, p_fej)
     MT = np.swapaxes(M, 1, 2)
     Hv, gv = MT @ Hc[sv] @ M, np.einsum("nij,nj->ni", MT, gc[sv] + Hd)
     for k, s in enumerate(sv):

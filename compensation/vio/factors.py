@@ -31,8 +31,32 @@ from compensation.estimation.robust import huber_cost, huber_sqrt_weights
 from compensation.vio import kernels
 from compensation.vio.camera_residual import camera_jacobians, camera_residual
 from compensation.vio.imu_residual import residual_rows
-from compensation.vio.kernels import as_rows
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, PERM
+from robots.transforms import skew
+
+
+def camera_map(R_wc: np.ndarray, R_bc_fej: np.ndarray, p_bc_fej: np.ndarray) -> np.ndarray:
+    """M (m, 7, 13): the camera-pose-and-td perturbation [d_p_wc, d_psi, d_td] of a frame
+    as a linear map of [d_p, d_theta (body), d_pbc, d_phi (extrinsic), d_td]:
+
+        d_p_wc = d_p - R [p_bc]x d_theta + R d_pbc,   d_psi = R_bc^T d_theta + d_phi
+
+    evaluated at the first-estimate extrinsic and the body rotation R = R_wc R_bc^T it
+    implies (first-estimate Jacobians, see Window.set_fej): every factor of every frame sees
+    the same null space (body and extrinsic moving together, the camera still), at every
+    time, whatever the estimate does along it meanwhile. (The landmark terms use it; the
+    compiled normal equations carry the same map, checked against this one in
+    tests/test_vio_kernels.py.)"""
+    m = len(R_wc)
+    R_lin = R_wc @ R_bc_fej.T
+    M = np.zeros((m, 7, 13))
+    M[:, 0:3, 0:3] = np.eye(3)
+    M[:, 0:3, 3:6] = -R_lin @ skew(p_bc_fej)
+    M[:, 0:3, 6:9] = R_lin
+    M[:, 3:6, 3:6] = R_bc_fej.T
+    M[:, 3:6, 9:12] = np.eye(3)
+    M[:, 6, 12] = 1.0
+    return M
 
 
 def scatter_terms(H: np.ndarray, g: np.ndarray, idx: np.ndarray, Hs: np.ndarray, gs: np.ndarray) -> None:
@@ -97,16 +121,8 @@ class WindowFactors:
         return slots[stale]
 
     def camera_map(self, R_wc: np.ndarray) -> np.ndarray:
-        """M (m, 7, 13): the camera-pose-and-td perturbation [d_p_wc, d_psi, d_td] of a frame
-        as a linear map of [d_p, d_theta (body), d_pbc, d_phi (extrinsic), d_td]:
-
-            d_p_wc = d_p - R [p_bc]x d_theta + R d_pbc,   d_psi = R_bc^T d_theta + d_phi
-
-        evaluated at the first-estimate extrinsic and the body rotation R = R_wc R_bc^T it
-        implies (first-estimate Jacobians, see set_fej): every factor of every frame sees
-        the same null space (body and extrinsic moving together, the camera still), at every
-        time, whatever the estimate does along it meanwhile. (Compiled: ``kernels.camera_map``.)"""
-        return kernels.camera_map(as_rows(R_wc, 3, 3), self.R_bc_fej, self.p_bc_fej)
+        """``camera_map`` at the window's first-estimate extrinsic."""
+        return camera_map(R_wc, self.R_bc_fej, self.p_bc_fej)
 
     def _stale_imu(self, fi: np.ndarray) -> np.ndarray:
         """The IMU factors to re-linearise. The residual is linear in p, v, b_a, b_g given the

@@ -70,7 +70,7 @@ def _T(M):
 
 def residual_rows(rows: tuple, k: np.ndarray, states: tuple, i: np.ndarray, j: np.ndarray, gravity,
                   with_jacobians: bool):
-    """(r (m, 15), J_i, J_j (m, 15, 15) or zero-sized) of m intervals by
+    """(r (m, 15), J_i, J_j (m, 15, 15), zeros without with_jacobians) of m intervals by
     ``kernels.imu_residual_jacobians``: interval a is row k[a] of the preintegration rows
     (dR, dv, dp, dt, bias_jacobian, bg, ba), between the states i[a] and j[a] of one table
     (p, v, R, ba, bg); arrays of rows, float64 and C-contiguous (``kernels.as_rows``).

@@ -223,8 +223,8 @@ def _right_jacobian_inv(x, y, z, out):
 
 @numba.njit(cache=True)
 def _gammas_into(phi, a, G1, G2, Jr, D1, D2):
-    """Gamma1, Gamma2, Jr and d(Gamma1 a)/dphi, d(Gamma2 a)/dphi of one sub-step
-    (preintegration._gammas)."""
+    """Gamma1, Gamma2, Jr and d(Gamma1 a)/dphi, d(Gamma2 a)/dphi of one sub-step (the
+    formulas of preintegration._gammas, its numpy reference)."""
     x, y, z = phi[0], phi[1], phi[2]
     k = np.empty(7)
     _series(np.sqrt(x * x + y * y + z * z), k)
@@ -253,16 +253,6 @@ def _gammas_into(phi, a, G1, G2, Jr, D1, D2):
             opxpxa = pxpxa[i] * phi[j]
             D1[i, j] = -c2 * A[i, j] + d2 * opxa + c3 * dquad + d3 * opxpxa
             D2[i, j] = -c3 * A[i, j] + d3 * opxa + c4 * dquad + d4 * opxpxa
-
-
-@numba.njit(cache=True)
-def gammas(phi, a):
-    """(G1, G2, Jr, D1, D2) (n, 3, 3) each of sub-steps phi, a (n, 3) (preintegration._gammas)."""
-    n = phi.shape[0]
-    G = np.empty((5, n, 3, 3))
-    for i in range(n):
-        _gammas_into(phi[i], a[i], G[0, i], G[1, i], G[2, i], G[3, i], G[4, i])
-    return G[0], G[1], G[2], G[3], G[4]
 
 
 @numba.njit(cache=True)
@@ -381,7 +371,8 @@ def integrate(h, gyro, accel, w, bg, ba, q):
 @numba.njit(cache=True)
 def _corrected_into(dR, dv, dp, Jb, bg0, ba0, bg, ba, dRc, dvc, dpc, db):
     """The deltas at biases (bg, ba), first order from the linearisation biases (bg0, ba0)
-    (preintegration.Preintegrated.corrected); db = [ba - ba0, bg - bg0] is filled too."""
+    (preintegration.Preintegrated.corrected, its numpy reference); db = [ba - ba0, bg - bg0]
+    is filled too."""
     for k in range(3):
         db[k] = ba[k] - ba0[k]
         db[3 + k] = bg[k] - bg0[k]
@@ -397,19 +388,6 @@ def _corrected_into(dR, dv, dp, Jb, bg0, ba0, bg, ba, dRc, dvc, dpc, db):
     for k in range(3):
         dvc[k] = dv[k] + d[3 + k]
         dpc[k] = dp[k] + d[k]
-
-
-@numba.njit(cache=True)
-def bias_corrected(dR, dv, dp, Jb, bg0, ba0, bg, ba):
-    """(dR, dv, dp) of N intervals at biases (bg, ba) (N, 3) (Preintegrated.corrected)."""
-    N = dR.shape[0]
-    dRc = np.empty((N, 3, 3))
-    dvc = np.empty((N, 3))
-    dpc = np.empty((N, 3))
-    db = np.empty(6)
-    for n in range(N):
-        _corrected_into(dR[n], dv[n], dp[n], Jb[n], bg0[n], ba0[n], bg[n], ba[n], dRc[n], dvc[n], dpc[n], db)
-    return dRc, dvc, dpc
 
 
 @numba.njit(cache=True)
@@ -501,21 +479,18 @@ def imu_residual_jacobians(dR, dv, dp, dt, Jb, bg0, ba0, k, p, v, R, ba, bg, i, 
     (dR, dv, dp, dt, bias Jacobian Jb, linearisation biases bg0, ba0) between the states
     i[a] and j[a] of one state table (p, v, R, ba, bg); gravity (3,). r_theta = Log(X_r) by
     so3_log's closed form, or theta_in where use_theta_in (so3_log's answer where far flags
-    its scipy rows). Without with_jacobians J_i, J_j are zero-sized."""
+    its scipy rows). Without with_jacobians J_i, J_j are left zero."""
     m = k.shape[0]
     r = np.empty((m, 15))
-    nj = m if with_jacobians else 0
-    Ji = np.zeros((nj, 15, 15))
-    Jj = np.zeros((nj, 15, 15))
+    Ji = np.zeros((m, 15, 15))
+    Jj = np.zeros((m, 15, 15))
     Xr = np.empty((m, 3, 3))
     far = np.zeros(m, np.bool_)
-    spare = np.zeros((2, 15, 15))
     for a in range(m):
         f, s, e = k[a], i[a], j[a]
-        Ja, Jb_ = (Ji[a], Jj[a]) if with_jacobians else (spare[0], spare[1])
         far[a] = _imu_rj(dR[f], dv[f], dp[f], dt[f], Jb[f], bg0[f], ba0[f], p[s], v[s], R[s], ba[s], bg[s],
                          p[e], v[e], R[e], ba[e], bg[e], gravity, theta_in[a], use_theta_in[a], with_jacobians,
-                         r[a], Ja, Jb_, Xr[a])
+                         r[a], Ji[a], Jj[a], Xr[a])
     return r, Ji, Jj, Xr, far
 
 
@@ -679,7 +654,7 @@ def frame_normal_equations(pose, Jtd, r, w, starts):
 
 @numba.njit(cache=True)
 def _camera_map_into(R_wc, R_bc_fej, p_bc_fej, M):
-    """M (7, 13) of window.WindowFactors.camera_map for one camera rotation."""
+    """M (7, 13) of factors.camera_map (its numpy reference) for one camera rotation."""
     M[:] = 0.0
     R_lin = np.empty((3, 3))
     _mmt(R_wc, R_bc_fej, R_lin)
@@ -695,16 +670,6 @@ def _camera_map_into(R_wc, R_bc_fej, p_bc_fej, M):
             M[i, 6 + j] = R_lin[i, j]
             M[3 + i, 3 + j] = R_bc_fej[j, i]
     M[6, 12] = 1.0
-
-
-@numba.njit(cache=True)
-def camera_map(R_wc, R_bc_fej, p_bc_fej):
-    """M (m, 7, 13) of window.WindowFactors.camera_map (see there)."""
-    m = R_wc.shape[0]
-    M = np.empty((m, 7, 13))
-    for s in range(m):
-        _camera_map_into(R_wc[s], R_bc_fej, p_bc_fej, M[s])
-    return M
 
 
 @numba.njit(cache=True)
@@ -802,24 +767,17 @@ def _imu_into(H, g, index, g0, fi, p, R, v, ba, bg, R_g, pi0, Ri0, vi0, bai0, bg
             extra += d[r] * (2.0 * gq[f, r] + acc)
             gq_all[a, r] = gq[f, r] + acc
     idx = np.empty(32, np.int64)
-    first, rest, every = np.arange(15), np.arange(15, 32), np.arange(32)
-    for two in range(2):
-        for a in range(m):
-            f = fi[a]
-            for k in range(15):
-                idx[k] = index[15 * f + k]
-                idx[15 + k] = index[15 * (f + 1) + k]
-            idx[30] = index[g0 + 7]
-            idx[31] = index[g0 + 8]
-            if two == 0:
-                _add_block(H, idx, Hq[f], first, first)
-                for k in range(15):
-                    g[idx[k]] += gq_all[a, k]
-            else:
-                _add_block(H, idx, Hq[f], first, rest)
-                _add_block(H, idx, Hq[f], rest, every)
-                for k in range(15, 32):
-                    g[idx[k]] += gq_all[a, k]
+    every = np.arange(32)
+    for a in range(m):
+        f = fi[a]
+        for k in range(15):
+            idx[k] = index[15 * f + k]
+            idx[15 + k] = index[15 * (f + 1) + k]
+        idx[30] = index[g0 + 7]
+        idx[31] = index[g0 + 8]
+        _add_block(H, idx, Hq[f], every, every)
+        for k in range(32):
+            g[idx[k]] += gq_all[a, k]
     return cost + extra
 
 
@@ -834,9 +792,7 @@ def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, 
     d = [p_wc - pc0, Log(Rc0^T R_wc), td - td0], mapped by camera_map onto [d_p, d_theta of
     the frame, the 7 globals]: M^T Hc M, M^T (gc + Hc d), cc + d^T (2 gc + Hc d). IMU: each
     factor f of fi (frames f, f + 1), its 32 x 32 quadratic at its linearisation states
-    (pi0 ... bgj0, tilt Rg0) and offset d over [frame f, frame f + 1, tilt]. The IMU terms
-    are added in two passes (each factor's frame-i block, then the rest) so that every sum
-    runs in the order of the numpy assembly it replaces."""
+    (pi0 ... bgj0, tilt Rg0) and offset d over [frame f, frame f + 1, tilt]."""
     cost_v = _visual_into(H, g, index, g0, sv, p, R, p_bc, R_bc, td, pc0, Rc0, td0, Hc, gc, cc, R_bc_fej, p_bc_fej)
     cost_q = _imu_into(H, g, index, g0, fi, p, R, v, ba, bg, R_g, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0,
                        bgj0, Rg0, Hq, gq, cq)
@@ -906,15 +862,3 @@ def moved_intervals(p, R, v, bg, R_g, fi, pi0, Ri0, vi0, bgi0, pj0, Rj0, Rg0, ma
                   or _angle(Rg0[f], R_g) > 5 * max_rad)
     return out
 
-
-@numba.njit(cache=True)
-def relative_log(R0, R):
-    """Log(R0^T R) by robots.transforms.so3_log_small when R0^T R is within ~10 degrees
-    (trace above 2.97): (True, 3-vector); else (False, zeros) (the caller takes so3_log)."""
-    T = np.empty((3, 3))
-    _mtm(R0, R, T)
-    out = np.zeros(3)
-    if T[0, 0] + T[1, 1] + T[2, 2] <= 2.97:
-        return False, out
-    out[0], out[1], out[2] = _log_small(T)
-    return True, out

@@ -63,7 +63,7 @@ import numpy as np
 
 from compensation.vio import kernels
 from compensation.vio.kernels import as_rows
-from robots.transforms import matrix_to_rotvec
+from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, skew, so3_series_coefficients
 
 # 9-dimensional error-state slices of a preintegrated delta (the residual's order)
 P, V, THETA = slice(0, 3), slice(3, 6), slice(6, 9)
@@ -77,17 +77,28 @@ BA, BG = slice(0, 3), slice(3, 6)
 
 def _gammas(phi: np.ndarray, a: np.ndarray):
     """Gamma1 = int_0^1 Exp(s phi) ds, Gamma2 = int_0^1 (1-s) Exp(s phi) ds, the right
-    Jacobian Jr(phi), and the derivatives d(Gamma1 a)/dphi, d(Gamma2 a)/dphi. Batched
-    (compiled: ``kernels.gammas``).
-
-    With the series coefficients c_n, d_n of theta = |phi| (robots.transforms), K = [phi]x:
-    G1 = I + c2 K + c3 K^2, G2 = I/2 + c3 K + c4 K^2, Jr = I - c2 K + c3 K^2, and
-    d/dphi of beta(theta) phi x a + gamma(theta) phi x (phi x a) for D1 (beta, gamma =
-    c2, c3) and D2 (c3, c4)."""
-    phi, a = np.broadcast_arrays(np.asarray(phi, float), np.asarray(a, float))
-    shape = phi.shape[:-1]
-    out = kernels.gammas(as_rows(phi, 3), as_rows(a, 3))
-    return tuple(x.reshape(shape + (3, 3)) for x in out)
+    Jacobian Jr(phi), and the derivatives d(Gamma1 a)/dphi, d(Gamma2 a)/dphi. Batched. (The
+    reference for the compiled sub-step of ``kernels.integrate``: tests/test_vio_kernels.py.)"""
+    k = so3_series_coefficients(np.linalg.norm(phi, axis=-1))
+    c2, c3, c4 = (k[n][..., None, None] for n in ("c2", "c3", "c4"))
+    d2, d3, d4 = (k[n][..., None, None] for n in ("d2", "d3", "d4"))
+    I = np.eye(3)
+    K = skew(phi)
+    KK = K @ K
+    G1 = I + c2 * K + c3 * KK
+    G2 = 0.5 * I + c3 * K + c4 * KK
+    Jr = I - c2 * K + c3 * KK
+    # d/dphi of  beta(theta) phi x a + gamma(theta) phi x (phi x a)
+    pxa = np.einsum("...ij,...j->...i", K, a)
+    pxpxa = np.einsum("...ij,...j->...i", K, pxa)
+    A = skew(a)
+    pa = np.einsum("...i,...i->...", phi, a)[..., None, None]
+    dquad = pa * I + phi[..., :, None] * a[..., None, :] - 2 * a[..., :, None] * phi[..., None, :]
+    outer_pxa = pxa[..., :, None] * phi[..., None, :]
+    outer_pxpxa = pxpxa[..., :, None] * phi[..., None, :]
+    D1 = -c2 * A + d2 * outer_pxa + c3 * dquad + d3 * outer_pxpxa
+    D2 = -c3 * A + d3 * outer_pxa + c4 * dquad + d4 * outer_pxpxa
+    return G1, G2, Jr, D1, D2
 
 
 # ---------------------------------------------------------------------------------------
@@ -311,12 +322,12 @@ class Preintegrated:
 
     # --- bias updates ---------------------------------------------------------------
     def corrected(self, bg, ba) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(dR, dv, dp) at biases (bg, ba), first order from the linearisation biases."""
-        shape = np.broadcast_shapes(np.shape(self.dt), np.shape(bg)[:-1], np.shape(ba)[:-1])
-        b = lambda x, *tail: as_rows(np.broadcast_to(x, shape + tail), *tail)  # noqa: E731
-        out = kernels.bias_corrected(b(self.dR, 3, 3), b(self.dv, 3), b(self.dp, 3), b(self.bias_jacobian, 9, 6),
-                                     b(self.bg, 3), b(self.ba, 3), b(bg, 3), b(ba, 3))
-        return out[0].reshape(shape + (3, 3)), out[1].reshape(shape + (3,)), out[2].reshape(shape + (3,))
+        """(dR, dv, dp) at biases (bg, ba), first order from the linearisation biases. (The
+        reference for the compiled correction inside ``kernels.imu_residual_jacobians``:
+        tests/test_vio_kernels.py.)"""
+        db = np.concatenate([np.asarray(ba, float) - self.ba, np.asarray(bg, float) - self.bg], axis=-1)
+        d = (self.bias_jacobian @ db[..., None])[..., 0]        # rows [p, v, theta], one product
+        return self.dR @ rotvec_to_matrix(d[..., THETA]), self.dv + d[..., V], self.dp + d[..., P]
 
     def reintegrate(self, bg, ba) -> "Preintegrated":
         """The same samples integrated again at new linearisation biases (bg, ba)."""

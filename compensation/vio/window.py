@@ -14,19 +14,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from compensation.vio import kernels
 from compensation.vio.factors import WindowFactors
 from compensation.vio.frames import Frame, ImuFactor
 from compensation.vio.marginalization import MarginalPrior
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions
-from robots.transforms import skew, so3_exp, so3_log
+from robots.transforms import skew, so3_exp, so3_log, so3_log_small
 
 
 def _log_rel(R0: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Log(R0^T R) of one pair: the series below 10 degrees (compiled:
-    ``kernels.relative_log``), the general form above."""
-    ok, w = kernels.relative_log(R0, R)
-    return w if ok else so3_log(R0.T @ R)
+    """Log(R0^T R) of one pair: the series below 10 degrees, the general form above."""
+    T = R0.T @ R
+    return so3_log_small(T) if T[0, 0] + T[1, 1] + T[2, 2] > 2.97 else so3_log(T)
 
 
 def _factor_rows(factor: ImuFactor) -> dict:
