@@ -35,6 +35,9 @@ from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, PERM
 from robots.transforms import skew
 
 
+_ZERO3, _EYE3 = np.zeros(3), np.eye(3)      # the identity extrinsic of the camera-pose Jacobians
+
+
 def camera_map(R_wc: np.ndarray, R_bc_fej: np.ndarray, p_bc_fej: np.ndarray) -> np.ndarray:
     """M (m, 7, 13): the camera-pose-and-td perturbation [d_p_wc, d_psi, d_td] of a frame
     as a linear map of [d_p, d_theta (body), d_pbc, d_phi (extrinsic), d_td]:
@@ -108,8 +111,7 @@ class WindowFactors:
         """The slots whose visual quadratic must be (re)computed: new, or the camera moved
         (the residual depends on the camera pose and td only, and is linear in td)."""
         o, vis = self.o, self.vis
-        nk = np.array([self.frames[s].n_known for s in slots])
-        slots = slots[nk > 0]
+        slots = slots[vis.nk[slots] > 0]
         if not len(slots):
             return slots
         valid = vis.valid[slots]
@@ -171,7 +173,7 @@ class WindowFactors:
         rep = np.repeat(np.arange(len(todo)), counts)
         p_wc, R_wc = self.camera_poses(todo)
         # the camera pose as the "body" with an identity extrinsic: Jacobians w.r.t. the camera pose
-        J = camera_jacobians(p_wc, R_wc, np.zeros(3), np.eye(3), self.td,
+        J = camera_jacobians(p_wc, R_wc, _ZERO3, _EYE3, self.td,
                              np.concatenate([f.kP for f in fr]), np.concatenate([f.kz for f in fr]),
                              np.concatenate([f.kvel for f in fr]), np.repeat([f.td_ref for f in fr], counts),
                              np.concatenate([f.kS for f in fr]), rep)
@@ -225,7 +227,7 @@ class WindowFactors:
         li = lm["idx"][sel]
         args = (self.L[li], lm["z"][sel], lm["vel"][sel], lm["td_ref"][sel], lm["S"][sel])
         p_wc, R_wc = self.camera_poses(s)
-        J = camera_jacobians(p_wc, R_wc, np.zeros(3), np.eye(3), self.td, *args)
+        J = camera_jacobians(p_wc, R_wc, _ZERO3, _EYE3, self.td, *args)
         k = self.o.huber_threshold
         w = huber_sqrt_weights(J.r, k)
         Jc = np.concatenate([J.pose, J.td[:, :, None]], axis=2) @ self.camera_map(R_wc)   # (n, 2, 13)

@@ -96,10 +96,9 @@ class Window(WindowFactors):
         self.frames: list[Frame] = []
         cap = options.window + 3
         self.x = _Rows(cap, p=(3,), R=(3, 3), v=(3,), ba=(3,), bg=(3,))
-        # visual quadratic of each frame's known corners at its linearisation point
-        # visual quadratic of each frame's known corners, in camera-pose coordinates
+        # visual quadratic of each frame's known corners (nk of them), in camera-pose coordinates
         # [d_p_wc (world), d_psi (camera, right), d_td] at its linearisation point
-        self.vis = _Rows(cap, valid=(), pc0=(3,), Rc0=(3, 3), td0=(), H=(7, 7), g=(7,), c=())
+        self.vis = _Rows(cap, valid=(), nk=(), pc0=(3,), Rc0=(3, 3), td0=(), H=(7, 7), g=(7,), c=())
         # IMU quadratic of each factor (k, k + 1) at its linearisation point
         self.factors: list[ImuFactor] = []
         # and the factor's preintegration and square-root information, stacked (``preintegrated``)
@@ -232,7 +231,7 @@ class Window(WindowFactors):
             self.imu.append(**_factor_rows(factor))
         self.frames.append(frame)
         self.x.append(p=p, R=R, v=v, ba=ba, bg=bg)
-        self.vis.append()
+        self.vis.append(nk=frame.n_known)     # its known-board corners (prepared before it joins)
         self._lm_cache = None
 
     def remove(self, s: int, count: int = 1):
