@@ -61,6 +61,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from compensation.vio import kernels
+from compensation.vio.kernels import as_rows
 from robots.transforms import matrix_to_rotvec, rotvec_to_matrix, skew, so3_series_coefficients
 
 # 9-dimensional error-state slices of a preintegrated delta (the residual's order)
@@ -75,7 +77,8 @@ BA, BG = slice(0, 3), slice(3, 6)
 
 def _gammas(phi: np.ndarray, a: np.ndarray):
     """Gamma1 = int_0^1 Exp(s phi) ds, Gamma2 = int_0^1 (1-s) Exp(s phi) ds, the right
-    Jacobian Jr(phi), and the derivatives d(Gamma1 a)/dphi, d(Gamma2 a)/dphi. Batched."""
+    Jacobian Jr(phi), and the derivatives d(Gamma1 a)/dphi, d(Gamma2 a)/dphi. Batched. (The
+    reference for the compiled sub-step of ``kernels.integrate``: tests/test_vio_kernels.py.)"""
     k = so3_series_coefficients(np.linalg.norm(phi, axis=-1))
     c2, c3, c4 = (k[n][..., None, None] for n in ("c2", "c3", "c4"))
     d2, d3, d4 = (k[n][..., None, None] for n in ("d2", "d3", "d4"))
@@ -216,62 +219,24 @@ def _build_steps(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, frame_times
 # ---------------------------------------------------------------------------------------
 
 def _integrate(steps: _Steps, bg: np.ndarray, ba: np.ndarray, q: np.ndarray):
-    """Deltas, 9x9 covariance and 9x6 bias Jacobian of a batch of intervals.
+    """Deltas, 9x9 covariance and 9x6 bias Jacobian of a batch of intervals (compiled:
+    ``kernels.integrate``).
 
     bg, ba (N, 3); q (6,) per-sample variances [accel, gyro]. The error-state transition
     of a sub-step is A (9x9, rows/cols [p, v, theta]) and its input matrix B (9x6, inputs
-    [accel, gyro]); the bias Jacobian follows J <- A J - B, and the covariance
+    [accel, gyro]), with the delta before the step (dR Exp(dth) x ~ dR x - dR [x]x dth):
+
+        A = I + h [P, V] - h^2 dR [Gamma2 a]x [P, THETA] - h dR [Gamma1 a]x [V, THETA],
+        A[THETA, THETA] = Exp(phi)^T
+        B[P] = [h^2 dR Gamma2, h^3 dR D2],  B[V] = [h dR Gamma1, h^2 dR D1],  B[THETA] = [0, h Jr]
+
+    the bias Jacobian follows J <- A J - B, and the covariance
     P <- A P A^T + w0 (A C B^T + B C^T A^T) + (w0^2 + w1^2) B Q B^T with C = Cov(delta,
     noise of the sample shared with the next step) <- w1 B Q.
     """
     N, M = steps.h.shape
-    I3 = np.eye(3)
-    dR = np.broadcast_to(I3, (N, 3, 3)).copy()
-    dv = np.zeros((N, 3))
-    dp = np.zeros((N, 3))
-    cov = np.zeros((N, 9, 9))
-    C = np.zeros((N, 9, 6))
-    J = np.zeros((N, 9, 6))
-    A = np.broadcast_to(np.eye(9), (N, 9, 9)).copy()
-    B = np.zeros((N, 9, 6))
-    Q = q[None, :]                                           # diagonal, as a row
-    for m in range(M):
-        h = steps.h[:, m]
-        hh = h[:, None, None]
-        w = steps.gyro[:, m] - bg
-        a = steps.accel[:, m] - ba
-        phi = w * h[:, None]
-        E = rotvec_to_matrix(phi)
-        G1, G2, Jr, D1, D2 = _gammas(phi, a)
-        RG1 = dR @ G1
-        RG2 = dR @ G2
-        G1a = np.einsum("nij,nj->ni", G1, a)                  # in the step's start frame
-        G2a = np.einsum("nij,nj->ni", G2, a)
-        # transition (uses the delta before the step): dR Exp(dth) x ~ dR x - dR [x]x dth
-        A[:, P, V] = hh * I3
-        A[:, P, THETA] = -(hh * hh) * (dR @ skew(G2a))
-        A[:, V, THETA] = -hh * (dR @ skew(G1a))
-        A[:, THETA, THETA] = np.swapaxes(E, 1, 2)
-        B[:, P, 0:3] = hh**2 * RG2
-        B[:, P, 3:6] = hh**3 * (dR @ D2)
-        B[:, V, 0:3] = hh * RG1
-        B[:, V, 3:6] = hh**2 * (dR @ D1)
-        B[:, THETA, 3:6] = hh * Jr
-        # the step itself
-        dp = dp + h[:, None] * dv + (h * h)[:, None] * np.einsum("nij,nj->ni", dR, G2a)
-        dv = dv + h[:, None] * np.einsum("nij,nj->ni", dR, G1a)
-        dR = dR @ E
-        # Jacobians and covariance
-        J = A @ J - B
-        w0 = steps.w[:, m, 0][:, None, None]
-        w1 = steps.w[:, m, 1][:, None, None]
-        BQ = B * Q[:, None, :]
-        ACB = A @ C @ np.swapaxes(B, 1, 2)
-        cov = (A @ cov @ np.swapaxes(A, 1, 2) + w0 * (ACB + np.swapaxes(ACB, 1, 2))
-               + (w0**2 + w1**2) * (BQ @ np.swapaxes(B, 1, 2)))
-        C = w1 * BQ
-    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-    return dR, dv, dp, cov, J
+    return kernels.integrate(as_rows(steps.h, M), as_rows(steps.gyro, M, 3), as_rows(steps.accel, M, 3),
+                             as_rows(steps.w, M, 2), as_rows(bg, 3), as_rows(ba, 3), as_rows(q, 6)[0])
 
 
 # ---------------------------------------------------------------------------------------
@@ -357,7 +322,9 @@ class Preintegrated:
 
     # --- bias updates ---------------------------------------------------------------
     def corrected(self, bg, ba) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(dR, dv, dp) at biases (bg, ba), first order from the linearisation biases."""
+        """(dR, dv, dp) at biases (bg, ba), first order from the linearisation biases. (The
+        reference for the compiled correction inside ``kernels.imu_residual_jacobians``:
+        tests/test_vio_kernels.py.)"""
         db = np.concatenate([np.asarray(ba, float) - self.ba, np.asarray(bg, float) - self.bg], axis=-1)
         d = (self.bias_jacobian @ db[..., None])[..., 0]        # rows [p, v, theta], one product
         return self.dR @ rotvec_to_matrix(d[..., THETA]), self.dv + d[..., V], self.dp + d[..., P]
@@ -410,8 +377,8 @@ def preintegrate_intervals(t, gyro, accel, frame_times, bg, ba, noise: ImuNoise)
 
     t (K,), gyro (K, 3), accel (K, 3): one IMU stream covering the frames; frame_times
     (N+1,) strictly increasing; bg, ba (3,) or (N, 3) linearisation biases per interval.
-    Returns a batched ``Preintegrated`` of N intervals (index it for one). Vectorised over
-    the intervals: the Python loop runs over the sub-steps of the longest interval only.
+    Returns a batched ``Preintegrated`` of N intervals (index it for one). The sub-steps are
+    built vectorised over the intervals and integrated in one compiled loop (``kernels.integrate``).
     """
     steps, dt, gap = _build_steps(t, gyro, accel, frame_times)
     N = dt.shape[0]

@@ -21,9 +21,10 @@ from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions
 from robots.transforms import skew, so3_exp, so3_log, so3_log_small
 
 
-def _log_any(R: np.ndarray) -> np.ndarray:
-    """Log of one rotation: the series below 10 degrees, the general form above."""
-    return so3_log_small(R) if R[0, 0] + R[1, 1] + R[2, 2] > 2.97 else so3_log(R)
+def _log_rel(R0: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Log(R0^T R) of one pair: the series below 10 degrees, the general form above."""
+    T = R0.T @ R
+    return so3_log_small(T) if T[0, 0] + T[1, 1] + T[2, 2] > 2.97 else so3_log(T)
 
 
 def _factor_rows(factor: ImuFactor) -> dict:
@@ -62,8 +63,11 @@ class _Rows:
             for k in self._buf:
                 b = self._buf[k]
                 self._buf[k] = np.concatenate([b, np.zeros_like(b)])
-        for k, b in self._buf.items():
-            b[n] = values[k] if k in values else 0
+        for k, b in self._buf.items():   # the rows' other fields are set before they are read
+            if k in values:
+                b[n] = values[k]
+            elif b.dtype == bool:
+                b[n] = False
         object.__setattr__(self, "_n", n + 1)
         self._views()
 
@@ -92,10 +96,9 @@ class Window(WindowFactors):
         self.frames: list[Frame] = []
         cap = options.window + 3
         self.x = _Rows(cap, p=(3,), R=(3, 3), v=(3,), ba=(3,), bg=(3,))
-        # visual quadratic of each frame's known corners at its linearisation point
-        # visual quadratic of each frame's known corners, in camera-pose coordinates
+        # visual quadratic of each frame's known corners (nk of them), in camera-pose coordinates
         # [d_p_wc (world), d_psi (camera, right), d_td] at its linearisation point
-        self.vis = _Rows(cap, valid=(), pc0=(3,), Rc0=(3, 3), td0=(), H=(7, 7), g=(7,), c=())
+        self.vis = _Rows(cap, valid=(), nk=(), pc0=(3,), Rc0=(3, 3), td0=(), H=(7, 7), g=(7,), c=())
         # IMU quadratic of each factor (k, k + 1) at its linearisation point
         self.factors: list[ImuFactor] = []
         # and the factor's preintegration and square-root information, stacked (``preintegrated``)
@@ -212,13 +215,13 @@ class Window(WindowFactors):
     def boxminus(self, key, x0) -> np.ndarray:
         x = self._current(key)
         if key == "ext":
-            return np.concatenate([x[0] - x0[0], _log_any(x0[1].T @ x[1])])
+            return np.concatenate([x[0] - x0[0], _log_rel(x0[1], x[1])])
         if key == "td":
             return np.array([x - x0])
         if key == "grav":
-            return _log_any(x0.T @ x)[:2]
+            return _log_rel(x0, x)[:2]
         if key[0] == "f":
-            return np.concatenate([x[0] - x0[0], _log_any(x0[1].T @ x[1]), x[2] - x0[2], x[3] - x0[3], x[4] - x0[4]])
+            return np.concatenate([x[0] - x0[0], _log_rel(x0[1], x[1]), x[2] - x0[2], x[3] - x0[3], x[4] - x0[4]])
         return x - x0
 
     # --- membership -----------------------------------------------------------------
@@ -228,7 +231,7 @@ class Window(WindowFactors):
             self.imu.append(**_factor_rows(factor))
         self.frames.append(frame)
         self.x.append(p=p, R=R, v=v, ba=ba, bg=bg)
-        self.vis.append()
+        self.vis.append(nk=frame.n_known)     # its known-board corners (prepared before it joins)
         self._lm_cache = None
 
     def remove(self, s: int, count: int = 1):
