@@ -228,6 +228,21 @@ def gravity_torques(robot: Robot, q: np.ndarray) -> np.ndarray:
     return _gravity_torques(robot, q)[0]
 
 
+def mass_layout(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The masses (n + 1,) of the links and the payload (last), their centres of mass (n + 1, 3),
+    each in the frame after its joint (the payload's in the flange frame), and the mass outboard
+    of each joint (n + 1,): what gravity torques are made of."""
+    n = robot.n_joints
+    masses = np.zeros(n + 1)
+    com = np.zeros((n + 1, 3))
+    if robot.link_mass is not None:
+        masses[:n] = robot.link_mass
+        com[:n] = robot.link_com
+    masses[n] = robot.payload_mass
+    com[n] = robot.tool[:3, :3] @ robot.payload_com + robot.tool[:3, 3]  # payload in the flange frame
+    return masses, com, np.cumsum(masses[::-1])[::-1]
+
+
 def _gravity_torques(robot: Robot, q: np.ndarray, tool: np.ndarray | None = None):
     """gravity_torques() (N, n), and, given a tool (4, 4) on the flange, the geometric
     Jacobian (N, 6, n) of its point (robots.kinematics.geometric_jacobian of the robot with
@@ -237,14 +252,7 @@ def _gravity_torques(robot: Robot, q: np.ndarray, tool: np.ndarray | None = None
     theta = _model_theta(robot, q)
     c, s = _cos_sin(theta)
     chain = _chain(robot, frames=True, tool=False)
-    masses = np.zeros(n + 1)
-    com = np.zeros((n + 1, 3))
-    if robot.link_mass is not None:
-        masses[:n] = robot.link_mass
-        com[:n] = robot.link_com
-    masses[n] = robot.payload_mass
-    com[n] = robot.tool[:3, :3] @ robot.payload_com + robot.tool[:3, 3]  # payload in the flange frame
-    outboard_mass = np.cumsum(masses[::-1])[::-1]
+    masses, com, outboard_mass = mass_layout(robot)
     g = GRAVITY
     out = np.empty((n, N))
     J = None if tool is None else np.empty((N, 6, n))

@@ -15,6 +15,7 @@ import numpy as np
 from robots.description import Robot
 from robots.kinematics import (_as_configurations, _blocks, _chain, _cos_sin, _jacobian_pass, _model_theta,
                                _pose_and_jacobian, geometric_jacobian, tool_pose)
+from robots.kernels import damped_least_squares
 from robots.transforms import rotation_error
 
 
@@ -238,6 +239,7 @@ def inverse_kinematics(robot: Robot, targets: np.ndarray, seeds: np.ndarray, *,
     pose_function / jacobian_function let a model with extra error terms reuse the solver;
     by default the robot's rigid kinematics are used (pose and Jacobian in one pass).
     """
+    custom = pose_function is not None or jacobian_function is not None
     pose_function, jacobian_function, evaluate = _evaluators(robot, pose_function, jacobian_function)
     targets = np.asarray(targets, dtype=float).reshape(-1, 4, 4)
     N, n = targets.shape[0], robot.n_joints
@@ -256,7 +258,12 @@ def inverse_kinematics(robot: Robot, targets: np.ndarray, seeds: np.ndarray, *,
         ok = (pos < position_tolerance) & (rot < orientation_tolerance) & robot.within_limits(qq)
         return pos, rot, ok
 
-    iterations = _dls_solve(robot, targets, q, evaluate, jacobian_function, *options)
+    def solve(tt, qq):  # the rigid chain's loop compiled (robots.kernels); a custom model's in numpy
+        if custom:
+            return _dls_solve(robot, tt, qq, evaluate, jacobian_function, *options)
+        return damped_least_squares(robot, tt, qq, *options)
+
+    iterations = solve(targets, q)
     pos_err, rot_err, success = errors(q, targets)
     hopeless = _out_of_reach(robot, targets, position_tolerance)
     rng = np.random.default_rng(0)
@@ -266,7 +273,7 @@ def inverse_kinematics(robot: Robot, targets: np.ndarray, seeds: np.ndarray, *,
             break
         scale = restart_scale * np.sqrt(attempt - 1)
         q2 = np.clip(seeds[failed] + rng.normal(0.0, scale, (failed.size, n)), robot.q_min, robot.q_max)
-        _dls_solve(robot, targets[failed], q2, evaluate, jacobian_function, *options)
+        solve(targets[failed], q2)
         pos2, rot2, ok2 = errors(q2, targets[failed])
         better = ok2 | (pos2 ** 2 + rot2 ** 2 < pos_err[failed] ** 2 + rot_err[failed] ** 2)
         k = failed[better]

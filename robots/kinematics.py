@@ -106,6 +106,19 @@ class _Chain:
             self.pre = [None] * n
             post = [Q[i] @ P[i + 1] for i in range(n - 1)] + [Q[n - 1] @ robot.tool if tool else Q[n - 1]]
             self.post = [np.ascontiguousarray(M.T) for M in post]
+        self._arrays = None
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The factors for the compiled kernels (robots.kernels): start (4, 4), pre (n, 4, 4)
+        with has_pre (n,) uint8 (identity where None), post (n, 4, 4), untransposed, contiguous."""
+        if self._arrays is None:
+            eye = np.eye(4)
+            pre = np.array([eye if M is None else M.T for M in self.pre], dtype=float)
+            has_pre = np.array([M is not None for M in self.pre], dtype=np.uint8)
+            post = np.array([M.T for M in self.post], dtype=float)
+            self._arrays = (np.ascontiguousarray(self.start, dtype=float), np.ascontiguousarray(pre), has_pre,
+                            np.ascontiguousarray(post))
+        return self._arrays
 
     def run(self, c: np.ndarray, s: np.ndarray, frames: np.ndarray | None = None,
             axes: np.ndarray | None = None) -> np.ndarray:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from robots.description import Robot
+from robots.kernels import torques_and_jacobian
 from robots.error_model import GEAR_HIGH_ORDERS, _gravity_torques, error_terms_of, gear_basis, gravity_torques
 from robots.kinematics import _cos_sin, _pose_and_jacobian, tool_pose
 
@@ -85,9 +86,12 @@ class CalibratedModel:
     def torques(self, q: np.ndarray) -> np.ndarray | None:
         return gravity_torques(self.robot, q) if self.compliant else None
 
-    def _torques_and_jacobian(self, q: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    def _torques_and_jacobian(self, q: np.ndarray, compiled: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
         """torques(q) and the rigid chain's Jacobian at q (the rigid angles at q itself, as
-        the quasi-Newton uses it), from one pass down the chain where both are wanted."""
+        the quasi-Newton uses it), from one pass down the chain where both are wanted;
+        compiled: row by row (robots.kernels.torques_and_jacobian), the same to rounding."""
+        if compiled:
+            return torques_and_jacobian(self.robot, q, self.rigid.tool[:3, 3], torques=self.compliant)
         if self.compliant:
             return _gravity_torques(self.robot, np.atleast_2d(np.asarray(q, dtype=float)), self.rigid.tool)
         return None, _pose_and_jacobian(self.rigid, q)[1]

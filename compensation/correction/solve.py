@@ -39,11 +39,13 @@ from __future__ import annotations
 import numpy as np
 
 from robots.description import Robot
-from robots.ik import _pose_residual, _residual_and_jacobian, _soa_poses, _tool_residual, inverse_kinematics
+from robots.ik import _pose_residual, _soa_poses, inverse_kinematics
+from robots.kernels import angle_arrays, chain_arrays
 from robots.kinematics import tool_pose
 
+from compensation.correction import kernels
 from compensation.correction.models import CalibratedModel
-from compensation.correction.near import NearStart, Reference
+from compensation.correction.near import NearStart, Reference, near_model, row_major_poses
 
 
 def smallest_singular_values(J: np.ndarray, iterations: int = 12) -> np.ndarray:
@@ -61,110 +63,39 @@ def _inverse(J: np.ndarray) -> np.ndarray:
         return np.linalg.pinv(J)
 
 
-def _mul3(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """A B of 3 x 3 blocks held as structure of arrays (3, 3, m)."""
-    out = A[:, 0, None] * B[0]
-    out += A[:, 1, None] * B[1]
-    out += A[:, 2, None] * B[2]
-    return out
-
-
-def _inv3(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverses of 3 x 3 blocks (3, 3, m) in closed form (the adjugate over the determinant),
-    and how far each is from singular: |det| over the product of its columns' norms (1 for
-    orthogonal columns, 0 for a singular block)."""
-    (a, b, c), (d, e, f), (g, h, i) = A
-    out = np.empty_like(A)
-    np.subtract(e * i, f * h, out=out[0, 0])
-    np.subtract(c * h, b * i, out=out[0, 1])
-    np.subtract(b * f, c * e, out=out[0, 2])
-    np.subtract(f * g, d * i, out=out[1, 0])
-    np.subtract(a * i, c * g, out=out[1, 1])
-    np.subtract(c * d, a * f, out=out[1, 2])
-    np.subtract(d * h, e * g, out=out[2, 0])
-    np.subtract(b * g, a * h, out=out[2, 1])
-    np.subtract(a * e, b * d, out=out[2, 2])
-    det = a * out[0, 0]
-    det += b * out[1, 0]
-    det += c * out[2, 0]
-    norms = np.sqrt(a * a + d * d + g * g)
-    norms *= np.sqrt(b * b + e * e + h * h)
-    norms *= np.sqrt(c * c + f * f + i * i)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out /= det
-        return out, np.abs(det) / norms
-
-
-def inverse_soa(J: np.ndarray, well_conditioned: float = 1e-4, block: int = 2048,
-                row_scale: np.ndarray | None = None) -> np.ndarray:
+def inverse_soa(J: np.ndarray, well_conditioned: float = 1e-4, row_scale: np.ndarray | None = None) -> np.ndarray:
     """The inverses of square matrices J (N, n, n) as structure of arrays (n, n, N) (entry i, j
-    of every inverse a contiguous row); with row_scale (n,), of diag(row_scale) J. For n = 6 by
-    3 x 3 blocks, J = [[A, B], [C, D]]: with S = A - B D^-1 C (the Schur complement of D),
-    J^-1 = [[S^-1, -S^-1 B D^-1], [-D^-1 C S^-1, D^-1 + D^-1 C S^-1 B D^-1]], the 3 x 3 inverses
-    in closed form -- for the scaled Jacobian of an arm with a (near-)spherical wrist D holds
-    the wrist's axes and S is the wrist point's Jacobian, both well conditioned away from the
-    wrist and arm singularities, and det J = det D det S. Rows where D or S is nearer singular
-    than ``well_conditioned`` (see _inv3), and any other n, go through np.linalg.inv (LAPACK,
-    pinv where one is exactly singular): 2.5x faster than LAPACK's 100 000 small inverses, the
-    same to rounding (1e-14 relative at the 99.9th percentile of the benchmark's rows, 1e-12
-    at worst, next to singularities, where the rows are refused on their singular value)."""
+    of every inverse a contiguous row of the view; the rows' matrices contiguous underneath:
+    ``.transpose(2, 0, 1)`` of it is C-contiguous); with row_scale (n,), of diag(row_scale) J.
+    For n = 6 by 3 x 3 blocks (compensation.correction.kernels.inverse6_rows), J = [[A, B], [C, D]]:
+    with S = A - B D^-1 C (the Schur complement of D), J^-1 = [[S^-1, -S^-1 B D^-1], [-D^-1 C S^-1,
+    D^-1 + D^-1 C S^-1 B D^-1]], the 3 x 3 inverses in closed form -- for the scaled Jacobian of an
+    arm with a (near-)spherical wrist D holds the wrist's axes and S is the wrist point's Jacobian,
+    both well conditioned away from the wrist and arm singularities, and det J = det D det S. Rows
+    where D or S is nearer singular than ``well_conditioned`` (see kernels._inv3), and any other n,
+    go through np.linalg.inv (LAPACK, pinv where one is exactly singular): the same to rounding
+    (1e-14 relative at the 99.9th percentile of the benchmark's rows, 1e-12 at worst, next to
+    singularities, where the rows are refused on their singular value)."""
     N, n = J.shape[0], J.shape[1]
-    M = np.ascontiguousarray(J.transpose(1, 2, 0))  # (n, n, N)
-    if row_scale is not None:
-        M *= np.asarray(row_scale, dtype=float)[:, None, None]
+    scale = np.ones(n) if row_scale is None else np.asarray(row_scale, dtype=float)
     if n != 6 or J.shape[2] != 6:
-        return np.ascontiguousarray(_inverse(M.transpose(2, 0, 1)).transpose(1, 2, 0))
-    P = np.empty((6, 6, N))
+        return _inverse(J * scale[:, None]).transpose(1, 2, 0)
+    J = np.ascontiguousarray(J, dtype=float)
+    P = np.empty((N, 6, 6))
     ok = np.empty(N, dtype=bool)
-    for start in range(0, N, block):
-        b = slice(start, min(start + block, N))
-        ok[b] = _inverse6_block(M[:3, :3, b], M[:3, 3:, b], M[3:, :3, b], M[3:, 3:, b], P[..., b], well_conditioned)
+    kernels.inverse6_rows(J, np.ascontiguousarray(scale), float(well_conditioned), P, ok)
     bad = np.nonzero(~ok)[0]
     if bad.size:
-        P[..., bad] = _inverse(M[..., bad].transpose(2, 0, 1)).transpose(1, 2, 0)
-    return P
+        P[bad] = _inverse(J[bad] * scale[:, None])
+    return P.transpose(1, 2, 0)
 
 
-def _inverse6_block(A, B, C, D, P, well_conditioned: float) -> np.ndarray:
-    """inverse_soa() of one block of 3 x 3 blocks (3, 3, m) each into P (6, 6, m); returns
-    the rows (m,) where it holds (else the caller inverts them by LAPACK)."""
-    Di, d_ok = _inv3(D)
-    DiC = _mul3(Di, C)
-    Si, s_ok = _inv3(A - _mul3(B, DiC))
-    BDi = _mul3(B, Di)
-    P[:3, :3] = Si
-    np.negative(_mul3(Si, BDi), out=P[:3, 3:])
-    P[3:, :3] = _mul3(DiC, Si)
-    np.negative(P[3:, :3], out=P[3:, :3])
-    P[3:, 3:] = Di
-    P[3:, 3:] -= _mul3(P[3:, :3], BDi)
-    return (d_ok >= well_conditioned) & (s_ok >= well_conditioned) & np.isfinite(P).all(axis=(0, 1))
-
-
-def _smallest_singular_values(P: np.ndarray, iterations: int = 12, block: int = 8192) -> np.ndarray:
-    """smallest_singular_values() from the inverses P (n, n, N) (inverse_soa), the power iteration
-    held as structure of arrays (A[i, j] a contiguous row), block by block of ``block`` rows so that
-    a block's A stays in the cache over the iterations (the rows are independent: the same
-    numbers as one pass over all of them)."""
-    n, N = P.shape[0], P.shape[2]
-    out = np.empty(N)
-    for start in range(0, N, block):
-        Pb = P[..., start:start + block]
-        m = Pb.shape[2]
-        A = Pb[0][:, None] * Pb[0][None]  # A = P^T P: A[i, j] = sum_k P[k, i] P[k, j]
-        for k in range(1, n):
-            A += Pb[k][:, None] * Pb[k][None]
-        v = np.full((n, m), 1.0 / np.sqrt(n))
-        lam = np.ones(m)
-        w = np.empty((n, m))
-        for _ in range(iterations):
-            np.multiply(A[:, 0], v[0], out=w)
-            for j in range(1, n):
-                w += A[:, j] * v[j]
-            lam = np.sqrt((w * w).sum(axis=0))
-            np.divide(w, np.maximum(lam, 1e-300), out=v)
-        with np.errstate(divide="ignore"):
-            out[start:start + m] = np.where(np.isfinite(lam) & (lam > 0), 1.0 / np.sqrt(lam), 0.0)
+def _smallest_singular_values(P: np.ndarray, iterations: int = 12) -> np.ndarray:
+    """smallest_singular_values() from the inverses P (n, n, N) (inverse_soa): the power iteration
+    of compensation.correction.kernels.smallest_singular_rows, row by row."""
+    rows = np.ascontiguousarray(np.asarray(P).transpose(2, 0, 1), dtype=float)
+    out = np.empty(rows.shape[0])
+    kernels.smallest_singular_rows(rows, int(iterations), out)
     return out
 
 
@@ -176,58 +107,18 @@ def _scaled(J: np.ndarray, length: float) -> np.ndarray:
 
 def _newton_nominal(robot: Robot, targets: np.ndarray, seeds: np.ndarray, tolerance: float,
                     rot_tolerance: float, iterations: int = 8, max_step: float = 0.2):
-    """Batched full-step Newton from seeds; returns q, converged (N,) and the position and
-    orientation errors (N,) of the converged rows at their solution (where done). Rows leave
-    the batch once converged; a row whose step would exceed max_step is given up on (the
-    damped solver takes it)."""
+    """Full-step Newton from seeds, row by row (compensation.correction.kernels.newton_rows: the
+    residual alone first, from a program's seeds nearly every row has converged there); returns q,
+    converged (N,) and the position and orientation errors (N,) of the converged rows at their
+    solution. A row whose step would exceed max_step is given up on (the damped solver takes it)."""
     N, n = seeds.shape
-    q = seeds.copy()
+    q = np.array(seeds, dtype=float, order="C")
     done = np.zeros(N, dtype=bool)
     pos, rot = np.zeros(N), np.zeros(N)
-    active = np.arange(N)
-    targets_soa = _soa_poses(targets)
-    L = max(robot.reach(), 1e-3)
-    for it in range(iterations):
-        if active.size == 0:
-            break
-        G = targets_soa if active.size == N else targets_soa[..., active]
-        if it == 0:  # from a program's seeds most rows have converged: their residual alone first
-            conv = _record(_tool_residual(robot, q[active], G), active, done, pos, rot, tolerance, rot_tolerance)
-            active = active[~conv]
-            if active.size == 0:
-                break
-            G = targets_soa[..., active]
-        e, J = _residual_and_jacobian(robot, q[active], G)
-        conv = _record(e, active, done, pos, rot, tolerance, rot_tolerance)
-        if conv.any():
-            keep = ~conv
-            active, J, e = active[keep], J[keep], e[keep]
-        if active.size == 0 or n != 6:
-            break
-        e[:, :3] /= L
-        Js = J  # scaled in place: J is not used again
-        Js[:, :3] /= L
-        try:
-            step = np.linalg.solve(Js, e[..., None])[..., 0]
-        except np.linalg.LinAlgError:  # an exactly singular row in the batch
-            step = np.einsum("nij,nj->ni", np.linalg.pinv(Js), e)
-        big = np.abs(step).max(axis=1) > max_step
-        if np.any(big):
-            active, step = active[~big], step[~big]
-        q[active] += step
+    kernels.newton_rows(chain_arrays(robot, frames=False, tool=True), angle_arrays(robot), row_major_poses(
+        _soa_poses(targets)), q, max(robot.reach(), 1e-3), float(tolerance), float(rot_tolerance), int(iterations),
+        float(max_step), n == 6, done, pos, rot)
     return q, done, pos, rot
-
-
-def _record(e: np.ndarray, active: np.ndarray, done: np.ndarray, pos: np.ndarray, rot: np.ndarray,
-            tolerance: float, rot_tolerance: float) -> np.ndarray:
-    """The rows of residuals e (m, 6) of the ``active`` rows that have converged; their
-    errors written into pos and rot and their ``done`` set."""
-    conv = (np.einsum("ij,ij->i", e[:, :3], e[:, :3]) < tolerance ** 2) & \
-           (np.einsum("ij,ij->i", e[:, 3:], e[:, 3:]) < rot_tolerance ** 2)
-    done[active[conv]] = True
-    pos[active[conv]] = np.linalg.norm(e[conv, :3], axis=1)
-    rot[active[conv]] = np.linalg.norm(e[conv, 3:], axis=1)
-    return conv
 
 
 def solve_nominal(robot: Robot, targets: np.ndarray, seeds: np.ndarray, *, tolerance: float = 1e-7,
@@ -285,22 +176,18 @@ def _row_scale(rows: int, length: float) -> np.ndarray:
     return scale
 
 
-def _evaluator(cal: CalibratedModel, q_start: np.ndarray, targets_soa: np.ndarray, direction: np.ndarray | None,
-               reference: bool):
-    """The calibrated model's residuals at commands near q_start: near.NearStart where it applies
-    (and not reference), else near.Reference (the full trigonometry)."""
-    if not reference and NearStart.applies(cal):
-        return NearStart(cal, q_start, targets_soa, direction)
-    return Reference(cal, targets_soa, direction)
-
-
 def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.ndarray, P: np.ndarray, *,
                       direction: np.ndarray | None = None, tolerance: float = 1e-7, rot_tolerance: float = 1e-6,
                       orientation: bool = True, iterations: int = 6, tau_start=False, reference: bool = False):
     """solve_calibrated() with the step matrix P given (_step_matrix). The residual of each
     row is kept from its last evaluation; only rows that stepped after it are evaluated again.
     tau_start: the gravity torques at q_start (False: computed here; None: no compliance).
-    The commands are held as structure of arrays (n, N) while the iteration runs."""
+    Compiled, row by row, with the evaluations near the start (_solve_compiled) where they apply
+    and not reference; else this batched numpy loop with the full trigonometry (near.Reference),
+    the commands held as structure of arrays (n, N) while the iteration runs."""
+    if not reference and NearStart.applies(cal):
+        return _solve_compiled(cal, targets, q_start, P, direction, tolerance, rot_tolerance, orientation, iterations,
+                               tau_start)
     N, n = q_start.shape
     L = max(cal.robot.reach(), 1e-3)
     tau = cal.torques(q_start) if tau_start is False else tau_start  # False: not given (None: no compliance)
@@ -309,7 +196,7 @@ def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.nda
     pos = np.empty(N)
     rot = np.empty(N)
     fresh = np.zeros(N, dtype=bool)  # pos, rot hold the residual at the current q
-    model = _evaluator(cal, q_start, _soa_poses(targets), direction, reference)
+    model = Reference(cal, _soa_poses(targets), direction)
     everything = np.arange(N)
     k = slice(None) if orientation else slice(0, 3)
 
@@ -363,6 +250,28 @@ def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.nda
                                                   None if direction is None else direction[stale]))
         pos[stale] = np.linalg.norm(targets[stale, :3, 3] - T[:, :3, 3], axis=1)
         rot[stale] = np.linalg.norm(_pose_residual(targets[stale], T)[:, 3:], axis=1)
+    return q, pos, rot, conv
+
+
+def _solve_compiled(cal: CalibratedModel, targets: np.ndarray, q_start: np.ndarray, P: np.ndarray,
+                    direction: np.ndarray | None, tolerance: float, rot_tolerance: float, orientation: bool,
+                    iterations: int, tau_start):
+    """_solve_calibrated() by compensation.correction.kernels.calibrated_rows: P (n, k, N) as
+    structure of arrays (its rows' matrices contiguous underneath when it comes from inverse_soa)."""
+    N, n = q_start.shape
+    m = near_model(cal)
+    zeros = np.zeros((N, n))
+    has_direction = direction is not None and bool(np.any(cal.backlash))
+    tau_given = tau_start is not False and tau_start is not None
+    q, pos, rot = np.empty((N, n)), np.empty(N), np.empty(N)
+    conv = np.zeros(N, dtype=bool)
+    kernels.calibrated_rows(m.chain, m.angles, m.terms, m.gravity, m.geared, m.compliant, tau_given,
+                            np.ascontiguousarray(tau_start, dtype=float) if tau_given else zeros,
+                            np.ascontiguousarray(direction, dtype=float) if has_direction else zeros, has_direction,
+                            row_major_poses(_soa_poses(targets)), np.ascontiguousarray(q_start, dtype=float),
+                            np.ascontiguousarray(np.asarray(P).transpose(2, 0, 1), dtype=float), bool(orientation),
+                            max(cal.robot.reach(), 1e-3), float(tolerance), float(rot_tolerance), int(iterations),
+                            q, pos, rot, conv)
     return q, pos, rot, conv
 
 

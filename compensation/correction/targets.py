@@ -76,7 +76,7 @@ def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np
     q_nom, nom_ok, nom_pos = _nominal_solution(nominal, targets, seeds, q_nominal, tolerance_m, orientation)
     cal = CalibratedModel(model, target)
     direction, sequence = approach_states(cal.backlash, approach_direction, q_nom[_last_runnable_rows(nom_ok)])
-    tau_nom, J_nom = cal._torques_and_jacobian(q_nom)
+    tau_nom, J_nom = cal._torques_and_jacobian(q_nom, compiled=not reference)
     P = _step_matrix(cal, J_nom, orientation, reference)  # with orientation, also the inverses the singular values use
     q_cor, res_pos, res_rot, conv = _solve_calibrated(cal, targets, q_nom, P, direction=direction,
                                                       tolerance=tolerance_m, rot_tolerance=ROT_TOLERANCE,
