@@ -112,33 +112,25 @@ def _times(F, M, i):
 
 
 @numba.njit(cache=True)
-def chain_row(start, pre, has_pre, post, c, s, F, axes, frames, want_axes, want_frames):
+def chain_row(start, pre, has_pre, post, c, s, F, axes):
     """The chain of one configuration: c, s (n,) cos and sin of its angles; the last frame into
-    F (3, 4); with want_axes, each joint's world z axis and origin into axes (n, 3, 2); with
-    want_frames, every link frame into frames (n + 1, 3, 4) (robots.kinematics._Chain.run)."""
+    F (3, 4) and each joint's world z axis and origin into axes (n, 3, 2) (robots.kinematics._Chain.run)."""
     n = c.shape[0]
     for r in range(3):
         for k in range(4):
             F[r, k] = start[r, k]
-            if want_frames:
-                frames[0, r, k] = start[r, k]
     for i in range(n):
         if has_pre[i]:
             _times(F, pre, i)
-        if want_axes:
-            for r in range(3):
-                axes[i, r, 0] = F[r, 2]
-                axes[i, r, 1] = F[r, 3]
+        for r in range(3):
+            axes[i, r, 0] = F[r, 2]
+            axes[i, r, 1] = F[r, 3]
         ci, si = c[i], s[i]
         for r in range(3):
             f0, f1 = F[r, 0], F[r, 1]
             F[r, 0] = f0 * ci + f1 * si
             F[r, 1] = f1 * ci - f0 * si
         _times(F, post, i)
-        if want_frames:
-            for r in range(3):
-                for k in range(4):
-                    frames[i + 1, r, k] = F[r, k]
 
 
 @numba.njit(cache=True)
@@ -270,38 +262,6 @@ def jacobian_row(axes, p0, p1, p2, joint_map, J, Jm):
 
 
 @numba.njit(cache=True)
-def gravity_row(frames, axes, masses, com, outboard, gravity, tau):
-    """Gravity torques (n,) in model joint space into tau from the link frames (n + 1, 3, 4) and
-    axes (n, 3, 2) of the unfused chain: masses (n + 1,) and com (n + 1, 3) of the links and
-    the payload (flange frame, last), outboard (n,) the mass outboard of each joint
-    (robots.error_model._gravity_torques)."""
-    n = axes.shape[0]
-    m0 = m1 = m2 = 0.0
-    for i in range(n - 1, -1, -1):
-        for pass_ in range(2):
-            j = i
-            if pass_ == 0:
-                if i != n - 1:
-                    continue
-                j = n
-            if masses[j] != 0.0:
-                fi = min(j + 1, n)
-                F = frames[fi]
-                cx, cy, cz = com[j, 0], com[j, 1], com[j, 2]
-                m0 += (F[0, 3] + F[0, 0] * cx + F[0, 1] * cy + F[0, 2] * cz) * masses[j]
-                m1 += (F[1, 3] + F[1, 0] * cx + F[1, 1] * cy + F[1, 2] * cz) * masses[j]
-                m2 += (F[2, 3] + F[2, 0] * cx + F[2, 1] * cy + F[2, 2] * cz) * masses[j]
-        z0, z1, z2 = axes[i, 0, 0], axes[i, 1, 0], axes[i, 2, 0]
-        a0 = m0 - axes[i, 0, 1] * outboard[i]
-        a1 = m1 - axes[i, 1, 1] * outboard[i]
-        a2 = m2 - axes[i, 2, 1] * outboard[i]
-        x0 = z1 * a2 - z2 * a1
-        x1 = z2 * a0 - z0 * a2
-        x2 = z0 * a1 - z1 * a0
-        tau[i] = gravity[0] * x0 + gravity[1] * x1 + gravity[2] * x2
-
-
-@numba.njit(cache=True)
 def solve_linear(A, b, x):
     """x = A^-1 b for a small square A (m, m) by Gaussian elimination with partial pivoting (A and b
     are overwritten); returns False where A is exactly singular."""
@@ -362,7 +322,7 @@ def pose_jacobian_row(start, pre, has_pre, post, joint_map, offset, q, theta, c,
     included) at controller angles q (n,)."""
     dh_angles(joint_map, offset, q, theta)
     cos_sin_half(theta, c, s)
-    chain_row(start, pre, has_pre, post, c, s, F, axes, axes, True, False)
+    chain_row(start, pre, has_pre, post, c, s, F, axes)
     jacobian_row(axes, F[0, 3], F[1, 3], F[2, 3], joint_map, J, Jm)
 
 
@@ -416,32 +376,6 @@ def dls_rows(start, pre, has_pre, post, joint_map, offset, q_min, q_max, targets
             for k in range(n):
                 qr[k] = min(max(qr[k] + step[k] * scale, q_min[k]), q_max[k])
         iterations[row] = left
-
-
-@numba.njit(cache=True)
-def gravity_jacobian_rows(start, pre, has_pre, post, joint_map, offset, masses, com, outboard, gravity, tool_point,
-                          q, tau, J, want_tau, want_jacobian):
-    """For every row of controller angles q (N, n), on the unfused chain: the gravity torques
-    into tau (N, n) (want_tau) and the geometric Jacobian of the flange point tool_point (3,)
-    into J (N, 6, n) (want_jacobian) (robots.error_model._gravity_torques)."""
-    N, n = q.shape
-    theta, c, s = np.empty(n), np.empty(n), np.empty(n)
-    F = np.empty((3, 4))
-    axes = np.empty((n, 3, 2))
-    frames = np.empty((n + 1, 3, 4))
-    Jm = np.empty((6, n))
-    t0, t1, t2 = tool_point[0], tool_point[1], tool_point[2]
-    for row in range(N):
-        dh_angles(joint_map, offset, q[row], theta)
-        cos_sin_half(theta, c, s)
-        chain_row(start, pre, has_pre, post, c, s, F, axes, frames, True, True)
-        if want_tau:
-            gravity_row(frames, axes, masses, com, outboard, gravity, tau[row])
-        if want_jacobian:
-            p0 = F[0, 3] + F[0, 0] * t0 + F[0, 1] * t1 + F[0, 2] * t2
-            p1 = F[1, 3] + F[1, 0] * t0 + F[1, 1] * t1 + F[1, 2] * t2
-            p2 = F[2, 3] + F[2, 0] * t0 + F[2, 1] * t1 + F[2, 2] * t2
-            jacobian_row(axes, p0, p1, p2, joint_map, J[row], Jm)
 
 
 @numba.njit(cache=True)
@@ -524,3 +458,173 @@ def residual_block(F, G, m, e, W, Rb):
         e[3, r] = w0[r] * f
         e[4, r] = w1[r] * f
         e[5, r] = w2[r] * f
+
+
+_B = 64  # configurations per block of the structure-of-arrays kernels: their arrays stay in the cache
+
+
+@numba.njit(cache=True)
+def angles_block(joint_map, offset, q, m, c, s):
+    """cos and sin (n, B) of the chain's angles joint_map q + theta_offset of the first m
+    controller angles q (n, B) of a block (dh_angles and cos_sin_half, structure of arrays)."""
+    n = q.shape[0]
+    for i in range(n):
+        ci, si = c[i], s[i]
+        for r in range(m):
+            acc = 0.0
+            for k in range(n):
+                acc += joint_map[i, k] * q[k, r]
+            t = math.tan(0.5 * (acc + offset[i]))
+            t2 = t * t
+            den = 1.0 / (1.0 + t2)
+            ci[r] = (1.0 - t2) * den
+            si[r] = (2.0 * t) * den
+
+
+@numba.njit(cache=True)
+def frames_block(start, pre, has_pre, post, c, s, m, frames, axes):
+    """The chain with every link frame into frames (n + 1, 12, B) and each joint's world z axis
+    and origin into axes (n, 6, B: z, then the origin) for the first m configurations of a block
+    (chain_block's layout)."""
+    n = c.shape[0]
+    F = frames[0]
+    for k in range(12):
+        v = start[k // 4, k % 4]
+        for r in range(m):
+            F[k, r] = v
+    for i in range(n):
+        F = frames[i + 1]
+        prev = frames[i]
+        for k in range(12):
+            Fk, pk = F[k], prev[k]
+            for r in range(m):
+                Fk[r] = pk[r]
+        if has_pre[i]:
+            _times_block(F, pre, i, m)
+        for k in range(3):
+            zk, ok_, z_src, o_src = axes[i, k], axes[i, 3 + k], F[4 * k + 2], F[4 * k + 3]
+            for r in range(m):
+                zk[r] = z_src[r]
+                ok_[r] = o_src[r]
+        ci, si = c[i], s[i]
+        for row in range(3):
+            f0, f1 = F[4 * row], F[4 * row + 1]
+            for r in range(m):
+                a0, a1 = f0[r], f1[r]
+                f0[r] = a0 * ci[r] + a1 * si[r]
+                f1[r] = a1 * ci[r] - a0 * si[r]
+        _times_block(F, post, i, m)
+
+
+@numba.njit(cache=True)
+def gravity_block(frames, axes, masses, com, outboard, gravity, m, moment, tau):
+    """gravity_row for the first m configurations of a block: frames (n + 1, 12, B), axes (n, 6, B)
+    from frames_block, into tau (n, B); moment (3, B) scratch."""
+    n = axes.shape[0]
+    m0, m1, m2 = moment[0], moment[1], moment[2]
+    for r in range(m):
+        m0[r] = 0.0
+        m1[r] = 0.0
+        m2[r] = 0.0
+    g0, g1, g2 = gravity[0], gravity[1], gravity[2]
+    for i in range(n - 1, -1, -1):
+        for pass_ in range(2):
+            j = i
+            if pass_ == 0:
+                if i != n - 1:
+                    continue
+                j = n
+            mass = masses[j]
+            if mass != 0.0:
+                F = frames[min(j + 1, n)]
+                cx, cy, cz = com[j, 0], com[j, 1], com[j, 2]
+                for r in range(m):
+                    m0[r] += (F[3, r] + F[0, r] * cx + F[1, r] * cy + F[2, r] * cz) * mass
+                    m1[r] += (F[7, r] + F[4, r] * cx + F[5, r] * cy + F[6, r] * cz) * mass
+                    m2[r] += (F[11, r] + F[8, r] * cx + F[9, r] * cy + F[10, r] * cz) * mass
+        A = axes[i]
+        out = outboard[i]
+        ti = tau[i]
+        for r in range(m):
+            a0 = m0[r] - A[3, r] * out
+            a1 = m1[r] - A[4, r] * out
+            a2 = m2[r] - A[5, r] * out
+            x0 = A[1, r] * a2 - A[2, r] * a1
+            x1 = A[2, r] * a0 - A[0, r] * a2
+            x2 = A[0, r] * a1 - A[1, r] * a0
+            ti[r] = g0 * x0 + g1 * x1 + g2 * x2
+
+
+@numba.njit(cache=True)
+def jacobian_block(axes, F, tool_point, joint_map, diagonal, m, J):
+    """jacobian_row for the first m configurations of a block: the geometric Jacobian (6, n, B)
+    w.r.t. controller angles into J, of the point tool_point (3,) of the last frame F (12, B),
+    from the axes (n, 6, B) of frames_block; diagonal: the joint map is diagonal (its columns
+    scale the Jacobian's: the same numbers as the product)."""
+    n = axes.shape[0]
+    t0, t1, t2 = tool_point[0], tool_point[1], tool_point[2]
+    for i in range(n):
+        A = axes[i]
+        for r in range(m):
+            p0 = F[3, r] + F[0, r] * t0 + F[1, r] * t1 + F[2, r] * t2
+            p1 = F[7, r] + F[4, r] * t0 + F[5, r] * t1 + F[6, r] * t2
+            p2 = F[11, r] + F[8, r] * t0 + F[9, r] * t1 + F[10, r] * t2
+            d0, d1, d2 = p0 - A[3, r], p1 - A[4, r], p2 - A[5, r]
+            J[0, i, r] = A[1, r] * d2 - A[2, r] * d1
+            J[1, i, r] = A[2, r] * d0 - A[0, r] * d2
+            J[2, i, r] = A[0, r] * d1 - A[1, r] * d0
+            J[3, i, r] = A[0, r]
+            J[4, i, r] = A[1, r]
+            J[5, i, r] = A[2, r]
+    if diagonal:
+        for i in range(n):
+            d = joint_map[i, i]
+            for k in range(6):
+                for r in range(m):
+                    J[k, i, r] *= d
+    else:
+        col = np.empty(n)
+        for k in range(6):
+            for r in range(m):
+                for i in range(n):
+                    acc = 0.0
+                    for j in range(n):
+                        acc += J[k, j, r] * joint_map[j, i]
+                    col[i] = acc
+                for i in range(n):
+                    J[k, i, r] = col[i]
+
+
+@numba.njit(cache=True)
+def gravity_jacobian_rows(start, pre, has_pre, post, joint_map, offset, masses, com, outboard, gravity, tool_point,
+                          q, tau, J, want_tau, want_jacobian):
+    """For every row of controller angles q (N, n), on the unfused chain, block by block: the
+    gravity torques into tau (N, n) (want_tau) and the geometric Jacobian of the flange point
+    tool_point (3,) into J (N, 6, n) (want_jacobian) (robots.error_model._gravity_torques)."""
+    N, n = q.shape
+    diagonal = True
+    for i in range(n):
+        for k in range(n):
+            if i != k and joint_map[i, k] != 0.0:
+                diagonal = False
+    qb, c, s, tb = np.empty((n, _B)), np.empty((n, _B)), np.empty((n, _B)), np.empty((n, _B))
+    frames, axes = np.empty((n + 1, 12, _B)), np.empty((n, 6, _B))
+    Jb, moment = np.empty((6, n, _B)), np.empty((3, _B))
+    for b0 in range(0, N, _B):
+        m = min(_B, N - b0)
+        for r in range(m):
+            for i in range(n):
+                qb[i, r] = q[b0 + r, i]
+        angles_block(joint_map, offset, qb, m, c, s)
+        frames_block(start, pre, has_pre, post, c, s, m, frames, axes)
+        if want_tau:
+            gravity_block(frames, axes, masses, com, outboard, gravity, m, moment, tb)
+            for r in range(m):
+                for i in range(n):
+                    tau[b0 + r, i] = tb[i, r]
+        if want_jacobian:
+            jacobian_block(axes, frames[n], tool_point, joint_map, diagonal, m, Jb)
+            for r in range(m):
+                for k in range(6):
+                    for i in range(n):
+                        J[b0 + r, k, i] = Jb[k, i, r]

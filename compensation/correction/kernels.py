@@ -17,8 +17,8 @@ import math
 import numba
 import numpy as np
 
-from robots.kernels import (chain_block, chain_last, chain_row, cos_sin_half, dh_angles, gravity_row,
-                            pose_jacobian_row, residual_block, residual_row, solve_linear)
+from robots.kernels import (angles_block, chain_block, chain_last, cos_sin_half, dh_angles, frames_block,
+                            gravity_block, pose_jacobian_row, residual_block, residual_row, solve_linear)
 
 SMALL_ANGLE = 0.05  # rad: the Taylor series below are exact to rounding up to here
 _S0, _S1, _S2 = -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0  # the series' coefficients of u^2, u^4, u^6 (sin u / u)
@@ -175,15 +175,14 @@ _B = 64  # rows per block of the structure-of-arrays kernels: their arrays stay 
 def _scratch(n):
     """The arrays of a block: (n, B) q0, q, tau, d, c0, s0, cc0, cs0, jo, y, c, s; G, F (12, B),
     e (6, B), W (4, B), tot (2, B), far (B,); and one row's: theta, c1, s1, q1 (n,), F1 (3, 4),
-    Rb (3, 3), axes (n, 3, 2), frames (n + 1, 3, 4), e1 (6,)."""
+    Rb (3, 3), e1 (6,)."""
     B = _B
     two = (np.empty((n, B)), np.empty((n, B)), np.empty((n, B)), np.zeros((n, B)), np.empty((n, B)),
            np.empty((n, B)), np.empty((n, B)), np.empty((n, B)), np.empty((n, B)), np.empty((n, B)),
            np.empty((n, B)), np.empty((n, B)))
     block = (np.empty((12, B)), np.empty((12, B)), np.empty((6, B)), np.empty((4, B)), np.empty((2, B)),
              np.zeros(B, dtype=np.bool_))
-    row = (np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty((3, 4)), np.empty((3, 3)),
-           np.empty((n, 3, 2)), np.empty((n + 1, 3, 4)), np.empty(6))
+    row = (np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty((3, 4)), np.empty((3, 3)), np.empty(6))
     return two, block, row
 
 
@@ -200,7 +199,7 @@ def near_rows(chain, angles, terms, geared, q0, tau, has_tau, direction, has_dir
     two, block, one = _scratch(n)
     bq0, bq, btau, bd, c0, s0, cc0, cs0, jo, y, c, s = two
     G, F, e, W, tot, far = block
-    theta, c1, s1, q1, F1, Rb, _, _, _ = one
+    theta, c1, s1, q1, F1, Rb, _ = one
     for b0 in range(0, N, _B):
         m = min(_B, N - b0)
         _load_block(q0, b0, m, bq0)
@@ -220,17 +219,6 @@ def near_rows(chain, angles, terms, geared, q0, tau, has_tau, direction, has_dir
             else:
                 for k in range(6):
                     out[b0 + r, k] = e[k, r]
-
-
-@numba.njit(cache=True)
-def _torques_row(start, pre, has_pre, post, masses, com, outboard, g, joint_map, offset, q, tau, theta, c, s, F,
-                 axes, frames):
-    """Gravity torques (n,) into tau at controller angles q (n,) (robots.kernels.gravity_row on the
-    model's unfused chain)."""
-    dh_angles(joint_map, offset, q, theta)
-    cos_sin_half(theta, c, s)
-    chain_row(start, pre, has_pre, post, c, s, F, axes, frames, True, True)
-    gravity_row(frames, axes, masses, com, outboard, g, tau)
 
 
 @numba.njit(cache=True)
@@ -255,7 +243,8 @@ def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given,
     two, block, one = _scratch(n)
     bq0, bq, btau, bd, c0, s0, cc0, cs0, jo, y, c, s = two
     G, F, e, W, tot, far = block
-    theta, c1, s1, q1, F1, Rb, axes, frames, e1 = one
+    theta, c1, s1, q1, F1, Rb, e1 = one
+    frames, axes, moment = np.empty((n + 1, 12, _B)), np.empty((n, 6, _B)), np.empty((3, _B))
     active = np.zeros(_B, dtype=np.bool_)
     fresh = np.zeros(_B, dtype=np.bool_)
     tau1, d1 = np.empty(n), np.empty(n)
@@ -272,14 +261,10 @@ def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given,
         for r in range(m):
             fresh[r] = False
         for phase in range(2 if compliant else 1):
-            if compliant and (phase == 1 or not tau_given):
-                for r in range(m):
-                    for i in range(n):
-                        q1[i] = bq[i, r]
-                    _torques_row(gstart, gpre, ghas_pre, gpost, masses, com, outboard, g, joint_map, offset, q1, tau1,
-                                 theta, c1, s1, F1, axes, frames)
-                    for i in range(n):
-                        btau[i, r] = tau1[i]
+            if compliant and (phase == 1 or not tau_given):  # the torques at the block's commands
+                angles_block(joint_map, offset, bq, m, c, s)
+                frames_block(gstart, gpre, ghas_pre, gpost, c, s, m, frames, axes)
+                gravity_block(frames, axes, masses, com, outboard, g, m, moment, btau)
             offsets_block(compliance, btau, compliant, half_band, bd, has_direction, m, jo)
             for r in range(m):
                 conv[b0 + r] = False
