@@ -628,3 +628,30 @@ def gravity_jacobian_rows(start, pre, has_pre, post, joint_map, offset, masses, 
                 for k in range(6):
                     for i in range(n):
                         J[b0 + r, k, i] = Jb[k, i, r]
+
+
+@numba.njit(cache=True)
+def pose_rows(start, pre, has_pre, post, joint_map, offset, q, out):
+    """The last frames (N, 4, 4) of the chain at controller angles q (N, n) into out, block by
+    block (angles_block, chain_block): robots.kinematics.tool_pose compiled."""
+    N, n = q.shape
+    qb, c, s, F = np.empty((n, _B)), np.empty((n, _B)), np.empty((n, _B)), np.empty((12, _B))
+    for b0 in range(0, N, _B):
+        m = min(_B, N - b0)
+        for r in range(m):
+            for i in range(n):
+                qb[i, r] = q[b0 + r, i]
+        angles_block(joint_map, offset, qb, m, c, s)
+        chain_block(start, pre, has_pre, post, c, s, m, F)
+        for r in range(m):
+            for k in range(12):
+                out[b0 + r, k // 4, k % 4] = F[k, r]
+            out[b0 + r, 3, 0], out[b0 + r, 3, 1], out[b0 + r, 3, 2], out[b0 + r, 3, 3] = 0.0, 0.0, 0.0, 1.0
+
+
+def tool_poses(robot: Robot, q: np.ndarray) -> np.ndarray:
+    """robots.kinematics.tool_pose (N, 4, 4) by the compiled chain (pose_rows)."""
+    q = _rows(np.atleast_2d(q))
+    out = np.empty((q.shape[0], 4, 4))
+    pose_rows(*chain_arrays(robot, frames=False, tool=True), *angle_arrays(robot), q, out)
+    return out

@@ -346,18 +346,26 @@ def newton_rows(chain, angles, targets, q, length, tolerance, rot_tolerance, ite
     J, Jm = np.empty((6, n)), np.empty((6, n))
     e, x, A = np.empty(6), np.empty(n), np.empty((6, n))
     tol2, rtol2 = tolerance ** 2, rot_tolerance ** 2
+    qb, cb, sb = np.empty((n, _B)), np.empty((n, _B)), np.empty((n, _B))
+    Gb, Fb, eb, W = np.empty((12, _B)), np.empty((12, _B)), np.empty((6, _B)), np.empty((4, _B))
+    for b0 in range(0, N, _B):  # the residual alone first, by blocks (from a program's seeds most rows end here)
+        m = min(_B, N - b0)
+        _load_block(q, b0, m, qb)
+        _load_targets(targets, b0, m, Gb)
+        angles_block(joint_map, offset, qb, m, cb, sb)
+        chain_block(start, pre, has_pre, post, cb, sb, m, Fb)
+        residual_block(Fb, Gb, m, eb, W, Rb)
+        for r in range(m):
+            for k in range(6):
+                e[k] = eb[k, r]
+            done[b0 + r] = False
+            _converged(e, tol2, rtol2, b0 + r, done, pos, rot)
     for row in range(N):
+        if done[row]:
+            continue
         qr = q[row]
         G = targets[row]
-        done[row] = False
-        for it in range(iterations):
-            if it == 0:
-                dh_angles(joint_map, offset, qr, theta)
-                cos_sin_half(theta, c, s)
-                chain_last(start, pre, has_pre, post, c, s, F)
-                residual_row(F, G, e, Rb)
-                if _converged(e, tol2, rtol2, row, done, pos, rot):
-                    break
+        for _ in range(iterations):
             pose_jacobian_row(start, pre, has_pre, post, joint_map, offset, qr, theta, c, s, F, axes, J, Jm)
             residual_row(F, G, e, Rb)
             if _converged(e, tol2, rtol2, row, done, pos, rot) or not square:
@@ -458,30 +466,49 @@ def inverse6_rows(J, row_scale, well_conditioned, P, ok):
 def smallest_singular_rows(P, iterations, out):
     """The smallest singular values (N,) of the matrices whose inverses are P (N, n, n): 1 / the
     largest singular value of P, by power iteration on P^T P from the unit diagonal vector
-    (solve._smallest_singular_values); 0 where it is not finite or not positive."""
+    (solve._smallest_singular_values), block by block of rows, the loops over rows innermost; 0
+    where it is not finite or not positive."""
     N, n = P.shape[0], P.shape[1]
-    A = np.empty((n, n))
-    v, w = np.empty(n), np.empty(n)
-    for row in range(N):
-        Pr = P[row]
+    Pb = np.empty((n, n, _B))
+    A = np.empty((n, n, _B))
+    v, w = np.empty((n, _B)), np.empty((n, _B))
+    lam = np.empty(_B)
+    for b0 in range(0, N, _B):
+        m = min(_B, N - b0)
+        for r in range(m):
+            for i in range(n):
+                for j in range(n):
+                    Pb[i, j, r] = P[b0 + r, i, j]
         for i in range(n):
-            for j in range(n):
-                a = Pr[0, i] * Pr[0, j]
-                for k in range(1, n):
-                    a += Pr[k, i] * Pr[k, j]
-                A[i, j] = a
-        v[:] = 1.0 / math.sqrt(n)
-        lam = 1.0
+            for j in range(i, n):
+                Aij = A[i, j]
+                for r in range(m):
+                    a = Pb[0, i, r] * Pb[0, j, r]
+                    for k in range(1, n):
+                        a += Pb[k, i, r] * Pb[k, j, r]
+                    Aij[r] = a
+                if j > i:
+                    A[j, i, :m] = Aij[:m]
+        for i in range(n):
+            for r in range(m):
+                v[i, r] = 1.0 / math.sqrt(n)
+        for r in range(m):
+            lam[r] = 1.0
         for _ in range(iterations):
             for i in range(n):
-                a = A[i, 0] * v[0]
-                for j in range(1, n):
-                    a += A[i, j] * v[j]
-                w[i] = a
-            total = w[0] * w[0]
-            for i in range(1, n):
-                total += w[i] * w[i]
-            lam = math.sqrt(total)
+                wi = w[i]
+                for r in range(m):
+                    a = A[i, 0, r] * v[0, r]
+                    for j in range(1, n):
+                        a += A[i, j, r] * v[j, r]
+                    wi[r] = a
+            for r in range(m):
+                total = w[0, r] * w[0, r]
+                for i in range(1, n):
+                    total += w[i, r] * w[i, r]
+                lam[r] = math.sqrt(total)
             for i in range(n):
-                v[i] = w[i] / max(lam, 1e-300)
-        out[row] = 1.0 / math.sqrt(lam) if (np.isfinite(lam) and lam > 0) else 0.0
+                for r in range(m):
+                    v[i, r] = w[i, r] / max(lam[r], 1e-300)
+        for r in range(m):
+            out[b0 + r] = 1.0 / math.sqrt(lam[r]) if (np.isfinite(lam[r]) and lam[r] > 0) else 0.0

@@ -16,7 +16,8 @@ import numpy as np
 
 from robots.description import Robot
 from robots.ik import _pose_residual
-from robots.kinematics import geometric_jacobian, tool_pose
+from robots.kernels import tool_poses
+from robots.kinematics import geometric_jacobian
 
 from compensation.correction.backlash import approach_states, states_in_order
 from compensation.correction.checks import CorrectionLimits, RowChecks, refusals, unreachable_rows
@@ -90,7 +91,7 @@ def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np
         _finish_slow_rows(cal, targets, q_cor, res_pos, res_rot, again[~conv[again]], direction,
                           tolerance_m, orientation, reference)
     cor_ok = _on_target(res_pos, res_rot, tolerance_m, orientation)
-    virtual = tool_pose(nominal, q_cor)
+    virtual = tool_poses(nominal, q_cor)  # robots.kinematics.tool_pose compiled: the same numbers
     collides = np.zeros(N, dtype=bool) if collision_check is None else np.asarray(collision_check(q_cor), dtype=bool)
     checks = RowChecks(q_nominal=q_nom, nominal_ok=nom_ok, nominal_error_m=nom_pos, corrected_ok=cor_ok,
                        residual_m=res_pos, limit_gap_rad=np.minimum(q_cor - model.q_min, model.q_max - q_cor),
@@ -115,7 +116,7 @@ def _nominal_solution(nominal: Robot, targets: np.ndarray, seeds: np.ndarray, q_
                                                   rot_tolerance=ROT_TOLERANCE if orientation else np.inf)
         return q_nom, nom_ok, nom_pos
     q_nom = np.array(q_nominal, dtype=float).reshape(targets.shape[0], nominal.n_joints)
-    T = tool_pose(nominal, q_nom)
+    T = tool_poses(nominal, q_nom)
     nom_pos = np.linalg.norm(targets[:, :3, 3] - T[:, :3, 3], axis=1)
     nom_rot = np.linalg.norm(_pose_residual(targets, T)[:, 3:], axis=1)
     nom_ok = (nom_pos < 1e-6) & ((nom_rot < 1e-5) | (not orientation)) & nominal.within_limits(q_nom)
