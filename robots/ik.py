@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robots.description import Robot
-from robots.kinematics import (_as_configurations, _blocks, _chain, _cos_sin, _jacobian_pass, _model_theta,
+from robots.kinematics import (_as_configurations, _blocks, _chain, _cos_sin, _model_theta,
                                _pose_and_jacobian, geometric_jacobian, tool_pose)
 from robots.kernels import damped_least_squares
 from robots.transforms import rotation_error
@@ -100,13 +100,6 @@ def _tool_residual(robot: Robot, q: np.ndarray, targets_soa: np.ndarray) -> np.n
     for b in _blocks(q.shape[0]):
         _residual_block(chain.run(c[:, b], s[:, b]), targets_soa[..., b], e[b])
     return e
-
-
-def _residual_and_jacobian(robot: Robot, q: np.ndarray, targets_soa: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """_tool_residual() and geometric_jacobian() from one pass down the chain."""
-    e = np.empty((_as_configurations(robot, q).shape[0], 6))
-    J = _jacobian_pass(robot, q, lambda b, F: _residual_block(F, targets_soa[..., b], e[b]))
-    return e, J
 
 
 def _dls_step(J: np.ndarray, e: np.ndarray, lam2: np.ndarray) -> np.ndarray:

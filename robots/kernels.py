@@ -397,6 +397,19 @@ def _times_block(F, M, i, m):
 
 
 @numba.njit(cache=True)
+def _rotate_block(F, c, s, i, m):
+    """F <- F Rz(theta_i) for the first m configurations of a block F (12, B): only the first two
+    columns change; c, s (n, B) cos and sin of the angles."""
+    ci, si = c[i], s[i]
+    for row in range(3):
+        f0, f1 = F[4 * row], F[4 * row + 1]
+        for r in range(m):
+            a0, a1 = f0[r], f1[r]
+            f0[r] = a0 * ci[r] + a1 * si[r]
+            f1[r] = a1 * ci[r] - a0 * si[r]
+
+
+@numba.njit(cache=True)
 def chain_block(start, pre, has_pre, post, c, s, m, F):
     """chain_row's last frame for the first m configurations of a block: c, s (n, B) cos and sin of
     their angles, F (12, B) out (frame row r, column k in row 4 r + k). Structure of arrays, the
@@ -409,13 +422,7 @@ def chain_block(start, pre, has_pre, post, c, s, m, F):
     for i in range(n):
         if has_pre[i]:
             _times_block(F, pre, i, m)
-        ci, si = c[i], s[i]
-        for row in range(3):
-            f0, f1 = F[4 * row], F[4 * row + 1]
-            for r in range(m):
-                a0, a1 = f0[r], f1[r]
-                f0[r] = a0 * ci[r] + a1 * si[r]
-                f1[r] = a1 * ci[r] - a0 * si[r]
+        _rotate_block(F, c, s, i, m)
         _times_block(F, post, i, m)
 
 
@@ -506,13 +513,7 @@ def frames_block(start, pre, has_pre, post, c, s, m, frames, axes):
             for r in range(m):
                 zk[r] = z_src[r]
                 ok_[r] = o_src[r]
-        ci, si = c[i], s[i]
-        for row in range(3):
-            f0, f1 = F[4 * row], F[4 * row + 1]
-            for r in range(m):
-                a0, a1 = f0[r], f1[r]
-                f0[r] = a0 * ci[r] + a1 * si[r]
-                f1[r] = a1 * ci[r] - a0 * si[r]
+        _rotate_block(F, c, s, i, m)
         _times_block(F, post, i, m)
 
 
@@ -650,7 +651,8 @@ def pose_rows(start, pre, has_pre, post, joint_map, offset, q, out):
 
 
 def tool_poses(robot: Robot, q: np.ndarray) -> np.ndarray:
-    """robots.kinematics.tool_pose (N, 4, 4) by the compiled chain (pose_rows)."""
+    """robots.kinematics.tool_pose (N, 4, 4) by the compiled chain (pose_rows): the same numbers to a
+    unit in the last place (numpy's small matrix products may round a turned tool differently)."""
     q = _rows(np.atleast_2d(q))
     out = np.empty((q.shape[0], 4, 4))
     pose_rows(*chain_arrays(robot, frames=False, tool=True), *angle_arrays(robot), q, out)

@@ -91,7 +91,7 @@ def correct_targets(model: Robot, nominal: Robot, targets: np.ndarray, seeds: np
         _finish_slow_rows(cal, targets, q_cor, res_pos, res_rot, again[~conv[again]], direction,
                           tolerance_m, orientation, reference)
     cor_ok = _on_target(res_pos, res_rot, tolerance_m, orientation)
-    virtual = tool_poses(nominal, q_cor)  # robots.kinematics.tool_pose compiled: the same numbers
+    virtual = tool_poses(nominal, q_cor)  # robots.kinematics.tool_pose compiled (to 1 ulp)
     collides = np.zeros(N, dtype=bool) if collision_check is None else np.asarray(collision_check(q_cor), dtype=bool)
     checks = RowChecks(q_nominal=q_nom, nominal_ok=nom_ok, nominal_error_m=nom_pos, corrected_ok=cor_ok,
                        residual_m=res_pos, limit_gap_rad=np.minimum(q_cor - model.q_min, model.q_max - q_cor),
