@@ -34,6 +34,10 @@ In one run, on the KUKA KR 210 R2700 of the reference cell with a calibrated-sty
   process and with chunks in forked worker processes on every core, and the speedup
   (benchmarks/table_parallel.py measures it in repeated pairs, with CPU seconds).
 
+The correction's inner loops are compiled (numba: robots/kernels.py, compensation/correction/kernels.py);
+their first calls (compile, or load from numba's cache) are timed apart and printed, and excluded
+from the timings, which are warm runs (best of --repeats).
+
 The figures are printed and written to benchmarks/results/correction.txt. The correction,
 the diagnostic and Drake's IK are timed in CPU seconds of this process (time.process_time:
 the machine is shared, and wall time counts other users' work); the table in wall time
@@ -49,8 +53,9 @@ import platform
 import sys
 import time
 
-from table_common import RESULTS, calibrated_style_model, table_case, write_results
+from table_common import RESULTS, ROOT, calibrated_style_model, table_case, write_results
 
+import numba
 import numpy as np
 
 from compensation.correction.models import CalibratedModel, controller_model
@@ -119,14 +124,15 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     q = workspace(controller, args.targets, rng)
     targets = CalibratedModel(model).pose(q)  # reachable by the calibrated model
+    jit = jit_line(model, controller, targets[:200], q[:200])
     # the nominal program's joints for these targets: what a user's targets file carries
     exact = correct_targets(model, controller, targets, q)
     q_nominal = exact.q_nominal
     off = q_nominal + np.deg2rad(0.6) * rng.choice([-1.0, 1.0], q.shape)
     lines = [f"correction benchmark ({platform.node()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-             f"numpy {np.__version__}, BLAS 1 thread)",
+             f"numpy {np.__version__}, numba {numba.__version__}, BLAS 1 thread)",
              f"model: {nominal.name} calibrated-style (DH, base, tool, compliance, gear, backlash); "
-             f"{args.targets} random reachable targets"]
+             f"{args.targets} random reachable targets", jit]
     for label, seeds, kwargs in (("seeds = the nominal program's joints", q_nominal, {}),
                                  ("seeds 0.6 deg off on every joint", off, {})):
         t, corr = best_of(lambda: correct_targets(model, controller, targets, seeds, **kwargs), args.repeats)
@@ -180,6 +186,24 @@ def main(argv=None) -> int:
 
     lines += table_lines(model, args.table_nodes)
     return write_results(lines, args.out)
+
+
+KERNEL_DIRS = (ROOT / "robots", ROOT / "compensation" / "correction")
+
+
+def jit_line(model, controller, targets, seeds) -> str:
+    """The compiled kernels' first calls (numba: compiled, or loaded from its cache in the modules'
+    __pycache__), timed apart: every path the benchmark takes, on a few rows; the timings below are
+    warm runs and exclude it. Delete __pycache__/*.nbi and *.nbc under robots/ and
+    compensation/correction/ first for the cold compile (a clean clone's)."""
+    cached = sum(len(list((d / "__pycache__").glob(f"*.{ext}"))) for d in KERNEL_DIRS for ext in ("nbi", "nbc"))
+    t0 = time.perf_counter()
+    for kwargs in ({}, {"approach_direction": "sequence"}, {"orientation": False}):
+        correct_targets(model, controller, targets, seeds, **kwargs)
+    seconds = time.perf_counter() - t0
+    how = f"loaded from numba's cache, {cached} files" if cached else "cold compile, no cache"
+    return (f"compiled kernels (numba): first calls {seconds:.2f} s wall ({how}), excluded from every timing below "
+            "(warm runs, best of the repeats)")
 
 
 def agreement_text(fast, ref) -> str:

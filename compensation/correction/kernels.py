@@ -17,7 +17,7 @@ import math
 import numba
 import numpy as np
 
-from robots.kernels import (angles_block, chain_block, chain_last, cos_sin_half, dh_angles, frames_block,
+from robots.kernels import (angles_block, chain_block, frames_block,
                             gravity_block, pose_jacobian_row, residual_block, residual_row, solve_linear)
 
 SMALL_ANGLE = 0.05  # rad: the Taylor series below are exact to rounding up to here
@@ -41,48 +41,15 @@ def _turn(c0, s0, c, s):
 
 
 @numba.njit(cache=True)
-def reference_residual_row(start, pre, has_pre, post, joint_map, offset, mapd, unmap, gear, compliance, backlash,
-                           geared, tau, has_tau, direction, has_direction, q, G, e, theta, c, s, q_eff, F, Rb):
-    """The calibrated model's residual (6,) into e at controller angles q (n,) with the full
-    trigonometry (CalibratedModel.rigid_angles, then the rigid chain: near.reference_residual).
-    The chain (start, pre, has_pre, post), the angles (joint_map, offset, mapd, unmap) and the terms
-    (gear, compliance, backlash) as near.NearModel holds them (arrays, not tuples: unpacking a
-    tuple of arrays costs reference counts in an inner loop); theta, c, s, q_eff (n,), F (3, 4),
-    Rb (3, 3) scratch."""
-    n = q.shape[0]
-    for i in range(n):
-        theta[i] = q[i] * mapd[i]
-    cos_sin_half(theta, c, s)
-    for i in range(n):
-        delta = 0.0
-        if geared:
-            ci, si = c[i], s[i]
-            delta = si * (2.0 * gear[i, 3])
-            delta += gear[i, 0]
-            delta *= ci
-            delta += si * gear[i, 1]
-            delta += ((ci * ci) * 2.0 - 1.0) * gear[i, 2]
-        if has_tau:
-            delta += compliance[i] * tau[i]
-        q_eff[i] = q[i] + delta * unmap[i] if (geared or has_tau) else q[i]
-        if has_direction:
-            q_eff[i] -= (0.5 * backlash[i]) * direction[i]
-    dh_angles(joint_map, offset, q_eff, theta)
-    cos_sin_half(theta, c, s)
-    chain_last(start, pre, has_pre, post, c, s, F)
-    residual_row(F, G, e, Rb)
-
-
-@numba.njit(cache=True)
 def near_block(start, pre, has_pre, post, mapd, gear, geared, q0, c0, s0, cc0, cs0, joint_offset, q, G, m, e, far,
-               y, c, s, tot, F, W, Rb):
+               c, s, tot, F, W, Rb):
     """The calibrated model's residual into e (6, B) at the commands q (n, B) of the first m rows of
     a block near their starts q0 (n, B) (near.NearStart: the starts' cosines c0, s0 of their model
     angles and cc0, cs0 of their chains' angles turned by the angles since them; joint_offset
     (n, B) from joint_offsets), targets G (12, B) (robots.kernels.chain_block's layout). far (B,)
     is set where the angles since the start exceed SMALL_ANGLE (their norm over the joints): those
-    rows' e is not the residual, the caller evaluates them with reference_residual_row. Structure
-    of arrays, the loops over rows innermost (vectorised); y, c, s (n, B), tot (2, B), F (12, B),
+    rows' e is not the residual, the caller evaluates them with the full trigonometry. Structure
+    of arrays, the loops over rows innermost (vectorised); c, s (n, B), tot (2, B), F (12, B),
     W (4, B), Rb (3, 3) scratch."""
     n = q.shape[0]
     limit = SMALL_ANGLE ** 2
@@ -173,33 +140,32 @@ _B = 64  # rows per block of the structure-of-arrays kernels: their arrays stay 
 
 @numba.njit(cache=True)
 def _scratch(n):
-    """The arrays of a block: (n, B) q0, q, tau, d, c0, s0, cc0, cs0, jo, y, c, s; G, F (12, B),
-    e (6, B), W (4, B), tot (2, B), far (B,); and one row's: theta, c1, s1, q1 (n,), F1 (3, 4),
-    Rb (3, 3), e1 (6,)."""
+    """The arrays of a block: (n, B) q0, q, tau, d, c0, s0, cc0, cs0, jo, c, s; and G, F (12, B),
+    e (6, B), W (4, B), tot (2, B), far (B,)."""
     B = _B
     two = (np.empty((n, B)), np.empty((n, B)), np.empty((n, B)), np.zeros((n, B)), np.empty((n, B)),
            np.empty((n, B)), np.empty((n, B)), np.empty((n, B)), np.empty((n, B)), np.empty((n, B)),
-           np.empty((n, B)), np.empty((n, B)))
+           np.empty((n, B)))
     block = (np.empty((12, B)), np.empty((12, B)), np.empty((6, B)), np.empty((4, B)), np.empty((2, B)),
              np.zeros(B, dtype=np.bool_))
-    row = (np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty((3, 4)), np.empty((3, 3)), np.empty(6))
-    return two, block, row
+    return two, block
 
 
 @numba.njit(cache=True)
-def near_rows(chain, angles, terms, geared, q0, tau, has_tau, direction, has_direction, targets, q, out):
+def near_rows(chain, angles, terms, geared, q0, tau, has_tau, direction, has_direction, targets, q, out, far_rows):
     """The calibrated model's residuals (N, 6) into out at commands q (N, n) near the starts q0
-    (N, n) (near_block; reference_residual_row where a row is far from its start), torques tau
-    and backlash states direction (N, n), targets (N, 3, 4); chain, angles, terms:
+    (N, n) (near_block), torques tau and backlash states direction (N, n), targets (N, 3, 4);
+    far_rows (N,) set where a row is far from its start (its out is not the residual: the caller
+    evaluates it with the full trigonometry, near.reference_residual). chain, angles, terms:
     near.NearModel's tuples."""
     start, pre, has_pre, post = chain
-    joint_map, offset, mapd, unmap, cos_off, sin_off = angles
-    gear, compliance, backlash, half_band = terms
+    mapd, cos_off, sin_off = angles[2], angles[4], angles[5]
+    gear, compliance, half_band = terms[0], terms[1], terms[3]
     N, n = q.shape
-    two, block, one = _scratch(n)
-    bq0, bq, btau, bd, c0, s0, cc0, cs0, jo, y, c, s = two
+    two, block = _scratch(n)
+    bq0, bq, btau, bd, c0, s0, cc0, cs0, jo, c, s = two
     G, F, e, W, tot, far = block
-    theta, c1, s1, q1, F1, Rb, _ = one
+    Rb = np.empty((3, 3))
     for b0 in range(0, N, _B):
         m = min(_B, N - b0)
         _load_block(q0, b0, m, bq0)
@@ -209,45 +175,41 @@ def near_rows(chain, angles, terms, geared, q0, tau, has_tau, direction, has_dir
         _load_targets(targets, b0, m, G)
         start_block(bq0, m, mapd, cos_off, sin_off, c0, s0, cc0, cs0)
         offsets_block(compliance, btau, has_tau, half_band, bd, has_direction, m, jo)
-        near_block(start, pre, has_pre, post, mapd, gear, geared, bq0, c0, s0, cc0, cs0, jo, bq, G, m, e, far, y, c,
-                   s, tot, F, W, Rb)
+        near_block(start, pre, has_pre, post, mapd, gear, geared, bq0, c0, s0, cc0, cs0, jo, bq, G, m, e, far, c, s,
+                   tot, F, W, Rb)
         for r in range(m):
-            if far[r]:
-                reference_residual_row(start, pre, has_pre, post, joint_map, offset, mapd, unmap, gear, compliance,
-                                       backlash, geared, tau[b0 + r], has_tau, direction[b0 + r], has_direction,
-                                       q[b0 + r], targets[b0 + r], out[b0 + r], theta, c1, s1, q1, F1, Rb)
-            else:
-                for k in range(6):
-                    out[b0 + r, k] = e[k, r]
+            far_rows[b0 + r] = far[r]
+            for k in range(6):
+                out[b0 + r, k] = e[k, r]
 
 
 @numba.njit(cache=True)
 def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given, tau_start, direction,
                     has_direction, targets, q_start, P, orientation, length, tolerance, rot_tolerance, iterations,
-                    q_out, pos, rot, conv):
+                    q_out, pos, rot, conv, tau_out, fresh_out, far_out):
     """The calibrated solve (solve._solve_calibrated), block by block of rows: the quasi-Newton from
     q_start (N, n) with the step matrices P (N, n, k) (k = 6, or 3 for the position alone), the
     residuals near the start (near_block, every row of the block while any is active; the others'
     results unused, as the numpy path's dense passes); with compliance, a first pass with the
     torques at the start (tau_start (N, n) where tau_given, else computed) and a second with those
-    at its end. Each row keeps the residual of its last evaluation; a row that stepped after it is
-    evaluated again at the end with the full trigonometry. Into q_out (N, n), pos, rot (N,) and
-    conv (N,); chain, angles, terms, gravity: near.NearModel's tuples.
-    One linear pipeline per block (start, phases, steps, the last evaluation share the block's state)."""
+    at its end (into tau_out). Into q_out (N, n), pos, rot (N,) (the residual of each row's last
+    evaluation), conv (N,); fresh_out (N,) False where the row stepped after it (the caller
+    evaluates it again), far_out (N,) True where an evaluation fell farther than SMALL_ANGLE from
+    the start: the row stopped there, for the caller's full trigonometry. chain, angles, terms,
+    gravity: near.NearModel's tuples.
+    One linear pipeline per block (start, phases, steps share the block's state)."""
     start, pre, has_pre, post = chain
-    joint_map, offset, mapd, unmap, cos_off, sin_off = angles
-    gear, compliance, backlash, half_band = terms
+    joint_map, offset, mapd, cos_off, sin_off = angles[0], angles[1], angles[2], angles[4], angles[5]
+    gear, compliance, half_band = terms[0], terms[1], terms[3]
     gstart, gpre, ghas_pre, gpost, masses, com, outboard, g = gravity
     N, n = q_start.shape
     k = P.shape[2]
-    two, block, one = _scratch(n)
-    bq0, bq, btau, bd, c0, s0, cc0, cs0, jo, y, c, s = two
+    two, block = _scratch(n)
+    bq0, bq, btau, bd, c0, s0, cc0, cs0, jo, c, s = two
     G, F, e, W, tot, far = block
-    theta, c1, s1, q1, F1, Rb, e1 = one
+    Rb = np.empty((3, 3))
     frames, axes, moment = np.empty((n + 1, 12, _B)), np.empty((n, 6, _B)), np.empty((3, _B))
     active = np.zeros(_B, dtype=np.bool_)
-    fresh = np.zeros(_B, dtype=np.bool_)
-    tau1, d1 = np.empty(n), np.empty(n)
     tol2, rtol2 = tolerance ** 2, rot_tolerance ** 2
     for b0 in range(0, N, _B):
         m = min(_B, N - b0)
@@ -259,7 +221,8 @@ def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given,
         if compliant and tau_given:
             _load_block(tau_start, b0, m, btau)
         for r in range(m):
-            fresh[r] = False
+            fresh_out[b0 + r] = False
+            far_out[b0 + r] = False
         for phase in range(2 if compliant else 1):
             if compliant and (phase == 1 or not tau_given):  # the torques at the block's commands
                 angles_block(joint_map, offset, bq, m, c, s)
@@ -268,23 +231,26 @@ def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given,
             offsets_block(compliance, btau, compliant, half_band, bd, has_direction, m, jo)
             for r in range(m):
                 conv[b0 + r] = False
-                active[r] = True
+                active[r] = not far_out[b0 + r]
             for _ in range(iterations):
-                if not active[:m].any():
+                running = False
+                for r in range(m):
+                    running |= active[r]
+                if not running:
                     break
                 near_block(start, pre, has_pre, post, mapd, gear, geared, bq0, c0, s0, cc0, cs0, jo, bq, G, m, e, far,
-                           y, c, s, tot, F, W, Rb)
+                           c, s, tot, F, W, Rb)
                 for r in range(m):
                     if not active[r]:
                         continue
                     if far[r]:
-                        _reference_column(start, pre, has_pre, post, joint_map, offset, mapd, unmap, gear, compliance,
-                                          backlash, geared, btau, compliant, bd, has_direction, bq, G, r, e, theta,
-                                          c1, s1, q1, tau1, d1, F1, Rb, e1)
+                        far_out[b0 + r] = True
+                        active[r] = False
+                        continue
                     p2 = e[0, r] * e[0, r] + e[1, r] * e[1, r] + e[2, r] * e[2, r]
                     r2 = e[3, r] * e[3, r] + e[4, r] * e[4, r] + e[5, r] * e[5, r]
                     pos[b0 + r], rot[b0 + r] = math.sqrt(p2), math.sqrt(r2)
-                    fresh[r] = True
+                    fresh_out[b0 + r] = True
                     if p2 < tol2 and (r2 < rtol2 or not orientation):
                         conv[b0 + r] = True
                         active[r] = False
@@ -297,36 +263,11 @@ def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given,
                         for i in range(1, k):
                             dq += P[b0 + r, j, i] * e[i, r]
                         bq[j, r] += dq
-                    fresh[r] = False
+                    fresh_out[b0 + r] = False
         for r in range(m):
-            if not fresh[r]:
-                _reference_column(start, pre, has_pre, post, joint_map, offset, mapd, unmap, gear, compliance,
-                                  backlash, geared, btau, compliant, bd, has_direction, bq, G, r, e, theta, c1, s1,
-                                  q1, tau1, d1, F1, Rb, e1)
-                pos[b0 + r] = math.sqrt(e[0, r] * e[0, r] + e[1, r] * e[1, r] + e[2, r] * e[2, r])
-                rot[b0 + r] = math.sqrt(e[3, r] * e[3, r] + e[4, r] * e[4, r] + e[5, r] * e[5, r])
             for i in range(n):
                 q_out[b0 + r, i] = bq[i, r]
-
-
-@numba.njit(cache=True)
-def _reference_column(start, pre, has_pre, post, joint_map, offset, mapd, unmap, gear, compliance, backlash, geared,
-                      btau, has_tau, bd, has_direction, bq, G, r, e, theta, c1, s1, q1, tau1, d1, F1, Rb, e1):
-    """reference_residual_row of column r of a block (commands bq, torques btau, states bd (n, B),
-    targets G (12, B)) into column r of e (6, B)."""
-    n = bq.shape[0]
-    for i in range(n):
-        q1[i] = bq[i, r]
-        tau1[i] = btau[i, r]
-        d1[i] = bd[i, r]
-    for i in range(3):
-        for j in range(4):
-            F1[i, j] = G[4 * i + j, r]
-    G1 = F1.copy()
-    reference_residual_row(start, pre, has_pre, post, joint_map, offset, mapd, unmap, gear, compliance, backlash,
-                           geared, tau1, has_tau, d1, has_direction, q1, G1, e1, theta, c1, s1, np.empty(n), F1, Rb)
-    for k in range(6):
-        e[k, r] = e1[k]
+                tau_out[b0 + r, i] = btau[i, r]
 
 
 @numba.njit(cache=True)
@@ -374,7 +315,9 @@ def newton_rows(chain, angles, targets, q, length, tolerance, rot_tolerance, ite
                 e[i] /= length
                 for j in range(n):
                     J[i, j] /= length
-            A[:] = J
+            for i in range(6):
+                for j in range(n):
+                    A[i, j] = J[i, j]
             if not solve_linear(A, e, x):
                 break
             big = 0.0
@@ -488,7 +431,9 @@ def smallest_singular_rows(P, iterations, out):
                         a += Pb[k, i, r] * Pb[k, j, r]
                     Aij[r] = a
                 if j > i:
-                    A[j, i, :m] = Aij[:m]
+                    Aji = A[j, i]
+                    for r in range(m):
+                        Aji[r] = Aij[r]
         for i in range(n):
             for r in range(m):
                 v[i, r] = 1.0 / math.sqrt(n)

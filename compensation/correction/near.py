@@ -93,10 +93,16 @@ class NearStart:
         """The residual (m, 6) at commands qT (n, m) of the given rows (a slice(None) for all, or indices)."""
         m = self.model
         tau = np.zeros_like(self.q0) if self.tau is None else np.ascontiguousarray(self.tau, dtype=float)
-        out = np.empty((qT.shape[1], 6))
+        q = np.ascontiguousarray(qT.T, dtype=float)
+        out, far = np.empty((q.shape[0], 6)), np.zeros(q.shape[0], dtype=bool)
         kernels.near_rows(m.chain, m.angles, m.terms, m.geared, self.q0[rows], tau[rows], self.tau is not None,
-                          self.direction[rows], self.has_direction, self.targets[rows],
-                          np.ascontiguousarray(qT.T, dtype=float), out)
+                          self.direction[rows], self.has_direction, self.targets[rows], q, out, far)
+        if far.any():  # rows far from the start: the reference evaluation
+            k = np.nonzero(far)[0]
+            r = np.arange(len(self.q0))[rows][k]
+            out[k] = reference_residual(self.cal, np.ascontiguousarray(self.targets[r].transpose(1, 2, 0)), q[k],
+                                        None if self.tau is None else self.tau[r],
+                                        self.direction[r] if self.has_direction else None)
         return out
 
 

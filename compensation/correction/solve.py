@@ -246,10 +246,8 @@ def _solve_calibrated(cal: CalibratedModel, targets: np.ndarray, q_start: np.nda
     q = np.ascontiguousarray(qT.T)
     stale = np.nonzero(~fresh)[0]
     if stale.size:
-        T = tool_pose(cal.rigid, cal.rigid_angles(q[stale], None if tau is None else tau[stale],
-                                                  None if direction is None else direction[stale]))
-        pos[stale] = np.linalg.norm(targets[stale, :3, 3] - T[:, :3, 3], axis=1)
-        rot[stale] = np.linalg.norm(_pose_residual(targets[stale], T)[:, 3:], axis=1)
+        pos[stale], rot[stale] = _errors(cal, targets[stale], q[stale], None if tau is None else tau[stale],
+                                         None if direction is None else direction[stale])
     return q, pos, rot, conv
 
 
@@ -257,22 +255,44 @@ def _solve_compiled(cal: CalibratedModel, targets: np.ndarray, q_start: np.ndarr
                     direction: np.ndarray | None, tolerance: float, rot_tolerance: float, orientation: bool,
                     iterations: int, tau_start):
     """_solve_calibrated() by compensation.correction.kernels.calibrated_rows: P (n, k, N) as
-    structure of arrays (its rows' matrices contiguous underneath when it comes from inverse_soa)."""
+    structure of arrays (its rows' matrices contiguous underneath when it comes from inverse_soa).
+    The rows whose evaluations fall far from their start (rare: a correction of degrees, refused)
+    are solved again by the reference path from their start, and the rows that stepped after their
+    last evaluation evaluated again, both with the full trigonometry (numpy)."""
     N, n = q_start.shape
     m = near_model(cal)
     zeros = np.zeros((N, n))
     has_direction = direction is not None and bool(np.any(cal.backlash))
     tau_given = tau_start is not False and tau_start is not None
-    q, pos, rot = np.empty((N, n)), np.empty(N), np.empty(N)
-    conv = np.zeros(N, dtype=bool)
+    q, pos, rot, tau = np.empty((N, n)), np.empty(N), np.empty(N), np.zeros((N, n))
+    conv, fresh, far = np.zeros(N, dtype=bool), np.zeros(N, dtype=bool), np.zeros(N, dtype=bool)
     kernels.calibrated_rows(m.chain, m.angles, m.terms, m.gravity, m.geared, m.compliant, tau_given,
                             np.ascontiguousarray(tau_start, dtype=float) if tau_given else zeros,
                             np.ascontiguousarray(direction, dtype=float) if has_direction else zeros, has_direction,
                             row_major_poses(_soa_poses(targets)), np.ascontiguousarray(q_start, dtype=float),
                             np.ascontiguousarray(np.asarray(P).transpose(2, 0, 1), dtype=float), bool(orientation),
                             max(cal.robot.reach(), 1e-3), float(tolerance), float(rot_tolerance), int(iterations),
-                            q, pos, rot, conv)
+                            q, pos, rot, conv, tau, fresh, far)
+    rows = np.nonzero(far)[0]
+    if rows.size:
+        q[rows], pos[rows], rot[rows], conv[rows] = _solve_calibrated(
+            cal, targets[rows], q_start[rows], P[..., rows], direction=None if direction is None else direction[rows],
+            tolerance=tolerance, rot_tolerance=rot_tolerance, orientation=orientation, iterations=iterations,
+            tau_start=tau_start[rows] if tau_given else (False if tau_start is False else None), reference=True)
+    stale = np.nonzero(~fresh & ~far)[0]
+    if stale.size:
+        pos[stale], rot[stale] = _errors(cal, targets[stale], q[stale], tau[stale] if m.compliant else None,
+                                         None if direction is None else direction[stale])
     return q, pos, rot, conv
+
+
+def _errors(cal: CalibratedModel, targets: np.ndarray, q: np.ndarray, tau: np.ndarray | None,
+            direction: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The calibrated model's position and orientation errors (m,) at commands q (m, n), the full
+    trigonometry (CalibratedModel.rigid_angles, then the rigid chain)."""
+    T = tool_pose(cal.rigid, cal.rigid_angles(q, tau, direction))
+    return np.linalg.norm(targets[:, :3, 3] - T[:, :3, 3], axis=1), np.linalg.norm(_pose_residual(targets, T)[:, 3:],
+                                                                                   axis=1)
 
 
 def _step(qT: np.ndarray, P: np.ndarray, active: np.ndarray, e: np.ndarray) -> None:
