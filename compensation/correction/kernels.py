@@ -187,7 +187,9 @@ def near_rows(chain, angles, terms, geared, q0, tau, has_tau, direction, has_dir
 def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given, tau_start, direction,
                     has_direction, targets, q_start, P, orientation, length, tolerance, rot_tolerance, iterations,
                     q_out, pos, rot, conv, tau_out, fresh_out, far_out):
-    """The calibrated solve (solve._solve_calibrated), block by block of rows: the quasi-Newton from
+    """One linear pipeline per block of rows (its start, torque phases and steps share the block's
+    arrays; split, each step would reload them). The calibrated solve (solve._solve_calibrated),
+    block by block of rows: the quasi-Newton from
     q_start (N, n) with the step matrices P (N, n, k) (k = 6, or 3 for the position alone), the
     residuals near the start (near_block, every row of the block while any is active; the others'
     results unused, as the numpy path's dense passes); with compliance, a first pass with the
@@ -196,8 +198,7 @@ def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given,
     evaluation), conv (N,); fresh_out (N,) False where the row stepped after it (the caller
     evaluates it again), far_out (N,) True where an evaluation fell farther than SMALL_ANGLE from
     the start: the row stopped there, for the caller's full trigonometry. chain, angles, terms,
-    gravity: near.NearModel's tuples.
-    One linear pipeline per block (start, phases, steps share the block's state)."""
+    gravity: near.NearModel's tuples."""
     start, pre, has_pre, post = chain
     joint_map, offset, mapd, cos_off, sin_off = angles[0], angles[1], angles[2], angles[4], angles[5]
     gear, compliance, half_band = terms[0], terms[1], terms[3]

@@ -1,31 +1,27 @@
 """The solvers of a correction: the nominal IK near the seeds and the calibrated model's
 inverse from there, batched, with the smallest singular values of the Jacobians.
 
-Speed (100 000 targets a second is the target, benchmarks/correction.py):
+Speed (200 x Drake's IK is the goal, benchmarks/correction.py): the inner loops are compiled
+(compensation.correction.kernels and robots.kernels, numba), block by block of 64 rows held as
+structure of arrays, so that the loops over rows vectorise and a row's numbers stay in the cache
+from its first evaluation to its last:
 
-- the nominal solve is a batched Newton iteration (full step, fresh Jacobian), each target
-  leaving the batch once it has converged; its first pass is the residual alone (from a
-  program's seeds nearly every row has converged there, and needs no Jacobian); the rows it
-  cannot solve (a far seed, a singularity) go through robots.ik.inverse_kinematics
-  (damped least squares);
+- the nominal solve is a full-step Newton iteration with a fresh Jacobian (kernels.newton_rows);
+  its first pass is the residual alone (from a program's seeds nearly every row has converged
+  there, and needs no Jacobian); the rows it cannot solve (a far seed, a singularity) go through
+  robots.ik.inverse_kinematics (damped least squares, robots.kernels.dls_rows);
 - the calibrated solve starts from the nominal solution and is a quasi-Newton iteration
   with the nominal Jacobian there, factorised once: the two models differ by millimetres,
   so the iteration contracts by about 1e-3 per step and needs two or three model poses;
-- gravity torques (the compliance term) are evaluated once, at the nominal solution:
-  the correction moves the joints by a few 1e-3 rad, which changes the deflection by
-  1e-3 of itself (a few 1e-9 rad); the final residual is evaluated with the torques at
-  the corrected command;
-- the residuals come straight from the chain's structure-of-arrays blocks
-  (robots.ik._residual_block), the torques and the Jacobian at the nominal solution
-  from one pass down the chain, and the inverse of the scaled Jacobian serves both the
-  quasi-Newton step and the singular values; each row keeps its residual from its last
-  evaluation;
+- gravity torques (the compliance term) are evaluated once, at the nominal solution, with the
+  Jacobian there (robots.kernels.torques_and_jacobian): the correction moves the joints by a few
+  1e-3 rad, which changes the deflection by 1e-3 of itself (a few 1e-9 rad); a second pass
+  iterates with the torques at the corrected command;
 - every evaluation of the calibrated model is near its start (a few 1e-3 rad), so it turns
   the start's cosines and sines by the angle since it instead of calling the trigonometry
-  (compensation.correction.near: numpy's tan was half an evaluation); the step matrices
-  are inverted by 3 x 3 blocks (inverse_soa), 2.5x faster than LAPACK's small inverses;
-  while most rows are active an iteration evaluates and steps every row, block by block,
-  the converged rows' steps zero (no gathers of the active rows).
+  (compensation.correction.near); the step matrices are inverted by 3 x 3 blocks (inverse_soa),
+  whose inverse serves both the quasi-Newton step and the singular values; each row keeps its
+  residual from its last evaluation.
 
 reference=True (solve_calibrated, correction.targets.correct_targets) runs the same
 iteration with the full trigonometry in every evaluation and LAPACK's inverses: the path
