@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 import platform
 import sys
 import time
@@ -193,10 +194,12 @@ KERNEL_DIRS = (ROOT / "robots", ROOT / "compensation" / "correction")
 
 def jit_line(model, controller, targets, seeds) -> str:
     """The compiled kernels' first calls (numba: compiled, or loaded from its cache in the modules'
-    __pycache__), timed apart: every path the benchmark takes, on a few rows; the timings below are
-    warm runs and exclude it. Delete __pycache__/*.nbi and *.nbc under robots/ and
-    compensation/correction/ first for the cold compile (a clean clone's)."""
-    cached = sum(len(list((d / "__pycache__").glob(f"*.{ext}"))) for d in KERNEL_DIRS for ext in ("nbi", "nbc"))
+    __pycache__, or NUMBA_CACHE_DIR), timed apart: every path the benchmark takes, on a few rows; the
+    timings below are warm runs and exclude it. For the cold compile (a clean clone's): delete
+    __pycache__/*.nbi and *.nbc under robots/ and compensation/correction/ first, or point
+    NUMBA_CACHE_DIR at an empty folder."""
+    where = [Path(numba.config.CACHE_DIR)] if numba.config.CACHE_DIR else [d / "__pycache__" for d in KERNEL_DIRS]
+    cached = sum(len(list(d.rglob(f"*.{ext}"))) for d in where for ext in ("nbi", "nbc"))
     t0 = time.perf_counter()
     for kwargs in ({}, {"approach_direction": "sequence"}, {"orientation": False}):
         correct_targets(model, controller, targets, seeds, **kwargs)

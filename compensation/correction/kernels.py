@@ -212,6 +212,8 @@ def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given,
     frames, axes, moment = np.empty((n + 1, 12, _B)), np.empty((n, 6, _B)), np.empty((3, _B))
     active = np.zeros(_B, dtype=np.bool_)
     tol2, rtol2 = tolerance ** 2, rot_tolerance ** 2
+    idx = np.zeros(_B, dtype=np.int64)  # the row of each column: the active columns are kept first
+    state = (bq0, bq, btau, bd, c0, s0, cc0, cs0, jo)
     for b0 in range(0, N, _B):
         m = min(_B, N - b0)
         _load_block(q_start, b0, m, bq0)
@@ -222,6 +224,7 @@ def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given,
         if compliant and tau_given:
             _load_block(tau_start, b0, m, btau)
         for r in range(m):
+            idx[r] = b0 + r
             fresh_out[b0 + r] = False
             far_out[b0 + r] = False
         for phase in range(2 if compliant else 1):
@@ -231,44 +234,64 @@ def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given,
                 gravity_block(frames, axes, masses, com, outboard, g, m, moment, btau)
             offsets_block(compliance, btau, compliant, half_band, bd, has_direction, m, jo)
             for r in range(m):
-                conv[b0 + r] = False
-                active[r] = not far_out[b0 + r]
+                conv[idx[r]] = False
+                active[r] = not far_out[idx[r]]
+            ma = _compact(active, m, idx, state, G)
             for _ in range(iterations):
-                running = False
-                for r in range(m):
-                    running |= active[r]
-                if not running:
+                if ma == 0:
                     break
-                near_block(start, pre, has_pre, post, mapd, gear, geared, bq0, c0, s0, cc0, cs0, jo, bq, G, m, e, far,
-                           c, s, tot, F, W, Rb)
-                for r in range(m):
-                    if not active[r]:
-                        continue
+                near_block(start, pre, has_pre, post, mapd, gear, geared, bq0, c0, s0, cc0, cs0, jo, bq, G, ma, e,
+                           far, c, s, tot, F, W, Rb)
+                for r in range(ma):
+                    row = idx[r]
                     if far[r]:
-                        far_out[b0 + r] = True
+                        far_out[row] = True
                         active[r] = False
                         continue
                     p2 = e[0, r] * e[0, r] + e[1, r] * e[1, r] + e[2, r] * e[2, r]
                     r2 = e[3, r] * e[3, r] + e[4, r] * e[4, r] + e[5, r] * e[5, r]
-                    pos[b0 + r], rot[b0 + r] = math.sqrt(p2), math.sqrt(r2)
-                    fresh_out[b0 + r] = True
+                    pos[row], rot[row] = math.sqrt(p2), math.sqrt(r2)
+                    fresh_out[row] = True
                     if p2 < tol2 and (r2 < rtol2 or not orientation):
-                        conv[b0 + r] = True
+                        conv[row] = True
                         active[r] = False
                         continue
                     e[0, r] /= length
                     e[1, r] /= length
                     e[2, r] /= length
                     for j in range(n):
-                        dq = P[b0 + r, j, 0] * e[0, r]
+                        dq = P[row, j, 0] * e[0, r]
                         for i in range(1, k):
-                            dq += P[b0 + r, j, i] * e[i, r]
+                            dq += P[row, j, i] * e[i, r]
                         bq[j, r] += dq
-                    fresh_out[b0 + r] = False
+                    fresh_out[row] = False
+                ma = _compact(active, ma, idx, state, G)
         for r in range(m):
             for i in range(n):
-                q_out[b0 + r, i] = bq[i, r]
-                tau_out[b0 + r, i] = btau[i, r]
+                q_out[idx[r], i] = bq[i, r]
+                tau_out[idx[r], i] = btau[i, r]
+
+
+@numba.njit(cache=True)
+def _compact(active, m, idx, state, G):
+    """The active columns of a block's first m moved to its front (swapped with inactive ones, in
+    every array of the rows' state (n, B), the targets G (12, B) and the column-to-row index idx), so
+    that the evaluations run over the active rows alone; returns how many are active."""
+    i, j = 0, m - 1
+    while True:
+        while i <= j and active[i]:
+            i += 1
+        while j >= i and not active[j]:
+            j -= 1
+        if i >= j:
+            return i
+        for a in state:
+            for k in range(a.shape[0]):
+                a[k, i], a[k, j] = a[k, j], a[k, i]
+        for k in range(12):
+            G[k, i], G[k, j] = G[k, j], G[k, i]
+        idx[i], idx[j] = idx[j], idx[i]
+        active[i], active[j] = True, False
 
 
 @numba.njit(cache=True)
