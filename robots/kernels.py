@@ -253,8 +253,15 @@ def jacobian_row(axes, p0, p1, p2, joint_map, J, Jm):
         Jm[3, i] = z0
         Jm[4, i] = z1
         Jm[5, i] = z2
+    diagonal = True
+    for i in range(n):
+        for k in range(n):
+            diagonal &= i == k or joint_map[k, i] == 0.0
     for r in range(6):
         for i in range(n):
+            if diagonal:  # the same number as the product: its other terms are zeros
+                J[r, i] = Jm[r, i] * joint_map[i, i]
+                continue
             acc = 0.0
             for k in range(n):
                 acc += Jm[r, k] * joint_map[k, i]

@@ -446,14 +446,15 @@ def smallest_singular_rows(P, iterations, out):
             for i in range(n):
                 for j in range(n):
                     Pb[i, j, r] = P[b0 + r, i, j]
-        for i in range(n):
+        for i in range(n):  # the loops over rows innermost (vectorised), each row's sums in order
             for j in range(i, n):
-                Aij = A[i, j]
+                Aij, Pi, Pj = A[i, j], Pb[0, i], Pb[0, j]
                 for r in range(m):
-                    a = Pb[0, i, r] * Pb[0, j, r]
-                    for k in range(1, n):
-                        a += Pb[k, i, r] * Pb[k, j, r]
-                    Aij[r] = a
+                    Aij[r] = Pi[r] * Pj[r]
+                for k in range(1, n):
+                    Pi, Pj = Pb[k, i], Pb[k, j]
+                    for r in range(m):
+                        Aij[r] += Pi[r] * Pj[r]
                 if j > i:
                     Aji = A[j, i]
                     for r in range(m):
@@ -465,19 +466,25 @@ def smallest_singular_rows(P, iterations, out):
             lam[r] = 1.0
         for _ in range(iterations):
             for i in range(n):
+                wi, Ai, vj = w[i], A[i, 0], v[0]
+                for r in range(m):
+                    wi[r] = Ai[r] * vj[r]
+                for j in range(1, n):
+                    Ai, vj = A[i, j], v[j]
+                    for r in range(m):
+                        wi[r] += Ai[r] * vj[r]
+            w0 = w[0]
+            for r in range(m):
+                lam[r] = w0[r] * w0[r]
+            for i in range(1, n):
                 wi = w[i]
                 for r in range(m):
-                    a = A[i, 0, r] * v[0, r]
-                    for j in range(1, n):
-                        a += A[i, j, r] * v[j, r]
-                    wi[r] = a
+                    lam[r] += wi[r] * wi[r]
             for r in range(m):
-                total = w[0, r] * w[0, r]
-                for i in range(1, n):
-                    total += w[i, r] * w[i, r]
-                lam[r] = math.sqrt(total)
+                lam[r] = math.sqrt(lam[r])
             for i in range(n):
+                vi, wi = v[i], w[i]
                 for r in range(m):
-                    v[i, r] = w[i, r] / max(lam[r], 1e-300)
+                    vi[r] = wi[r] / max(lam[r], 1e-300)
         for r in range(m):
             out[b0 + r] = 1.0 / math.sqrt(lam[r]) if (np.isfinite(lam[r]) and lam[r] > 0) else 0.0
