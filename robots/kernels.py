@@ -134,43 +134,6 @@ def chain_row(start, pre, has_pre, post, c, s, F, axes):
 
 
 @numba.njit(cache=True)
-def _rz_times(f0, f1, f2, f3, c, s, M, i):
-    """One row (f0, f1, f2, f3) of a frame times Rz (c, s) times the rigid transform M[i] (4, 4)."""
-    g0 = f0 * c + f1 * s
-    g1 = f1 * c - f0 * s
-    return (g0 * M[i, 0, 0] + g1 * M[i, 1, 0] + f2 * M[i, 2, 0], g0 * M[i, 0, 1] + g1 * M[i, 1, 1] + f2 * M[i, 2, 1],
-            g0 * M[i, 0, 2] + g1 * M[i, 1, 2] + f2 * M[i, 2, 2],
-            g0 * M[i, 0, 3] + g1 * M[i, 1, 3] + f2 * M[i, 2, 3] + f3)
-
-
-@numba.njit(cache=True)
-def _times_row(f0, f1, f2, f3, M, i):
-    """One row of a frame times the rigid transform M[i] (4, 4)."""
-    return (f0 * M[i, 0, 0] + f1 * M[i, 1, 0] + f2 * M[i, 2, 0], f0 * M[i, 0, 1] + f1 * M[i, 1, 1] + f2 * M[i, 2, 1],
-            f0 * M[i, 0, 2] + f1 * M[i, 1, 2] + f2 * M[i, 2, 2],
-            f0 * M[i, 0, 3] + f1 * M[i, 1, 3] + f2 * M[i, 2, 3] + f3)
-
-
-@numba.njit(cache=True)
-def chain_last(start, pre, has_pre, post, c, s, F):
-    """chain_row's last frame F (3, 4) alone, the frame held in registers (12 scalars)."""
-    a0, a1, a2, a3 = start[0, 0], start[0, 1], start[0, 2], start[0, 3]
-    b0, b1, b2, b3 = start[1, 0], start[1, 1], start[1, 2], start[1, 3]
-    d0, d1, d2, d3 = start[2, 0], start[2, 1], start[2, 2], start[2, 3]
-    for i in range(c.shape[0]):
-        if has_pre[i]:
-            a0, a1, a2, a3 = _times_row(a0, a1, a2, a3, pre, i)
-            b0, b1, b2, b3 = _times_row(b0, b1, b2, b3, pre, i)
-            d0, d1, d2, d3 = _times_row(d0, d1, d2, d3, pre, i)
-        a0, a1, a2, a3 = _rz_times(a0, a1, a2, a3, c[i], s[i], post, i)
-        b0, b1, b2, b3 = _rz_times(b0, b1, b2, b3, c[i], s[i], post, i)
-        d0, d1, d2, d3 = _rz_times(d0, d1, d2, d3, c[i], s[i], post, i)
-    F[0, 0], F[0, 1], F[0, 2], F[0, 3] = a0, a1, a2, a3
-    F[1, 0], F[1, 1], F[1, 2], F[1, 3] = b0, b1, b2, b3
-    F[2, 0], F[2, 1], F[2, 2], F[2, 3] = d0, d1, d2, d3
-
-
-@numba.njit(cache=True)
 def rotvec_of(R, out):
     """The rotation vector of a rotation matrix R (3, 3) into out (3,), accurate at any angle
     (a quaternion by the largest of its four squares, as scipy's Rotation.from_matrix, then its

@@ -64,3 +64,16 @@ def test_rows_far_from_their_start_take_the_reference_path(setup):
         ref = _solve_calibrated(cal, targets, start, P, direction=direction, tau_start=tau, reference=True)
         assert np.array_equal(fast[3], ref[3]) and fast[3].mean() > 0.9
         assert np.abs(fast[0] - ref[0]).max() < 1e-12 and np.abs(fast[1] - ref[1]).max() < 1e-13
+
+
+def test_block_inverses_of_exactly_singular_matrices_fall_back_to_lapack():
+    """inverse_soa's compiled blocks meet an exactly singular block (a zero column, a zero wrist
+    block: a zero determinant) without an exception, and those rows get LAPACK's pseudo-inverse;
+    the regular rows their inverse."""
+    from compensation.correction.solve import inverse_soa
+    J = np.random.default_rng(0).normal(size=(5, 6, 6))
+    J[0, :, 5] = 0.0
+    J[1, 3:, 3:] = 0.0
+    P = inverse_soa(J).transpose(2, 0, 1)
+    assert np.allclose(P[0], np.linalg.pinv(J[0]), atol=1e-10)
+    assert np.allclose(P[2:] @ J[2:], np.eye(6), atol=1e-10) and np.isfinite(P).all()

@@ -364,7 +364,7 @@ def _converged(e, tol2, rtol2, row, done, pos, rot):
     return False
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")  # a singular block: inf, not an exception
 def _inv3(M, r0, c0, out, o0, p0):
     """The inverse of the 3 x 3 block M[r0:, c0:] in closed form (the adjugate over the
     determinant) into out[o0:, p0:]; returns |det| over the product of the block's columns'
@@ -383,7 +383,7 @@ def _inv3(M, r0, c0, out, o0, p0):
     return abs(det) / norms
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")  # a singular block: inf, not an exception
 def _mul3(A, ar, ac, B, br, bc, out, orow, ocol, sign):
     """out[orow:, ocol:] = sign x A[ar:, ac:] B[br:, bc:], 3 x 3 blocks (solve._mul3's order)."""
     for i in range(3):
@@ -394,7 +394,7 @@ def _mul3(A, ar, ac, B, br, bc, out, orow, ocol, sign):
             out[orow + i, ocol + j] = sign * v
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")  # a singular block: inf, not an exception
 def inverse6_rows(J, row_scale, well_conditioned, P, ok):
     """The inverses of diag(row_scale) J (N, 6, 6) into P (N, 6, 6) by 3 x 3 blocks, J = [[A, B],
     [C, D]], S = A - B D^-1 C (solve.inverse_soa); ok (N,) False where D or S is nearer singular
