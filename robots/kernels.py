@@ -441,6 +441,14 @@ _B = 64  # configurations per block of the structure-of-arrays kernels: their ar
 
 
 @numba.njit(cache=True)
+def load_columns(src, b0, m, dst):
+    """Rows b0 .. b0 + m of src (N, k) into the columns of a block dst (k, B)."""
+    for r in range(m):
+        for i in range(src.shape[1]):
+            dst[i, r] = src[b0 + r, i]
+
+
+@numba.njit(cache=True)
 def angles_block(joint_map, offset, q, m, c, s):
     """cos and sin (n, B) of the chain's angles joint_map q + theta_offset of the first m
     controller angles q (n, B) of a block (dh_angles and cos_sin_half, structure of arrays)."""
@@ -583,9 +591,7 @@ def gravity_jacobian_rows(start, pre, has_pre, post, joint_map, offset, masses, 
     Jb, moment = np.empty((6, n, _B)), np.empty((3, _B))
     for b0 in range(0, N, _B):
         m = min(_B, N - b0)
-        for r in range(m):
-            for i in range(n):
-                qb[i, r] = q[b0 + r, i]
+        load_columns(q, b0, m, qb)
         angles_block(joint_map, offset, qb, m, c, s)
         frames_block(start, pre, has_pre, post, c, s, m, frames, axes)
         if want_tau:
@@ -609,9 +615,7 @@ def pose_rows(start, pre, has_pre, post, joint_map, offset, q, out):
     qb, c, s, F = np.empty((n, _B)), np.empty((n, _B)), np.empty((n, _B)), np.empty((12, _B))
     for b0 in range(0, N, _B):
         m = min(_B, N - b0)
-        for r in range(m):
-            for i in range(n):
-                qb[i, r] = q[b0 + r, i]
+        load_columns(q, b0, m, qb)
         angles_block(joint_map, offset, qb, m, c, s)
         chain_block(start, pre, has_pre, post, c, s, m, F)
         for r in range(m):

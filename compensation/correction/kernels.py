@@ -17,8 +17,8 @@ import math
 import numba
 import numpy as np
 
-from robots.kernels import (angles_block, chain_block, frames_block,
-                            gravity_block, pose_jacobian_row, residual_block, residual_row, solve_linear)
+from robots.kernels import (angles_block, chain_block, frames_block, gravity_block, load_columns, pose_jacobian_row,
+                            residual_block, residual_row, solve_linear)
 
 SMALL_ANGLE = 0.05  # rad: the Taylor series below are exact to rounding up to here
 _S0, _S1, _S2 = -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0  # the series' coefficients of u^2, u^4, u^6 (sin u / u)
@@ -83,14 +83,6 @@ def near_block(start, pre, has_pre, post, mapd, gear, geared, q0, c0, s0, cc0, c
         far[r] = t1[r] > limit or t2[r] > limit
     chain_block(start, pre, has_pre, post, c, s, m, F)
     residual_block(F, G, m, e, W, Rb)
-
-
-@numba.njit(cache=True)
-def _load_block(src, b0, m, dst):
-    """Rows b0 .. b0 + m of src (N, k) into the columns of dst (k, B)."""
-    for r in range(m):
-        for i in range(src.shape[1]):
-            dst[i, r] = src[b0 + r, i]
 
 
 @numba.njit(cache=True)
@@ -168,10 +160,10 @@ def near_rows(chain, angles, terms, geared, q0, tau, has_tau, direction, has_dir
     Rb = np.empty((3, 3))
     for b0 in range(0, N, _B):
         m = min(_B, N - b0)
-        _load_block(q0, b0, m, bq0)
-        _load_block(q, b0, m, bq)
-        _load_block(tau, b0, m, btau)
-        _load_block(direction, b0, m, bd)
+        load_columns(q0, b0, m, bq0)
+        load_columns(q, b0, m, bq)
+        load_columns(tau, b0, m, btau)
+        load_columns(direction, b0, m, bd)
         _load_targets(targets, b0, m, G)
         start_block(bq0, m, mapd, cos_off, sin_off, c0, s0, cc0, cs0)
         offsets_block(compliance, btau, has_tau, half_band, bd, has_direction, m, jo)
@@ -216,13 +208,13 @@ def calibrated_rows(chain, angles, terms, gravity, geared, compliant, tau_given,
     state = (bq0, bq, btau, bd, c0, s0, cc0, cs0, jo)
     for b0 in range(0, N, _B):
         m = min(_B, N - b0)
-        _load_block(q_start, b0, m, bq0)
-        _load_block(q_start, b0, m, bq)
-        _load_block(direction, b0, m, bd)
+        load_columns(q_start, b0, m, bq0)
+        load_columns(q_start, b0, m, bq)
+        load_columns(direction, b0, m, bd)
         _load_targets(targets, b0, m, G)
         start_block(bq0, m, mapd, cos_off, sin_off, c0, s0, cc0, cs0)
         if compliant and tau_given:
-            _load_block(tau_start, b0, m, btau)
+            load_columns(tau_start, b0, m, btau)
         for r in range(m):
             idx[r] = b0 + r
             fresh_out[b0 + r] = False
@@ -315,7 +307,7 @@ def newton_rows(chain, angles, targets, q, length, tolerance, rot_tolerance, ite
     Gb, Fb, eb, W = np.empty((12, _B)), np.empty((12, _B)), np.empty((6, _B)), np.empty((4, _B))
     for b0 in range(0, N, _B):  # the residual alone first, by blocks (from a program's seeds most rows end here)
         m = min(_B, N - b0)
-        _load_block(q, b0, m, qb)
+        load_columns(q, b0, m, qb)
         _load_targets(targets, b0, m, Gb)
         angles_block(joint_map, offset, qb, m, cb, sb)
         chain_block(start, pre, has_pre, post, cb, sb, m, Fb)
