@@ -13,8 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from robots.description import Robot
-from robots.kinematics import (_as_configurations, _blocks, _chain, _cos_sin, _jacobian_pass, _model_theta,
+from robots.kinematics import (_as_configurations, _blocks, _chain, _cos_sin, _model_theta,
                                _pose_and_jacobian, geometric_jacobian, tool_pose)
+from robots.kernels import damped_least_squares
 from robots.transforms import rotation_error
 
 
@@ -99,13 +100,6 @@ def _tool_residual(robot: Robot, q: np.ndarray, targets_soa: np.ndarray) -> np.n
     for b in _blocks(q.shape[0]):
         _residual_block(chain.run(c[:, b], s[:, b]), targets_soa[..., b], e[b])
     return e
-
-
-def _residual_and_jacobian(robot: Robot, q: np.ndarray, targets_soa: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """_tool_residual() and geometric_jacobian() from one pass down the chain."""
-    e = np.empty((_as_configurations(robot, q).shape[0], 6))
-    J = _jacobian_pass(robot, q, lambda b, F: _residual_block(F, targets_soa[..., b], e[b]))
-    return e, J
 
 
 def _dls_step(J: np.ndarray, e: np.ndarray, lam2: np.ndarray) -> np.ndarray:
@@ -238,6 +232,7 @@ def inverse_kinematics(robot: Robot, targets: np.ndarray, seeds: np.ndarray, *,
     pose_function / jacobian_function let a model with extra error terms reuse the solver;
     by default the robot's rigid kinematics are used (pose and Jacobian in one pass).
     """
+    custom = pose_function is not None or jacobian_function is not None
     pose_function, jacobian_function, evaluate = _evaluators(robot, pose_function, jacobian_function)
     targets = np.asarray(targets, dtype=float).reshape(-1, 4, 4)
     N, n = targets.shape[0], robot.n_joints
@@ -256,7 +251,12 @@ def inverse_kinematics(robot: Robot, targets: np.ndarray, seeds: np.ndarray, *,
         ok = (pos < position_tolerance) & (rot < orientation_tolerance) & robot.within_limits(qq)
         return pos, rot, ok
 
-    iterations = _dls_solve(robot, targets, q, evaluate, jacobian_function, *options)
+    def solve(tt, qq):  # the rigid chain's loop compiled (robots.kernels); a custom model's in numpy
+        if custom:
+            return _dls_solve(robot, tt, qq, evaluate, jacobian_function, *options)
+        return damped_least_squares(robot, tt, qq, *options)
+
+    iterations = solve(targets, q)
     pos_err, rot_err, success = errors(q, targets)
     hopeless = _out_of_reach(robot, targets, position_tolerance)
     rng = np.random.default_rng(0)
@@ -266,7 +266,7 @@ def inverse_kinematics(robot: Robot, targets: np.ndarray, seeds: np.ndarray, *,
             break
         scale = restart_scale * np.sqrt(attempt - 1)
         q2 = np.clip(seeds[failed] + rng.normal(0.0, scale, (failed.size, n)), robot.q_min, robot.q_max)
-        _dls_solve(robot, targets[failed], q2, evaluate, jacobian_function, *options)
+        solve(targets[failed], q2)
         pos2, rot2, ok2 = errors(q2, targets[failed])
         better = ok2 | (pos2 ** 2 + rot2 ** 2 < pos_err[failed] ** 2 + rot_err[failed] ** 2)
         k = failed[better]
