@@ -87,7 +87,8 @@ def _forked_chunk(i: int):
     return function(*shared, *chunks[i])
 
 
-def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | None = None, shared: tuple = ()):
+def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | None = None, shared: tuple = (),
+               warm_up: tuple | None = None):
     """[function(*shared, *args) for args in chunks], on a Dask cluster (``scheduler``: the
     address of a dask.distributed scheduler), in ``jobs`` worker processes (negative: joblib's
     convention, -1 one a core), or in this process. ``shared`` (the models) goes to each Dask
@@ -103,7 +104,12 @@ def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | No
 
     Why not loky everywhere: a spawned worker imports numpy, scipy, pandas and this package
     again (0.7-0.9 s measured on the 2-core reference machine, the order of a whole
-    100 000-node table), which is why the chunks ran no faster on two processes than on one."""
+    100 000-node table), which is why the chunks ran no faster on two processes than on one.
+
+    ``warm_up``: a chunk of a row or two, run in this process before the fork, so that the
+    compiled kernels (numba: loaded from their cache, or compiled on a fresh install) are
+    loaded once here and inherited, not once in every worker (0.45 s each from the cache,
+    half a minute each on a clean install)."""
     global _FORKED
     if scheduler:
         try:
@@ -135,6 +141,8 @@ def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | No
         return out, f"joblib x {jobs}"
     if _FORKED is not None:
         raise RuntimeError("run_chunks: called again from inside one of its own workers")
+    if warm_up is not None:
+        function(*shared, *warm_up)
     _FORKED = (function, shared, chunks)
     try:
         # the limit is set before the fork, so that the children inherit one BLAS thread
@@ -199,7 +207,8 @@ def cartesian_table(model: Robot, controller: Robot, box: tuple, step: float, rp
     seed_q = np.asarray(seed_q, dtype=float)
     chunks = [(targets[i:i + chunk], seed_q) for i in range(0, len(p), chunk)]
     t0 = time.perf_counter()
-    parts, workers = run_chunks(_chunk_cartesian_seeded, chunks, jobs, scheduler, shared=(model, controller))
+    parts, workers = run_chunks(_chunk_cartesian_seeded, chunks, jobs, scheduler, shared=(model, controller),
+                                warm_up=(targets[:2], seed_q))
     seconds = time.perf_counter() - t0
     res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
     quat = matrix_to_quaternion_wxyz(R)
@@ -233,7 +242,8 @@ def joint_table(model: Robot, controller: Robot, q_job: np.ndarray, step: float,
     say(f"joint grid {' x '.join(str(len(a)) for a in axes)} = {nodes} nodes, chunks of {chunk}")
     chunks = [(q[i:i + chunk],) for i in range(0, len(q), chunk)]
     t0 = time.perf_counter()
-    parts, workers = run_chunks(_chunk_joint, chunks, jobs, scheduler, shared=(model, controller))
+    parts, workers = run_chunks(_chunk_joint, chunks, jobs, scheduler, shared=(model, controller),
+                                warm_up=(q[:2],))
     seconds = time.perf_counter() - t0
     res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
     df = pd.DataFrame({f"q{i + 1}_deg": np.rad2deg(q[:, i]) for i in range(q.shape[1])})
