@@ -11,8 +11,8 @@ and a 200 Hz IMU:
   imported into this process beside ours and timed in turns with ours frame by frame;
 - the back end (compensation.vio.estimator.run_vio with the detections given), process
   time, best of --repeat, ours vs the baseline's, and the estimates of both (they must agree
-  within float noise); warm runs: the compile time of the compiled kernels
-  (compensation/vio/kernels.py, numba) is excluded from these figures and printed on its own
+  within float noise); warm runs: the compile time of the compiled kernels (numba:
+  compensation/vio/kernels.py, window_kernels.py, robots/so3_kernels.py) is excluded from these figures and printed on its own
   line, measured in a child process on an empty numba cache (NUMBA_CACHE_DIR: the process
   time of the first run_vio less a second one's);
 - detection on 1280 x 1024 frames, ms of process time a frame (the CPU this process spent:

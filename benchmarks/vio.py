@@ -77,7 +77,8 @@ def _make_log(tmp: Path) -> Path:
 
 def _backend(log, detections, options, repeat: int):
     """(best process time of ``repeat`` warm runs, the result): one run first, untimed, compiles
-    (or loads from the numba cache) the kernels of compensation/vio/kernels.py."""
+    (or loads from the numba cache) the kernels of compensation/vio/kernels.py, window_kernels.py
+    and robots/so3_kernels.py."""
     res = run_vio(log, options, detections=detections)
     best = np.inf
     for _ in range(repeat):

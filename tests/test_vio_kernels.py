@@ -1,4 +1,4 @@
-"""The VIO's compiled kernels (compensation/vio/kernels.py) against the numpy formulas they
+"""The VIO's compiled kernels (compensation/vio/kernels.py, window_kernels.py) against the numpy formulas they
 carry: the integrator's sub-steps against preintegration._gammas, the IMU residual's bias
 correction against Preintegrated.corrected, the normal-equation assembly (with
 factors.camera_map), the IMU factors' quadratics (their tilt column by finite
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from compensation.vio import kernels
+from compensation.vio import kernels, window_kernels
 from compensation.vio.factors import camera_map
 from compensation.vio.imu_residual import ImuState, imu_residual, imu_sqrt_information, whitened
 from compensation.vio.options import PERM
@@ -111,7 +111,7 @@ def test_window_normal_equations_match_the_numpy_assembly(rng):
     sv = np.array([0, 2, 3, 4])
     H, g = np.zeros((N, N)), np.zeros(N)
     index = np.arange(N)
-    cost_v, cost_q = kernels.normal_equations(
+    cost_v, cost_q = window_kernels.normal_equations(
         H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, pc0, Rc0, td0, Hc, gc, cc, R_fej, p_fej, fi,
         *(lin[k] for k in ("pi0", "Ri0", "vi0", "bai0", "bgi0", "pj0", "Rj0", "vj0", "baj0", "bgj0", "Rg0")),
         Hq, gq, cq)
@@ -144,7 +144,7 @@ def test_window_normal_equations_match_the_numpy_assembly(rng):
     # a map to local indices (marginalisation) moves the same numbers
     perm = rng.permutation(N)
     Hp, gp = np.zeros((N, N)), np.zeros(N)
-    kernels.normal_equations(
+    window_kernels.normal_equations(
         Hp, gp, perm, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, pc0, Rc0, td0, Hc, gc, cc, R_fej, p_fej, fi,
         *(lin[k] for k in ("pi0", "Ri0", "vi0", "bai0", "bgi0", "pj0", "Rj0", "vj0", "baj0", "bgj0", "Rg0")),
         Hq, gq, cq)
@@ -167,7 +167,7 @@ def test_imu_normal_equations_carry_the_tilt_column_of_the_whitened_residual(rng
     G = np.ascontiguousarray(-(R_g0 @ skew(g_level))[:, :2])       # Window.gravity_jacobian
     Lt = imu_sqrt_information(pre)
     r, Ji, Jj = whitened(pre, xi, xj, R_g0 @ g_level, Lt)
-    H, gv, c = kernels.imu_normal_equations(r, Ji, Jj, Lt, pre.dt, xi.R, G, PERM)
+    H, gv, c = window_kernels.imu_normal_equations(r, Ji, Jj, Lt, pre.dt, xi.R, G, PERM)
     h = 1e-6
     Jg = np.stack([(whitened(pre, xi, xj, R_g0 @ rotvec_to_matrix([e[0], e[1], 0.0]) @ g_level, Lt)[0]
                     - whitened(pre, xi, xj, R_g0 @ rotvec_to_matrix([-e[0], -e[1], 0.0]) @ g_level, Lt)[0]) / (2 * h)
@@ -185,7 +185,7 @@ def test_frame_normal_equations_and_staleness_tests(rng):
     n, counts = 23, np.array([5, 0, 11, 7])
     starts = np.concatenate([[0], np.cumsum(counts)])
     pose, Jtd, r, w = rng.normal(size=(n, 2, 6)), rng.normal(size=(n, 2)), rng.normal(size=(n, 2)), rng.uniform(0.2, 1, n)
-    H, g = kernels.frame_normal_equations(pose, Jtd, r, w, starts)
+    H, g = window_kernels.frame_normal_equations(pose, Jtd, r, w, starts)
     A = np.concatenate([pose, Jtd[:, :, None]], axis=2) * w[:, None, None]
     for s, (a, b) in enumerate(zip(starts[:-1], starts[1:])):
         Af = A[a:b].reshape(-1, 7)
@@ -199,10 +199,10 @@ def test_frame_normal_equations_and_staleness_tests(rng):
     pc0, Rc0 = p + R @ p_bc, R @ R_bc
     pc0[1] += [0.99 * lim_m, 0, 0]
     pc0[2] += [0, 1.01 * lim_m, 0]
-    assert kernels.moved_cameras(p, R, p_bc, R_bc, slots, pc0, Rc0, lim_m, lim_r).tolist() == [False, False, True]
+    assert window_kernels.moved_cameras(p, R, p_bc, R_bc, slots, pc0, Rc0, lim_m, lim_r).tolist() == [False, False, True]
     Rc0 = Rc0 @ rotvec_to_matrix(np.array([[0, 0, 0], [0, 0, 0.99], [1.01, 0, 0]]) * lim_r)
     pc0 = p + R @ p_bc
-    assert kernels.moved_cameras(p, R, p_bc, R_bc, slots, pc0, Rc0, lim_m, lim_r).tolist() == [False, False, True]
+    assert window_kernels.moved_cameras(p, R, p_bc, R_bc, slots, pc0, Rc0, lim_m, lim_r).tolist() == [False, False, True]
     v, bg, R_g = rng.normal(0, 0.1, (W, 3)), rng.normal(0, 0.01, (W, 3)), np.eye(3)
     fi = np.arange(W - 1)
     args = dict(pi0=p[:-1].copy(), Ri0=R[:-1].copy(), vi0=v[:-1].copy(), bgi0=bg[:-1].copy(), pj0=p[1:].copy(),
@@ -213,7 +213,7 @@ def test_frame_normal_equations_and_staleness_tests(rng):
         a = {k: x.copy() for k, x in args.items()}
         for k, (row, value) in change.items():
             a[k][row] = value
-        return kernels.moved_intervals(p, R, v, bg, R_g, fi, *(a[k] for k in order), lim_m, lim_r).tolist()
+        return window_kernels.moved_intervals(p, R, v, bg, R_g, fi, *(a[k] for k in order), lim_m, lim_r).tolist()
     assert moved() == [False, False]
     assert moved(pj0=(1, p[2] + [0, 0, 1.01 * lim_m])) == [False, True]
     assert moved(vi0=(0, v[0] + [0, 99 * lim_m, 0])) == [False, False]

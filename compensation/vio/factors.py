@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from compensation.estimation.robust import huber_cost, huber_sqrt_weights
-from compensation.vio import kernels
+from compensation.vio import window_kernels
 from compensation.vio.camera_residual import camera_jacobians, camera_residual
 from compensation.vio.imu_residual import residual_rows
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, PERM
@@ -118,7 +118,7 @@ class WindowFactors:
         stale = ~valid
         if valid.any() and self._vis_epoch != self._epoch:
             x = self.x
-            stale |= kernels.moved_cameras(x.p, x.R, self.p_bc, self.R_bc, slots, vis.pc0, vis.Rc0, o.relinearize_m,
+            stale |= window_kernels.moved_cameras(x.p, x.R, self.p_bc, self.R_bc, slots, vis.pc0, vis.Rc0, o.relinearize_m,
                                            o.relinearize_rad)
         return slots[stale]
 
@@ -140,7 +140,7 @@ class WindowFactors:
         valid = q.valid[fi]
         stale = ~valid
         if valid.any() and self._imu_epoch != self._epoch:
-            stale |= kernels.moved_intervals(x.p, x.R, x.v, x.bg, self.R_g, fi, q.pi0, q.Ri0, q.vi0, q.bgi0, q.pj0,
+            stale |= window_kernels.moved_intervals(x.p, x.R, x.v, x.bg, self.R_g, fi, q.pi0, q.Ri0, q.vi0, q.bgi0, q.pj0,
                                              q.Rj0, q.Rg0, o.relinearize_m, o.relinearize_rad)
         return fi[stale]
 
@@ -179,7 +179,7 @@ class WindowFactors:
                              np.concatenate([f.kS for f in fr]), rep)
         k = o.huber_threshold
         starts = np.concatenate([[0], np.cumsum(counts)])
-        vis.H[todo], vis.g[todo] = kernels.frame_normal_equations(J.pose, J.td, J.r, huber_sqrt_weights(J.r, k), starts)
+        vis.H[todo], vis.g[todo] = window_kernels.frame_normal_equations(J.pose, J.td, J.r, huber_sqrt_weights(J.r, k), starts)
         vis.c[todo] = np.add.reduceat(huber_cost(J.r, k), starts[:-1])
         vis.pc0[todo] = p_wc
         vis.Rc0[todo] = R_wc
@@ -195,7 +195,7 @@ class WindowFactors:
         i, j = todo, todo + 1
         r, Ji, Jj = self._imu_rows(todo, True)
         Lt = q.sqrt_info[todo]          # whitened (imu_residual.whitened), then the window's layout
-        q.H[todo], q.g[todo], q.c[todo] = kernels.imu_normal_equations(
+        q.H[todo], q.g[todo], q.c[todo] = window_kernels.imu_normal_equations(
             np.einsum("nij,nj->ni", Lt, r), Lt @ Ji, Lt @ Jj, Lt, q.dt[todo], x.R[i],
             np.ascontiguousarray(self.gravity_jacobian()), PERM)
         q.pi0[todo], q.Ri0[todo], q.vi0[todo], q.bai0[todo], q.bgi0[todo] = x.p[i], x.R[i], x.v[i], x.ba[i], x.bg[i]
@@ -205,13 +205,13 @@ class WindowFactors:
 
     def add_terms(self, H: np.ndarray, g: np.ndarray, index: np.ndarray, sv: np.ndarray, fi: np.ndarray):
         """Add the cached quadratics of the visual slots sv (valid caches) and the IMU factors fi
-        at the current state to H, g, window index w at index[w] (``kernels.normal_equations``:
+        at the current state to H, g, window index w at index[w] (``window_kernels.normal_equations``:
         each visual quadratic over [d_p, d_theta of the frame, the 7 globals] through
         ``camera_map`` at the current camera rotation, one null space for all frames; each IMU
         quadratic over [frame i (15), frame i + 1 (15), the gravity tilt (2)]). Returns
         (visual cost, IMU cost)."""
         x, vis, q = self.x, self.vis, self.imu
-        return kernels.normal_equations(
+        return window_kernels.normal_equations(
             H, g, index, self.g0, sv, x.p, x.R, x.v, x.ba, x.bg, self.p_bc, self.R_bc, float(self.td), self.R_g,
             vis.pc0, vis.Rc0, vis.td0, vis.H, vis.g, vis.c, self.R_bc_fej, self.p_bc_fej, fi, q.pi0, q.Ri0, q.vi0,
             q.bai0, q.bgi0, q.pj0, q.Rj0, q.vj0, q.baj0, q.bgj0, q.Rg0, q.H, q.g, q.c)

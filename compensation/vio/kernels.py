@@ -1,31 +1,25 @@
-"""The VIO's compiled inner loops (numba): the math of ``preintegration``, ``imu_residual``,
-``camera_residual`` and the window's quadratics (``factors``), for the small-matrix work
-that numpy spends its per-call overhead on (3 x 3 to 32 x 32, a few to a few hundred at a
-time).
+"""The VIO's compiled residuals (numba): the math of ``preintegration``, ``imu_residual``
+and ``camera_residual``, for the small-matrix work that numpy spends its per-call overhead
+on (3 x 3 to 15 x 15, a few to a few hundred at a time); the window's quadratics and
+normal equations are in ``window_kernels``, the SO(3) helpers in ``robots.so3_kernels``.
 
 Each kernel is the one implementation of its formulas; the modules named above keep their
 documented, batched functions as thin wrappers (shapes checked and flattened, arrays made
-float64 and contiguous) and hold the derivations in their docstrings. Compiled with
-``numba.njit(cache=True)``: no ``parallel`` (the compensation table forks worker
-processes), no ``fastmath`` (the answers must not change: the same operations in the same
-order as the numpy they replace, up to the summation order inside dot products).
-
-SO(3) helpers compiled here for the kernels (the same formulas as ``robots.transforms``:
-``so3_exp``, ``so3_log`` (its closed form; the rows it hands to scipy are flagged and
-redone by the caller), ``so3_log_small``, the series coefficients ``_SERIES``, the right
-Jacobian and its inverse) take and fill 3-vectors and 3 x 3 matrices.
+float64 and contiguous: ``as_rows``, ``as_array``) and hold the derivations in their
+docstrings. Compiled with ``numba.njit(cache=True)``: no ``parallel`` (the compensation
+table forks worker processes), no ``fastmath`` (the answers must not change: the same
+operations in the same order as the numpy they replace, up to the summation order inside
+dot products).
 
 Layouts: [p, v, theta, b_a, b_g] for the IMU residual and its Jacobians (``imu_residual``);
-[p, v, theta] rows x [b_a, b_g] columns for the bias Jacobian (``preintegration``); the
-window's frame order [d_p, d_theta, d_v, d_ba, d_bg] (``options.PERM``).
+[p, v, theta] rows x [b_a, b_g] columns for the bias Jacobian (``preintegration``).
 """
 from __future__ import annotations
 
 import numba
 import numpy as np
 
-from robots.transforms import _SERIES, _SERIES_BELOW
-
+from robots.so3_kernels import exp_so3, hat, log_so3, mm, mmt, right_jacobian, right_jacobian_inv, series
 
 
 def as_rows(x, *tail: int) -> np.ndarray:
@@ -47,177 +41,6 @@ def as_array(x) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------
-# SO(3) on 3-vectors and 3 x 3 matrices
-
-
-@numba.njit(cache=True)
-def _exp(x, y, z, R):
-    """R = Exp([x, y, z]) (robots.transforms.so3_exp)."""
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-8:
-        a = 1.0 - th2 / 6.0
-        b = 0.5 - th2 / 24.0
-    else:
-        ths = np.sqrt(th2)
-        a = np.sin(ths) / ths
-        b = (1.0 - np.cos(ths)) / (ths * ths)
-    c = 1.0 - b * th2
-    bx, by, bz = b * x, b * y, b * z
-    ax, ay, az = a * x, a * y, a * z
-    R[0, 0] = c + bx * x
-    R[1, 1] = c + by * y
-    R[2, 2] = c + bz * z
-    R[0, 1] = bx * y - az
-    R[1, 0] = bx * y + az
-    R[0, 2] = bx * z + ay
-    R[2, 0] = bx * z - ay
-    R[1, 2] = by * z - ax
-    R[2, 1] = by * z + ax
-
-
-@numba.njit(cache=True)
-def _log_small(R):
-    """Log(R) within ~10 degrees of the identity (robots.transforms.so3_log_small), as 3 floats."""
-    w0 = 0.5 * (R[2, 1] - R[1, 2])
-    w1 = 0.5 * (R[0, 2] - R[2, 0])
-    w2 = 0.5 * (R[1, 0] - R[0, 1])
-    s2 = w0 * w0 + w1 * w1 + w2 * w2
-    f = 1.0 + s2 * (1.0 / 6.0 + s2 * (3.0 / 40.0 + s2 * (5.0 / 112.0 + s2 * 35.0 / 1152.0)))
-    return w0 * f, w1 * f, w2 * f
-
-
-@numba.njit(cache=True)
-def _log(R, out):
-    """out = Log(R) by robots.transforms.so3_log's closed form; returns True where that
-    function hands the matrix to scipy instead (near pi, or not quite a rotation)."""
-    w0 = 0.5 * (R[2, 1] - R[1, 2])
-    w1 = 0.5 * (R[0, 2] - R[2, 0])
-    w2 = 0.5 * (R[1, 0] - R[0, 1])
-    c = 0.5 * ((R[0, 0] + R[1, 1] + R[2, 2]) - 1.0)
-    c = min(max(c, -1.0), 1.0)
-    s = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-    th = np.arctan2(s, c)
-    f = 1.0 + th * th / 6.0 if s < 1e-6 else th / s
-    out[0] = w0 * f
-    out[1] = w1 * f
-    out[2] = w2 * f
-    drift = 0.0
-    for i in range(3):
-        for k in range(3):
-            e = R[i, 0] * R[k, 0] + R[i, 1] * R[k, 1] + R[i, 2] * R[k, 2] - (1.0 if i == k else 0.0)
-            drift = max(drift, abs(e))
-    return c < -0.9 or drift > 1e-9
-
-
-@numba.njit(cache=True)
-def _skew(x, y, z, K):
-    K[0, 0] = 0.0
-    K[0, 1] = -z
-    K[0, 2] = y
-    K[1, 0] = z
-    K[1, 1] = 0.0
-    K[1, 2] = -x
-    K[2, 0] = -y
-    K[2, 1] = x
-    K[2, 2] = 0.0
-
-
-@numba.njit(cache=True)
-def _mm(A, B, out):
-    """out = A @ B (small dense matrices; out distinct from A and B)."""
-    n, k = A.shape
-    m = B.shape[1]
-    for i in range(n):
-        for j in range(m):
-            s = 0.0
-            for q in range(k):
-                s += A[i, q] * B[q, j]
-            out[i, j] = s
-
-
-@numba.njit(cache=True)
-def _mtm(A, B, out):
-    """out = A^T @ B."""
-    k, n = A.shape
-    m = B.shape[1]
-    for i in range(n):
-        for j in range(m):
-            s = 0.0
-            for q in range(k):
-                s += A[q, i] * B[q, j]
-            out[i, j] = s
-
-
-@numba.njit(cache=True)
-def _mmt(A, B, out):
-    """out = A @ B^T."""
-    n, k = A.shape
-    m = B.shape[0]
-    for i in range(n):
-        for j in range(m):
-            s = 0.0
-            for q in range(k):
-                s += A[i, q] * B[j, q]
-            out[i, j] = s
-
-
-@numba.njit(cache=True)
-def _series(theta, out):
-    """out = (c1, c2, c3, c4, d2, d3, d4) of robots.transforms.so3_series_coefficients."""
-    if theta < _SERIES_BELOW:
-        t2 = theta * theta
-        for col in range(7):
-            out[col] = 0.0
-        for k in range(_SERIES.shape[0]):
-            pk = t2 ** float(k)
-            for col in range(7):
-                out[col] += pk * _SERIES[k, col]
-        return
-    t = theta
-    s, c = np.sin(t), np.cos(t)
-    out[0] = s / t
-    out[1] = (1 - c) / (t * t)
-    out[2] = (t - s) / t ** 3.0
-    out[3] = (t * t / 2 - 1 + c) / t ** 4.0
-    out[4] = (t * s + 2 * c - 2) / t ** 4.0
-    out[5] = (3 * s - 2 * t - t * c) / t ** 5.0
-    out[6] = (4 - 4 * c - t * t - t * s) / t ** 6.0
-
-
-@numba.njit(cache=True)
-def _right_jacobian(x, y, z, out):
-    """out = Jr([x, y, z]) (robots.transforms.so3_right_jacobian)."""
-    k = np.empty(7)
-    _series(np.sqrt(x * x + y * y + z * z), k)
-    K = np.empty((3, 3))
-    _skew(x, y, z, K)
-    KK = np.empty((3, 3))
-    _mm(K, K, KK)
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = (1.0 if i == j else 0.0) - k[1] * K[i, j] + k[2] * KK[i, j]
-
-
-@numba.njit(cache=True)
-def _right_jacobian_inv(x, y, z, out):
-    """out = Jr^-1([x, y, z]) (robots.transforms.so3_right_jacobian_inv)."""
-    th2 = x * x + y * y + z * z
-    theta = np.sqrt(th2)
-    if theta < 0.2:
-        th2 = theta * theta
-        e = 1 / 12 + th2 * (1 / 720 + th2 * (1 / 30240 + th2 * (1 / 1209600 + th2 / 47900160)))
-    else:
-        e = 1 / (theta * theta) - (1 + np.cos(theta)) / (2 * theta * np.sin(theta))
-    K = np.empty((3, 3))
-    _skew(x, y, z, K)
-    KK = np.empty((3, 3))
-    _mm(K, K, KK)
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = (1.0 if i == j else 0.0) + 0.5 * K[i, j] + e * KK[i, j]
-
-
-# ---------------------------------------------------------------------------------------
 # preintegration: the Gamma functions of a sub-step and the integrator
 
 
@@ -227,12 +50,12 @@ def _gammas_into(phi, a, G1, G2, Jr, D1, D2):
     formulas of preintegration._gammas, its numpy reference)."""
     x, y, z = phi[0], phi[1], phi[2]
     k = np.empty(7)
-    _series(np.sqrt(x * x + y * y + z * z), k)
+    series(np.sqrt(x * x + y * y + z * z), k)
     c2, c3, c4, d2, d3, d4 = k[1], k[2], k[3], k[4], k[5], k[6]
     K = np.empty((3, 3))
-    _skew(x, y, z, K)
+    hat(x, y, z, K)
     KK = np.empty((3, 3))
-    _mm(K, K, KK)
+    mm(K, K, KK)
     pxa = np.empty(3)
     for i in range(3):
         pxa[i] = K[i, 0] * a[0] + K[i, 1] * a[1] + K[i, 2] * a[2]
@@ -240,7 +63,7 @@ def _gammas_into(phi, a, G1, G2, Jr, D1, D2):
     for i in range(3):
         pxpxa[i] = K[i, 0] * pxa[0] + K[i, 1] * pxa[1] + K[i, 2] * pxa[2]
     A = np.empty((3, 3))
-    _skew(a[0], a[1], a[2], A)
+    hat(a[0], a[1], a[2], A)
     pa = phi[0] * a[0] + phi[1] * a[1] + phi[2] * a[2]
     for i in range(3):
         for j in range(3):
@@ -300,13 +123,13 @@ def integrate(h, gyro, accel, w, bg, ba, q):
             for i in range(3):
                 phi[i] = (gyro[n, m, i] - bg[n, i]) * hm
                 a[i] = accel[n, m, i] - ba[n, i]
-            _exp(phi[0], phi[1], phi[2], E)
+            exp_so3(phi[0], phi[1], phi[2], E)
             _gammas_into(phi, a, G[0], G[1], G[2], G[3], G[4])
             for i in range(3):
                 G1a[i] = G[0, i, 0] * a[0] + G[0, i, 1] * a[1] + G[0, i, 2] * a[2]
                 G2a[i] = G[1, i, 0] * a[0] + G[1, i, 1] * a[1] + G[1, i, 2] * a[2]
-            _skew(G1a[0], G1a[1], G1a[2], S1)
-            _skew(G2a[0], G2a[1], G2a[2], S2)
+            hat(G1a[0], G1a[1], G1a[2], S1)
+            hat(G2a[0], G2a[1], G2a[2], S2)
             # transition and input (the delta before the step): dR Exp(dth) x ~ dR x - dR [x]x dth
             for i in range(3):
                 A[i, 3 + i] = hm
@@ -334,21 +157,21 @@ def integrate(h, gyro, accel, w, bg, ba, q):
                 r1 = dR[i, 0] * G1a[0] + dR[i, 1] * G1a[1] + dR[i, 2] * G1a[2]
                 dp[i] = dp[i] + hm * dv[i] + h2 * r2
                 dv[i] = dv[i] + hm * r1
-            _mm(dR, E, dRn)
+            mm(dR, E, dRn)
             for i in range(3):
                 for j in range(3):
                     dR[i, j] = dRn[i, j]
             # Jacobians and covariance
-            _mm(A, J, T96)
+            mm(A, J, T96)
             for i in range(9):
                 for j in range(6):
                     J[i, j] = T96[i, j] - B[i, j]
                     BQ[i, j] = B[i, j] * q[j]
-            _mm(A, C, T96)
-            _mmt(T96, B, ACB)
-            _mm(A, cov, AP)
-            _mmt(AP, A, APA)
-            _mmt(BQ, B, AP)                     # B Q B^T
+            mm(A, C, T96)
+            mmt(T96, B, ACB)
+            mm(A, cov, AP)
+            mmt(AP, A, APA)
+            mmt(BQ, B, AP)                     # B Q B^T
             w0, w1 = w[n, m, 0], w[n, m, 1]
             ww = w0 * w0 + w1 * w1
             for i in range(9):
@@ -383,8 +206,8 @@ def _corrected_into(dR, dv, dp, Jb, bg0, ba0, bg, ba, dRc, dvc, dpc, db):
             s += Jb[i, k] * db[k]
         d[i] = s
     E = np.empty((3, 3))
-    _exp(d[6], d[7], d[8], E)
-    _mm(dR, E, dRc)
+    exp_so3(d[6], d[7], d[8], E)
+    mm(dR, E, dRc)
     for k in range(3):
         dvc[k] = dv[k] + d[3 + k]
         dpc[k] = dp[k] + d[k]
@@ -413,14 +236,14 @@ def _imu_rj(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, 
         Rd1[k] = Ri[0, k] * dvw[0] + Ri[1, k] * dvw[1] + Ri[2, k] * dvw[2]
         for i in range(3):       # dR_c^T R_i^T
             T[k, i] = dRc[0, k] * Ri[i, 0] + dRc[1, k] * Ri[i, 1] + dRc[2, k] * Ri[i, 2]
-    _mm(T, Rj, Xr)
+    mm(T, Rj, Xr)
     th = np.empty(3)
     far = False
     if use_th_in:
         for k in range(3):
             th[k] = th_in[k]
     else:
-        far = _log(Xr, th)
+        far = log_so3(Xr, th)
     for k in range(3):
         r[k] = Rd0[k] - dpc[k]
         r[3 + k] = Rd1[k] - dvc[k]
@@ -430,7 +253,7 @@ def _imu_rj(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, 
     if not jac:
         return far
     nJ = np.empty((3, 3))
-    _right_jacobian_inv(th[0], th[1], th[2], nJ)
+    right_jacobian_inv(th[0], th[1], th[2], nJ)
     for i in range(3):
         for k in range(3):
             Jj[6 + i, 6 + k] = nJ[i, k]
@@ -450,8 +273,8 @@ def _imu_rj(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, 
         Jj[9 + i, 9 + i] = 1.0
     # rotation block: r = Log(dR_c^T R_i^T R_j)
     T2 = np.empty((3, 3))
-    _mmt(nJ, Rj, T)                               # -Jr^-1 R_j^T
-    _mm(T, Ri, T2)
+    mmt(nJ, Rj, T)                               # -Jr^-1 R_j^T
+    mm(T, Ri, T2)
     JRbg = np.empty((3, 3))
     for i in range(3):
         for k in range(3):
@@ -461,10 +284,10 @@ def _imu_rj(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, 
     y = JRbg[1, 0] * db[3] + JRbg[1, 1] * db[4] + JRbg[1, 2] * db[5]
     z = JRbg[2, 0] * db[3] + JRbg[2, 1] * db[4] + JRbg[2, 2] * db[5]
     Jrb = np.empty((3, 3))
-    _right_jacobian(x, y, z, Jrb)
-    _mmt(nJ, Xr, T)                               # -Jr^-1 X_r^T
-    _mm(T, Jrb, T2)
-    _mm(T2, JRbg, T)
+    right_jacobian(x, y, z, Jrb)
+    mmt(nJ, Xr, T)                               # -Jr^-1 X_r^T
+    mm(T, Jrb, T2)
+    mm(T2, JRbg, T)
     for i in range(3):
         for k in range(3):
             Ji[6 + i, 12 + k] = T[i, k]
@@ -493,44 +316,6 @@ def imu_residual_jacobians(dR, dv, dp, dt, Jb, bg0, ba0, k, p, v, R, ba, bg, i, 
                          r[a], Ji[a], Jj[a], Xr[a])
     return r, Ji, Jj, Xr, far
 
-
-@numba.njit(cache=True)
-def imu_normal_equations(r, Ji, Jj, Lt, dt, Ri, G, perm):
-    """(H (m, 32, 32), g (m, 32), c (m,)) of whitened IMU factors over [frame i (15), frame
-    i + 1 (15), the gravity tilt (2)] in the window's frame order: r, Ji, Jj the whitened
-    residuals and Jacobians (L^T r, L^T J), Lt their square-root informations, dt (m,),
-    R_i (m, 3, 3), G (3, 2) = d gravity / d tilt, perm (15,) options.PERM. Gravity enters
-    r_p as -1/2 R_i^T g dt^2 and r_v as -R_i^T g dt."""
-    m = r.shape[0]
-    H = np.empty((m, 32, 32))
-    g = np.empty((m, 32))
-    c = np.empty(m)
-    J = np.empty((15, 32))
-    RG = np.empty((3, 2))
-    for n in range(m):
-        _mtm(Ri[n], G, RG)
-        t = dt[n]
-        cc = 0.0
-        for a in range(15):
-            for b in range(15):
-                J[a, b] = Ji[n, a, perm[b]]
-                J[a, 15 + b] = Jj[n, a, perm[b]]
-            for b in range(2):
-                sp = 0.0
-                sv = 0.0
-                for k in range(3):
-                    sp += Lt[n, a, k] * (-0.5 * (t * t) * RG[k, b])
-                    sv += Lt[n, a, 3 + k] * (-t * RG[k, b])
-                J[a, 30 + b] = sp + sv
-            cc += r[n, a] * r[n, a]
-        c[n] = cc
-        _mtm(J, J, H[n])
-        for a in range(32):
-            s = 0.0
-            for k in range(15):
-                s += J[k, a] * r[n, k]
-            g[n, a] = s
-    return H, g, c
 
 
 # ---------------------------------------------------------------------------------------
@@ -621,244 +406,3 @@ def predicted_image_velocity(p, R, v, omega_b, p_bc, R_bc, P_w):
         out[i, 0] = (dPc[0] - Pc[0] * f) * iz
         out[i, 1] = (dPc[1] - Pc[1] * f) * iz
     return out
-
-
-# ---------------------------------------------------------------------------------------
-# the window's quadratics and normal equations
-
-
-@numba.njit(cache=True)
-def frame_normal_equations(pose, Jtd, r, w, starts):
-    """(H (m, 7, 7), g (m, 7)) per frame of the Huber-weighted corner rows over [camera pose
-    (6), td]: rows starts[s] .. starts[s + 1] - 1 are frame s's, each row's Jacobian and
-    residual scaled by its sqrt weight w."""
-    m = starts.shape[0] - 1
-    H = np.zeros((m, 7, 7))
-    g = np.zeros((m, 7))
-    a = np.empty(7)
-    for s in range(m):
-        Hs, gs = H[s], g[s]
-        for i in range(starts[s], starts[s + 1]):
-            wi = w[i]
-            for k in range(2):
-                for c in range(6):
-                    a[c] = pose[i, k, c] * wi
-                a[6] = Jtd[i, k] * wi
-                rk = r[i, k] * wi
-                for c in range(7):
-                    for c2 in range(7):
-                        Hs[c, c2] += a[c] * a[c2]
-                    gs[c] += a[c] * rk
-    return H, g
-
-
-@numba.njit(cache=True)
-def _camera_map_into(R_wc, R_bc_fej, p_bc_fej, M):
-    """M (7, 13) of factors.camera_map (its numpy reference) for one camera rotation."""
-    M[:] = 0.0
-    R_lin = np.empty((3, 3))
-    _mmt(R_wc, R_bc_fej, R_lin)
-    K = np.empty((3, 3))
-    _skew(p_bc_fej[0], p_bc_fej[1], p_bc_fej[2], K)
-    T = np.empty((3, 3))
-    _mm(R_lin, K, T)
-    for i in range(3):
-        M[i, i] = 1.0
-        M[3 + i, 9 + i] = 1.0
-        for j in range(3):
-            M[i, 3 + j] = -T[i, j]
-            M[i, 6 + j] = R_lin[i, j]
-            M[3 + i, 3 + j] = R_bc_fej[j, i]
-    M[6, 12] = 1.0
-
-
-@numba.njit(cache=True)
-def _add_block(H, idx, Ht, rows, cols):
-    """H[idx[a], idx[b]] += Ht[a, b] for a in rows, b in cols."""
-    for a in rows:
-        ia = idx[a]
-        for b in cols:
-            H[ia, idx[b]] += Ht[a, b]
-
-
-@numba.njit(cache=True)
-def _visual_into(H, g, index, g0, sv, p, R, p_bc, R_bc, td, pc0, Rc0, td0, Hc, gc, cc, R_bc_fej, p_bc_fej):
-    """normal_equations' visual terms; returns their cost."""
-    cost = 0.0
-    for a in range(sv.shape[0]):
-        cost += cc[sv[a]]
-    extra = 0.0
-    M = np.empty((7, 13))
-    MH = np.empty((13, 7))
-    Hv = np.empty((13, 13))
-    gv = np.empty(13)
-    Rwc = np.empty((3, 3))
-    T = np.empty((3, 3))
-    d = np.empty(7)
-    q = np.empty(7)
-    idx = np.empty(13, np.int64)
-    rows = np.arange(13)
-    for a in range(sv.shape[0]):
-        s = sv[a]
-        _mm(R[s], R_bc, Rwc)
-        for k in range(3):
-            d[k] = p[s, k] + (R[s, k, 0] * p_bc[0] + R[s, k, 1] * p_bc[1] + R[s, k, 2] * p_bc[2]) - pc0[s, k]
-        _mtm(Rc0[s], Rwc, T)
-        d[3], d[4], d[5] = _log_small(T)
-        d[6] = td - td0[s]
-        for i in range(7):
-            acc = 0.0
-            for k in range(7):
-                acc += Hc[s, i, k] * d[k]
-            extra += d[i] * (2.0 * gc[s, i] + acc)
-            q[i] = gc[s, i] + acc
-        _camera_map_into(Rwc, R_bc_fej, p_bc_fej, M)
-        _mtm(M, Hc[s], MH)
-        _mm(MH, M, Hv)
-        for i in range(13):
-            acc = 0.0
-            for k in range(7):
-                acc += M[k, i] * q[k]
-            gv[i] = acc
-        for i in range(6):
-            idx[i] = index[15 * s + i]
-        for i in range(7):
-            idx[6 + i] = index[g0 + i]
-        _add_block(H, idx, Hv, rows, rows)
-        for i in range(13):
-            g[idx[i]] += gv[i]
-    return cost + extra
-
-
-@numba.njit(cache=True)
-def _imu_into(H, g, index, g0, fi, p, R, v, ba, bg, R_g, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0, bgj0, Rg0,
-              Hq, gq, cq):
-    """normal_equations' IMU terms; returns their cost."""
-    m = fi.shape[0]
-    cost = 0.0
-    for a in range(m):
-        cost += cq[fi[a]]
-    extra = 0.0
-    T = np.empty((3, 3))
-    d = np.empty(32)
-    gq_all = np.empty((m, 32))
-    for a in range(m):
-        f = fi[a]
-        i, j = f, f + 1
-        for k in range(3):
-            d[k] = p[i, k] - pi0[f, k]
-            d[6 + k] = v[i, k] - vi0[f, k]
-            d[9 + k] = ba[i, k] - bai0[f, k]
-            d[12 + k] = bg[i, k] - bgi0[f, k]
-            d[15 + k] = p[j, k] - pj0[f, k]
-            d[21 + k] = v[j, k] - vj0[f, k]
-            d[24 + k] = ba[j, k] - baj0[f, k]
-            d[27 + k] = bg[j, k] - bgj0[f, k]
-        _mtm(Ri0[f], R[i], T)
-        d[3], d[4], d[5] = _log_small(T)
-        _mtm(Rj0[f], R[j], T)
-        d[18], d[19], d[20] = _log_small(T)
-        _mtm(Rg0[f], R_g, T)
-        d[30], d[31], _ = _log_small(T)
-        for r in range(32):
-            acc = 0.0
-            for k in range(32):
-                acc += Hq[f, r, k] * d[k]
-            extra += d[r] * (2.0 * gq[f, r] + acc)
-            gq_all[a, r] = gq[f, r] + acc
-    idx = np.empty(32, np.int64)
-    every = np.arange(32)
-    for a in range(m):
-        f = fi[a]
-        for k in range(15):
-            idx[k] = index[15 * f + k]
-            idx[15 + k] = index[15 * (f + 1) + k]
-        idx[30] = index[g0 + 7]
-        idx[31] = index[g0 + 8]
-        _add_block(H, idx, Hq[f], every, every)
-        for k in range(32):
-            g[idx[k]] += gq_all[a, k]
-    return cost + extra
-
-
-@numba.njit(cache=True)
-def normal_equations(H, g, index, g0, sv, p, R, v, ba, bg, p_bc, R_bc, td, R_g, pc0, Rc0, td0, Hc, gc, cc,
-                     R_bc_fej, p_bc_fej, fi, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0, bgj0, Rg0, Hq, gq, cq):
-    """Add the cached quadratics at the current state to the normal equations H, g (in
-    place; window index w goes to index[w]); returns (visual cost, IMU cost).
-
-    Visual (factors.WindowFactors): each slot s of sv, its corner quadratic (Hc, gc, cc at
-    camera pose pc0, Rc0 and td0) at the camera pose (p + R p_bc, R R_bc) and td, offset
-    d = [p_wc - pc0, Log(Rc0^T R_wc), td - td0], mapped by camera_map onto [d_p, d_theta of
-    the frame, the 7 globals]: M^T Hc M, M^T (gc + Hc d), cc + d^T (2 gc + Hc d). IMU: each
-    factor f of fi (frames f, f + 1), its 32 x 32 quadratic at its linearisation states
-    (pi0 ... bgj0, tilt Rg0) and offset d over [frame f, frame f + 1, tilt]."""
-    cost_v = _visual_into(H, g, index, g0, sv, p, R, p_bc, R_bc, td, pc0, Rc0, td0, Hc, gc, cc, R_bc_fej, p_bc_fej)
-    cost_q = _imu_into(H, g, index, g0, fi, p, R, v, ba, bg, R_g, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0,
-                       bgj0, Rg0, Hq, gq, cq)
-    return cost_v, cost_q
-
-
-# ---------------------------------------------------------------------------------------
-# the window's staleness tests and rotation offsets
-
-
-@numba.njit(cache=True)
-def _angle(Ra, Rb):
-    """sin |Log(Ra^T Rb)|: the angle, for the small angles it is tested on."""
-    T = np.empty((3, 3))
-    _mtm(Ra, Rb, T)
-    w0 = 0.5 * (T[2, 1] - T[1, 2])
-    w1 = 0.5 * (T[0, 2] - T[2, 0])
-    w2 = 0.5 * (T[1, 0] - T[0, 1])
-    return np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-
-
-@numba.njit(cache=True)
-def _dist(a, b):
-    d0, d1, d2 = a[0] - b[0], a[1] - b[1], a[2] - b[2]
-    return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-
-
-@numba.njit(cache=True)
-def moved_cameras(p, R, p_bc, R_bc, slots, pc0, Rc0, max_m, max_rad):
-    """(m,) bool: the camera pose (p + R p_bc, R R_bc) of each slot moved more than max_m or
-    turned more than max_rad from its visual quadratic's (pc0, Rc0) (factors._stale_visual)."""
-    m = slots.shape[0]
-    out = np.zeros(m, np.bool_)
-    p_wc = np.empty(3)
-    R_wc = np.empty((3, 3))
-    for a in range(m):
-        s = slots[a]
-        for k in range(3):
-            p_wc[k] = p[s, k] + (R[s, k, 0] * p_bc[0] + R[s, k, 1] * p_bc[1] + R[s, k, 2] * p_bc[2])
-        _mm(R[s], R_bc, R_wc)
-        out[a] = _dist(p_wc, pc0[s]) > max_m or _angle(Rc0[s], R_wc) > max_rad
-    return out
-
-
-@numba.njit(cache=True)
-def moved_intervals(p, R, v, bg, R_g, fi, pi0, Ri0, vi0, bgi0, pj0, Rj0, Rg0, max_m, max_rad):
-    """(m,) bool: the IMU factors fi (frames f, f + 1) whose states moved past the
-    re-linearisation thresholds (factors._stale_imu): the relative rotation more than
-    max_rad, the common rotation, the tilt or b_g more than 5 max_rad, the relative
-    displacement more than max_m, the velocity more than 100 max_m."""
-    m = fi.shape[0]
-    out = np.zeros(m, np.bool_)
-    rel0 = np.empty((3, 3))
-    rel = np.empty((3, 3))
-    dp = np.empty(3)
-    dp0 = np.empty(3)
-    for a in range(m):
-        f = fi[a]
-        i, j = f, f + 1
-        _mtm(Ri0[f], Rj0[f], rel0)
-        _mtm(R[i], R[j], rel)
-        for k in range(3):
-            dp[k] = p[j, k] - p[i, k]
-            dp0[k] = pj0[f, k] - pi0[f, k]
-        out[a] = (_angle(rel0, rel) > max_rad or _angle(Ri0[f], R[i]) > 5 * max_rad or _dist(dp, dp0) > max_m
-                  or _dist(v[i], vi0[f]) > 100 * max_m or _dist(bg[i], bgi0[f]) > 5 * max_rad
-                  or _angle(Rg0[f], R_g) > 5 * max_rad)
-    return out
-
