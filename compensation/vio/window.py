@@ -18,13 +18,18 @@ from compensation.vio.factors import WindowFactors
 from compensation.vio.frames import Frame, ImuFactor
 from compensation.vio.marginalization import MarginalPrior
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions
-from robots.transforms import skew, so3_exp, so3_log, so3_log_small
+from robots.so3_kernels import exp_so3_rows, log_so3, log_so3_small
+from robots.transforms import skew, so3_exp, so3_log
 
 
 def _log_rel(R0: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Log(R0^T R) of one pair: the series below 10 degrees, the general form above."""
+    """Log(R0^T R) of one pair: the series below 10 degrees (so3_log_small), the general
+    form above (so3_log; compiled, scipy where its closed form flags the matrix)."""
     T = R0.T @ R
-    return so3_log_small(T) if T[0, 0] + T[1, 1] + T[2, 2] > 2.97 else so3_log(T)
+    if T[0, 0] + T[1, 1] + T[2, 2] > 2.97:
+        return np.array(log_so3_small(T))
+    out = np.empty(3)
+    return so3_log(T) if log_so3(T, out) else out
 
 
 def _factor_rows(factor: ImuFactor) -> dict:
@@ -313,7 +318,7 @@ class Window(WindowFactors):
         W, x = self.W, self.x
         F = dx[:FRAME_DIM * W].reshape(W, FRAME_DIM)
         gx = dx[self.g0:self.g0 + GLOBAL_DIM]
-        E = so3_exp(np.concatenate([F[:, 3:6], gx[None, 3:6], [[gx[7], gx[8], 0.0]]]))   # one batch
+        E = exp_so3_rows(np.concatenate([F[:, 3:6], gx[None, 3:6], [[gx[7], gx[8], 0.0]]]))   # one batch
         x.p = x.p + F[:, 0:3]
         x.R = x.R @ E[:W]
         x.v = x.v + F[:, 6:9]

@@ -56,7 +56,7 @@ def reprojection_scale(camera, detections: list[dict], boards, min_tags: int = 4
 
     ids = [{int(j) for j in b.ids} for b in boards]
     usable = [k for k, det in enumerate(detections)
-              if det and any(sum(1 for i in det if int(i) in s) >= min_tags for s in ids)]
+              if det and any(len(s.intersection(det)) >= min_tags for s in ids)]
     if not usable:
         return None
     pick = np.unique(np.linspace(0, len(usable) - 1, min(max_frames, len(usable))).round().astype(int))

@@ -114,29 +114,56 @@ def observations(camera: CameraModel, detections: dict[int, np.ndarray], known: 
 def observations_of_frames(camera: CameraModel, detections: list[dict[int, np.ndarray]],
                            known: dict[int, np.ndarray]) -> list[FrameObservations]:
     """``observations`` of several frames at once: their corners undistorted in one call
-    (each point's iteration is its own: the same numbers as frame by frame)."""
-    ids = [np.array(sorted(d), dtype=int) if d else np.zeros(0, int) for d in detections]
-    counts = np.array([4 * len(i) for i in ids], dtype=int)
+    (each point's iteration is its own: the same numbers as frame by frame), the known
+    tags' world corners looked up for all frames together; each frame's arrays are its rows
+    of the batch's."""
+    tag_ids = [sorted(d) if d else [] for d in detections]
+    counts = np.array([4 * len(i) for i in tag_ids], dtype=int)
     if not counts.sum():
         return [FrameObservations.empty() for _ in detections]
-    px = np.concatenate([np.asarray(d[i], dtype=float).reshape(4, 2) for d, frame_ids in zip(detections, ids)
-                         for i in frame_ids])
+    px = _stacked_corners([d[i] for d, frame_ids in zip(detections, tag_ids) for i in frame_ids])
     z_all = undistort_pixels(camera, px)
     D_all = distortion_jacobian(camera, z_all)
+    ids = np.array([i for frame_ids in tag_ids for i in frame_ids], dtype=int)
+    found, P_w = _known_corners(ids, known)
+    tag, corner, is_known = np.repeat(ids, 4), np.tile(np.arange(4), len(ids)), np.repeat(found, 4)
+    vel = np.zeros((len(px), 2))
     out = []
     ends = np.cumsum(counts)
-    for frame_ids, a, b in zip(ids, ends - counts, ends):
-        if not len(frame_ids):
+    for a, b in zip((ends - counts).tolist(), ends.tolist()):
+        if a == b:
             out.append(FrameObservations.empty())
             continue
-        known_id = [int(i) in known for i in frame_ids]
-        is_known = np.repeat(np.array(known_id, dtype=bool), 4)
-        P_w = np.full((b - a, 3), np.nan)
-        if any(known_id):
-            P_w[is_known] = np.concatenate([known[int(i)] for i, k in zip(frame_ids, known_id) if k])
-        out.append(FrameObservations(np.repeat(frame_ids, 4), np.tile(np.arange(4), len(frame_ids)), px[a:b],
-                                     z_all[a:b], D_all[a:b], is_known, P_w, np.zeros((b - a, 2))))
+        out.append(FrameObservations(tag[a:b], corner[a:b], px[a:b], z_all[a:b], D_all[a:b], is_known[a:b],
+                                     P_w[a:b], vel[a:b]))
     return out
+
+
+def _stacked_corners(corners: list) -> np.ndarray:
+    """(4 n, 2) float pixels of n tags' (4, 2) corners (any array of 8 values each)."""
+    try:
+        px = np.array(corners, dtype=float)
+    except ValueError:      # of differing shapes: each on its own (reshape names a wrong one)
+        px = None
+    if px is None or px.size != 8 * len(corners):
+        px = np.concatenate([np.asarray(c, dtype=float).reshape(4, 2) for c in corners])
+    return px.reshape(-1, 2)
+
+
+def _known_corners(ids: np.ndarray, known: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(found (n,) bool, P_w (4 n, 3)) of tag ids: whether each is a known board's tag, and
+    its (4, 3) world corners (NaN for the others)."""
+    P_w = np.full((len(ids), 4, 3), np.nan)
+    found = np.zeros(len(ids), bool)
+    if known:
+        kid = np.fromiter(known.keys(), dtype=int, count=len(known))
+        order = np.argsort(kid)
+        pos = np.minimum(np.searchsorted(kid[order], ids), len(kid) - 1)
+        found = kid[order][pos] == ids
+        if found.any():
+            table = np.array([np.asarray(c, dtype=float).reshape(4, 3) for c in known.values()])
+            P_w[found] = table[order[pos[found]]]
+    return found, P_w.reshape(-1, 3)
 
 
 # ------------------------------------------------------------------------------------
