@@ -7,7 +7,7 @@ linearised in one batch); and the marginal covariances from the final factor.
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf, dpotrs
+from scipy.linalg.lapack import dpotrf, dpotrs, dtrtrs
 
 
 def cho_factor(A: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -94,7 +94,19 @@ def covariance(factor, dim: int, index, length: int | None = None) -> np.ndarray
     idx = np.arange(index, index + length) if length is not None else np.asarray(index, int)
     if factor is None:
         return np.full((len(idx), len(idx)), np.nan)
-    E = np.zeros((dim, len(idx)))
-    E[idx, np.arange(len(idx))] = 1.0
-    C = cho_solve(factor, E)[idx]
+    if factor[1]:       # a lower factor: both solves over the whole dimension
+        E = np.zeros((dim, len(idx)))
+        E[idx, np.arange(len(idx))] = 1.0
+        C = cho_solve(factor, E)[idx]
+        return 0.5 * (C + C.T)
+    # H = U^T U: the trailing block U22 of U (from the first index asked for) factors the Schur
+    # complement of the leading block, whose inverse is H^-1's trailing block; so
+    # C = Y^T Y with U22^T Y = E (one triangular solve over the trailing rows only)
+    i0 = int(idx.min())
+    E = np.zeros((dim - i0, len(idx)))
+    E[idx - i0, np.arange(len(idx))] = 1.0
+    Y, info = dtrtrs(factor[0][i0:, i0:], E, lower=0, trans=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dtrtrs: info {info}")
+    C = Y.T @ Y
     return 0.5 * (C + C.T)

@@ -49,12 +49,16 @@ class _Rows:
         object.__setattr__(self, "_n", 0)
         object.__setattr__(self, "_buf", {k: np.zeros((capacity,) + s, dtype=bool if k == "valid" else float)
                                           for k, s in shapes.items()})
+        object.__setattr__(self, "_flags", [k for k in shapes if k == "valid"])   # bool fields: False when new
+        object.__setattr__(self, "_cache", {})     # row count -> its views (until the buffers grow)
         self._views()
 
     def _views(self):
         n = self._n
-        for k, b in self._buf.items():
-            object.__setattr__(self, k, b[:n])
+        views = self._cache.get(n)
+        if views is None:
+            views = self._cache[n] = {k: b[:n] for k, b in self._buf.items()}
+        self.__dict__.update(views)
 
     def __setattr__(self, k, value):
         self._buf[k][:self._n] = value
@@ -64,15 +68,17 @@ class _Rows:
 
     def append(self, **values):
         n = self._n
-        if n == len(next(iter(self._buf.values()))):
-            for k in self._buf:
-                b = self._buf[k]
-                self._buf[k] = np.concatenate([b, np.zeros_like(b)])
-        for k, b in self._buf.items():   # the rows' other fields are set before they are read
-            if k in values:
-                b[n] = values[k]
-            elif b.dtype == bool:
-                b[n] = False
+        buf = self._buf
+        if n == len(next(iter(buf.values()))):
+            for k in buf:
+                b = buf[k]
+                buf[k] = np.concatenate([b, np.zeros_like(b)])
+            self._cache.clear()
+        for k, v in values.items():
+            buf[k][n] = v
+        for k in self._flags:            # the rows' other fields are set before they are read
+            if k not in values:
+                buf[k][n] = False
         object.__setattr__(self, "_n", n + 1)
         self._views()
 
@@ -300,9 +306,32 @@ class Window(WindowFactors):
     # --- prior and update -------------------------------------------------------------
     def prior_offsets(self):
         """(window indices of the prior's blocks, x boxminus x0 there)."""
-        blocks = [self.block(key) for key in self.prior.keys]
-        idx = np.concatenate([np.arange(o, o + n) for o, n in blocks])
-        return idx, np.concatenate([self.boxminus(key, self.prior.x0[key]) for key in self.prior.keys])
+        keys, x0 = self.prior.keys, self.prior.x0
+        slot = {f.index: s for s, f in enumerate(self.frames)}
+        starts, sizes = [], []
+        for key in keys:
+            if key[0] == "f":           # block(key) without a search per key
+                starts.append(FRAME_DIM * slot[key[1]])
+                sizes.append(FRAME_DIM)
+            else:
+                o, n = self.block(key)
+                starts.append(o)
+                sizes.append(n)
+        ends = np.cumsum(sizes)
+        idx = np.arange(ends[-1]) + np.repeat(np.array(starts) - (ends - sizes), sizes)
+        d = np.empty(ends[-1])
+        x = self.x
+        for key, a, b in zip(keys, (ends - sizes).tolist(), ends.tolist()):
+            if key[0] == "f":           # boxminus(key, x0[key]) into its rows
+                s, (p0, R0, v0, ba0, bg0) = slot[key[1]], x0[key]
+                d[a:a + 3] = x.p[s] - p0
+                d[a + 3:a + 6] = _log_rel(R0, x.R[s])
+                d[a + 6:a + 9] = x.v[s] - v0
+                d[a + 9:a + 12] = x.ba[s] - ba0
+                d[a + 12:b] = x.bg[s] - bg0
+            else:
+                d[a:b] = self.boxminus(key, x0[key])
+        return idx, d
 
     def snapshot(self):
         x = self.x
