@@ -269,7 +269,7 @@ class WindowFactors:
         if prior and self.prior.keys:
             idx, d = self.prior_offsets()
             Hp, gp, cp = self.prior.evaluate(d)
-            H[np.ix_(idx, idx)] += Hp
+            H[idx[:, None], idx] += Hp
             g[idx] += gp
             cost += cp
         return H, g, cost

@@ -75,9 +75,9 @@ def schur_complement(H: np.ndarray, g: np.ndarray, marg: np.ndarray, keep: np.nd
     of its Jacobi-scaled form, eigenvalues below rel_eps dropped (VINS-Mono's way)."""
     marg = np.asarray(marg, dtype=int)
     keep = np.asarray(keep, dtype=int)
-    Hmm = H[np.ix_(marg, marg)]
-    Hmk = H[np.ix_(marg, keep)]
-    Hkk = H[np.ix_(keep, keep)]
+    Hmm = H[marg[:, None], marg]
+    Hmk = H[marg[:, None], keep]
+    Hkk = H[keep[:, None], keep]
     gm, gk = g[marg], g[keep]
     try:
         L = np.linalg.cholesky(0.5 * (Hmm + Hmm.T))
@@ -213,7 +213,7 @@ def marginalize_oldest(win, n: int = 1) -> list[int]:
         widx, d = win.prior_offsets()
         Hp, gp, cp = win.prior.evaluate(d)
         idx = to_local[widx]
-        H[np.ix_(idx, idx)] += Hp
+        H[idx[:, None], idx] += Hp
         g[idx] += gp
         cost += cp
     m = FRAME_DIM * n
