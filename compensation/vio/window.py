@@ -18,13 +18,18 @@ from compensation.vio.factors import WindowFactors
 from compensation.vio.frames import Frame, ImuFactor
 from compensation.vio.marginalization import MarginalPrior
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions
-from robots.transforms import skew, so3_exp, so3_log, so3_log_small
+from robots.so3_kernels import exp_so3_rows, log_so3, log_so3_small
+from robots.transforms import skew, so3_exp, so3_log
 
 
 def _log_rel(R0: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Log(R0^T R) of one pair: the series below 10 degrees, the general form above."""
+    """Log(R0^T R) of one pair: the series below 10 degrees (so3_log_small), the general
+    form above (so3_log; compiled, scipy where its closed form flags the matrix)."""
     T = R0.T @ R
-    return so3_log_small(T) if T[0, 0] + T[1, 1] + T[2, 2] > 2.97 else so3_log(T)
+    if T[0, 0] + T[1, 1] + T[2, 2] > 2.97:
+        return np.array(log_so3_small(T))
+    out = np.empty(3)
+    return so3_log(T) if log_so3(T, out) else out
 
 
 def _factor_rows(factor: ImuFactor) -> dict:
@@ -44,12 +49,16 @@ class _Rows:
         object.__setattr__(self, "_n", 0)
         object.__setattr__(self, "_buf", {k: np.zeros((capacity,) + s, dtype=bool if k == "valid" else float)
                                           for k, s in shapes.items()})
+        object.__setattr__(self, "_flags", [k for k in shapes if k == "valid"])   # bool fields: False when new
+        object.__setattr__(self, "_cache", {})     # row count -> its views (until the buffers grow)
         self._views()
 
     def _views(self):
         n = self._n
-        for k, b in self._buf.items():
-            object.__setattr__(self, k, b[:n])
+        views = self._cache.get(n)
+        if views is None:
+            views = self._cache[n] = {k: b[:n] for k, b in self._buf.items()}
+        self.__dict__.update(views)
 
     def __setattr__(self, k, value):
         self._buf[k][:self._n] = value
@@ -59,15 +68,17 @@ class _Rows:
 
     def append(self, **values):
         n = self._n
-        if n == len(next(iter(self._buf.values()))):
-            for k in self._buf:
-                b = self._buf[k]
-                self._buf[k] = np.concatenate([b, np.zeros_like(b)])
-        for k, b in self._buf.items():   # the rows' other fields are set before they are read
-            if k in values:
-                b[n] = values[k]
-            elif b.dtype == bool:
-                b[n] = False
+        buf = self._buf
+        if n == len(next(iter(buf.values()))):
+            for k in buf:
+                b = buf[k]
+                buf[k] = np.concatenate([b, np.zeros_like(b)])
+            self._cache.clear()
+        for k, v in values.items():
+            buf[k][n] = v
+        for k in self._flags:            # the rows' other fields are set before they are read
+            if k not in values:
+                buf[k][n] = False
         object.__setattr__(self, "_n", n + 1)
         self._views()
 
@@ -295,9 +306,32 @@ class Window(WindowFactors):
     # --- prior and update -------------------------------------------------------------
     def prior_offsets(self):
         """(window indices of the prior's blocks, x boxminus x0 there)."""
-        blocks = [self.block(key) for key in self.prior.keys]
-        idx = np.concatenate([np.arange(o, o + n) for o, n in blocks])
-        return idx, np.concatenate([self.boxminus(key, self.prior.x0[key]) for key in self.prior.keys])
+        keys, x0 = self.prior.keys, self.prior.x0
+        slot = {f.index: s for s, f in enumerate(self.frames)}
+        starts, sizes = [], []
+        for key in keys:
+            if key[0] == "f":           # block(key) without a search per key
+                starts.append(FRAME_DIM * slot[key[1]])
+                sizes.append(FRAME_DIM)
+            else:
+                o, n = self.block(key)
+                starts.append(o)
+                sizes.append(n)
+        ends = np.cumsum(sizes)
+        idx = np.arange(ends[-1]) + np.repeat(np.array(starts) - (ends - sizes), sizes)
+        d = np.empty(ends[-1])
+        x = self.x
+        for key, a, b in zip(keys, (ends - sizes).tolist(), ends.tolist()):
+            if key[0] == "f":           # boxminus(key, x0[key]) into its rows
+                s, (p0, R0, v0, ba0, bg0) = slot[key[1]], x0[key]
+                d[a:a + 3] = x.p[s] - p0
+                d[a + 3:a + 6] = _log_rel(R0, x.R[s])
+                d[a + 6:a + 9] = x.v[s] - v0
+                d[a + 9:a + 12] = x.ba[s] - ba0
+                d[a + 12:b] = x.bg[s] - bg0
+            else:
+                d[a:b] = self.boxminus(key, x0[key])
+        return idx, d
 
     def snapshot(self):
         x = self.x
@@ -313,7 +347,7 @@ class Window(WindowFactors):
         W, x = self.W, self.x
         F = dx[:FRAME_DIM * W].reshape(W, FRAME_DIM)
         gx = dx[self.g0:self.g0 + GLOBAL_DIM]
-        E = so3_exp(np.concatenate([F[:, 3:6], gx[None, 3:6], [[gx[7], gx[8], 0.0]]]))   # one batch
+        E = exp_so3_rows(np.concatenate([F[:, 3:6], gx[None, 3:6], [[gx[7], gx[8], 0.0]]]))   # one batch
         x.p = x.p + F[:, 0:3]
         x.R = x.R @ E[:W]
         x.v = x.v + F[:, 6:9]
