@@ -218,14 +218,14 @@ def backlash_offset(width: np.ndarray, direction: np.ndarray) -> np.ndarray:
 def gravity_torques(robot: Robot, q: np.ndarray) -> np.ndarray:
     """Generalized gravity forces in model joint space, (N, n), N m.
 
-    Evaluated block by block in the chain's structure-of-arrays layout (robots.kinematics):
-    the link frames and joint axes of one pass, each link's weight moment as three
-    multiply-adds per coordinate, the outboard sums running back up the chain."""
+    Compiled (robots.kernels.torques_and_jacobian, one pass down the chain a row); the
+    numpy of _gravity_torques below is the same math, and the reference it is tested against."""
+    from robots.kernels import torques_and_jacobian  # noqa: PLC0415  (robots.kernels imports this module)
     q = np.atleast_2d(np.asarray(q, dtype=float))
     N, n = q.shape
     if not robot.has_masses and robot.payload_mass == 0:
         return np.zeros((N, n))
-    return _gravity_torques(robot, q)[0]
+    return torques_and_jacobian(robot, q, None)[0]
 
 
 def mass_layout(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

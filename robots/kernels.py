@@ -26,6 +26,7 @@ import numpy as np
 from robots.description import Robot
 from robots.error_model import GRAVITY, mass_layout
 from robots.kinematics import _chain
+from robots.so3_kernels import rotvec_of
 
 
 def chain_arrays(robot: Robot, *, frames: bool, tool: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -131,50 +132,6 @@ def chain_row(start, pre, has_pre, post, c, s, F, axes):
             F[r, 0] = f0 * ci + f1 * si
             F[r, 1] = f1 * ci - f0 * si
         _times(F, post, i)
-
-
-@numba.njit(cache=True)
-def rotvec_of(R, out):
-    """The rotation vector of a rotation matrix R (3, 3) into out (3,), accurate at any angle
-    (a quaternion by the largest of its four squares, as scipy's Rotation.from_matrix, then its
-    rotation vector): the residual's fallback near a half turn."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    d0, d1, d2 = R[0, 0], R[1, 1], R[2, 2]
-    x = y = z = w = 0.0
-    if tr >= d0 and tr >= d1 and tr >= d2:
-        w = 1.0 + tr
-        x = R[2, 1] - R[1, 2]
-        y = R[0, 2] - R[2, 0]
-        z = R[1, 0] - R[0, 1]
-    elif d0 >= d1 and d0 >= d2:
-        x = 1.0 + d0 - d1 - d2
-        y = R[0, 1] + R[1, 0]
-        z = R[0, 2] + R[2, 0]
-        w = R[2, 1] - R[1, 2]
-    elif d1 >= d2:
-        x = R[0, 1] + R[1, 0]
-        y = 1.0 + d1 - d0 - d2
-        z = R[1, 2] + R[2, 1]
-        w = R[0, 2] - R[2, 0]
-    else:
-        x = R[0, 2] + R[2, 0]
-        y = R[1, 2] + R[2, 1]
-        z = 1.0 + d2 - d0 - d1
-        w = R[1, 0] - R[0, 1]
-    norm = math.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / norm, y / norm, z / norm, w / norm
-    if w < 0.0:
-        x, y, z, w = -x, -y, -z, -w
-    v = math.sqrt(x * x + y * y + z * z)
-    angle = 2.0 * math.atan2(v, w)
-    if angle <= 1e-3:  # the series of angle / sin(angle / 2), as scipy's as_rotvec
-        a2 = angle * angle
-        scale = 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0
-    else:
-        scale = angle / math.sin(0.5 * angle)
-    out[0] = scale * x
-    out[1] = scale * y
-    out[2] = scale * z
 
 
 @numba.njit(cache=True)

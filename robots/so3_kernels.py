@@ -4,7 +4,9 @@ reference):
 
 - ``exp_so3`` (``so3_exp``; ``exp_so3_rows`` of a batch), ``log_so3`` (``so3_log``'s closed form; it flags the matrices
   that function hands to scipy instead, near pi or not quite a rotation, for the caller to
-  redo), ``log_so3_small`` (``so3_log_small``), ``hat`` (the skew matrix);
+  redo), ``rotvec_of`` (the rotation vector at any angle, by a quaternion as scipy's
+  ``Rotation.from_matrix(...).as_rotvec()``: the fallback near a half turn),
+  ``log_so3_small`` (``so3_log_small``), ``hat`` (the skew matrix);
 - ``series`` (``so3_series_coefficients``, from the same Taylor table ``_SERIES``),
   ``right_jacobian`` and ``right_jacobian_inv`` (``so3_right_jacobian`` and its inverse);
 - ``mm``, ``mtm``, ``mmt``: the small dense products A B, A^T B, A B^T they and their
@@ -13,9 +15,11 @@ reference):
 Each takes and fills float64 arrays (no allocation of its result). Compiled with
 ``numba.njit(cache=True)``: no ``parallel``, no ``fastmath`` (the same operations in the
 same order as the numpy reference). Used by the VIO's kernels (``compensation.vio.kernels``,
-``compensation.vio.window_kernels``).
+``compensation.vio.window_kernels``) and the robot's row kernels (``robots.kernels``).
 """
 from __future__ import annotations
+
+import math
 
 import numba
 import numpy as np
@@ -80,6 +84,50 @@ def log_so3(R, out):
             e = R[i, 0] * R[k, 0] + R[i, 1] * R[k, 1] + R[i, 2] * R[k, 2] - (1.0 if i == k else 0.0)
             drift = max(drift, abs(e))
     return c < -0.9 or drift > 1e-9
+
+
+@numba.njit(cache=True)
+def rotvec_of(R, out):
+    """The rotation vector of a rotation matrix R (3, 3) into out (3,), accurate at any angle
+    (a quaternion by the largest of its four squares, as scipy's Rotation.from_matrix, then its
+    rotation vector): the residual's fallback near a half turn."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    d0, d1, d2 = R[0, 0], R[1, 1], R[2, 2]
+    x = y = z = w = 0.0
+    if tr >= d0 and tr >= d1 and tr >= d2:
+        w = 1.0 + tr
+        x = R[2, 1] - R[1, 2]
+        y = R[0, 2] - R[2, 0]
+        z = R[1, 0] - R[0, 1]
+    elif d0 >= d1 and d0 >= d2:
+        x = 1.0 + d0 - d1 - d2
+        y = R[0, 1] + R[1, 0]
+        z = R[0, 2] + R[2, 0]
+        w = R[2, 1] - R[1, 2]
+    elif d1 >= d2:
+        x = R[0, 1] + R[1, 0]
+        y = 1.0 + d1 - d0 - d2
+        z = R[1, 2] + R[2, 1]
+        w = R[0, 2] - R[2, 0]
+    else:
+        x = R[0, 2] + R[2, 0]
+        y = R[1, 2] + R[2, 1]
+        z = 1.0 + d2 - d0 - d1
+        w = R[1, 0] - R[0, 1]
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    if w < 0.0:
+        x, y, z, w = -x, -y, -z, -w
+    v = math.sqrt(x * x + y * y + z * z)
+    angle = 2.0 * math.atan2(v, w)
+    if angle <= 1e-3:  # the series of angle / sin(angle / 2), as scipy's as_rotvec
+        a2 = angle * angle
+        scale = 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0
+    else:
+        scale = angle / math.sin(0.5 * angle)
+    out[0] = scale * x
+    out[1] = scale * y
+    out[2] = scale * z
 
 
 @numba.njit(cache=True)
