@@ -298,10 +298,27 @@ def _backend(say, tmp: Path, log, log_dir: Path, det: dict, repeat: int) -> tupl
         say(f"  {key:28s} {np.round(e[key], r).tolist()} | {np.round(eb[key], r).tolist()} | "
             f"{np.round(et[key], r).tolist()}")
     say(f"  camera positions, ours - baseline: max {dT * 1e6:.3g} um over {int(ok.sum())} frames")
+    once = _one_off_noise_estimate(log, dets)
+    say(f"  of ours, once a run: the corner-noise estimate (vision.corner_noise.reprojection_scale, PnP of up to 60 "
+        f"frames) {once * 1e3:.1f} ms, {once / n * 1e3:.3f} ms a frame of this {span:.1f} s log; the frames' own work "
+        f"{(ours - once) / n * 1e3:.3f} ms a frame (what a long log tends to)")
     say(f"  compile time of our kernels on an empty numba cache (once per clean checkout; excluded above): "
         f"{compile_s:.1f} s CPU (run_vio's first run less its second)")
     say()
     return ours / n * 1e3, base / n * 1e3
+
+
+def _one_off_noise_estimate(log, dets: list, repeat: int = 5) -> float:
+    """CPU seconds (best of repeat) of the corner-noise estimate that run_vio makes once a run
+    from the log's detections, with run_vio's default options."""
+    from compensation.vision.corner_noise import reprojection_scale  # noqa: PLC0415
+    frames = [d or {} for d in dets]
+    best = np.inf
+    for _ in range(repeat):
+        c0 = time.process_time()
+        reprojection_scale(log.camera, frames, log.boards, min_tags=VioOptions().min_init_tags)
+        best = min(best, time.process_time() - c0)
+    return best
 
 
 def _goals(say, det: dict, path_det_s: float, be: float, be_b: float) -> None:
