@@ -71,8 +71,37 @@ def cli(ctx, debug):
     ctx.obj = {"debug": debug}
 
 
+_KERNEL_LISTENER = None
+
+
+def _say_when_kernels_compile() -> None:
+    """One line on stderr when numba compiles a kernel in this process: after an install the
+    first correction, calibration or VIO compiles them (about a minute of CPU, silent
+    otherwise); numba's compile event fires for real compiles only, not for cache loads."""
+    global _KERNEL_LISTENER
+    if _KERNEL_LISTENER is not None:   # main() runs more than once in one process (tests, scripts)
+        return
+    from numba.core import event  # noqa: PLC0415
+
+    class _Once(event.Listener):
+        said = False
+
+        def on_start(self, _event):
+            if not self.said:
+                self.said = True
+                click.echo("compensate: compiling the numba kernels, once after an install or an update "
+                           "(up to a minute of CPU; cached for later runs)", err=True)
+
+        def on_end(self, _event):
+            pass
+
+    _KERNEL_LISTENER = _Once()
+    event.register("numba:compile", _KERNEL_LISTENER)
+
+
 def main(argv=None):
     debug = "--debug" in (argv if argv is not None else sys.argv[1:])
+    _say_when_kernels_compile()
     try:
         cli.main(args=argv, prog_name="compensate", standalone_mode=False)
     except click.exceptions.Abort:

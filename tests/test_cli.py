@@ -105,3 +105,30 @@ def test_wrong_joint_count_is_refused(tmp_path, capsys, unseen_robot_dict):
         main(["predict", "--model", str(tmp_path / "r.yaml"), "--joints", str(tmp_path / "j.csv"),
               "--out", str(tmp_path / "p.csv")])
     assert "2 joint columns but the robot has 6 joints" in capsys.readouterr().err
+
+
+def test_the_cli_says_once_when_numba_compiles_a_kernel(capsys):
+    """After an install the first correction compiles the kernels for about a minute: the CLI
+    says so on stderr, once a process, and only for a real compile (not a cache load)."""
+    import numba
+
+    import compensation.cli as cli_module
+    cli_module._say_when_kernels_compile()
+    listener = cli_module._KERNEL_LISTENER
+    cli_module._say_when_kernels_compile()   # a second main() in the same process registers nothing more
+    assert cli_module._KERNEL_LISTENER is listener
+    listener.said = False   # an earlier test of this process may have compiled a kernel already
+
+    @numba.njit
+    def twice(x):
+        return 2.0 * x
+
+    @numba.njit
+    def thrice(x):
+        return 3.0 * x
+
+    capsys.readouterr()
+    assert twice(1.5) == 3.0 and thrice(1.0) == 3.0
+    assert capsys.readouterr().err.count("compensate: compiling the numba kernels") == 1
+    assert twice(2.0) == 4.0   # compiled already: nothing more said
+    assert capsys.readouterr().err == ""
