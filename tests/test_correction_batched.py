@@ -14,13 +14,18 @@ from robots.kinematics import tool_pose
 from robots.transforms import make_transform, rotation_error
 
 
-@pytest.fixture(scope="module")
-def setup():
+def kr210_with_every_error_term():
+    """(model, controller): a drawn KR 210 with its backlash, and the controller's nominal model."""
     nominal = load_robot("kuka_kr210_r2700").replace(tool=make_transform(np.eye(3), [0.03, 0.02, 0.25]))
     true = draw_true_robot(nominal, 210)
     model = true.robot.copy()
     model.extras["backlash"] = {"unit": "deg", "width": [float(v) for v in np.rad2deg(true.backlash)]}
-    controller = controller_model(model, nominal)
+    return model, controller_model(model, nominal)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model, controller = kr210_with_every_error_term()
     rng = np.random.default_rng(5)
     N = 400
     q = rng.uniform(controller.q_min + np.deg2rad(10), controller.q_max - np.deg2rad(10), (N, 6))

@@ -4,23 +4,17 @@ the rows whose evaluations fall far from their start (taken by the numpy referen
 import numpy as np
 import pytest
 
-from compensation.cell.true_robot import draw_true_robot
-from compensation.correction.models import CalibratedModel, controller_model
+from compensation.correction.models import CalibratedModel
 from compensation.correction.near import SMALL_ANGLE
 from compensation.correction.solve import _solve_calibrated, _step_matrix, solve_nominal
-from robots.description import load_robot
 from robots.ik import inverse_kinematics
 from robots.kinematics import tool_pose
-from robots.transforms import make_transform
+from test_correction_batched import kr210_with_every_error_term
 
 
 @pytest.fixture(scope="module")
 def setup():
-    nominal = load_robot("kuka_kr210_r2700").replace(tool=make_transform(np.eye(3), [0.03, 0.02, 0.25]))
-    true = draw_true_robot(nominal, 210)
-    model = true.robot.copy()
-    model.extras["backlash"] = {"unit": "deg", "width": [float(v) for v in np.rad2deg(true.backlash)]}
-    controller = controller_model(model, nominal)
+    model, controller = kr210_with_every_error_term()
     rng = np.random.default_rng(8)
     N = 150
     q = rng.uniform(controller.q_min + np.deg2rad(10), controller.q_max - np.deg2rad(10), (N, 6))
