@@ -1,4 +1,5 @@
-"""Kinematics benchmark: batched numpy FK and IK of the KUKA KR 210 R2700 against Drake.
+"""Kinematics benchmark: batched FK (numpy) and IK (damped least squares on the compiled chain,
+robots.kernels) of the KUKA KR 210 R2700 against Drake.
 
     python benchmarks/kinematics.py [--configurations 100000] [--drake-ik-points 50]
 
@@ -195,7 +196,7 @@ def inverse_kinematics_section(say, robot, rp, targets: np.ndarray, seeds: np.nd
     nominal = drake_ik(rp, targets[:K], seeds[:K], tight=False)
     say(f"Inverse kinematics (tolerance {TOLERANCE:g} m / {TOLERANCE:g} rad on the error norms; "
         f"seeds = solutions + N(0, {SEED_NOISE} rad), clamped to the limits)")
-    say(f"  numpy batched DLS             : {ik_rate:12,.0f} targets/s ({t_ik:.2f} s for {N}, best of 2; "
+    say(f"  batched DLS (compiled chain) : {ik_rate:12,.0f} targets/s ({t_ik:.2f} s for {N}, best of 2; "
         f"{res.iterations} iterations; "
         f"{int((res.starts > 1).sum())} targets restarted)")
     say(f"      success {ok.mean() * 100:.3f} % ({int((~ok).sum())} failed, reported as such); "
