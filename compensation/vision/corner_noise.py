@@ -51,8 +51,10 @@ def reprojection_scale(camera, detections: list[dict], boards, min_tags: int = 4
     not matter, each board is fitted alone). Up to ``max_frames`` frames with a board of at
     least ``min_tags`` tags in view, spread evenly over the log, are used. None when no
     frame has one."""
-    from compensation.vision.handeye import _project, tag_correspondences  # noqa: PLC0415
-    from compensation.vision.pnp import solve_pnp  # noqa: PLC0415
+    import cv2  # noqa: PLC0415
+
+    from compensation.vision.handeye import tag_correspondences_of_frames  # noqa: PLC0415
+    from compensation.vision.pnp import pnp_rvec_tvec  # noqa: PLC0415
 
     ids = [{int(j) for j in b.ids} for b in boards]
     usable = [k for k, det in enumerate(detections)
@@ -60,17 +62,20 @@ def reprojection_scale(camera, detections: list[dict], boards, min_tags: int = 4
     if not usable:
         return None
     pick = np.unique(np.linspace(0, len(usable) - 1, min(max_frames, len(usable))).round().astype(int))
+    frames = [detections[usable[i]] for i in pick]
+    # each board's tags of every picked frame, looked up at once; its pose alone (board_pose's, without its covariance)
+    per_frame = tag_correspondences_of_frames(frames, [b.corners_by_id() if hasattr(b, "corners_by_id") else {}
+                                                       for b in boards])
+    K, dist = camera.K, camera.dist
     res, views = [], 0
-    worlds = [b.corners_by_id() if hasattr(b, "corners_by_id") else {} for b in boards]
-    for k in (usable[i] for i in pick):
-        for b, world in zip(boards, worlds):   # the pose of handeye.board_pose, without its covariance
-            P, px, n_tags = tag_correspondences(detections[k], [b], world)
+    for row in per_frame:
+        for P, px, n_tags in row:
             if n_tags < max(1, min_tags) or len(P) < 4:
                 continue
-            T = solve_pnp(P, px, camera.K, camera.dist)
-            if T is None:
+            rt = pnp_rvec_tvec(P, px, K, dist)
+            if rt is None:
                 continue
-            r = (px - _project(camera, T, P)).ravel()
+            r = (px - cv2.projectPoints(P, rt[0], rt[1], K, dist)[0].reshape(-1, 2)).ravel()
             if len(r) <= 12:
                 continue
             res.append(r * np.sqrt(len(r) / (len(r) - 6)))   # the pose took 6 degrees of freedom

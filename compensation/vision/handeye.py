@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from compensation.vision.frontend import _known_corners, _stacked_corners, board_corners
 from compensation.vision.pnp import solve_pnp
 from robots.transforms import (boxminus, boxplus, conjugation_jacobian, invert_transform, make_transform,
                                matrix_to_rotvec, mean_pose)
@@ -62,23 +63,37 @@ class BoardPose:
     n_points: int
 
 
-def tag_correspondences(detections: dict, boards, world: dict | None = None) -> tuple[np.ndarray, np.ndarray, int]:
-    """World points (n, 3) and pixels (n, 2) of the detected tags that belong to the boards
-    (world: their {tag id: (4, 3) corners} when the caller has them already)."""
-    if world is None:
-        world = {}
-        for b in boards:
-            if hasattr(b, "corners_by_id"):
-                world.update(b.corners_by_id())
-    P, px, n = [], [], 0
-    for tag_id, c in detections.items():
-        if int(tag_id) in world:
-            P.append(world[int(tag_id)])
-            px.append(np.asarray(c, dtype=float).reshape(4, 2))
-            n += 1
-    if not P:
-        return np.zeros((0, 3)), np.zeros((0, 2)), 0
-    return np.concatenate(P), np.concatenate(px), n
+def tag_correspondences(detections: dict, boards) -> tuple[np.ndarray, np.ndarray, int]:
+    """World points (n, 3) and pixels (n, 2) of the detected tags {tag id: (4, 2) px} that
+    belong to the boards, in the detections' order, and how many tags that is."""
+    return tag_correspondences_of_frames([detections], [board_corners(boards)])[0][0]
+
+
+def tag_correspondences_of_frames(detections: list[dict], known: list[dict[int, np.ndarray]]
+                                  ) -> list[list[tuple[np.ndarray, np.ndarray, int]]]:
+    """``tag_correspondences`` of several frames, each against every set of known tags
+    {tag id: (4, 3) world corners} of ``known`` (one set per board, say): out[frame][set] =
+    (P (n, 3), px (n, 2), tags), in the frame's detection order. The frames' corners are
+    stacked once and their ids looked up together (vision.frontend's lookup)."""
+    empty = (np.zeros((0, 3)), np.zeros((0, 2)), 0)
+    ids = [np.fromiter(d, dtype=int, count=len(d)) if d else np.zeros(0, int) for d in detections]
+    counts = np.array([len(i) for i in ids], dtype=int)
+    if not counts.sum():
+        return [[empty for _ in known] for _ in detections]
+    all_ids = np.concatenate(ids)
+    px = _stacked_corners([c for d in detections if d for c in d.values()]).reshape(-1, 4, 2)
+    looked_up = [_known_corners(all_ids, w) for w in known]
+    looked_up = [(found, P_w.reshape(-1, 4, 3)) for found, P_w in looked_up]
+    out = []
+    ends = np.cumsum(counts)
+    for a, b in zip((ends - counts).tolist(), ends.tolist()):
+        row = []
+        for found, P_w in looked_up:
+            f = found[a:b]
+            n = int(np.count_nonzero(f))
+            row.append((P_w[a:b][f].reshape(-1, 3), px[a:b][f].reshape(-1, 2), n) if n else empty)
+        out.append(row)
+    return out
 
 
 def _project(camera, T_world_cam: np.ndarray, P: np.ndarray) -> np.ndarray:
