@@ -50,7 +50,12 @@ def reprojection_scale(camera, detections: list[dict], boards, min_tags: int = 4
     detections: one {tag id: (4, 2) px} per frame; boards: the known boards (their poses do
     not matter, each board is fitted alone). Up to ``max_frames`` frames with a board of at
     least ``min_tags`` tags in view, spread evenly over the log, are used. None when no
-    frame has one."""
+    frame has one.
+
+    The poses are vision.pnp's (SQPnP, then OpenCV's LM), which are most of the time: where
+    that LM stops decides the last digits (a second LM pass from its pose moves sigma_px
+    by 3.5e-5 relative and the VIO's ATE in its 7th digit), so a cheaper or more converged
+    refinement is a change of the answer, not of the speed."""
     import cv2  # noqa: PLC0415
 
     from compensation.vision.handeye import tag_correspondences_of_frames  # noqa: PLC0415
