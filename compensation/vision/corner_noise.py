@@ -52,7 +52,7 @@ def reprojection_scale(camera, detections: list[dict], boards, min_tags: int = 4
     least ``min_tags`` tags in view, spread evenly over the log, are used. None when no
     frame has one.
 
-    The poses are vision.pnp's (SQPnP, then OpenCV's LM), which are most of the time: where
+    The poses are vision.pnp's (SQPnP, then OpenCV's LM), most of the time spent here. Where
     that LM stops decides the last digits (a second LM pass from its pose moves sigma_px
     by 3.5e-5 relative and the VIO's ATE in its 7th digit), so a cheaper or more converged
     refinement is a change of the answer, not of the speed."""
