@@ -21,6 +21,9 @@ selection (issue 17), against the code of BASELINE_COMMIT (before the fold refit
 linearisation) run in a subprocess on the same rows in the same run: CPU and wall time, their
 ratio, and what must not change: the layers kept, the prior strength, the residual-GP decision,
 the held-out CV error, and the final parameters (max difference over their standard deviations).
+Then a breakdown of ours: the residual-GP layer's hyperparameter search (compensation.calibration.residual_gp.
+gp_hyperparameters, each kernel) timed on its own on the residuals calibrate searched on (checked to find the
+hyperparameters calibrate reported), and the rest of calibrate.
 Every time is of warm runs: the compiled kernels (compensation/calibration/kernels.py, numba, cached on disk)
 are compiled before the first timed run, and their compile time is excluded; it is printed separately, measured
 in a fresh process with an empty compile cache (NUMBA_CACHE_DIR, a temporary directory) as its first calibrate
@@ -54,6 +57,7 @@ from compensation.calibration.identification import structural_identifiability  
 from compensation.calibration.noise import measurement_sigma  # noqa: E402
 from compensation.calibration.options import CalibrationOptions  # noqa: E402
 from compensation.calibration.pipeline import calibrate  # noqa: E402
+from compensation.calibration.residual_gp import gp_hyperparameters  # noqa: E402
 from compensation.calibration.model import (apply_step, candidate_parameters, initial_frames,  # noqa: E402
                                             initial_state, predict, predict_and_jacobian)
 from compensation.io.measurements import Measurements  # noqa: E402
@@ -197,6 +201,32 @@ def compare_outcomes(ours: dict, base: dict) -> list[str]:
             f"max |difference| / std {z:.2e}"]
 
 
+def gp_search_breakdown(nominal, data, repeats: int) -> tuple[dict, float]:
+    """The residual-GP layer's hyperparameter search inside calibrate, timed on its own: the residuals calibrate
+    searches on (its final fit's inliers, in the robot's base frame, as layer_selection.select_residual_gp forms
+    them), each kernel of CalibrationOptions.gp_kernels, best CPU time of repeats; each kernel's (CPU s, whether
+    the hyperparameters found are the ones calibrate reported) and calibrate's own CPU time (one warm run)."""
+    options = CalibrationOptions()
+    cpu0 = time.process_time()
+    res = calibrate(nominal, data, options)
+    total = time.process_time() - cpu0
+    inl = ~res.fit.outliers
+    R = res.state.robot.base[:3, :3]
+    e_base = (data.p[inl] - predict(res.state, data.subset(inl))) @ R
+    reported = (res.summary.get("residual_gp") or {}).get("kernels", {})
+    out = {}
+    for kernel in options.gp_kernels:
+        best, hyper = np.inf, None
+        for _ in range(repeats):
+            cpu0 = time.process_time()
+            hyper = gp_hyperparameters(data.q[inl], e_base, res.sigma[inl], seed=options.seed, kernel=kernel)
+            best = min(best, time.process_time() - cpu0)
+        same = kernel in reported and np.allclose(np.atleast_1d(hyper.signal) * 1e3, reported[kernel]["signal_mm"],
+                                                  rtol=1e-12, atol=0.0)
+        out[kernel] = (best, bool(same))
+    return out, total
+
+
 def report_whole_calibrate(say, nominal, data, repeats: int):
     """The whole calibrate, without and with its 5-fold layer selection, ours against the baseline's."""
     t_cal, _ = best_time(lambda: calibrate(nominal, data, CalibrationOptions(folds=0)), 1)
@@ -223,6 +253,13 @@ def report_whole_calibrate(say, nominal, data, repeats: int):
         for line in compare_outcomes(ours, base):
             say(line)
     say(f"  goal (issue 17) <= {CV_GOAL_S:g} s CPU: {'met' if ours['cpu_s'] <= CV_GOAL_S else 'NOT met'}")
+    gp, total = gp_search_breakdown(nominal, data, repeats)
+    t_gp = sum(t for t, _ in gp.values())
+    say(f"  breakdown (ours, one more warm calibrate: {total:.2f} s CPU): the residual-GP layer's hyperparameter "
+        f"search {t_gp:.2f} s (" + ", ".join(f"{k} kernel {t * 1e3:.0f} ms" + ("" if same else " (NOT the "
+                                             "hyperparameters calibrate reported)") for k, (t, same) in gp.items())
+        + f"; timed on its own on calibrate's residuals, best of {repeats}), the rest {total - t_gp:.2f} s: "
+        "identification, the layer selection's fits and fold refits, the report")
 
 
 def main(argv=None) -> int:
