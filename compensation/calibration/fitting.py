@@ -200,11 +200,16 @@ class _DampedSolver:
             g = (Jw.reshape(b.size, -1).T @ (np.sqrt(w).repeat(r.shape[1]) * b) - Ds * deviation) / cn
             cost = float(b @ b) + float(np.sum(Ds * deviation ** 2))
 
+            solved = {}  # the step of each damping tried in this iteration (H and g stay): a frozen fit's
+            # convergence check below and its first damped step solve the same system, once
+
             def solve_damped(lam):  # Marquardt: the damping scales with the diagonal
                 # LAPACK's Cholesky solve itself (what scipy.linalg.solve(assume_a="pos") runs, bitwise the same
                 # step, without its checks: a tenth of the cost at these sizes); None when not positive definite
-                _, step, info = scipy.linalg.lapack.dposv(H + lam * np.diag(np.diag(H) + 1e-12), g)
-                return step if info == 0 and np.all(np.isfinite(step)) else None
+                if lam not in solved:
+                    _, step, info = scipy.linalg.lapack.dposv(H + lam * np.diag(np.diag(H) + 1e-12), g)
+                    solved[lam] = step if info == 0 and np.all(np.isfinite(step)) else None
+                return solved[lam]
 
             def try_step(step_s):
                 trial = apply_step(state, params, step_s / cn)
