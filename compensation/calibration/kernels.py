@@ -133,18 +133,25 @@ def parameter_columns(J_chart: np.ndarray, kind: np.ndarray, index: np.ndarray, 
     P = kind.shape[0]
     n = joint_map.shape[0]
     J = np.zeros((N, m, P))
-    for r in range(N):
-        for a in range(m):
-            for c in range(P):
-                k = kind[c]
-                i = index[c]
-                if k == COLUMN_CHART:
+    for c in range(P):  # one column at a time: its kind decided once, not at every row
+        k = kind[c]
+        i = index[c]
+        if k == COLUMN_CHART:
+            for r in range(N):
+                for a in range(m):
                     J[r, a, c] = J_chart[r, a, i]
-                elif k == COLUMN_COMPLIANCE:
+        elif k == COLUMN_COMPLIANCE:
+            for r in range(N):
+                for a in range(m):
                     J[r, a, c] = J_chart[r, a, 5 * i + 3] * tau[r, i]
-                elif k == COLUMN_GEAR:
-                    J[r, a, c] = J_chart[r, a, 5 * i + 3] * basis[r, i, term[c]]
-                elif k == COLUMN_BACKLASH:
+        elif k == COLUMN_GEAR:
+            t = term[c]
+            for r in range(N):
+                for a in range(m):
+                    J[r, a, c] = J_chart[r, a, 5 * i + 3] * basis[r, i, t]
+        elif k == COLUMN_BACKLASH:
+            for r in range(N):
+                for a in range(m):
                     s = 0.0
                     for j in range(n):
                         s += J_chart[r, a, 5 * j + 3] * joint_map[j, i]
