@@ -31,7 +31,21 @@ def robust_scale(norms: np.ndarray, dof: int, mask: np.ndarray | None = None, fl
     scale is taken from (the inliers); an empty mask falls back to all of them."""
     norms = np.asarray(norms, dtype=float)
     values = norms[mask] if mask is not None and np.any(mask) else norms
-    return max(float(np.median(values)) / CHI_MEDIAN[dof], floor)
+    return max(_median(values.ravel()) / CHI_MEDIAN[dof], floor)
+
+
+def _median(values: np.ndarray) -> float:
+    """np.median of a 1-D array, the same value (the middle order statistic, or the mean of the two middle ones;
+    NaN when one is NaN), from one partition: np.median's general-axis path costs five times as much at the few
+    hundred values of a fit's rows, and the fits take a robust scale at every iteration."""
+    n = values.size
+    if n < 2:
+        return float(np.median(values))
+    k = n // 2
+    part = np.partition(values, (k - 1, k, n - 1))  # the largest last: NaN sorts there
+    if np.isnan(part[-1]):
+        return float("nan")
+    return float(part[k]) if n % 2 else float((part[k - 1] + part[k]) / 2)
 
 
 def huber_weight(z: np.ndarray, k: float) -> np.ndarray:
