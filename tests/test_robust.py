@@ -27,6 +27,19 @@ def test_robust_scale_takes_the_mask_and_falls_back_to_all():
     assert robust_scale(np.zeros(3), 3, floor=1e-6) == 1e-6
 
 
+def test_robust_scale_median_is_numpys_to_the_bit(rng):
+    # the scale's median comes from one partition (robust._median): the same value as np.median, odd and even
+    # counts, ties, a NaN, and a 2-D array without a mask (flattened, as np.median does)
+    for n in (1, 2, 3, 4, 500, 1501):
+        for values in (rng.normal(size=n) ** 2, rng.integers(0, 3, n).astype(float)):
+            assert robust_scale(values, 1) == max(float(np.median(values)) / CHI_MEDIAN[1], 1e-9)
+    with_nan = rng.normal(size=101) ** 2
+    with_nan[17] = np.nan
+    assert np.isnan(robust_scale(with_nan, 3))
+    grid = rng.normal(size=(40, 3)) ** 2
+    assert robust_scale(grid, 3) == float(np.median(grid)) / CHI_MEDIAN[3]
+
+
 def test_huber_sqrt_weights_are_the_root_of_the_irls_weights(rng):
     r = rng.normal(0, 3, (50, 2))
     assert np.allclose(huber_sqrt_weights(r, 2.0) ** 2, huber_weight(np.linalg.norm(r, axis=1), 2.0))
