@@ -57,7 +57,8 @@ from compensation.vio.marginalization import (MarginalPrior, drop_second_newest,
                                               second_newest_if_not_keyframe)
 from compensation.vio.preintegration import Preintegrated
 from compensation.vio.options import FLAG_BITS, FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions, VioResult
-from compensation.vio.report import covariance_inflation, pose_covariances, reanchor, run_summary
+from compensation.vio import window_kernels
+from compensation.vio.report import covariance_inflation, reanchor, run_summary
 from compensation.vio.solve import covariance, factorize, solve_window
 from compensation.vio.window import Window
 from compensation.vision.corner_noise import reprojection_scale
@@ -191,10 +192,8 @@ class _Run:
         win = self.win
         x = win.x
         slots = np.atleast_1d(np.asarray(slots, int))
-        m = len(slots)
         idx = np.concatenate([(FRAME_DIM * slots[:, None] + np.arange(6)[None]).ravel(), win.g0 + np.arange(6)])
         Call = covariance(factor, win.dim, idx)
-        ext = np.arange(6 * m, 6 * m + 6)
         T_bc = make_transform(win.R_bc, win.p_bc)
         r = []
         for sl, rs in zip(slots, win.visual_residuals(slots)):   # at the emitted estimate; kept per corner
@@ -212,19 +211,15 @@ class _Run:
             self.stats["norms"].append(np.linalg.norm(r, axis=1).astype(np.float32))
         # every slot at once (the same formulas per slot, batched)
         fs = [win.frames[sl] for sl in slots]
-        ii = np.array([f.index for f in fs], dtype=int)
+        ii = np.array([f.index for f in fs], dtype=np.int64)
         R, p = x.R[slots], x.p[slots]
         self.out_T[ii] = make_transform(R, p)
         self.out_Tc[ii] = self.out_T[ii] @ T_bc
         self.out_td[ii] = win.td
         self.out_v[ii], self.out_bg[ii], self.out_ba[ii] = x.v[slots], x.bg[slots], x.ba[slots]
         self.out_t[ii] = [f.t for f in fs]
-        sel = np.concatenate([6 * np.arange(m)[:, None] + np.arange(6)[None], np.broadcast_to(ext, (m, 6))], axis=1)
-        C = Call[sel[:, :, None], sel[:, None, :]]                          # (m, 12, 12)
-        held = np.concatenate([np.zeros(6, bool), win.fixed[:6]])   # held globals: no uncertainty
-        C[:, held, :] = 0.0
-        C[:, :, held] = 0.0
-        self.out_cov[ii], self.out_cov_cam[ii] = pose_covariances(C, R, win.R_bc, win.p_bc_fej, win.R_bc_fej)
+        window_kernels.pose_covariances(Call, win.fixed[:6].copy(), R, win.R_bc, win.p_bc_fej, win.R_bc_fej, ii,
+                                        self.out_cov, self.out_cov_cam)
         self.bits[ii] |= np.array([f.flags for f in fs], dtype=self.bits.dtype)
 
     def new_landmarks(self):

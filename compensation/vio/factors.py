@@ -32,7 +32,7 @@ from compensation.vio import window_kernels
 from compensation.vio.camera_residual import camera_jacobians, camera_residual
 from compensation.vio.imu_residual import residual_rows
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, PERM
-from robots.transforms import skew
+from robots.transforms import matrix_to_rotvec, skew
 
 
 _ZERO3, _EYE3 = np.zeros(3), np.eye(3)      # the identity extrinsic of the camera-pose Jacobians
@@ -192,15 +192,17 @@ class WindowFactors:
         todo = self._stale_imu(fi) if todo is None else todo
         if not len(todo):
             return
-        i, j = todo, todo + 1
-        r, Ji, Jj = self._imu_rows(todo, True)
-        Lt = q.sqrt_info[todo]          # whitened (imu_residual.whitened), then the window's layout
-        q.H[todo], q.g[todo], q.c[todo] = window_kernels.imu_normal_equations(
-            np.einsum("nij,nj->ni", Lt, r), Lt @ Ji, Lt @ Jj, Lt, q.dt[todo], x.R[i],
-            np.ascontiguousarray(self.gravity_jacobian()), PERM)
-        q.pi0[todo], q.Ri0[todo], q.vi0[todo], q.bai0[todo], q.bgi0[todo] = x.p[i], x.R[i], x.v[i], x.ba[i], x.bg[i]
-        q.pj0[todo], q.Rj0[todo], q.vj0[todo], q.baj0[todo], q.bgj0[todo] = x.p[j], x.R[j], x.v[j], x.ba[j], x.bg[j]
-        q.Rg0[todo] = self.R_g
+        todo = np.asarray(todo, np.int64)
+        args = (q.dR, q.dv, q.dp, q.dt, q.bias_jacobian, q.bg, q.ba, q.sqrt_info, x.p, x.v, x.R, x.ba, x.bg, self.R_g,
+                self.gravity, np.ascontiguousarray(self.gravity_jacobian()), PERM)
+        out = (q.H, q.g, q.c, q.pi0, q.Ri0, q.vi0, q.bai0, q.bgi0, q.pj0, q.Rj0, q.vj0, q.baj0, q.bgj0, q.Rg0)
+        m = len(todo)
+        theta, use, Xr = np.zeros((m, 3)), np.zeros(m, bool), np.empty((m, 3, 3))
+        far = window_kernels.imu_quadratics(todo, *args, theta, use, *out, Xr)
+        if far.any():     # so3_log goes to scipy there (near pi): those again with its answer
+            redo = todo[far]
+            window_kernels.imu_quadratics(redo, *args, matrix_to_rotvec(Xr[far]), np.ones(len(redo), bool), *out,
+                                          np.empty((len(redo), 3, 3)))
         q.valid[todo] = True
 
     def add_terms(self, H: np.ndarray, g: np.ndarray, index: np.ndarray, sv: np.ndarray, fi: np.ndarray):

@@ -214,7 +214,7 @@ def _corrected_into(dR, dv, dp, Jb, bg0, ba0, bg, ba, dRc, dvc, dpc, db):
 
 
 @numba.njit(cache=True)
-def _imu_rj(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, bgj, gravity, th_in, use_th_in,
+def imu_interval(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, bgj, gravity, th_in, use_th_in,
             jac, r, Ji, Jj, Xr):
     """One interval of imu_residual_jacobians: r (15,), and with jac J_i, J_j (15, 15, zeroed by
     the caller), X_r; returns so3_log's far flag of X_r (see there)."""
@@ -311,7 +311,7 @@ def imu_residual_jacobians(dR, dv, dp, dt, Jb, bg0, ba0, k, p, v, R, ba, bg, i, 
     far = np.zeros(m, np.bool_)
     for a in range(m):
         f, s, e = k[a], i[a], j[a]
-        far[a] = _imu_rj(dR[f], dv[f], dp[f], dt[f], Jb[f], bg0[f], ba0[f], p[s], v[s], R[s], ba[s], bg[s],
+        far[a] = imu_interval(dR[f], dv[f], dp[f], dt[f], Jb[f], bg0[f], ba0[f], p[s], v[s], R[s], ba[s], bg[s],
                          p[e], v[e], R[e], ba[e], bg[e], gravity, theta_in[a], use_theta_in[a], with_jacobians,
                          r[a], Ji[a], Jj[a], Xr[a])
     return r, Ji, Jj, Xr, far

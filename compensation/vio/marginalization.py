@@ -110,6 +110,8 @@ class MarginalPrior:
     g: np.ndarray = field(default_factory=lambda: np.zeros(0))
     c: float = 0.0
     x0: dict = field(default_factory=dict)
+    # the window's stacked view of the blocks (window.Window._prior_layout), None when changed
+    _stacked: tuple | None = field(default=None, repr=False, compare=False)
 
     @property
     def size(self) -> int:
@@ -142,6 +144,7 @@ class MarginalPrior:
         self.keys.append(key)
         self.dims.append(int(dim))
         self.x0[key] = x0
+        self._stacked = None
 
     def marginalize_keys(self, drop: list) -> None:
         """Minimise the blocks ``drop`` out of the prior alone (when no other factor touches
@@ -160,6 +163,7 @@ class MarginalPrior:
         self.keys = keep_keys
         for k in drop:
             self.x0.pop(k, None)
+        self._stacked = None
 
 
 # ------------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ as it leaves the window, ``output="smoothed"``) or the newest-state estimate
 (``output="newest"``, causal), with the marginal covariance of the pose from the window's
 information matrix, converted to [x, y, z, rx, ry, rz] (world position, rotation about
 the world axes), for the camera (``cov_cam``) and the IMU (``cov_pose``)
-(``pose_covariances``). With ``reanchor`` (smoothed output) the IMU poses are the camera
+(``window_kernels.pose_covariances``). With ``reanchor`` (smoothed output) the IMU poses are the camera
 poses times the final extrinsic (``reanchor``).
 
 Covariance: the window's inverse information assumes white errors of the stated sizes.
@@ -29,32 +29,6 @@ import numpy as np
 from compensation.estimation.correlation import integrated_autocorrelation_time, variance_factor
 from compensation.vio.options import FLAG_BITS, FLAGS, UNSUPPORTED, VioResult
 from robots.transforms import invert_transform, skew
-
-
-def pose_covariances(C: np.ndarray, R: np.ndarray, R_bc: np.ndarray, p_bc_fej: np.ndarray,
-                     R_bc_fej: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(IMU pose covariances (m, 6, 6), camera pose covariances (m, 6, 6)) as [x, y, z, rx, ry,
-    rz] (world position, rotation about the world axes) from the window's marginal
-    covariances C (m, 12, 12) of [d_p, d_theta (body), d_pbc, d_phi (extrinsic)] at body
-    rotations R (m, 3, 3)."""
-    m = len(R)
-    M = np.zeros((m, 6, 6))
-    M[:, :3, :3] = np.eye(3)
-    M[:, 3:, 3:] = R
-    cov_imu = M @ C[:, :6, :6] @ np.swapaxes(M, 1, 2)
-    # the camera pose's: d_p_wc = d_p - R [p_bc]x d_theta + R d_pbc, world rotation R_wc (R_bc^T d_theta + d_phi),
-    # with the map the corners' information was built with (camera_map: first-estimate extrinsic), so that
-    # the body-extrinsic trade the data cannot tell (large when gravity is free: the body's roll and pitch
-    # are then known through the extrinsic only) cancels here as it does in the information
-    R_wc = R @ R_bc
-    R_lin = R_wc @ R_bc_fej.T
-    Jc = np.zeros((m, 6, 12))
-    Jc[:, :3, :3] = np.eye(3)
-    Jc[:, :3, 3:6] = -R_lin @ skew(p_bc_fej)
-    Jc[:, :3, 6:9] = R_lin
-    Jc[:, 3:, 3:6] = R_lin
-    Jc[:, 3:, 9:12] = R_wc
-    return cov_imu, Jc @ C @ np.swapaxes(Jc, 1, 2)
 
 
 def covariance_inflation(tracks: list, imu_res: list, huber_threshold: float, window: int) -> dict:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from compensation.vio import window_kernels
 from compensation.vio.factors import WindowFactors
 from compensation.vio.frames import Frame, ImuFactor
 from compensation.vio.marginalization import MarginalPrior
@@ -126,6 +127,7 @@ class Window(WindowFactors):
         self.L = np.zeros((0, 3))
         self.prior = MarginalPrior()
         self._lm_cache = None
+        self._layout = 0          # bumped when frames or landmarks join or leave (the prior's cached layout)
         # state epoch: bumped by every move; the staleness of the cached quadratics was last
         # checked for the whole window at these epochs (only new entries can be stale since)
         self._epoch = 0
@@ -244,6 +246,7 @@ class Window(WindowFactors):
         self.x.append(p=p, R=R, v=v, ba=ba, bg=bg)
         self.vis.append(nk=frame.n_known)     # its known-board corners (prepared before it joins)
         self._lm_cache = None
+        self._layout += 1
 
     def remove(self, s: int, count: int = 1):
         """Remove frames s .. s + count - 1 (their IMU factors are the caller's business)."""
@@ -251,6 +254,7 @@ class Window(WindowFactors):
         self.x.delete(s, count)
         self.vis.delete(s, count)
         self._lm_cache = None
+        self._layout += 1
 
     def set_factor(self, k: int, factor: ImuFactor):
         self.factors[k] = factor
@@ -265,6 +269,7 @@ class Window(WindowFactors):
         self.L = np.vstack([self.L, P[None]])
         self.prior.add_block(("l", key), 3, P.copy(), H_block)
         self._lm_cache = None
+        self._layout += 1
 
     def remove_landmarks(self, keys: list[int]):
         if not keys:
@@ -273,6 +278,7 @@ class Window(WindowFactors):
         self.lm_keys = [self.lm_keys[i] for i in keep]
         self.L = self.L[keep]
         self._lm_cache = None
+        self._layout += 1
 
     def landmark_obs(self):
         """Landmark corners of the window frames, stacked."""
@@ -304,33 +310,61 @@ class Window(WindowFactors):
         return [k for k in self.lm_keys if k in seen]
 
     # --- prior and update -------------------------------------------------------------
-    def prior_offsets(self):
-        """(window indices of the prior's blocks, x boxminus x0 there)."""
-        keys, x0 = self.prior.keys, self.prior.x0
+    def _prior_layout(self):
+        """The prior's blocks as prior_offsets' kernel takes them: (kind, src, start, x0 rows
+        P0, R0, V0, BA0, BG0, t0, window indices), built when the prior or the window's
+        layout changed (kept on the prior with the layout count it was built at)."""
+        pr = self.prior
+        got = pr._stacked
+        if got is not None and got[0] == self._layout:
+            return got[1]
+        keys, x0 = pr.keys, pr.x0
+        nb = len(keys)
         slot = {f.index: s for s, f in enumerate(self.frames)}
-        starts, sizes = [], []
-        for key in keys:
-            if key[0] == "f":           # block(key) without a search per key
-                starts.append(FRAME_DIM * slot[key[1]])
-                sizes.append(FRAME_DIM)
+        lm = {k: i for i, k in enumerate(self.lm_keys)}
+        kind, src, starts, sizes = np.zeros(nb, np.int64), np.zeros(nb, np.int64), [], []
+        P0, R0 = np.zeros((nb, 3)), np.zeros((nb, 3, 3))
+        V0, BA0, BG0, t0 = np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros(nb)
+        for b, key in enumerate(keys):
+            v0 = x0[key]
+            if key == "ext":
+                kind[b], (P0[b], R0[b]) = 1, v0
+                o, n = self.g0, 6
+            elif key == "td":
+                kind[b], t0[b] = 2, v0
+                o, n = self.g0 + 6, 1
+            elif key == "grav":
+                kind[b], R0[b] = 3, v0
+                o, n = self.g0 + GRAV.start, 2
+            elif key[0] == "f":
+                kind[b], src[b] = 0, slot[key[1]]
+                P0[b], R0[b], V0[b], BA0[b], BG0[b] = v0
+                o, n = FRAME_DIM * src[b], FRAME_DIM
             else:
-                o, n = self.block(key)
-                starts.append(o)
-                sizes.append(n)
+                kind[b], src[b], P0[b] = 4, lm[key[1]], v0
+                o, n = self.g0 + GLOBAL_DIM + 3 * src[b], 3
+            starts.append(o)
+            sizes.append(n)
+        sizes = np.array(sizes, np.int64)
         ends = np.cumsum(sizes)
         idx = np.arange(ends[-1]) + np.repeat(np.array(starts) - (ends - sizes), sizes)
-        d = np.empty(ends[-1])
+        out = (kind, src, (ends - sizes).astype(np.int64), P0, R0, V0, BA0, BG0, t0, idx)
+        pr._stacked = (self._layout, out)
+        return out
+
+    def prior_offsets(self):
+        """(window indices of the prior's blocks, x boxminus x0 there): one compiled pass
+        (``window_kernels.prior_offsets``) over the blocks as ``_prior_layout`` stacks them."""
+        kind, src, start, P0, R0, V0, BA0, BG0, t0, idx = self._prior_layout()
+        d = np.empty(len(idx))
         x = self.x
-        for key, a, b in zip(keys, (ends - sizes).tolist(), ends.tolist()):
-            if key[0] == "f":           # boxminus(key, x0[key]) into its rows
-                s, (p0, R0, v0, ba0, bg0) = slot[key[1]], x0[key]
-                d[a:a + 3] = x.p[s] - p0
-                d[a + 3:a + 6] = _log_rel(R0, x.R[s])
-                d[a + 6:a + 9] = x.v[s] - v0
-                d[a + 9:a + 12] = x.ba[s] - ba0
-                d[a + 12:b] = x.bg[s] - bg0
-            else:
-                d[a:b] = self.boxminus(key, x0[key])
+        flag = window_kernels.prior_offsets(kind, src, start, x.p, x.R, x.v, x.ba, x.bg, self.p_bc, self.R_bc,
+                                            float(self.td), self.R_g, self.L, P0, R0, V0, BA0, BG0, t0, d)
+        for b in np.nonzero(flag)[0]:     # near a half turn: scipy's log, as _log_rel
+            key = self.prior.keys[b]
+            a = start[b]
+            r = self.boxminus(key, self.prior.x0[key])
+            d[a:a + len(r)] = r
         return idx, d
 
     def snapshot(self):

@@ -12,7 +12,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from robots.so3_kernels import hat, log_so3_small, mm, mmt, mtm
+from compensation.vio.kernels import imu_interval
+from robots.so3_kernels import hat, log_so3, log_so3_small, mm, mmt, mtm
 
 # ---------------------------------------------------------------------------------------
 # the window's quadratics and normal equations
@@ -55,6 +56,77 @@ def imu_normal_equations(r, Ji, Jj, Lt, dt, Ri, G, perm):
                 s += J[k, a] * r[n, k]
             g[n, a] = s
     return H, g, c
+
+
+@numba.njit(cache=True)
+def imu_quadratics(todo, dR, dv, dp, dt, Jb, bg0, ba0, Lt, p, v, R, ba, bg, R_g, gravity, G, perm, theta_in,
+                   use_theta_in, H, g, c, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0, bgj0, Rg0, Xr):
+    """The IMU factors todo (frames f, f + 1) linearised at the current state in one pass
+    (factors.WindowFactors.refresh_imu): the residual and Jacobians
+    (kernels.imu_interval), whitened by the rows' L^T (imu_residual.whitened), their
+    quadratic (imu_normal_equations) into the rows f of H, g, c, and the linearisation point
+    into the rows f of pi0 ... Rg0. r_theta = Log(X_r) by so3_log's closed form, or
+    theta_in[a] where use_theta_in[a]; returns (m,) bool: the factors whose X_r (into Xr[a])
+    that form flags and that were not written, for the caller to redo with so3_log's answer."""
+    m = todo.shape[0]
+    far = np.zeros(m, np.bool_)
+    r = np.empty(15)
+    Ji = np.empty((15, 15))
+    Jj = np.empty((15, 15))
+    Wi = np.empty(15)
+    Wj = np.empty(15)
+    rw = np.empty((m, 15))
+    Jiw = np.empty((m, 15, 15))
+    Jjw = np.empty((m, 15, 15))
+    Lts = np.empty((m, 15, 15))
+    dts = np.empty(m)
+    Ris = np.empty((m, 3, 3))
+    for a in range(m):
+        f = todo[a]
+        i, j = f, f + 1
+        Ji[:] = 0.0
+        Jj[:] = 0.0
+        far[a] = imu_interval(dR[f], dv[f], dp[f], dt[f], Jb[f], bg0[f], ba0[f], p[i], v[i], R[i], ba[i], bg[i],
+                              p[j], v[j], R[j], ba[j], bg[j], gravity, theta_in[a], use_theta_in[a], True, r, Ji, Jj,
+                              Xr[a]) and not use_theta_in[a]
+        # L^T r, L^T J_i, L^T J_j: each entry summed over k in order (as a dot product), the
+        # loop over the columns innermost (independent sums: the compiler may run them side by side)
+        for e in range(15):
+            s = 0.0
+            for k in range(15):
+                s += Lt[f, e, k] * r[k]
+            rw[a, e] = s
+            for col in range(15):
+                Wi[col] = 0.0
+                Wj[col] = 0.0
+            for k in range(15):
+                lk = Lt[f, e, k]
+                for col in range(15):
+                    Wi[col] += lk * Ji[k, col]
+                    Wj[col] += lk * Jj[k, col]
+            for col in range(15):
+                Jiw[a, e, col] = Wi[col]
+                Jjw[a, e, col] = Wj[col]
+        Lts[a] = Lt[f]
+        dts[a] = dt[f]
+        Ris[a] = R[i]
+    Hn, gn, cn = imu_normal_equations(rw, Jiw, Jjw, Lts, dts, Ris, G, perm)
+    for a in range(m):
+        if far[a]:
+            continue
+        f = todo[a]
+        i, j = f, f + 1
+        H[f] = Hn[a]
+        g[f] = gn[a]
+        c[f] = cn[a]
+        for k in range(3):
+            pi0[f, k], vi0[f, k], bai0[f, k], bgi0[f, k] = p[i, k], v[i, k], ba[i, k], bg[i, k]
+            pj0[f, k], vj0[f, k], baj0[f, k], bgj0[f, k] = p[j, k], v[j, k], ba[j, k], bg[j, k]
+            for k2 in range(3):
+                Ri0[f, k, k2] = R[i, k, k2]
+                Rj0[f, k, k2] = R[j, k, k2]
+                Rg0[f, k, k2] = R_g[k, k2]
+    return far
 
 
 @numba.njit(cache=True)
@@ -292,3 +364,123 @@ def moved_intervals(p, R, v, bg, R_g, fi, pi0, Ri0, vi0, bgi0, pj0, Rj0, Rg0, ma
                   or _angle(Rg0[f], R_g) > 5 * max_rad)
     return out
 
+
+
+# ---------------------------------------------------------------------------------------
+# the prior's offsets
+
+
+@numba.njit(cache=True)
+def _log_rel_into(R0, R, T, out):
+    """out = Log(R0^T R) as window._log_rel (the series below 10 degrees, the closed form
+    above); True where that form hands the matrix to scipy (the caller redoes those)."""
+    mtm(R0, R, T)
+    if T[0, 0] + T[1, 1] + T[2, 2] > 2.97:
+        out[0], out[1], out[2] = log_so3_small(T)
+        return False
+    return log_so3(T, out)
+
+
+@numba.njit(cache=True)
+def prior_offsets(kind, src, start, p, R, v, ba, bg, p_bc, R_bc, td, R_g, L, P0, R0, V0, BA0, BG0, t0, d):
+    """d = x boxminus x0 over the prior's blocks (window.Window.prior_offsets), into d: block b
+    of kind[b] (0 a frame at slot src[b], 1 the extrinsic, 2 td, 3 the tilt, 4 the landmark
+    at row src[b]) at d[start[b]:], its linearisation point in the rows b of P0 (p, p_bc or
+    the landmark), R0 (R, R_bc or R_g), V0, BA0, BG0, t0 (td). Returns (n_blocks,) bool: the
+    blocks whose rotation offset the closed form flags (near pi), for the caller to redo."""
+    nb = kind.shape[0]
+    flag = np.zeros(nb, np.bool_)
+    T = np.empty((3, 3))
+    w = np.empty(3)
+    for b in range(nb):
+        a = start[b]
+        k = kind[b]
+        s = src[b]
+        if k == 0:
+            for i in range(3):
+                d[a + i] = p[s, i] - P0[b, i]
+            flag[b] = _log_rel_into(R0[b], R[s], T, w)
+            for i in range(3):
+                d[a + 3 + i] = w[i]
+                d[a + 6 + i] = v[s, i] - V0[b, i]
+                d[a + 9 + i] = ba[s, i] - BA0[b, i]
+                d[a + 12 + i] = bg[s, i] - BG0[b, i]
+        elif k == 1:
+            for i in range(3):
+                d[a + i] = p_bc[i] - P0[b, i]
+            flag[b] = _log_rel_into(R0[b], R_bc, T, w)
+            for i in range(3):
+                d[a + 3 + i] = w[i]
+        elif k == 2:
+            d[a] = td - t0[b]
+        elif k == 3:
+            flag[b] = _log_rel_into(R0[b], R_g, T, w)
+            d[a] = w[0]
+            d[a + 1] = w[1]
+        else:
+            for i in range(3):
+                d[a + i] = L[s, i] - P0[b, i]
+    return flag
+
+
+# ---------------------------------------------------------------------------------------
+# the covariances of the frames leaving the window
+
+
+@numba.njit(cache=True)
+def _sandwich(J, C, T, out):
+    """out = J C J^T (J (6, 12), C (12, 12); T (6, 12) scratch)."""
+    mm(J, C, T)
+    mmt(T, J, out)
+
+
+@numba.njit(cache=True)
+def pose_covariances(Call, held, R, R_bc, p_bc_fej, R_bc_fej, rows, cov_imu, cov_cam):
+    """The emitted frames' pose covariances as [x, y, z, rx, ry, rz] (world position, rotation
+    about the world axes), of the IMU into cov_imu[rows[a]] and of the camera into
+    cov_cam[rows[a]] (6, 6), from the window's marginal covariance Call (6 m + 6, 6 m + 6)
+    of the m frames' [d_p, d_theta (body)] (6 each) and the extrinsic [d_pbc, d_phi] (the
+    last 6), held (6,) the extrinsic coordinates held fixed (no uncertainty); R (m, 3, 3)
+    the frames' body rotations. Frame a's 12 x 12 block C of [d_p, d_theta, d_pbc, d_phi]:
+
+        IMU:    M C M^T,   M = [[I, 0, 0, 0], [0, R, 0, 0]]
+        camera: J C J^T,   J = [[I, -R_lin [p_bc]x, R_lin, 0], [0, R_lin, 0, R_wc]]
+
+    (d_p_wc = d_p - R [p_bc]x d_theta + R d_pbc, world rotation R_wc (R_bc^T d_theta + d_phi))
+    with R_wc = R R_bc, R_lin = R_wc R_bc_fej^T and p_bc the first estimate: the map the
+    corners' information was built with (factors.camera_map), so that the body-extrinsic
+    trade the data cannot tell (large when gravity is free: the body's roll and pitch are
+    then known through the extrinsic only) cancels here as it does in the information."""
+    m = R.shape[0]
+    e0 = 6 * m
+    C = np.empty((12, 12))
+    M = np.zeros((6, 12))
+    J = np.zeros((6, 12))
+    T = np.empty((6, 12))
+    R_wc = np.empty((3, 3))
+    R_lin = np.empty((3, 3))
+    K = np.empty((3, 3))
+    A = np.empty((3, 3))
+    hat(p_bc_fej[0], p_bc_fej[1], p_bc_fej[2], K)
+    for i in range(3):
+        M[i, i] = 1.0
+        J[i, i] = 1.0
+    for a in range(m):
+        for i in range(12):
+            ri = 6 * a + i if i < 6 else e0 + i - 6
+            for j in range(12):
+                cj = 6 * a + j if j < 6 else e0 + j - 6
+                zero = (i >= 6 and held[i - 6]) or (j >= 6 and held[j - 6])
+                C[i, j] = 0.0 if zero else Call[ri, cj]
+        mm(R[a], R_bc, R_wc)
+        mmt(R_wc, R_bc_fej, R_lin)
+        mm(R_lin, K, A)
+        for i in range(3):
+            for j in range(3):
+                M[3 + i, 3 + j] = R[a, i, j]
+                J[i, 3 + j] = -A[i, j]
+                J[i, 6 + j] = R_lin[i, j]
+                J[3 + i, 3 + j] = R_lin[i, j]
+                J[3 + i, 9 + j] = R_wc[i, j]
+        _sandwich(M, C, T, cov_imu[rows[a]])
+        _sandwich(J, C, T, cov_cam[rows[a]])
