@@ -271,7 +271,6 @@ class WindowFactors:
         if prior and self.prior.keys:
             idx, d = self.prior_offsets()
             Hp, gp, cp = self.prior.evaluate(d)
-            H[idx[:, None], idx] += Hp
-            g[idx] += gp
+            window_kernels.scatter_prior(H, g, np.arange(N), idx, Hp, gp)
             cost += cp
         return H, g, cost

@@ -145,8 +145,18 @@ def imu_information(pre: Preintegrated) -> np.ndarray:
 
 
 def imu_sqrt_information(pre: Preintegrated) -> np.ndarray:
-    """L^T (..., 15, 15), L the lower Cholesky factor of the information (L L^T = info)."""
-    return _T(np.linalg.cholesky(imu_information(pre)))
+    """L^T (..., 15, 15), L the lower Cholesky factor of the information (L L^T = info).
+    The covariance (``imu_covariance``) is block diagonal, the preintegration's 9 x 9 and the
+    bias walks' diagonal: so are the information and L, factored per block."""
+    walk = pre.noise.bias_walk_variances(pre.dt)
+    if np.any(walk <= 0):
+        raise ValueError("the bias random walks must be positive to weight the bias terms")
+    info = np.linalg.inv(pre.cov)
+    Lt = np.zeros(np.shape(pre.dt) + (15, 15))
+    Lt[..., :9, :9] = _T(np.linalg.cholesky(0.5 * (info + _T(info))))
+    idx = np.arange(9, 15)
+    Lt[..., idx, idx] = np.sqrt(1.0 / walk)
+    return Lt
 
 
 def whitened(pre: Preintegrated, xi: ImuState, xj: ImuState, gravity=GRAVITY, sqrt_info=None):

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg.lapack import dtrtrs
 
+from compensation.vio import window_kernels
 from compensation.vio.factors import scatter_terms
 from compensation.vio.frames import ImuFactor, compose_preintegrated, inflated
 from compensation.vio.imu_residual import imu_sqrt_information
@@ -60,10 +61,10 @@ def _solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
     return x
 
 
-def schur_complement(H: np.ndarray, g: np.ndarray, marg: np.ndarray, keep: np.ndarray,
+def schur_complement(H: np.ndarray, g: np.ndarray, marg: np.ndarray | slice, keep: np.ndarray | slice,
                      c: float = 0.0, rel_eps: float = 1e-10) -> tuple[np.ndarray, np.ndarray, float]:
     """(H', g', c') of the quadratic c + 2 g^T x + x^T H x with the indices ``marg``
-    minimised out, over the indices ``keep`` (in that order).
+    minimised out, over the indices ``keep`` (in that order; or two slices).
 
     By block Cholesky: H_mm = L L^T, Y = L^-1 H_mk, H' = H_kk - Y^T Y. This is backward
     stable (the result is the exact Schur complement of an H perturbed by ~eps per entry),
@@ -73,11 +74,14 @@ def schur_complement(H: np.ndarray, g: np.ndarray, marg: np.ndarray, keep: np.nd
     would hand the prior information the data never had. When H_mm is singular (a block
     the factors do not constrain in every direction) it falls back to the pseudo-inverse
     of its Jacobi-scaled form, eigenvalues below rel_eps dropped (VINS-Mono's way)."""
-    marg = np.asarray(marg, dtype=int)
-    keep = np.asarray(keep, dtype=int)
-    Hmm = H[marg[:, None], marg]
-    Hmk = H[marg[:, None], keep]
-    Hkk = H[keep[:, None], keep]
+    if isinstance(marg, slice) and isinstance(keep, slice):     # contiguous blocks: views
+        Hmm, Hmk, Hkk = H[marg, marg], H[marg, keep], H[keep, keep]
+    else:
+        marg = np.asarray(marg, dtype=int)
+        keep = np.asarray(keep, dtype=int)
+        Hmm = H[marg[:, None], marg]
+        Hmk = H[marg[:, None], keep]
+        Hkk = H[keep[:, None], keep]
     gm, gk = g[marg], g[keep]
     try:
         L = np.linalg.cholesky(0.5 * (Hmm + Hmm.T))
@@ -188,15 +192,11 @@ def marginalize_oldest(win, n: int = 1) -> list[int]:
             keep_keys.append(("l", k))
     keys = marg_keys + keep_keys
     blocks = [win.block(k) for k in keys]                 # window (offset, size)
-    local, o = {}, 0
-    for k, (_, size) in zip(keys, blocks):
-        local[k] = o
-        o += size
-    n_loc = o
-    # window index -> local index, for the blocks involved
-    to_local = np.full(win.dim, -1)
-    for k, (wo, size) in zip(keys, blocks):
-        to_local[wo:wo + size] = local[k] + np.arange(size)
+    # window index -> local index (the blocks in the order of keys), for the blocks involved
+    wo, size = np.array(blocks, dtype=np.int64).T
+    n_loc = int(size.sum())
+    to_local = np.full(win.dim, -1, dtype=np.int64)
+    to_local[np.arange(n_loc) + np.repeat(wo - (np.cumsum(size) - size), size)] = np.arange(n_loc)
     H = np.zeros((n_loc, n_loc))
     g = np.zeros(n_loc)
     slots0 = np.arange(n)
@@ -216,12 +216,10 @@ def marginalize_oldest(win, n: int = 1) -> list[int]:
     if win.prior.keys:
         widx, d = win.prior_offsets()
         Hp, gp, cp = win.prior.evaluate(d)
-        idx = to_local[widx]
-        H[idx[:, None], idx] += Hp
-        g[idx] += gp
+        window_kernels.scatter_prior(H, g, to_local, widx, Hp, gp)
         cost += cp
     m = FRAME_DIM * n
-    Hn, gn, cn = schur_complement(H, g, np.arange(m), np.arange(m, n_loc), cost)
+    Hn, gn, cn = schur_complement(H, g, slice(0, m), slice(m, n_loc), cost)
     x0 = {k: win.value(k) for k in keep_keys}
     win.prior = MarginalPrior(keep_keys, [size for _, size in blocks[n:]], Hn, gn, cn, x0)
     win.delete_factor(0, n)

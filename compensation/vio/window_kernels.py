@@ -63,7 +63,8 @@ def imu_quadratics(todo, dR, dv, dp, dt, Jb, bg0, ba0, Lt, p, v, R, ba, bg, R_g,
                    use_theta_in, H, g, c, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0, bgj0, Rg0, Xr):
     """The IMU factors todo (frames f, f + 1) linearised at the current state in one pass
     (factors.WindowFactors.refresh_imu): the residual and Jacobians
-    (kernels.imu_interval), whitened by the rows' L^T (imu_residual.whitened), their
+    (kernels.imu_interval), whitened by the rows' L^T (upper triangular, as
+    imu_residual.imu_sqrt_information gives it; imu_residual.whitened), their
     quadratic (imu_normal_equations) into the rows f of H, g, c, and the linearisation point
     into the rows f of pi0 ... Rg0. r_theta = Log(X_r) by so3_log's closed form, or
     theta_in[a] where use_theta_in[a]; returns (m,) bool: the factors whose X_r (into Xr[a])
@@ -90,16 +91,17 @@ def imu_quadratics(todo, dR, dv, dp, dt, Jb, bg0, ba0, Lt, p, v, R, ba, bg, R_g,
                               p[j], v[j], R[j], ba[j], bg[j], gravity, theta_in[a], use_theta_in[a], True, r, Ji, Jj,
                               Xr[a]) and not use_theta_in[a]
         # L^T r, L^T J_i, L^T J_j: each entry summed over k in order (as a dot product), the
-        # loop over the columns innermost (independent sums: the compiler may run them side by side)
+        # loop over the columns innermost (independent sums: the compiler may run them side by
+        # side); L^T is upper triangular (imu_residual.imu_sqrt_information): k from e on
         for e in range(15):
             s = 0.0
-            for k in range(15):
+            for k in range(e, 15):
                 s += Lt[f, e, k] * r[k]
             rw[a, e] = s
             for col in range(15):
                 Wi[col] = 0.0
                 Wj[col] = 0.0
-            for k in range(15):
+            for k in range(e, 15):
                 lk = Lt[f, e, k]
                 for col in range(15):
                     Wi[col] += lk * Ji[k, col]
@@ -421,6 +423,18 @@ def prior_offsets(kind, src, start, p, R, v, ba, bg, p_bc, R_bc, td, R_g, L, P0,
             for i in range(3):
                 d[a + i] = L[s, i] - P0[b, i]
     return flag
+
+
+@numba.njit(cache=True)
+def scatter_prior(H, g, index, idx, Hp, gp):
+    """H[index[idx[a]], index[idx[b]]] += Hp[a, b], g[index[idx[a]]] += gp[a]: the prior's
+    quadratic (MarginalPrior.evaluate) into the normal equations (in place; idx without repeats)."""
+    n = idx.shape[0]
+    for a in range(n):
+        ia = index[idx[a]]
+        g[ia] += gp[a]
+        for b in range(n):
+            H[ia, index[idx[b]]] += Hp[a, b]
 
 
 # ---------------------------------------------------------------------------------------
