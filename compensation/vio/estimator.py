@@ -57,7 +57,7 @@ from compensation.vio.marginalization import (MarginalPrior, drop_second_newest,
                                               second_newest_if_not_keyframe)
 from compensation.vio.preintegration import Preintegrated
 from compensation.vio.options import FLAG_BITS, FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions, VioResult
-from compensation.vio import window_kernels
+from compensation.vio import kernels, window_kernels
 from compensation.vio.report import covariance_inflation, reanchor, run_summary
 from compensation.vio.solve import covariance, factorize, solve_window
 from compensation.vio.window import Window
@@ -301,11 +301,7 @@ class _Run:
         s = win.W - 1
         x = win.x
         pre = fac.pre
-        dt = float(pre.dt)
-        Rn = x.R[s] @ pre.dR
-        grav = win.gravity
-        vn = x.v[s] + grav * dt + x.R[s] @ pre.dv
-        pn = x.p[s] + x.v[s] * dt + 0.5 * grav * dt * dt + x.R[s] @ pre.dp
+        pn, vn, Rn = kernels.predict_state(x.p[s], x.v[s], x.R[s], pre.dR, pre.dv, pre.dp, float(pre.dt), win.gravity)
         # observations, with the image velocity predicted from the body's motion
         self.set_velocity(f, pn, Rn, vn, x.bg[s])
         f.prepare()
@@ -408,10 +404,7 @@ class _Run:
         o = f.obs
         if o.n == 0:
             return
-        imu = self.imu
-        k = min(max(int(np.searchsorted(imu.t, f.t)), 1), len(imu.t) - 1)
-        w = (f.t - imu.t[k - 1]) / (imu.t[k] - imu.t[k - 1])
-        omega = (1 - w) * imu.gyro[k - 1] + w * imu.gyro[k] - bg
+        omega = kernels.gyro_at(float(f.t), self.imu.t, self.imu.gyro, bg)
         if o.known.all():     # every corner on a known board (the usual case): no landmark to look up
             if not unknown_only:
                 o.vel = predicted_image_velocity(p, R, v, omega, self.win.p_bc, self.win.R_bc, o.P_w)

@@ -318,6 +318,35 @@ def imu_residual_jacobians(dR, dv, dp, dt, Jb, bg0, ba0, k, p, v, R, ba, bg, i, 
 
 
 
+@numba.njit(cache=True)
+def predict_state(p, v, R, dR, dv, dp, dt, gravity):
+    """(p_j, v_j, R_j) of the state after a preintegrated interval (dR, dv, dp over dt) from
+    (p, v, R), gravity (3,) in the world: R_j = R dR, v_j = v + g dt + R dv,
+    p_j = p + v dt + 1/2 g dt^2 + R dp (the IMU prediction of a new frame)."""
+    Rn = np.empty((3, 3))
+    mm(R, dR, Rn)
+    vn = np.empty(3)
+    pn = np.empty(3)
+    for k in range(3):
+        Rdv = R[k, 0] * dv[0] + R[k, 1] * dv[1] + R[k, 2] * dv[2]
+        Rdp = R[k, 0] * dp[0] + R[k, 1] * dp[1] + R[k, 2] * dp[2]
+        vn[k] = v[k] + gravity[k] * dt + Rdv
+        pn[k] = p[k] + v[k] * dt + 0.5 * gravity[k] * dt * dt + Rdp
+    return pn, vn, Rn
+
+
+@numba.njit(cache=True)
+def gyro_at(t, imu_t, gyro, bg):
+    """The bias-corrected angular rate (3,) at time t, linear between the IMU samples
+    (imu_t (K,) increasing, gyro (K, 3)) around it (the end ones outside their span)."""
+    k = min(max(np.searchsorted(imu_t, t), 1), imu_t.shape[0] - 1)
+    w = (t - imu_t[k - 1]) / (imu_t[k] - imu_t[k - 1])
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = (1 - w) * gyro[k - 1, i] + w * gyro[k, i] - bg[i]
+    return out
+
+
 # ---------------------------------------------------------------------------------------
 # the camera residual and its Jacobians
 
