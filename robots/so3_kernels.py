@@ -2,7 +2,7 @@
 and 3 x 3 matrices, the same formulas as ``robots.transforms`` (the batched numpy
 reference):
 
-- ``exp_so3`` (``so3_exp``; ``exp_so3_rows`` of a batch), ``log_so3`` (``so3_log``'s closed form; it flags the matrices
+- ``exp_so3`` (``so3_exp``), ``log_so3`` (``so3_log``'s closed form; it flags the matrices
   that function hands to scipy instead, near pi or not quite a rotation, for the caller to
   redo), ``rotvec_of`` (the rotation vector at any angle, by a quaternion as scipy's
   ``Rotation.from_matrix(...).as_rotvec()``: the fallback near a half turn),
@@ -236,14 +236,3 @@ def right_jacobian_inv(x, y, z, out):
     for i in range(3):
         for j in range(3):
             out[i, j] = (1.0 if i == j else 0.0) + 0.5 * K[i, j] + e * KK[i, j]
-
-
-
-@numba.njit(cache=True)
-def exp_so3_rows(phi):
-    """(n, 3, 3) Exp of the rows of phi (n, 3) (so3_exp of a batch)."""
-    n = phi.shape[0]
-    R = np.empty((n, 3, 3))
-    for i in range(n):
-        exp_so3(phi[i, 0], phi[i, 1], phi[i, 2], R[i])
-    return R

@@ -115,7 +115,7 @@ class MarginalPrior:
     c: float = 0.0
     x0: dict = field(default_factory=dict)
     # the window's stacked view of the blocks (window.Window._prior_layout), None when changed
-    _stacked: tuple | None = field(default=None, repr=False, compare=False)
+    _stacked: list | None = field(default=None, repr=False, compare=False)
 
     @property
     def size(self) -> int:

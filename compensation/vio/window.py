@@ -19,7 +19,7 @@ from compensation.vio.factors import WindowFactors
 from compensation.vio.frames import Frame, ImuFactor
 from compensation.vio.marginalization import MarginalPrior
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions
-from robots.so3_kernels import exp_so3_rows, log_so3, log_so3_small
+from robots.so3_kernels import log_so3, log_so3_small
 from robots.transforms import skew, so3_exp, so3_log
 
 
@@ -31,6 +31,13 @@ def _log_rel(R0: np.ndarray, R: np.ndarray) -> np.ndarray:
         return np.array(log_so3_small(T))
     out = np.empty(3)
     return so3_log(T) if log_so3(T, out) else out
+
+
+# the prior's block kinds (window_kernels.prior_offsets): 0 a frame, 1 the extrinsic, 2 td,
+# 3 the tilt, 4 a landmark; their sizes, and the globals' offsets from g0
+_KIND = {"ext": 1, "td": 2, "grav": 3}
+_BLOCK_SIZE = np.array([FRAME_DIM, 6, 1, 2, 3], np.int64)
+_GLOBAL_START = np.array([0, 0, 6, GRAV.start, 0], np.int64)
 
 
 def _factor_rows(factor: ImuFactor) -> dict:
@@ -312,45 +319,44 @@ class Window(WindowFactors):
     # --- prior and update -------------------------------------------------------------
     def _prior_layout(self):
         """The prior's blocks as prior_offsets' kernel takes them: (kind, src, start, x0 rows
-        P0, R0, V0, BA0, BG0, t0, window indices), built when the prior or the window's
-        layout changed (kept on the prior with the layout count it was built at)."""
+        P0, R0, V0, BA0, BG0, t0, window indices). The linearisation point's rows are kept on
+        the prior until it changes; the blocks' places in the window with them, until the
+        window's layout changes (its count)."""
         pr = self.prior
-        got = pr._stacked
-        if got is not None and got[0] == self._layout:
-            return got[1]
-        keys, x0 = pr.keys, pr.x0
-        nb = len(keys)
-        slot = {f.index: s for s, f in enumerate(self.frames)}
-        lm = {k: i for i, k in enumerate(self.lm_keys)}
-        kind, src, starts, sizes = np.zeros(nb, np.int64), np.zeros(nb, np.int64), [], []
-        P0, R0 = np.zeros((nb, 3)), np.zeros((nb, 3, 3))
-        V0, BA0, BG0, t0 = np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros(nb)
-        for b, key in enumerate(keys):
-            v0 = x0[key]
-            if key == "ext":
-                kind[b], (P0[b], R0[b]) = 1, v0
-                o, n = self.g0, 6
-            elif key == "td":
-                kind[b], t0[b] = 2, v0
-                o, n = self.g0 + 6, 1
-            elif key == "grav":
-                kind[b], R0[b] = 3, v0
-                o, n = self.g0 + GRAV.start, 2
-            elif key[0] == "f":
-                kind[b], src[b] = 0, slot[key[1]]
-                P0[b], R0[b], V0[b], BA0[b], BG0[b] = v0
-                o, n = FRAME_DIM * src[b], FRAME_DIM
-            else:
-                kind[b], src[b], P0[b] = 4, lm[key[1]], v0
-                o, n = self.g0 + GLOBAL_DIM + 3 * src[b], 3
-            starts.append(o)
-            sizes.append(n)
-        sizes = np.array(sizes, np.int64)
-        ends = np.cumsum(sizes)
-        idx = np.arange(ends[-1]) + np.repeat(np.array(starts) - (ends - sizes), sizes)
-        out = (kind, src, (ends - sizes).astype(np.int64), P0, R0, V0, BA0, BG0, t0, idx)
-        pr._stacked = (self._layout, out)
-        return out
+        if pr._stacked is None:
+            keys, x0 = pr.keys, pr.x0
+            nb = len(keys)
+            kind = np.array([_KIND.get(k, 0 if k[0] == "f" else 4) for k in keys], np.int64)
+            P0, R0 = np.zeros((nb, 3)), np.zeros((nb, 3, 3))
+            V0, BA0, BG0, t0 = np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros(nb)
+            for b, (key, kd) in enumerate(zip(keys, kind.tolist())):
+                v0 = x0[key]
+                if kd == 0:
+                    P0[b], R0[b], V0[b], BA0[b], BG0[b] = v0
+                elif kd == 1:
+                    P0[b], R0[b] = v0
+                elif kd == 2:
+                    t0[b] = v0
+                elif kd == 3:
+                    R0[b] = v0
+                else:
+                    P0[b] = v0
+            pr._stacked = [kind, (P0, R0, V0, BA0, BG0, t0), None]
+        kind, x0_rows, placed = pr._stacked
+        if placed is None or placed[0] != self._layout:
+            slot = {f.index: s for s, f in enumerate(self.frames)}
+            lm = {k: i for i, k in enumerate(self.lm_keys)} if self.lm_keys else {}
+            g0 = self.g0
+            src = np.array([slot[k[1]] if kd == 0 else lm[k[1]] if kd == 4 else 0
+                            for k, kd in zip(pr.keys, kind.tolist())], np.int64)
+            starts = np.where(kind == 0, FRAME_DIM * src, np.where(kind == 4, g0 + GLOBAL_DIM + 3 * src,
+                                                                    g0 + _GLOBAL_START[kind]))
+            sizes = _BLOCK_SIZE[kind]
+            ends = np.cumsum(sizes)
+            idx = np.arange(ends[-1]) + np.repeat(starts - (ends - sizes), sizes)
+            placed = pr._stacked[2] = (self._layout, src, (ends - sizes).astype(np.int64), idx)
+        _, src, start, idx = placed
+        return (kind, src, start) + x0_rows + (idx,)
 
     def prior_offsets(self):
         """(window indices of the prior's blocks, x boxminus x0 there): one compiled pass
@@ -378,21 +384,14 @@ class Window(WindowFactors):
         self._epoch += 1
 
     def retract(self, dx: np.ndarray):
-        W, x = self.W, self.x
-        F = dx[:FRAME_DIM * W].reshape(W, FRAME_DIM)
-        gx = dx[self.g0:self.g0 + GLOBAL_DIM]
-        E = exp_so3_rows(np.concatenate([F[:, 3:6], gx[None, 3:6], [[gx[7], gx[8], 0.0]]]))   # one batch
-        x.p = x.p + F[:, 0:3]
-        x.R = x.R @ E[:W]
-        x.v = x.v + F[:, 6:9]
-        x.ba = x.ba + F[:, 9:12]
-        x.bg = x.bg + F[:, 12:15]
-        self.p_bc = self.p_bc + gx[:3]
-        self.R_bc = self.R_bc @ E[W]
-        self.td = self.td + float(gx[6])
-        self.R_g = self.R_g @ E[W + 1]
+        """Move the states by the step dx (window_kernels.retract: the frames' rows in place)."""
+        x = self.x
+        self.p_bc, self.R_bc, self.R_g, L = window_kernels.retract(np.ascontiguousarray(dx, dtype=float), self.g0,
+                                                                   x.p, x.R, x.v, x.ba, x.bg, self.p_bc, self.R_bc,
+                                                                   self.R_g, self.L)
+        self.td = self.td + float(dx[self.g0 + 6])
         if self.lm_keys:
-            self.L = self.L + dx[self.g0 + GLOBAL_DIM:].reshape(-1, 3)
+            self.L = L
         self._epoch += 1
 
     def fix(self, H, g):

@@ -13,7 +13,7 @@ import numba
 import numpy as np
 
 from compensation.vio.kernels import imu_interval
-from robots.so3_kernels import hat, log_so3, log_so3_small, mm, mmt, mtm
+from robots.so3_kernels import exp_so3, hat, log_so3, log_so3_small, mm, mmt, mtm
 
 # ---------------------------------------------------------------------------------------
 # the window's quadratics and normal equations
@@ -366,6 +366,46 @@ def moved_intervals(p, R, v, bg, R_g, fi, pi0, Ri0, vi0, bgi0, pj0, Rj0, Rg0, ma
                   or _angle(Rg0[f], R_g) > 5 * max_rad)
     return out
 
+
+
+# ---------------------------------------------------------------------------------------
+# the window's update
+
+
+@numba.njit(cache=True)
+def retract(dx, g0, p, R, v, ba, bg, p_bc, R_bc, R_g, L):
+    """The window's states moved by the step dx (window.Window.retract): frame s's
+    [d_p, d_theta, d_v, d_ba, d_bg] at dx[15 s:], the globals [d_pbc, d_phi, d_td, tilt a, b]
+    at dx[g0:], the landmarks' 3 each after them; p, v, ba, bg += their offsets and
+    R <- R Exp(d_theta) in place (the window's rows); returns the new (p_bc, R_bc Exp(d_phi),
+    R_g Exp([a, b, 0]), L) (td, a float, is the caller's)."""
+    W = p.shape[0]
+    E = np.empty((3, 3))
+    T = np.empty((3, 3))
+    for s in range(W):
+        o = 15 * s
+        for k in range(3):
+            p[s, k] += dx[o + k]
+            v[s, k] += dx[o + 6 + k]
+            ba[s, k] += dx[o + 9 + k]
+            bg[s, k] += dx[o + 12 + k]
+        exp_so3(dx[o + 3], dx[o + 4], dx[o + 5], E)
+        mm(R[s], E, T)
+        R[s] = T
+    p_bc2 = np.empty(3)
+    for k in range(3):
+        p_bc2[k] = p_bc[k] + dx[g0 + k]
+    R_bc2 = np.empty((3, 3))
+    exp_so3(dx[g0 + 3], dx[g0 + 4], dx[g0 + 5], E)
+    mm(R_bc, E, R_bc2)
+    R_g2 = np.empty((3, 3))
+    exp_so3(dx[g0 + 7], dx[g0 + 8], 0.0, E)
+    mm(R_g, E, R_g2)
+    L2 = L.copy()
+    for i in range(L.shape[0]):
+        for k in range(3):
+            L2[i, k] += dx[g0 + 9 + 3 * i + k]
+    return p_bc2, R_bc2, R_g2, L2
 
 
 # ---------------------------------------------------------------------------------------
