@@ -404,7 +404,8 @@ class _Run:
         o = f.obs
         if o.n == 0:
             return
-        omega = kernels.gyro_at(float(f.t), self.imu.t, self.imu.gyro, bg)
+        imu = self.imu
+        omega = kernels.gyro_at(float(f.t), int(np.searchsorted(imu.t, f.t)), imu.t, imu.gyro, bg)
         if o.known.all():     # every corner on a known board (the usual case): no landmark to look up
             if not unknown_only:
                 o.vel = predicted_image_velocity(p, R, v, omega, self.win.p_bc, self.win.R_bc, o.P_w)

@@ -336,10 +336,11 @@ def predict_state(p, v, R, dR, dv, dp, dt, gravity):
 
 
 @numba.njit(cache=True)
-def gyro_at(t, imu_t, gyro, bg):
+def gyro_at(t, k, imu_t, gyro, bg):
     """The bias-corrected angular rate (3,) at time t, linear between the IMU samples
-    (imu_t (K,) increasing, gyro (K, 3)) around it (the end ones outside their span)."""
-    k = min(max(np.searchsorted(imu_t, t), 1), imu_t.shape[0] - 1)
+    (imu_t (K,) increasing, gyro (K, 3)) around it: k = searchsorted(imu_t, t), the end
+    samples' interval outside their span."""
+    k = min(max(k, 1), imu_t.shape[0] - 1)
     w = (t - imu_t[k - 1]) / (imu_t[k] - imu_t[k - 1])
     out = np.empty(3)
     for i in range(3):

@@ -58,6 +58,9 @@ def imu_normal_equations(r, Ji, Jj, Lt, dt, Ri, G, perm):
     return H, g, c
 
 
+_JAC = np.bool_(True)     # with Jacobians: a typed bool (a literal True would compile imu_interval again)
+
+
 @numba.njit(cache=True)
 def imu_quadratics(todo, dR, dv, dp, dt, Jb, bg0, ba0, Lt, p, v, R, ba, bg, R_g, gravity, G, perm, theta_in,
                    use_theta_in, H, g, c, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0, bgj0, Rg0, Xr):
@@ -85,10 +88,12 @@ def imu_quadratics(todo, dR, dv, dp, dt, Jb, bg0, ba0, Lt, p, v, R, ba, bg, R_g,
     for a in range(m):
         f = todo[a]
         i, j = f, f + 1
-        Ji[:] = 0.0
-        Jj[:] = 0.0
+        for e in range(15):
+            for col in range(15):
+                Ji[e, col] = 0.0
+                Jj[e, col] = 0.0
         far[a] = imu_interval(dR[f], dv[f], dp[f], dt[f], Jb[f], bg0[f], ba0[f], p[i], v[i], R[i], ba[i], bg[i],
-                              p[j], v[j], R[j], ba[j], bg[j], gravity, theta_in[a], use_theta_in[a], True, r, Ji, Jj,
+                              p[j], v[j], R[j], ba[j], bg[j], gravity, theta_in[a], use_theta_in[a], _JAC, r, Ji, Jj,
                               Xr[a]) and not use_theta_in[a]
         # L^T r, L^T J_i, L^T J_j: each entry summed over k in order (as a dot product), the
         # loop over the columns innermost (independent sums: the compiler may run them side by
@@ -109,17 +114,21 @@ def imu_quadratics(todo, dR, dv, dp, dt, Jb, bg0, ba0, Lt, p, v, R, ba, bg, R_g,
             for col in range(15):
                 Jiw[a, e, col] = Wi[col]
                 Jjw[a, e, col] = Wj[col]
-        Lts[a] = Lt[f]
+                Lts[a, e, col] = Lt[f, e, col]
         dts[a] = dt[f]
-        Ris[a] = R[i]
+        for k in range(3):
+            for k2 in range(3):
+                Ris[a, k, k2] = R[i, k, k2]
     Hn, gn, cn = imu_normal_equations(rw, Jiw, Jjw, Lts, dts, Ris, G, perm)
     for a in range(m):
         if far[a]:
             continue
         f = todo[a]
         i, j = f, f + 1
-        H[f] = Hn[a]
-        g[f] = gn[a]
+        for e in range(32):
+            g[f, e] = gn[a, e]
+            for col in range(32):
+                H[f, e, col] = Hn[a, e, col]
         c[f] = cn[a]
         for k in range(3):
             pi0[f, k], vi0[f, k], bai0[f, k], bgi0[f, k] = p[i, k], v[i, k], ba[i, k], bg[i, k]
@@ -391,7 +400,9 @@ def retract(dx, g0, p, R, v, ba, bg, p_bc, R_bc, R_g, L):
             bg[s, k] += dx[o + 12 + k]
         exp_so3(dx[o + 3], dx[o + 4], dx[o + 5], E)
         mm(R[s], E, T)
-        R[s] = T
+        for k in range(3):
+            for k2 in range(3):
+                R[s, k, k2] = T[k, k2]
     p_bc2 = np.empty(3)
     for k in range(3):
         p_bc2[k] = p_bc[k] + dx[g0 + k]
@@ -401,10 +412,10 @@ def retract(dx, g0, p, R, v, ba, bg, p_bc, R_bc, R_g, L):
     R_g2 = np.empty((3, 3))
     exp_so3(dx[g0 + 7], dx[g0 + 8], 0.0, E)
     mm(R_g, E, R_g2)
-    L2 = L.copy()
+    L2 = np.empty((L.shape[0], 3))
     for i in range(L.shape[0]):
         for k in range(3):
-            L2[i, k] += dx[g0 + 9 + 3 * i + k]
+            L2[i, k] = L[i, k] + dx[g0 + 9 + 3 * i + k]
     return p_bc2, R_bc2, R_g2, L2
 
 
