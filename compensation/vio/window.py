@@ -50,55 +50,69 @@ def _factor_rows(factor: ImuFactor) -> dict:
 class _Rows:
     """Named arrays with one row per window frame (or per IMU factor), in preallocated
     buffers: attribute access gives the view of the rows in use (kept as plain attributes,
-    renewed when the row count changes)."""
+    renewed when the rows change). The rows in use start at an offset: the oldest rows leave
+    by moving it (the window's usual removal), and the rows move back to the buffers' start
+    only when a new one would not fit."""
 
     def __init__(self, capacity: int, **shapes):
         object.__setattr__(self, "_shapes", shapes)
         object.__setattr__(self, "_n", 0)
+        object.__setattr__(self, "_s", 0)          # the first row in use
         object.__setattr__(self, "_buf", {k: np.zeros((capacity,) + s, dtype=bool if k == "valid" else float)
                                           for k, s in shapes.items()})
         object.__setattr__(self, "_flags", [k for k in shapes if k == "valid"])   # bool fields: False when new
-        object.__setattr__(self, "_cache", {})     # row count -> its views (until the buffers grow)
+        object.__setattr__(self, "_cache", {})     # (offset, row count) -> its views (until the buffers grow)
         self._views()
 
     def _views(self):
-        n = self._n
-        views = self._cache.get(n)
+        s, n = self._s, self._n
+        views = self._cache.get((s, n))
         if views is None:
-            views = self._cache[n] = {k: b[:n] for k, b in self._buf.items()}
+            views = self._cache[(s, n)] = {k: b[s:s + n] for k, b in self._buf.items()}
         self.__dict__.update(views)
 
     def __setattr__(self, k, value):
-        self._buf[k][:self._n] = value
+        self._buf[k][self._s:self._s + self._n] = value
 
     def __len__(self):
         return self._n
 
     def append(self, **values):
-        n = self._n
+        s, n = self._s, self._n
         buf = self._buf
-        if n == len(next(iter(buf.values()))):
-            for k in buf:
-                b = buf[k]
-                buf[k] = np.concatenate([b, np.zeros_like(b)])
-            self._cache.clear()
+        if s + n == len(next(iter(buf.values()))):
+            if s:                          # room at the start: the rows move back there
+                for b in buf.values():
+                    b[:n] = b[s:s + n]
+                s = 0
+                object.__setattr__(self, "_s", 0)
+            else:
+                for k in buf:
+                    b = buf[k]
+                    buf[k] = np.concatenate([b, np.zeros_like(b)])
+                self._cache.clear()
+        i = s + n
         for k, v in values.items():
-            buf[k][n] = v
+            buf[k][i] = v
         for k in self._flags:            # the rows' other fields are set before they are read
             if k not in values:
-                buf[k][n] = False
+                buf[k][i] = False
         object.__setattr__(self, "_n", n + 1)
         self._views()
 
     def set_row(self, i: int, **values):
+        i += self._s
         for k, v in values.items():
             self._buf[k][i] = v
 
     def delete(self, i: int, count: int = 1):
         """Rows i .. i + count - 1 out."""
-        n = self._n
-        for b in self._buf.values():
-            b[i:n - count] = b[i + count:n]
+        s, n = self._s, self._n
+        if i == 0:                       # the oldest rows: the offset moves past them
+            object.__setattr__(self, "_s", s + count)
+        else:
+            for b in self._buf.values():
+                b[s + i:s + n - count] = b[s + i + count:s + n]
         object.__setattr__(self, "_n", n - count)
         self._views()
 

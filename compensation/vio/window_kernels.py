@@ -1,8 +1,11 @@
-"""The VIO window's compiled quadratics (numba): the whitened IMU factors' and the corner
-rows' normal equations, their sum into the window's H and g at the current state
-(``factors.WindowFactors``), and the staleness tests that decide which factors are
-linearised again. Compiled as ``kernels`` (no ``parallel``, no ``fastmath``); the SO(3)
-helpers are ``robots.so3_kernels``'.
+"""The VIO window's compiled quadratics and bookkeeping (numba): the whitened IMU factors' and
+the corner rows' normal equations (the IMU factors re-linearised in one pass:
+``imu_quadratics``), their sum into the window's H and g at the current state
+(``factors.WindowFactors``), the staleness tests that decide which factors are linearised
+again, the window's step (``retract``), the prior's offsets from its linearisation point
+and its scatter into the normal equations, and the pose covariances of the frames leaving
+the window. Compiled as ``kernels`` (no ``parallel``, no ``fastmath``); the SO(3) helpers
+are ``robots.so3_kernels``'.
 
 Layouts: the window's frame order [d_p, d_theta, d_v, d_ba, d_bg] (``options.PERM``), a
 frame's 15 columns followed by the 9 globals (``factors.WindowFactors``).
