@@ -29,8 +29,9 @@ def cho_solve(factor: tuple[np.ndarray, bool], b: np.ndarray) -> np.ndarray:
 
 
 def _damped(H, lam: float) -> np.ndarray:
-    """H + diag(lam diag(H) + 1e-15), a new array (the factorisation overwrites it)."""
-    A = H.copy()
+    """H + diag(lam diag(H) + 1e-15), a new array in Fortran order (LAPACK's: the
+    factorisation then overwrites it without a copy of its own)."""
+    A = np.array(H, order="F")
     d = np.einsum("ii->i", A)       # a view of the diagonal
     d += lam * d + 1e-15
     return A
