@@ -75,19 +75,46 @@ class WindowFactors:
     residuals, the cached quadratics, their staleness, and ``linearize``."""
 
     # --- residuals (exact) ------------------------------------------------------------
+    def known_corners(self):
+        """(starts (W + 1,), P_w, z, vel, S, td_ref) of the window frames' known-board corners
+        stacked in slot order (slot s's rows starts[s] .. starts[s + 1] - 1), kept until the
+        window's layout changes (a frame's corners do not change once it is in the window)."""
+        kc = self._kc
+        if kc is not None and kc[0] == self._layout:
+            return kc[1]
+        fr = self.frames
+        counts = np.array([f.n_known for f in fr], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        use = [f for f in fr if f.n_known]
+
+        def cat(name, shape):
+            return np.concatenate([getattr(f, name) for f in use]) if use else np.zeros((0,) + shape)
+        out = (starts, cat("kP", (3,)), cat("kz", (2,)), cat("kvel", (2,)), cat("kS", (2, 2)),
+               np.repeat(np.array([f.td_ref for f in fr], dtype=float), counts))
+        self._kc = (self._layout, out)
+        return out
+
+    def corners_of(self, slots: np.ndarray) -> tuple:
+        """(counts per slot, P_w, z, vel, S, td_ref) of the known corners of the (increasing)
+        window slots: views of ``known_corners`` when the slots are consecutive."""
+        starts, *rows = self.known_corners()
+        slots = np.asarray(slots, np.int64)
+        counts = starts[slots + 1] - starts[slots]
+        if len(slots) and slots[-1] - slots[0] == len(slots) - 1:
+            sl = slice(int(starts[slots[0]]), int(starts[slots[-1] + 1]))
+            return (counts, *(a[sl] for a in rows))
+        take = np.arange(int(counts.sum())) + np.repeat(starts[slots] - (np.cumsum(counts) - counts), counts)
+        return (counts, *(a[take] for a in rows))
+
     def visual_residuals(self, slots: np.ndarray) -> list[np.ndarray]:
         """Whitened residuals (n_s, 2) of the known-board corners of each of the frames ``slots``
-        at the current state (one batched evaluation)."""
-        fr = [self.frames[s] for s in slots]
-        counts = np.array([f.n_known for f in fr], dtype=int)
+        (increasing) at the current state (one batched evaluation)."""
+        counts, P, z, vel, S, td_ref = self.corners_of(slots)
         if not counts.sum():
-            return [np.zeros((0, 2)) for _ in fr]
+            return [np.zeros((0, 2)) for _ in counts]
         rep = np.repeat(np.asarray(slots, int), counts)
         x = self.x
-        use = [f for f in fr if f.n_known]
-        r = camera_residual(x.p, x.R, self.p_bc, self.R_bc, self.td, np.concatenate([f.kP for f in use]),
-                            np.concatenate([f.kz for f in use]), np.concatenate([f.kvel for f in use]),
-                            np.repeat([f.td_ref for f in fr], counts), np.concatenate([f.kS for f in use]), rep)
+        r = camera_residual(x.p, x.R, self.p_bc, self.R_bc, self.td, P, z, vel, td_ref, S, rep)
         return np.split(r, np.cumsum(counts)[:-1])
 
     def imu_residuals(self, fi: np.ndarray) -> np.ndarray:
@@ -168,15 +195,11 @@ class WindowFactors:
         todo = self._stale_visual(slots) if todo is None else todo
         if not len(todo):
             return
-        fr = [self.frames[s] for s in todo]
-        counts = np.array([f.n_known for f in fr])
+        counts, P, z, vel, S, td_ref = self.corners_of(todo)
         rep = np.repeat(np.arange(len(todo)), counts)
         p_wc, R_wc = self.camera_poses(todo)
         # the camera pose as the "body" with an identity extrinsic: Jacobians w.r.t. the camera pose
-        J = camera_jacobians(p_wc, R_wc, _ZERO3, _EYE3, self.td,
-                             np.concatenate([f.kP for f in fr]), np.concatenate([f.kz for f in fr]),
-                             np.concatenate([f.kvel for f in fr]), np.repeat([f.td_ref for f in fr], counts),
-                             np.concatenate([f.kS for f in fr]), rep)
+        J = camera_jacobians(p_wc, R_wc, _ZERO3, _EYE3, self.td, P, z, vel, td_ref, S, rep)
         k = o.huber_threshold
         starts = np.concatenate([[0], np.cumsum(counts)])
         vis.H[todo], vis.g[todo] = window_kernels.frame_normal_equations(J.pose, J.td, J.r, huber_sqrt_weights(J.r, k), starts)

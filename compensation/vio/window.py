@@ -149,6 +149,7 @@ class Window(WindowFactors):
         self.prior = MarginalPrior()
         self._lm_cache = None
         self._layout = 0          # bumped when frames or landmarks join or leave (the prior's cached layout)
+        self._kc = None           # the known corners stacked at a layout (factors.WindowFactors.known_corners)
         # state epoch: bumped by every move; the staleness of the cached quadratics was last
         # checked for the whole window at these epochs (only new entries can be stale since)
         self._epoch = 0
