@@ -164,7 +164,7 @@ class _Run:
                 fl |= FLAG_BITS["dropped_frame"]
             det = self.detections_of(i)
             self.stats["tags"][i] = len(det)
-            self.stats["known_tags"][i] = sum(1 for k in det if k in self.known)
+            self.stats["known_tags"][i] = len(det.keys() & self.known.keys())
             self.stats["corners"][i] = 4 * len(det)
             accepted.append(Frame(i, int(self.stamps[i]), float(self.t_cam[i] + o.time_offset_s), o.time_offset_s,
                                    None, o.corner_sigma_px, fl, loader=self._observations))

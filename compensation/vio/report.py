@@ -45,14 +45,16 @@ def covariance_inflation(tracks: list, imu_res: list, huber_threshold: float, wi
            "frame_factor": 1.0}
     k = huber_threshold
     if tracks:
-        frames = np.unique([t[0] for t in tracks])
-        counts = [len(t[1]) for t in tracks]
-        ks = np.concatenate([np.asarray(t[1], dtype=np.int64) for t in tracks])
+        fi, ki, ri = zip(*tracks)
+        fi = np.array(fi)
+        frames = np.unique(fi)
+        counts = [len(x) for x in ki]
+        ks = np.concatenate(ki).astype(np.int64)
         keys = np.unique(ks)
-        r = np.concatenate([t[2] for t in tracks])
+        r = np.concatenate(ri)
         n = np.linalg.norm(r, axis=1, keepdims=True)
         X = np.full((len(frames), len(keys), 2), np.nan)
-        X[np.repeat(np.searchsorted(frames, [t[0] for t in tracks]), counts), np.searchsorted(keys, ks)] = \
+        X[np.repeat(np.searchsorted(frames, fi), counts), np.searchsorted(keys, ks)] = \
             r * np.minimum(1.0, k / np.maximum(n, 1e-12))   # Huber-clipped
         s2 = variance_factor(X[np.isfinite(X)])
         tau = integrated_autocorrelation_time(X)
