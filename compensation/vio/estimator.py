@@ -57,7 +57,8 @@ from compensation.vio.marginalization import (MarginalPrior, drop_second_newest,
                                               second_newest_if_not_keyframe)
 from compensation.vio.preintegration import Preintegrated
 from compensation.vio.options import FLAG_BITS, FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions, VioResult
-from compensation.vio.report import covariance_inflation, pose_covariances, reanchor, run_summary
+from compensation.vio import kernels, window_kernels
+from compensation.vio.report import covariance_inflation, reanchor, run_summary
 from compensation.vio.solve import covariance, factorize, solve_window
 from compensation.vio.window import Window
 from compensation.vision.corner_noise import reprojection_scale
@@ -163,7 +164,7 @@ class _Run:
                 fl |= FLAG_BITS["dropped_frame"]
             det = self.detections_of(i)
             self.stats["tags"][i] = len(det)
-            self.stats["known_tags"][i] = sum(1 for k in det if k in self.known)
+            self.stats["known_tags"][i] = len(det.keys() & self.known.keys())
             self.stats["corners"][i] = 4 * len(det)
             accepted.append(Frame(i, int(self.stamps[i]), float(self.t_cam[i] + o.time_offset_s), o.time_offset_s,
                                    None, o.corner_sigma_px, fl, loader=self._observations))
@@ -191,10 +192,8 @@ class _Run:
         win = self.win
         x = win.x
         slots = np.atleast_1d(np.asarray(slots, int))
-        m = len(slots)
         idx = np.concatenate([(FRAME_DIM * slots[:, None] + np.arange(6)[None]).ravel(), win.g0 + np.arange(6)])
         Call = covariance(factor, win.dim, idx)
-        ext = np.arange(6 * m, 6 * m + 6)
         T_bc = make_transform(win.R_bc, win.p_bc)
         r = []
         for sl, rs in zip(slots, win.visual_residuals(slots)):   # at the emitted estimate; kept per corner
@@ -212,19 +211,15 @@ class _Run:
             self.stats["norms"].append(np.linalg.norm(r, axis=1).astype(np.float32))
         # every slot at once (the same formulas per slot, batched)
         fs = [win.frames[sl] for sl in slots]
-        ii = np.array([f.index for f in fs], dtype=int)
+        ii = np.array([f.index for f in fs], dtype=np.int64)
         R, p = x.R[slots], x.p[slots]
         self.out_T[ii] = make_transform(R, p)
         self.out_Tc[ii] = self.out_T[ii] @ T_bc
         self.out_td[ii] = win.td
         self.out_v[ii], self.out_bg[ii], self.out_ba[ii] = x.v[slots], x.bg[slots], x.ba[slots]
         self.out_t[ii] = [f.t for f in fs]
-        sel = np.concatenate([6 * np.arange(m)[:, None] + np.arange(6)[None], np.broadcast_to(ext, (m, 6))], axis=1)
-        C = Call[sel[:, :, None], sel[:, None, :]]                          # (m, 12, 12)
-        held = np.concatenate([np.zeros(6, bool), win.fixed[:6]])   # held globals: no uncertainty
-        C[:, held, :] = 0.0
-        C[:, :, held] = 0.0
-        self.out_cov[ii], self.out_cov_cam[ii] = pose_covariances(C, R, win.R_bc, win.p_bc_fej, win.R_bc_fej)
+        window_kernels.pose_covariances(Call, win.fixed[:6].copy(), R, win.R_bc, win.p_bc_fej, win.R_bc_fej, ii,
+                                        self.out_cov, self.out_cov_cam)
         self.bits[ii] |= np.array([f.flags for f in fs], dtype=self.bits.dtype)
 
     def new_landmarks(self):
@@ -306,11 +301,7 @@ class _Run:
         s = win.W - 1
         x = win.x
         pre = fac.pre
-        dt = float(pre.dt)
-        Rn = x.R[s] @ pre.dR
-        grav = win.gravity
-        vn = x.v[s] + grav * dt + x.R[s] @ pre.dv
-        pn = x.p[s] + x.v[s] * dt + 0.5 * grav * dt * dt + x.R[s] @ pre.dp
+        pn, vn, Rn = kernels.predict_state(x.p[s], x.v[s], x.R[s], pre.dR, pre.dv, pre.dp, float(pre.dt), win.gravity)
         # observations, with the image velocity predicted from the body's motion
         self.set_velocity(f, pn, Rn, vn, x.bg[s])
         f.prepare()
@@ -414,9 +405,7 @@ class _Run:
         if o.n == 0:
             return
         imu = self.imu
-        k = min(max(int(np.searchsorted(imu.t, f.t)), 1), len(imu.t) - 1)
-        w = (f.t - imu.t[k - 1]) / (imu.t[k] - imu.t[k - 1])
-        omega = (1 - w) * imu.gyro[k - 1] + w * imu.gyro[k] - bg
+        omega = kernels.gyro_at(float(f.t), int(np.searchsorted(imu.t, f.t)), imu.t, imu.gyro, bg)
         if o.known.all():     # every corner on a known board (the usual case): no landmark to look up
             if not unknown_only:
                 o.vel = predicted_image_velocity(p, R, v, omega, self.win.p_bc, self.win.R_bc, o.P_w)

@@ -32,7 +32,7 @@ from compensation.vio import window_kernels
 from compensation.vio.camera_residual import camera_jacobians, camera_residual
 from compensation.vio.imu_residual import residual_rows
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, PERM
-from robots.transforms import skew
+from robots.transforms import matrix_to_rotvec, skew
 
 
 _ZERO3, _EYE3 = np.zeros(3), np.eye(3)      # the identity extrinsic of the camera-pose Jacobians
@@ -75,19 +75,46 @@ class WindowFactors:
     residuals, the cached quadratics, their staleness, and ``linearize``."""
 
     # --- residuals (exact) ------------------------------------------------------------
+    def known_corners(self):
+        """(starts (W + 1,), P_w, z, vel, S, td_ref) of the window frames' known-board corners
+        stacked in slot order (slot s's rows starts[s] .. starts[s + 1] - 1), kept until the
+        window's layout changes (a frame's corners do not change once it is in the window)."""
+        kc = self._kc
+        if kc is not None and kc[0] == self._layout:
+            return kc[1]
+        fr = self.frames
+        counts = np.array([f.n_known for f in fr], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        use = [f for f in fr if f.n_known]
+
+        def cat(name, shape):
+            return np.concatenate([getattr(f, name) for f in use]) if use else np.zeros((0,) + shape)
+        out = (starts, cat("kP", (3,)), cat("kz", (2,)), cat("kvel", (2,)), cat("kS", (2, 2)),
+               np.repeat(np.array([f.td_ref for f in fr], dtype=float), counts))
+        self._kc = (self._layout, out)
+        return out
+
+    def corners_of(self, slots: np.ndarray) -> tuple:
+        """(counts per slot, P_w, z, vel, S, td_ref) of the known corners of the (increasing)
+        window slots: views of ``known_corners`` when the slots are consecutive."""
+        starts, *rows = self.known_corners()
+        slots = np.asarray(slots, np.int64)
+        counts = starts[slots + 1] - starts[slots]
+        if len(slots) and slots[-1] - slots[0] == len(slots) - 1:
+            sl = slice(int(starts[slots[0]]), int(starts[slots[-1] + 1]))
+            return (counts, *(a[sl] for a in rows))
+        take = np.arange(int(counts.sum())) + np.repeat(starts[slots] - (np.cumsum(counts) - counts), counts)
+        return (counts, *(a[take] for a in rows))
+
     def visual_residuals(self, slots: np.ndarray) -> list[np.ndarray]:
         """Whitened residuals (n_s, 2) of the known-board corners of each of the frames ``slots``
-        at the current state (one batched evaluation)."""
-        fr = [self.frames[s] for s in slots]
-        counts = np.array([f.n_known for f in fr], dtype=int)
+        (increasing) at the current state (one batched evaluation)."""
+        counts, P, z, vel, S, td_ref = self.corners_of(slots)
         if not counts.sum():
-            return [np.zeros((0, 2)) for _ in fr]
+            return [np.zeros((0, 2)) for _ in counts]
         rep = np.repeat(np.asarray(slots, int), counts)
         x = self.x
-        use = [f for f in fr if f.n_known]
-        r = camera_residual(x.p, x.R, self.p_bc, self.R_bc, self.td, np.concatenate([f.kP for f in use]),
-                            np.concatenate([f.kz for f in use]), np.concatenate([f.kvel for f in use]),
-                            np.repeat([f.td_ref for f in fr], counts), np.concatenate([f.kS for f in use]), rep)
+        r = camera_residual(x.p, x.R, self.p_bc, self.R_bc, self.td, P, z, vel, td_ref, S, rep)
         return np.split(r, np.cumsum(counts)[:-1])
 
     def imu_residuals(self, fi: np.ndarray) -> np.ndarray:
@@ -168,15 +195,11 @@ class WindowFactors:
         todo = self._stale_visual(slots) if todo is None else todo
         if not len(todo):
             return
-        fr = [self.frames[s] for s in todo]
-        counts = np.array([f.n_known for f in fr])
+        counts, P, z, vel, S, td_ref = self.corners_of(todo)
         rep = np.repeat(np.arange(len(todo)), counts)
         p_wc, R_wc = self.camera_poses(todo)
         # the camera pose as the "body" with an identity extrinsic: Jacobians w.r.t. the camera pose
-        J = camera_jacobians(p_wc, R_wc, _ZERO3, _EYE3, self.td,
-                             np.concatenate([f.kP for f in fr]), np.concatenate([f.kz for f in fr]),
-                             np.concatenate([f.kvel for f in fr]), np.repeat([f.td_ref for f in fr], counts),
-                             np.concatenate([f.kS for f in fr]), rep)
+        J = camera_jacobians(p_wc, R_wc, _ZERO3, _EYE3, self.td, P, z, vel, td_ref, S, rep)
         k = o.huber_threshold
         starts = np.concatenate([[0], np.cumsum(counts)])
         vis.H[todo], vis.g[todo] = window_kernels.frame_normal_equations(J.pose, J.td, J.r, huber_sqrt_weights(J.r, k), starts)
@@ -192,15 +215,17 @@ class WindowFactors:
         todo = self._stale_imu(fi) if todo is None else todo
         if not len(todo):
             return
-        i, j = todo, todo + 1
-        r, Ji, Jj = self._imu_rows(todo, True)
-        Lt = q.sqrt_info[todo]          # whitened (imu_residual.whitened), then the window's layout
-        q.H[todo], q.g[todo], q.c[todo] = window_kernels.imu_normal_equations(
-            np.einsum("nij,nj->ni", Lt, r), Lt @ Ji, Lt @ Jj, Lt, q.dt[todo], x.R[i],
-            np.ascontiguousarray(self.gravity_jacobian()), PERM)
-        q.pi0[todo], q.Ri0[todo], q.vi0[todo], q.bai0[todo], q.bgi0[todo] = x.p[i], x.R[i], x.v[i], x.ba[i], x.bg[i]
-        q.pj0[todo], q.Rj0[todo], q.vj0[todo], q.baj0[todo], q.bgj0[todo] = x.p[j], x.R[j], x.v[j], x.ba[j], x.bg[j]
-        q.Rg0[todo] = self.R_g
+        todo = np.asarray(todo, np.int64)
+        args = (q.dR, q.dv, q.dp, q.dt, q.bias_jacobian, q.bg, q.ba, q.sqrt_info, x.p, x.v, x.R, x.ba, x.bg, self.R_g,
+                self.gravity, np.ascontiguousarray(self.gravity_jacobian()), PERM)
+        out = (q.H, q.g, q.c, q.pi0, q.Ri0, q.vi0, q.bai0, q.bgi0, q.pj0, q.Rj0, q.vj0, q.baj0, q.bgj0, q.Rg0)
+        m = len(todo)
+        theta, use, Xr = np.zeros((m, 3)), np.zeros(m, bool), np.empty((m, 3, 3))
+        far = window_kernels.imu_quadratics(todo, *args, theta, use, *out, Xr)
+        if far.any():     # so3_log goes to scipy there (near pi): those again with its answer
+            redo = todo[far]
+            window_kernels.imu_quadratics(redo, *args, matrix_to_rotvec(Xr[far]), np.ones(len(redo), bool), *out,
+                                          np.empty((len(redo), 3, 3)))
         q.valid[todo] = True
 
     def add_terms(self, H: np.ndarray, g: np.ndarray, index: np.ndarray, sv: np.ndarray, fi: np.ndarray):
@@ -269,7 +294,6 @@ class WindowFactors:
         if prior and self.prior.keys:
             idx, d = self.prior_offsets()
             Hp, gp, cp = self.prior.evaluate(d)
-            H[idx[:, None], idx] += Hp
-            g[idx] += gp
+            window_kernels.scatter_prior(H, g, np.arange(N), idx, Hp, gp)
             cost += cp
         return H, g, cost

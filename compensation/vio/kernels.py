@@ -214,7 +214,7 @@ def _corrected_into(dR, dv, dp, Jb, bg0, ba0, bg, ba, dRc, dvc, dpc, db):
 
 
 @numba.njit(cache=True)
-def _imu_rj(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, bgj, gravity, th_in, use_th_in,
+def imu_interval(dR, dv, dp, t, Jb, bg0, ba0, pi, vi, Ri, bai, bgi, pj, vj, Rj, baj, bgj, gravity, th_in, use_th_in,
             jac, r, Ji, Jj, Xr):
     """One interval of imu_residual_jacobians: r (15,), and with jac J_i, J_j (15, 15, zeroed by
     the caller), X_r; returns so3_log's far flag of X_r (see there)."""
@@ -311,11 +311,41 @@ def imu_residual_jacobians(dR, dv, dp, dt, Jb, bg0, ba0, k, p, v, R, ba, bg, i, 
     far = np.zeros(m, np.bool_)
     for a in range(m):
         f, s, e = k[a], i[a], j[a]
-        far[a] = _imu_rj(dR[f], dv[f], dp[f], dt[f], Jb[f], bg0[f], ba0[f], p[s], v[s], R[s], ba[s], bg[s],
+        far[a] = imu_interval(dR[f], dv[f], dp[f], dt[f], Jb[f], bg0[f], ba0[f], p[s], v[s], R[s], ba[s], bg[s],
                          p[e], v[e], R[e], ba[e], bg[e], gravity, theta_in[a], use_theta_in[a], with_jacobians,
                          r[a], Ji[a], Jj[a], Xr[a])
     return r, Ji, Jj, Xr, far
 
+
+
+@numba.njit(cache=True)
+def predict_state(p, v, R, dR, dv, dp, dt, gravity):
+    """(p_j, v_j, R_j) of the state after a preintegrated interval (dR, dv, dp over dt) from
+    (p, v, R), gravity (3,) in the world: R_j = R dR, v_j = v + g dt + R dv,
+    p_j = p + v dt + 1/2 g dt^2 + R dp (the IMU prediction of a new frame)."""
+    Rn = np.empty((3, 3))
+    mm(R, dR, Rn)
+    vn = np.empty(3)
+    pn = np.empty(3)
+    for k in range(3):
+        Rdv = R[k, 0] * dv[0] + R[k, 1] * dv[1] + R[k, 2] * dv[2]
+        Rdp = R[k, 0] * dp[0] + R[k, 1] * dp[1] + R[k, 2] * dp[2]
+        vn[k] = v[k] + gravity[k] * dt + Rdv
+        pn[k] = p[k] + v[k] * dt + 0.5 * gravity[k] * dt * dt + Rdp
+    return pn, vn, Rn
+
+
+@numba.njit(cache=True)
+def gyro_at(t, k, imu_t, gyro, bg):
+    """The bias-corrected angular rate (3,) at time t, linear between the IMU samples
+    (imu_t (K,) increasing, gyro (K, 3)) around it: k = searchsorted(imu_t, t), the end
+    samples' interval outside their span."""
+    k = min(max(k, 1), imu_t.shape[0] - 1)
+    w = (t - imu_t[k - 1]) / (imu_t[k] - imu_t[k - 1])
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = (1 - w) * gyro[k - 1, i] + w * gyro[k, i] - bg[i]
+    return out
 
 
 # ---------------------------------------------------------------------------------------

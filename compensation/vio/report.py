@@ -7,7 +7,7 @@ as it leaves the window, ``output="smoothed"``) or the newest-state estimate
 (``output="newest"``, causal), with the marginal covariance of the pose from the window's
 information matrix, converted to [x, y, z, rx, ry, rz] (world position, rotation about
 the world axes), for the camera (``cov_cam``) and the IMU (``cov_pose``)
-(``pose_covariances``). With ``reanchor`` (smoothed output) the IMU poses are the camera
+(``window_kernels.pose_covariances``). With ``reanchor`` (smoothed output) the IMU poses are the camera
 poses times the final extrinsic (``reanchor``).
 
 Covariance: the window's inverse information assumes white errors of the stated sizes.
@@ -31,32 +31,6 @@ from compensation.vio.options import FLAG_BITS, FLAGS, UNSUPPORTED, VioResult
 from robots.transforms import invert_transform, skew
 
 
-def pose_covariances(C: np.ndarray, R: np.ndarray, R_bc: np.ndarray, p_bc_fej: np.ndarray,
-                     R_bc_fej: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(IMU pose covariances (m, 6, 6), camera pose covariances (m, 6, 6)) as [x, y, z, rx, ry,
-    rz] (world position, rotation about the world axes) from the window's marginal
-    covariances C (m, 12, 12) of [d_p, d_theta (body), d_pbc, d_phi (extrinsic)] at body
-    rotations R (m, 3, 3)."""
-    m = len(R)
-    M = np.zeros((m, 6, 6))
-    M[:, :3, :3] = np.eye(3)
-    M[:, 3:, 3:] = R
-    cov_imu = M @ C[:, :6, :6] @ np.swapaxes(M, 1, 2)
-    # the camera pose's: d_p_wc = d_p - R [p_bc]x d_theta + R d_pbc, world rotation R_wc (R_bc^T d_theta + d_phi),
-    # with the map the corners' information was built with (camera_map: first-estimate extrinsic), so that
-    # the body-extrinsic trade the data cannot tell (large when gravity is free: the body's roll and pitch
-    # are then known through the extrinsic only) cancels here as it does in the information
-    R_wc = R @ R_bc
-    R_lin = R_wc @ R_bc_fej.T
-    Jc = np.zeros((m, 6, 12))
-    Jc[:, :3, :3] = np.eye(3)
-    Jc[:, :3, 3:6] = -R_lin @ skew(p_bc_fej)
-    Jc[:, :3, 6:9] = R_lin
-    Jc[:, 3:, 3:6] = R_lin
-    Jc[:, 3:, 9:12] = R_wc
-    return cov_imu, Jc @ C @ np.swapaxes(Jc, 1, 2)
-
-
 def covariance_inflation(tracks: list, imu_res: list, huber_threshold: float, window: int) -> dict:
     """How much less the run knows than its information matrix says (estimation.correlation):
     the variance factors of the whitened corner and IMU residuals (1 when the stated noise
@@ -71,14 +45,16 @@ def covariance_inflation(tracks: list, imu_res: list, huber_threshold: float, wi
            "frame_factor": 1.0}
     k = huber_threshold
     if tracks:
-        frames = np.unique([t[0] for t in tracks])
-        counts = [len(t[1]) for t in tracks]
-        ks = np.concatenate([np.asarray(t[1], dtype=np.int64) for t in tracks])
+        fi, ki, ri = zip(*tracks)
+        fi = np.array(fi)
+        frames = np.unique(fi)
+        counts = [len(x) for x in ki]
+        ks = np.concatenate(ki).astype(np.int64)
         keys = np.unique(ks)
-        r = np.concatenate([t[2] for t in tracks])
+        r = np.concatenate(ri)
         n = np.linalg.norm(r, axis=1, keepdims=True)
         X = np.full((len(frames), len(keys), 2), np.nan)
-        X[np.repeat(np.searchsorted(frames, [t[0] for t in tracks]), counts), np.searchsorted(keys, ks)] = \
+        X[np.repeat(np.searchsorted(frames, fi), counts), np.searchsorted(keys, ks)] = \
             r * np.minimum(1.0, k / np.maximum(n, 1e-12))   # Huber-clipped
         s2 = variance_factor(X[np.isfinite(X)])
         tau = integrated_autocorrelation_time(X)

@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from compensation.vio import window_kernels
 from compensation.vio.factors import WindowFactors
 from compensation.vio.frames import Frame, ImuFactor
 from compensation.vio.marginalization import MarginalPrior
 from compensation.vio.options import FRAME_DIM, GLOBAL_DIM, GRAV, VioOptions
-from robots.so3_kernels import exp_so3_rows, log_so3, log_so3_small
+from robots.so3_kernels import log_so3, log_so3_small
 from robots.transforms import skew, so3_exp, so3_log
 
 
@@ -32,6 +33,13 @@ def _log_rel(R0: np.ndarray, R: np.ndarray) -> np.ndarray:
     return so3_log(T) if log_so3(T, out) else out
 
 
+# the prior's block kinds (window_kernels.prior_offsets): 0 a frame, 1 the extrinsic, 2 td,
+# 3 the tilt, 4 a landmark; their sizes, and the globals' offsets from g0
+_KIND = {"ext": 1, "td": 2, "grav": 3}
+_BLOCK_SIZE = np.array([FRAME_DIM, 6, 1, 2, 3], np.int64)
+_GLOBAL_START = np.array([0, 0, 6, GRAV.start, 0], np.int64)
+
+
 def _factor_rows(factor: ImuFactor) -> dict:
     """An IMU factor's entries of the window's factor rows (its preintegration, stacked)."""
     p = factor.pre
@@ -42,55 +50,69 @@ def _factor_rows(factor: ImuFactor) -> dict:
 class _Rows:
     """Named arrays with one row per window frame (or per IMU factor), in preallocated
     buffers: attribute access gives the view of the rows in use (kept as plain attributes,
-    renewed when the row count changes)."""
+    renewed when the rows change). The rows in use start at an offset: the oldest rows leave
+    by moving it (the window's usual removal), and the rows move back to the buffers' start
+    only when a new one would not fit."""
 
     def __init__(self, capacity: int, **shapes):
         object.__setattr__(self, "_shapes", shapes)
         object.__setattr__(self, "_n", 0)
+        object.__setattr__(self, "_s", 0)          # the first row in use
         object.__setattr__(self, "_buf", {k: np.zeros((capacity,) + s, dtype=bool if k == "valid" else float)
                                           for k, s in shapes.items()})
         object.__setattr__(self, "_flags", [k for k in shapes if k == "valid"])   # bool fields: False when new
-        object.__setattr__(self, "_cache", {})     # row count -> its views (until the buffers grow)
+        object.__setattr__(self, "_cache", {})     # (offset, row count) -> its views (until the buffers grow)
         self._views()
 
     def _views(self):
-        n = self._n
-        views = self._cache.get(n)
+        s, n = self._s, self._n
+        views = self._cache.get((s, n))
         if views is None:
-            views = self._cache[n] = {k: b[:n] for k, b in self._buf.items()}
+            views = self._cache[(s, n)] = {k: b[s:s + n] for k, b in self._buf.items()}
         self.__dict__.update(views)
 
     def __setattr__(self, k, value):
-        self._buf[k][:self._n] = value
+        self._buf[k][self._s:self._s + self._n] = value
 
     def __len__(self):
         return self._n
 
     def append(self, **values):
-        n = self._n
+        s, n = self._s, self._n
         buf = self._buf
-        if n == len(next(iter(buf.values()))):
-            for k in buf:
-                b = buf[k]
-                buf[k] = np.concatenate([b, np.zeros_like(b)])
-            self._cache.clear()
+        if s + n == len(next(iter(buf.values()))):
+            if s:                          # room at the start: the rows move back there
+                for b in buf.values():
+                    b[:n] = b[s:s + n]
+                s = 0
+                object.__setattr__(self, "_s", 0)
+            else:
+                for k in buf:
+                    b = buf[k]
+                    buf[k] = np.concatenate([b, np.zeros_like(b)])
+                self._cache.clear()
+        i = s + n
         for k, v in values.items():
-            buf[k][n] = v
+            buf[k][i] = v
         for k in self._flags:            # the rows' other fields are set before they are read
             if k not in values:
-                buf[k][n] = False
+                buf[k][i] = False
         object.__setattr__(self, "_n", n + 1)
         self._views()
 
     def set_row(self, i: int, **values):
+        i += self._s
         for k, v in values.items():
             self._buf[k][i] = v
 
     def delete(self, i: int, count: int = 1):
         """Rows i .. i + count - 1 out."""
-        n = self._n
-        for b in self._buf.values():
-            b[i:n - count] = b[i + count:n]
+        s, n = self._s, self._n
+        if i == 0:                       # the oldest rows: the offset moves past them
+            object.__setattr__(self, "_s", s + count)
+        else:
+            for b in self._buf.values():
+                b[s + i:s + n - count] = b[s + i + count:s + n]
         object.__setattr__(self, "_n", n - count)
         self._views()
 
@@ -126,6 +148,8 @@ class Window(WindowFactors):
         self.L = np.zeros((0, 3))
         self.prior = MarginalPrior()
         self._lm_cache = None
+        self._layout = 0          # bumped when frames or landmarks join or leave (the prior's cached layout)
+        self._kc = None           # the known corners stacked at a layout (factors.WindowFactors.known_corners)
         # state epoch: bumped by every move; the staleness of the cached quadratics was last
         # checked for the whole window at these epochs (only new entries can be stale since)
         self._epoch = 0
@@ -244,6 +268,7 @@ class Window(WindowFactors):
         self.x.append(p=p, R=R, v=v, ba=ba, bg=bg)
         self.vis.append(nk=frame.n_known)     # its known-board corners (prepared before it joins)
         self._lm_cache = None
+        self._layout += 1
 
     def remove(self, s: int, count: int = 1):
         """Remove frames s .. s + count - 1 (their IMU factors are the caller's business)."""
@@ -251,6 +276,7 @@ class Window(WindowFactors):
         self.x.delete(s, count)
         self.vis.delete(s, count)
         self._lm_cache = None
+        self._layout += 1
 
     def set_factor(self, k: int, factor: ImuFactor):
         self.factors[k] = factor
@@ -265,6 +291,7 @@ class Window(WindowFactors):
         self.L = np.vstack([self.L, P[None]])
         self.prior.add_block(("l", key), 3, P.copy(), H_block)
         self._lm_cache = None
+        self._layout += 1
 
     def remove_landmarks(self, keys: list[int]):
         if not keys:
@@ -273,6 +300,7 @@ class Window(WindowFactors):
         self.lm_keys = [self.lm_keys[i] for i in keep]
         self.L = self.L[keep]
         self._lm_cache = None
+        self._layout += 1
 
     def landmark_obs(self):
         """Landmark corners of the window frames, stacked."""
@@ -304,33 +332,60 @@ class Window(WindowFactors):
         return [k for k in self.lm_keys if k in seen]
 
     # --- prior and update -------------------------------------------------------------
+    def _prior_layout(self):
+        """The prior's blocks as prior_offsets' kernel takes them: (kind, src, start, x0 rows
+        P0, R0, V0, BA0, BG0, t0, window indices). The linearisation point's rows are kept on
+        the prior until it changes; the blocks' places in the window with them, until the
+        window's layout changes (its count)."""
+        pr = self.prior
+        if pr._stacked is None:
+            keys, x0 = pr.keys, pr.x0
+            nb = len(keys)
+            kind = np.array([_KIND.get(k, 0 if k[0] == "f" else 4) for k in keys], np.int64)
+            P0, R0 = np.zeros((nb, 3)), np.zeros((nb, 3, 3))
+            V0, BA0, BG0, t0 = np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros((nb, 3)), np.zeros(nb)
+            for b, (key, kd) in enumerate(zip(keys, kind.tolist())):
+                v0 = x0[key]
+                if kd == 0:
+                    P0[b], R0[b], V0[b], BA0[b], BG0[b] = v0
+                elif kd == 1:
+                    P0[b], R0[b] = v0
+                elif kd == 2:
+                    t0[b] = v0
+                elif kd == 3:
+                    R0[b] = v0
+                else:
+                    P0[b] = v0
+            pr._stacked = [kind, (P0, R0, V0, BA0, BG0, t0), None]
+        kind, x0_rows, placed = pr._stacked
+        if placed is None or placed[0] != self._layout:
+            slot = {f.index: s for s, f in enumerate(self.frames)}
+            lm = {k: i for i, k in enumerate(self.lm_keys)} if self.lm_keys else {}
+            g0 = self.g0
+            src = np.array([slot[k[1]] if kd == 0 else lm[k[1]] if kd == 4 else 0
+                            for k, kd in zip(pr.keys, kind.tolist())], np.int64)
+            starts = np.where(kind == 0, FRAME_DIM * src, np.where(kind == 4, g0 + GLOBAL_DIM + 3 * src,
+                                                                    g0 + _GLOBAL_START[kind]))
+            sizes = _BLOCK_SIZE[kind]
+            ends = np.cumsum(sizes)
+            idx = np.arange(ends[-1]) + np.repeat(starts - (ends - sizes), sizes)
+            placed = pr._stacked[2] = (self._layout, src, (ends - sizes).astype(np.int64), idx)
+        _, src, start, idx = placed
+        return (kind, src, start) + x0_rows + (idx,)
+
     def prior_offsets(self):
-        """(window indices of the prior's blocks, x boxminus x0 there)."""
-        keys, x0 = self.prior.keys, self.prior.x0
-        slot = {f.index: s for s, f in enumerate(self.frames)}
-        starts, sizes = [], []
-        for key in keys:
-            if key[0] == "f":           # block(key) without a search per key
-                starts.append(FRAME_DIM * slot[key[1]])
-                sizes.append(FRAME_DIM)
-            else:
-                o, n = self.block(key)
-                starts.append(o)
-                sizes.append(n)
-        ends = np.cumsum(sizes)
-        idx = np.arange(ends[-1]) + np.repeat(np.array(starts) - (ends - sizes), sizes)
-        d = np.empty(ends[-1])
+        """(window indices of the prior's blocks, x boxminus x0 there): one compiled pass
+        (``window_kernels.prior_offsets``) over the blocks as ``_prior_layout`` stacks them."""
+        kind, src, start, P0, R0, V0, BA0, BG0, t0, idx = self._prior_layout()
+        d = np.empty(len(idx))
         x = self.x
-        for key, a, b in zip(keys, (ends - sizes).tolist(), ends.tolist()):
-            if key[0] == "f":           # boxminus(key, x0[key]) into its rows
-                s, (p0, R0, v0, ba0, bg0) = slot[key[1]], x0[key]
-                d[a:a + 3] = x.p[s] - p0
-                d[a + 3:a + 6] = _log_rel(R0, x.R[s])
-                d[a + 6:a + 9] = x.v[s] - v0
-                d[a + 9:a + 12] = x.ba[s] - ba0
-                d[a + 12:b] = x.bg[s] - bg0
-            else:
-                d[a:b] = self.boxminus(key, x0[key])
+        flag = window_kernels.prior_offsets(kind, src, start, x.p, x.R, x.v, x.ba, x.bg, self.p_bc, self.R_bc,
+                                            float(self.td), self.R_g, self.L, P0, R0, V0, BA0, BG0, t0, d)
+        for b in np.nonzero(flag)[0]:     # near a half turn: scipy's log, as _log_rel
+            key = self.prior.keys[b]
+            a = start[b]
+            r = self.boxminus(key, self.prior.x0[key])
+            d[a:a + len(r)] = r
         return idx, d
 
     def snapshot(self):
@@ -344,21 +399,14 @@ class Window(WindowFactors):
         self._epoch += 1
 
     def retract(self, dx: np.ndarray):
-        W, x = self.W, self.x
-        F = dx[:FRAME_DIM * W].reshape(W, FRAME_DIM)
-        gx = dx[self.g0:self.g0 + GLOBAL_DIM]
-        E = exp_so3_rows(np.concatenate([F[:, 3:6], gx[None, 3:6], [[gx[7], gx[8], 0.0]]]))   # one batch
-        x.p = x.p + F[:, 0:3]
-        x.R = x.R @ E[:W]
-        x.v = x.v + F[:, 6:9]
-        x.ba = x.ba + F[:, 9:12]
-        x.bg = x.bg + F[:, 12:15]
-        self.p_bc = self.p_bc + gx[:3]
-        self.R_bc = self.R_bc @ E[W]
-        self.td = self.td + float(gx[6])
-        self.R_g = self.R_g @ E[W + 1]
+        """Move the states by the step dx (window_kernels.retract: the frames' rows in place)."""
+        x = self.x
+        self.p_bc, self.R_bc, self.R_g, L = window_kernels.retract(np.ascontiguousarray(dx, dtype=float), self.g0,
+                                                                   x.p, x.R, x.v, x.ba, x.bg, self.p_bc, self.R_bc,
+                                                                   self.R_g, self.L)
+        self.td = self.td + float(dx[self.g0 + 6])
         if self.lm_keys:
-            self.L = self.L + dx[self.g0 + GLOBAL_DIM:].reshape(-1, 3)
+            self.L = L
         self._epoch += 1
 
     def fix(self, H, g):

@@ -1,8 +1,11 @@
-"""The VIO window's compiled quadratics (numba): the whitened IMU factors' and the corner
-rows' normal equations, their sum into the window's H and g at the current state
-(``factors.WindowFactors``), and the staleness tests that decide which factors are
-linearised again. Compiled as ``kernels`` (no ``parallel``, no ``fastmath``); the SO(3)
-helpers are ``robots.so3_kernels``'.
+"""The VIO window's compiled quadratics and bookkeeping (numba): the whitened IMU factors' and
+the corner rows' normal equations (the IMU factors re-linearised in one pass:
+``imu_quadratics``), their sum into the window's H and g at the current state
+(``factors.WindowFactors``), the staleness tests that decide which factors are linearised
+again, the window's step (``retract``), the prior's offsets from its linearisation point
+and its scatter into the normal equations, and the pose covariances of the frames leaving
+the window. Compiled as ``kernels`` (no ``parallel``, no ``fastmath``); the SO(3) helpers
+are ``robots.so3_kernels``'.
 
 Layouts: the window's frame order [d_p, d_theta, d_v, d_ba, d_bg] (``options.PERM``), a
 frame's 15 columns followed by the 9 globals (``factors.WindowFactors``).
@@ -12,7 +15,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from robots.so3_kernels import hat, log_so3_small, mm, mmt, mtm
+from compensation.vio.kernels import imu_interval
+from robots.so3_kernels import exp_so3, hat, log_so3, log_so3_small, mm, mmt, mtm
 
 # ---------------------------------------------------------------------------------------
 # the window's quadratics and normal equations
@@ -55,6 +59,88 @@ def imu_normal_equations(r, Ji, Jj, Lt, dt, Ri, G, perm):
                 s += J[k, a] * r[n, k]
             g[n, a] = s
     return H, g, c
+
+
+_JAC = np.bool_(True)     # with Jacobians: a typed bool (a literal True would compile imu_interval again)
+
+
+@numba.njit(cache=True)
+def imu_quadratics(todo, dR, dv, dp, dt, Jb, bg0, ba0, Lt, p, v, R, ba, bg, R_g, gravity, G, perm, theta_in,
+                   use_theta_in, H, g, c, pi0, Ri0, vi0, bai0, bgi0, pj0, Rj0, vj0, baj0, bgj0, Rg0, Xr):
+    """The IMU factors todo (frames f, f + 1) linearised at the current state in one pass
+    (factors.WindowFactors.refresh_imu): the residual and Jacobians
+    (kernels.imu_interval), whitened by the rows' L^T (upper triangular, as
+    imu_residual.imu_sqrt_information gives it; imu_residual.whitened), their
+    quadratic (imu_normal_equations) into the rows f of H, g, c, and the linearisation point
+    into the rows f of pi0 ... Rg0. r_theta = Log(X_r) by so3_log's closed form, or
+    theta_in[a] where use_theta_in[a]; returns (m,) bool: the factors whose X_r (into Xr[a])
+    that form flags and that were not written, for the caller to redo with so3_log's answer."""
+    m = todo.shape[0]
+    far = np.zeros(m, np.bool_)
+    r = np.empty(15)
+    Ji = np.empty((15, 15))
+    Jj = np.empty((15, 15))
+    Wi = np.empty(15)
+    Wj = np.empty(15)
+    rw = np.empty((m, 15))
+    Jiw = np.empty((m, 15, 15))
+    Jjw = np.empty((m, 15, 15))
+    Lts = np.empty((m, 15, 15))
+    dts = np.empty(m)
+    Ris = np.empty((m, 3, 3))
+    for a in range(m):
+        f = todo[a]
+        i, j = f, f + 1
+        for e in range(15):
+            for col in range(15):
+                Ji[e, col] = 0.0
+                Jj[e, col] = 0.0
+        far[a] = imu_interval(dR[f], dv[f], dp[f], dt[f], Jb[f], bg0[f], ba0[f], p[i], v[i], R[i], ba[i], bg[i],
+                              p[j], v[j], R[j], ba[j], bg[j], gravity, theta_in[a], use_theta_in[a], _JAC, r, Ji, Jj,
+                              Xr[a]) and not use_theta_in[a]
+        # L^T r, L^T J_i, L^T J_j: each entry summed over k in order (as a dot product), the
+        # loop over the columns innermost (independent sums: the compiler may run them side by
+        # side); L^T is upper triangular (imu_residual.imu_sqrt_information): k from e on
+        for e in range(15):
+            s = 0.0
+            for k in range(e, 15):
+                s += Lt[f, e, k] * r[k]
+            rw[a, e] = s
+            for col in range(15):
+                Wi[col] = 0.0
+                Wj[col] = 0.0
+            for k in range(e, 15):
+                lk = Lt[f, e, k]
+                for col in range(15):
+                    Wi[col] += lk * Ji[k, col]
+                    Wj[col] += lk * Jj[k, col]
+            for col in range(15):
+                Jiw[a, e, col] = Wi[col]
+                Jjw[a, e, col] = Wj[col]
+                Lts[a, e, col] = Lt[f, e, col]
+        dts[a] = dt[f]
+        for k in range(3):
+            for k2 in range(3):
+                Ris[a, k, k2] = R[i, k, k2]
+    Hn, gn, cn = imu_normal_equations(rw, Jiw, Jjw, Lts, dts, Ris, G, perm)
+    for a in range(m):
+        if far[a]:
+            continue
+        f = todo[a]
+        i, j = f, f + 1
+        for e in range(32):
+            g[f, e] = gn[a, e]
+            for col in range(32):
+                H[f, e, col] = Hn[a, e, col]
+        c[f] = cn[a]
+        for k in range(3):
+            pi0[f, k], vi0[f, k], bai0[f, k], bgi0[f, k] = p[i, k], v[i, k], ba[i, k], bg[i, k]
+            pj0[f, k], vj0[f, k], baj0[f, k], bgj0[f, k] = p[j, k], v[j, k], ba[j, k], bg[j, k]
+            for k2 in range(3):
+                Ri0[f, k, k2] = R[i, k, k2]
+                Rj0[f, k, k2] = R[j, k, k2]
+                Rg0[f, k, k2] = R_g[k, k2]
+    return far
 
 
 @numba.njit(cache=True)
@@ -292,3 +378,177 @@ def moved_intervals(p, R, v, bg, R_g, fi, pi0, Ri0, vi0, bgi0, pj0, Rj0, Rg0, ma
                   or _angle(Rg0[f], R_g) > 5 * max_rad)
     return out
 
+
+
+# ---------------------------------------------------------------------------------------
+# the window's update
+
+
+@numba.njit(cache=True)
+def retract(dx, g0, p, R, v, ba, bg, p_bc, R_bc, R_g, L):
+    """The window's states moved by the step dx (window.Window.retract): frame s's
+    [d_p, d_theta, d_v, d_ba, d_bg] at dx[15 s:], the globals [d_pbc, d_phi, d_td, tilt a, b]
+    at dx[g0:], the landmarks' 3 each after them; p, v, ba, bg += their offsets and
+    R <- R Exp(d_theta) in place (the window's rows); returns the new (p_bc, R_bc Exp(d_phi),
+    R_g Exp([a, b, 0]), L) (td, a float, is the caller's)."""
+    W = p.shape[0]
+    E = np.empty((3, 3))
+    T = np.empty((3, 3))
+    for s in range(W):
+        o = 15 * s
+        for k in range(3):
+            p[s, k] += dx[o + k]
+            v[s, k] += dx[o + 6 + k]
+            ba[s, k] += dx[o + 9 + k]
+            bg[s, k] += dx[o + 12 + k]
+        exp_so3(dx[o + 3], dx[o + 4], dx[o + 5], E)
+        mm(R[s], E, T)
+        for k in range(3):
+            for k2 in range(3):
+                R[s, k, k2] = T[k, k2]
+    p_bc2 = np.empty(3)
+    for k in range(3):
+        p_bc2[k] = p_bc[k] + dx[g0 + k]
+    R_bc2 = np.empty((3, 3))
+    exp_so3(dx[g0 + 3], dx[g0 + 4], dx[g0 + 5], E)
+    mm(R_bc, E, R_bc2)
+    R_g2 = np.empty((3, 3))
+    exp_so3(dx[g0 + 7], dx[g0 + 8], 0.0, E)
+    mm(R_g, E, R_g2)
+    L2 = np.empty((L.shape[0], 3))
+    for i in range(L.shape[0]):
+        for k in range(3):
+            L2[i, k] = L[i, k] + dx[g0 + 9 + 3 * i + k]
+    return p_bc2, R_bc2, R_g2, L2
+
+
+# ---------------------------------------------------------------------------------------
+# the prior's offsets
+
+
+@numba.njit(cache=True)
+def _log_rel_into(R0, R, T, out):
+    """out = Log(R0^T R) as window._log_rel (the series below 10 degrees, the closed form
+    above); True where that form hands the matrix to scipy (the caller redoes those)."""
+    mtm(R0, R, T)
+    if T[0, 0] + T[1, 1] + T[2, 2] > 2.97:
+        out[0], out[1], out[2] = log_so3_small(T)
+        return False
+    return log_so3(T, out)
+
+
+@numba.njit(cache=True)
+def prior_offsets(kind, src, start, p, R, v, ba, bg, p_bc, R_bc, td, R_g, L, P0, R0, V0, BA0, BG0, t0, d):
+    """d = x boxminus x0 over the prior's blocks (window.Window.prior_offsets), into d: block b
+    of kind[b] (0 a frame at slot src[b], 1 the extrinsic, 2 td, 3 the tilt, 4 the landmark
+    at row src[b]) at d[start[b]:], its linearisation point in the rows b of P0 (p, p_bc or
+    the landmark), R0 (R, R_bc or R_g), V0, BA0, BG0, t0 (td). Returns (n_blocks,) bool: the
+    blocks whose rotation offset the closed form flags (near pi), for the caller to redo."""
+    nb = kind.shape[0]
+    flag = np.zeros(nb, np.bool_)
+    T = np.empty((3, 3))
+    w = np.empty(3)
+    for b in range(nb):
+        a = start[b]
+        k = kind[b]
+        s = src[b]
+        if k == 0:
+            for i in range(3):
+                d[a + i] = p[s, i] - P0[b, i]
+            flag[b] = _log_rel_into(R0[b], R[s], T, w)
+            for i in range(3):
+                d[a + 3 + i] = w[i]
+                d[a + 6 + i] = v[s, i] - V0[b, i]
+                d[a + 9 + i] = ba[s, i] - BA0[b, i]
+                d[a + 12 + i] = bg[s, i] - BG0[b, i]
+        elif k == 1:
+            for i in range(3):
+                d[a + i] = p_bc[i] - P0[b, i]
+            flag[b] = _log_rel_into(R0[b], R_bc, T, w)
+            for i in range(3):
+                d[a + 3 + i] = w[i]
+        elif k == 2:
+            d[a] = td - t0[b]
+        elif k == 3:
+            flag[b] = _log_rel_into(R0[b], R_g, T, w)
+            d[a] = w[0]
+            d[a + 1] = w[1]
+        else:
+            for i in range(3):
+                d[a + i] = L[s, i] - P0[b, i]
+    return flag
+
+
+@numba.njit(cache=True)
+def scatter_prior(H, g, index, idx, Hp, gp):
+    """H[index[idx[a]], index[idx[b]]] += Hp[a, b], g[index[idx[a]]] += gp[a]: the prior's
+    quadratic (MarginalPrior.evaluate) into the normal equations (in place; idx without repeats)."""
+    n = idx.shape[0]
+    for a in range(n):
+        ia = index[idx[a]]
+        g[ia] += gp[a]
+        for b in range(n):
+            H[ia, index[idx[b]]] += Hp[a, b]
+
+
+# ---------------------------------------------------------------------------------------
+# the covariances of the frames leaving the window
+
+
+@numba.njit(cache=True)
+def _sandwich(J, C, T, out):
+    """out = J C J^T (J (6, 12), C (12, 12); T (6, 12) scratch)."""
+    mm(J, C, T)
+    mmt(T, J, out)
+
+
+@numba.njit(cache=True)
+def pose_covariances(Call, held, R, R_bc, p_bc_fej, R_bc_fej, rows, cov_imu, cov_cam):
+    """The emitted frames' pose covariances as [x, y, z, rx, ry, rz] (world position, rotation
+    about the world axes), of the IMU into cov_imu[rows[a]] and of the camera into
+    cov_cam[rows[a]] (6, 6), from the window's marginal covariance Call (6 m + 6, 6 m + 6)
+    of the m frames' [d_p, d_theta (body)] (6 each) and the extrinsic [d_pbc, d_phi] (the
+    last 6), held (6,) the extrinsic coordinates held fixed (no uncertainty); R (m, 3, 3)
+    the frames' body rotations. Frame a's 12 x 12 block C of [d_p, d_theta, d_pbc, d_phi]:
+
+        IMU:    M C M^T,   M = [[I, 0, 0, 0], [0, R, 0, 0]]
+        camera: J C J^T,   J = [[I, -R_lin [p_bc]x, R_lin, 0], [0, R_lin, 0, R_wc]]
+
+    (d_p_wc = d_p - R [p_bc]x d_theta + R d_pbc, world rotation R_wc (R_bc^T d_theta + d_phi))
+    with R_wc = R R_bc, R_lin = R_wc R_bc_fej^T and p_bc the first estimate: the map the
+    corners' information was built with (factors.camera_map), so that the body-extrinsic
+    trade the data cannot tell (large when gravity is free: the body's roll and pitch are
+    then known through the extrinsic only) cancels here as it does in the information."""
+    m = R.shape[0]
+    e0 = 6 * m
+    C = np.empty((12, 12))
+    M = np.zeros((6, 12))
+    J = np.zeros((6, 12))
+    T = np.empty((6, 12))
+    R_wc = np.empty((3, 3))
+    R_lin = np.empty((3, 3))
+    K = np.empty((3, 3))
+    A = np.empty((3, 3))
+    hat(p_bc_fej[0], p_bc_fej[1], p_bc_fej[2], K)
+    for i in range(3):
+        M[i, i] = 1.0
+        J[i, i] = 1.0
+    for a in range(m):
+        for i in range(12):
+            ri = 6 * a + i if i < 6 else e0 + i - 6
+            for j in range(12):
+                cj = 6 * a + j if j < 6 else e0 + j - 6
+                zero = (i >= 6 and held[i - 6]) or (j >= 6 and held[j - 6])
+                C[i, j] = 0.0 if zero else Call[ri, cj]
+        mm(R[a], R_bc, R_wc)
+        mmt(R_wc, R_bc_fej, R_lin)
+        mm(R_lin, K, A)
+        for i in range(3):
+            for j in range(3):
+                M[3 + i, 3 + j] = R[a, i, j]
+                J[i, 3 + j] = -A[i, j]
+                J[i, 6 + j] = R_lin[i, j]
+                J[3 + i, 3 + j] = R_lin[i, j]
+                J[3 + i, 9 + j] = R_wc[i, j]
+        _sandwich(M, C, T, cov_imu[rows[a]])
+        _sandwich(J, C, T, cov_cam[rows[a]])
