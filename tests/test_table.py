@@ -1,6 +1,9 @@
 """Compensation tables: grids, CSV/Parquet files, the interpolator, held-out error, chunks."""
 import builtins
 import importlib.util
+import os
+import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -9,7 +12,8 @@ from click.testing import CliRunner
 
 from compensation.cli import cli
 from compensation.correction.targets import correct_targets
-from compensation.correction.table import TableFileError, cartesian_table, joint_table, load, run_chunks, write_table
+from compensation.correction.table import TableFileError, cartesian_table, chunk_bounds, joint_table, load, run_chunks, \
+    write_table
 from robots.description import load_robot, save_robot
 from robots.error_model import ErrorTerms, with_error_terms
 from robots.kinematics import tool_pose
@@ -87,6 +91,17 @@ def test_cartesian_table_is_the_same_on_forked_and_spawned_workers(robots, monke
     pd.testing.assert_frame_equal(one.frame, spawned.frame)
 
 
+def test_guided_chunks_on_two_processes_give_the_one_process_table_to_the_bit(robots):
+    """Two processes take guided chunks (smaller at the end), one process plain ones: the same table,
+    bit for bit, since each node is its own solve."""
+    model, nominal = robots
+    rpy = np.deg2rad([180, 0, 0])
+    one = cartesian_table(model, nominal, BOX, 0.025, rpy, chunk=100, holdout=0)
+    two = cartesian_table(model, nominal, BOX, 0.025, rpy, chunk=100, jobs=2, holdout=0)
+    assert two.chunks == len(chunk_bounds(len(one.frame), 100, 2)) > one.chunks == 5
+    assert one.frame.equals(two.frame)
+
+
 def test_a_failing_chunk_fails_the_table_with_its_own_error():
     def boom(x):  # a local function: the forked workers inherit it, nothing is pickled
         if x == 2:
@@ -97,6 +112,112 @@ def test_a_failing_chunk_fails_the_table_with_its_own_error():
     assert run_chunks(boom, [(1,), (3,)], jobs=-1)[0] == [1, 3]  # joblib's -1: one a core
     with pytest.raises(ValueError, match="chunk 2 is bad"):
         run_chunks(boom, [(1,), (2,), (3,)], jobs=2)
+
+
+def _children() -> set[int]:
+    """The processes whose parent is this one (zombies included), from /proc."""
+    me, found = os.getpid(), set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == me:
+                found.add(int(stat.parent.name))
+        except (OSError, IndexError, ValueError):
+            continue
+    return found
+
+
+def _in_parent_wait_for(marker: Path) -> None:
+    """In the calling process: wait until a forked worker has written ``marker`` (it took a chunk)."""
+    t0 = time.monotonic()
+    while not marker.exists():
+        assert time.monotonic() - t0 < 60, "no forked worker took a chunk"
+        time.sleep(0.005)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="the forked path needs fork")
+def test_a_failing_chunk_is_named_and_no_worker_is_left_behind(tmp_path):
+    """A chunk's exception, in this process or in a forked worker, reaches the caller as itself with
+    a note naming the chunk; a worker that dies is named with its chunk; after every run, success
+    or failure, no worker process is left (running or zombie)."""
+    before = _children()
+    parent = os.getpid()
+    for where in ("parent", "worker"):
+        marker = tmp_path / f"{where}.taken"
+
+        def fails(x, where=where, marker=marker):
+            if os.getpid() != parent:
+                marker.touch()
+                if where == "worker":
+                    raise KeyError(f"bad row in chunk argument {x}")
+                time.sleep(0.05)
+                return x
+            _in_parent_wait_for(marker)
+            if where == "parent":
+                raise KeyError(f"bad row in chunk argument {x}")
+            return x
+
+        with pytest.raises(KeyError, match="bad row in chunk argument") as info:
+            run_chunks(fails, [(k,) for k in range(4)], jobs=2)
+        notes = "\n".join(info.value.__notes__)
+        assert f"in chunk {info.value.args[0].split()[-1]} of 4" in notes
+        assert ("worker traceback" in notes) == (where == "worker")
+        assert _children() <= before
+
+    marker = tmp_path / "died.taken"
+
+    def dies(x):
+        if os.getpid() != parent:
+            marker.touch()
+            os._exit(3)
+        _in_parent_wait_for(marker)
+        return x
+
+    with pytest.raises(RuntimeError, match=r"worker process \d+ died \(exit code 3\) in chunk [0-3] of 4"):
+        run_chunks(dies, [(k,) for k in range(4)], jobs=2)
+    assert _children() <= before
+    assert run_chunks(lambda x: x * 2, [(k,) for k in range(5)], jobs=2) == ([0, 2, 4, 6, 8], "2 forked processes")
+    assert _children() <= before
+
+
+def test_gathered_chunks_come_back_in_order_and_a_wrong_layout_is_named():
+    """rows: the chunks' dicts of arrays gathered in chunk order, through shared memory on the forked
+    path, by concatenation in one process; a chunk whose arrays differ from the warm-up's is named."""
+    def part(a, b):
+        return {"x": np.arange(a, b, dtype=float)[:, None] * [1.0, -1.0], "ok": np.arange(a, b) % 3 == 0}
+
+    bounds = chunk_bounds(1000, 64, 2)
+    chunks = [(a, b) for a, b in bounds]
+    rows = [b - a for a, b in bounds]
+    one, label1 = run_chunks(part, chunks, jobs=1, rows=rows)
+    two, label2 = run_chunks(part, chunks, jobs=2, rows=rows, warm_up=(0, 2))
+    assert (label1, label2) == ("1 process", "2 forked processes")
+    np.testing.assert_array_equal(two["x"][:, 0], np.arange(1000.0))
+    np.testing.assert_array_equal(two["x"], one["x"])
+    np.testing.assert_array_equal(two["ok"], np.arange(1000) % 3 == 0)
+    assert two["ok"].dtype == bool
+
+    def wrong(a, b):
+        out = part(a, b)
+        if a >= 500:
+            out["ok"] = out["ok"].astype(int)
+        return out
+
+    k = next(i for i, (a, _) in enumerate(bounds) if a >= 500)
+    with pytest.raises(ValueError, match=f"chunk {k}'s 'ok' is int64 .* expected bool"):
+        run_chunks(wrong, chunks, jobs=2, rows=rows, warm_up=(0, 2))
+
+
+def test_chunk_bounds_cover_the_rows_and_shrink_at_the_end_on_several_processes():
+    for rows, chunk, jobs in ((250047, 20000, 1), (250047, 20000, 2), (441, 100, 2), (7, 100, 2), (1000, 64, -1)):
+        bounds = chunk_bounds(rows, chunk, jobs)
+        sizes = [b - a for a, b in bounds]
+        assert bounds[0][0] == 0 and bounds[-1][1] == rows and all(b == c for (_, b), (c, _) in zip(bounds, bounds[1:]))
+        assert max(sizes) <= chunk and min(sizes) > 0
+    assert [b - a for a, b in chunk_bounds(250047, 20000, 1)] == [20000] * 12 + [10047]
+    guided = [b - a for a, b in chunk_bounds(250047, 20000, 2)]
+    # full chunks while more than 4 chunks are left, then a quarter of the rest each, down to 2500
+    assert guided[:9] == [20000] * 9 and guided[9] == -(-(250047 - 180000) // 4) and min(guided) == 250047 - sum(guided[:-1])
+    assert all(a >= b for a, b in zip(guided, guided[1:])) and guided[-2] == 2500
 
 
 def test_table_on_a_dask_local_cluster_is_identical(robots):

@@ -17,9 +17,10 @@ model's calibration data, as predict and correct flag it) when the model records
 
 ``load(T)(x)`` interpolates a table (scipy's RegularGridInterpolator, linear) at
 positions (N, 3) or poses (N, 4, 4) for a Cartesian table, at controller angles (N, n)
-for a joint table. The work is cut in chunks that run in parallel with joblib, or on a
-Dask cluster (``scheduler``: the address of a dask.distributed scheduler; dask is an
-optional dependency, imported only then).
+for a joint table. The work is cut in chunks (chunk_bounds) that run in this process and
+processes forked from it (run_chunks; joblib's spawned workers where the platform cannot
+fork), or on a Dask cluster (``scheduler``: the address of a dask.distributed scheduler;
+dask is an optional dependency, imported only then).
 """
 from __future__ import annotations
 
@@ -50,7 +51,9 @@ class TableResult:
     kind: str  # cartesian | joint
     seconds: float
     chunks: int
-    workers: str  # "1 process", "N forked processes", "joblib x N" (no fork) or "dask <address> (N workers)"
+    # "1 process", "N forked processes" (N processes: this one and N - 1 forked from it), "joblib x N"
+    # (no fork) or "dask <address> (N workers)"
+    workers: str
     holdout: dict = field(default_factory=dict)
 
 
@@ -77,29 +80,196 @@ def _chunk_joint(model: Robot, controller: Robot, q: np.ndarray) -> dict:
     return {"q_nom": q, "q_cor": corr.q_corrected, "dxyz": targets[:, :3, 3] - actual, "ok": corr.ok}
 
 
-# what the forked workers of run_chunks() read: (function, shared, chunks), set in the parent
-# just before the fork and inherited by the children (no pickling); None outside a run
-_FORKED: tuple | None = None
+def _call(function, shared: tuple, chunks: list[tuple], i: int):
+    """function(*shared, *chunks[i]); an exception leaves with a note naming the chunk (and the process)."""
+    try:
+        return function(*shared, *chunks[i])
+    except Exception as exc:
+        import os  # noqa: PLC0415
+        exc.add_note(f"run_chunks: in chunk {i} of {len(chunks)} (chunks counted from 0), process {os.getpid()}")
+        raise
 
 
-def _forked_chunk(i: int):
-    function, shared, chunks = _FORKED
-    return function(*shared, *chunks[i])
+def _gathered(parts: list, rows) -> dict:
+    """The chunks' results (dicts of arrays, rows[i] rows each) concatenated key by key, in order."""
+    for i, (part, n) in enumerate(zip(parts, rows)):
+        if not isinstance(part, dict) or any(len(v) != n for v in part.values()):
+            raise ValueError(f"run_chunks: chunk {i} did not return a dict of arrays of {n} rows each")
+    return {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
+
+
+def _shared_outputs(sample: dict, total: int) -> dict:
+    """Arrays of ``total`` rows laid out like the dict of arrays ``sample`` (its dtypes, its shapes
+    after the first axis), in one anonymous shared mapping: forked processes write into them and
+    this one reads them, nothing pickled or concatenated."""
+    import mmap  # noqa: PLC0415
+    layout, size = [], 0
+    for key, value in sample.items():
+        value = np.asarray(value)
+        shape = (total,) + value.shape[1:]
+        layout.append((key, value.dtype, shape, size))
+        size += -(-int(np.prod(shape)) * value.dtype.itemsize // 64) * 64  # each array on 64 bytes
+    buffer = mmap.mmap(-1, max(size, 1))  # MAP_SHARED | MAP_ANONYMOUS: the fork keeps it shared
+    return {key: np.frombuffer(buffer, dtype, int(np.prod(shape)), offset).reshape(shape)
+            for key, dtype, shape, offset in layout}
+
+
+def _put(out: dict, part, begin: int, end: int, i: int) -> None:
+    """Chunk i's result (a dict of arrays) into rows begin:end of the shared outputs."""
+    if not isinstance(part, dict) or part.keys() != out.keys():
+        raise ValueError(f"run_chunks: chunk {i} returned {sorted(part) if isinstance(part, dict) else type(part).__name__},"
+                         f" the warm-up chunk {sorted(out)}")
+    for key, value in part.items():
+        value = np.asarray(value)
+        if value.dtype != out[key].dtype or value.shape != (end - begin,) + out[key].shape[1:]:
+            raise ValueError(f"run_chunks: chunk {i}'s {key!r} is {value.dtype} {value.shape}, expected "
+                             f"{out[key].dtype} {(end - begin,) + out[key].shape[1:]} (the warm-up chunk's layout)")
+        out[key][begin:end] = value
+
+
+class _ForkedRun:
+    """run_chunks() on this process and jobs - 1 processes forked from it (Linux).
+
+    The chunks are handed out one at a time from a counter in shared memory, so a process that
+    finishes early takes the next. Gathered results (``rows``) are written straight into
+    shared arrays laid out by the warm-up chunk's result (_shared_outputs); other results come
+    back pickled through a pipe once a worker is done. The first exception stops the hand-out
+    and is raised here with a note naming its chunk; a worker that dies is named with the chunk
+    it had taken; every worker is joined on every path (no zombies), the others stopped first
+    after a failure."""
+
+    def __init__(self, function, shared: tuple, chunks: list[tuple], jobs: int, warm_up: tuple | None, rows):
+        import mmap  # noqa: PLC0415
+        import multiprocessing  # noqa: PLC0415
+        self.function, self.shared, self.chunks, self.jobs = function, shared, chunks, jobs
+        self.ctx = multiprocessing.get_context("fork")
+        sample = function(*shared, *warm_up) if warm_up is not None else None
+        self.out = None
+        if rows is not None:
+            if not isinstance(sample, dict):
+                raise ValueError("run_chunks: gathered results (rows) on forked processes need a warm_up chunk "
+                                 "returning a dict of arrays (it lays out the shared outputs)")
+            self.bounds = np.concatenate([[0], np.cumsum(rows, dtype=np.int64)])
+            self.out = _shared_outputs(sample, int(self.bounds[-1]))
+        # [next chunk, stop, the chunk each process took last (-1: none yet)]
+        self.control = np.frombuffer(mmap.mmap(-1, 8 * (2 + jobs)), dtype=np.int64)
+        self.control[2:] = -1
+        self.lock = self.ctx.Lock()
+
+    def take(self, me: int) -> int | None:
+        with self.lock:
+            i = int(self.control[0])
+            if self.control[1] or i >= len(self.chunks):
+                return None
+            self.control[0] = i + 1
+        self.control[2 + me] = i
+        return i
+
+    def work(self, me: int) -> dict:
+        """Chunks until none is left (or a process failed); the results not gathered, by chunk."""
+        done = {}
+        while (i := self.take(me)) is not None:
+            part = _call(self.function, self.shared, self.chunks, i)
+            if self.out is None:
+                done[i] = part
+            else:
+                _put(self.out, part, int(self.bounds[i]), int(self.bounds[i + 1]), i)
+        return done
+
+    def child(self, me: int, conn) -> None:
+        import traceback  # noqa: PLC0415
+        try:
+            conn.send(("done", self.work(me)))
+        except BaseException as exc:  # noqa: BLE001 - every failure goes back to the parent
+            self.control[1] = 1
+            exc.add_note("worker traceback:\n" + traceback.format_exc().rstrip())
+            try:
+                conn.send(("failed", exc))
+            except Exception:  # noqa: BLE001 - an exception that does not pickle goes back as text
+                conn.send(("failed", RuntimeError(f"{type(exc).__name__}: {exc}\n" + "\n".join(exc.__notes__))))
+        finally:
+            conn.close()
+
+    def run(self) -> list | dict:
+        workers, finished = [], False
+        try:
+            for me in range(1, self.jobs):
+                receive, send = self.ctx.Pipe(duplex=False)
+                process = self.ctx.Process(target=self.child, args=(me, send), name=f"run_chunks-{me}")
+                process.start()
+                send.close()
+                workers.append((process, receive))
+            results = self.work(0)
+            for me, (process, receive) in enumerate(workers, start=1):
+                results.update(self._result_of(me, process, receive))
+            finished = True
+        finally:
+            if not finished:
+                self.control[1] = 1  # no more chunks handed out
+            for process, receive in workers:
+                if not finished and process.is_alive():
+                    process.terminate()  # a failure elsewhere: the rest of its work is not wanted
+                process.join()
+                receive.close()
+        return self.out if self.out is not None else [results[i] for i in range(len(self.chunks))]
+
+    def _result_of(self, me: int, process, receive) -> dict:
+        try:
+            status, payload = receive.recv()
+        except EOFError:
+            process.join()
+            taken = int(self.control[2 + me])
+            where = f"in chunk {taken} of {len(self.chunks)}" if taken >= 0 else "before it took a chunk"
+            raise RuntimeError(f"run_chunks: worker process {process.pid} died (exit code {process.exitcode}) "
+                               f"{where}") from None
+        if status == "failed":
+            raise payload
+        return payload
+
+
+def processes(jobs: int) -> int:
+    """The number of processes ``jobs`` asks for: itself, or joblib's convention when negative
+    (-1 one a core, -2 all but one, ...); at least 1."""
+    if jobs < 0:
+        import os  # noqa: PLC0415
+        return max(1, (os.cpu_count() or 1) + 1 + int(jobs))
+    return max(1, int(jobs))
+
+
+def chunk_bounds(rows: int, chunk: int, jobs: int = 1) -> list[tuple[int, int]]:
+    """Row ranges [begin, end) of at most ``chunk`` rows that cover ``rows`` rows, in order. On
+    one process, steps of ``chunk`` rows. On several (``jobs``, as run_chunks takes it), guided
+    sizes: once fewer rows are left than 2 x jobs chunks, each range takes 1 / (2 jobs) of the
+    rows left, down to chunk / 8, so that processes handed the ranges one at a time finish within
+    a small range of each other (13 equal chunks on 2 processes left one idle for half a chunk,
+    the table's whole parallel overhead on the reference machine). The rows' results do not
+    depend on the ranges (each node is its own solve), only the number of chunks does."""
+    jobs = processes(jobs)
+    if jobs <= 1:
+        return [(i, min(i + chunk, rows)) for i in range(0, rows, chunk)]
+    bounds, begin, smallest = [], 0, max(1, chunk // 8)
+    while begin < rows:
+        size = min(chunk, max(smallest, -(-(rows - begin) // (2 * jobs))))
+        bounds.append((begin, min(begin + size, rows)))
+        begin += size
+    return bounds
 
 
 def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | None = None, shared: tuple = (),
-               warm_up: tuple | None = None):
+               warm_up: tuple | None = None, rows: list[int] | None = None):
     """[function(*shared, *args) for args in chunks], on a Dask cluster (``scheduler``: the
-    address of a dask.distributed scheduler), in ``jobs`` worker processes (negative: joblib's
-    convention, -1 one a core), or in this process. ``shared`` (the models) goes to each Dask
-    worker once (scattered, broadcast) instead of with every chunk.
+    address of a dask.distributed scheduler), in ``jobs`` processes (negative: joblib's
+    convention, -1 one a core), or in this process; returns (the results, a label of where they
+    ran). ``shared`` (the models) goes to each Dask worker once (scattered, broadcast) instead of
+    with every chunk. ``rows``: function returns a dict of arrays of rows[i] rows for chunk i; the
+    results are then one dict of arrays, the chunks' rows concatenated in order.
 
-    Worker processes are forked from this one where the platform can fork (Linux): they start
-    in milliseconds with every module already imported, and read the models and the chunks'
-    arrays from the parent's memory (copy on write, nothing pickled on the way in; only the
-    results come back); the chunks are handed out one at a time, so a worker that finishes
-    early takes the next. Each worker keeps BLAS to one thread (threadpoolctl), so that
-    jobs processes do not run jobs x cores BLAS threads. Without fork (Windows, macOS'
+    Where the platform can fork (Linux), this process runs chunks itself and jobs - 1 processes
+    forked from it run the others (_ForkedRun): they start in milliseconds with every module
+    already imported, and read the models and the chunks' arrays from this process' memory (copy
+    on write, nothing pickled on the way in); gathered results come back through shared memory
+    (nothing pickled on the way out either). BLAS is kept to one thread (threadpoolctl), so
+    that jobs processes do not run jobs x cores BLAS threads. Without fork (Windows, macOS'
     default), joblib's loky workers (spawned, the arguments pickled) take the chunks.
 
     Why not loky everywhere: a spawned worker imports numpy, scipy, pandas and this package
@@ -109,8 +279,13 @@ def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | No
     ``warm_up``: a chunk of a row or two, run in this process before the fork, so that the
     compiled kernels (numba: loaded from their cache, or compiled on a fresh install) are
     loaded once here and inherited, not once in every worker (0.45 s each from the cache,
-    half a minute each on a clean install)."""
-    global _FORKED
+    half a minute each on a clean install); with ``rows``, its result lays out the shared
+    outputs (needed on the fork path).
+
+    An exception in a chunk reaches the caller as itself, with a note naming the chunk."""
+    if rows is not None and len(rows) != len(chunks):
+        raise ValueError(f"run_chunks: {len(rows)} row counts for {len(chunks)} chunks")
+    finish = (lambda parts: _gathered(parts, rows)) if rows is not None else (lambda parts: parts)
     if scheduler:
         try:
             from dask.distributed import Client  # noqa: PLC0415
@@ -125,32 +300,20 @@ def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | No
             shared_futures = client.scatter(list(shared), broadcast=True) if shared else []
             futures = [client.submit(function, *shared_futures, *args, pure=False) for args in chunks]
             n_workers = len(client.scheduler_info().get("workers", {}))
-            return client.gather(futures), f"dask {scheduler} ({n_workers} workers)"
-    if jobs < 0:  # joblib's convention: -1 every core, -2 all but one, ...
-        import os  # noqa: PLC0415
-        jobs = max(1, (os.cpu_count() or 1) + 1 + int(jobs))
-    jobs = min(int(jobs), len(chunks))
+            return finish(client.gather(futures)), f"dask {scheduler} ({n_workers} workers)"
+    jobs = min(processes(jobs), len(chunks))
     if jobs <= 1:
-        return [function(*shared, *args) for args in chunks], "1 process"
+        return finish([_call(function, shared, chunks, i) for i in range(len(chunks))]), "1 process"
     import multiprocessing  # noqa: PLC0415
 
     from threadpoolctl import threadpool_limits  # noqa: PLC0415
     if "fork" not in multiprocessing.get_all_start_methods():
         from joblib import Parallel, delayed  # noqa: PLC0415
         out = Parallel(n_jobs=jobs, backend="loky")(delayed(function)(*shared, *args) for args in chunks)
-        return out, f"joblib x {jobs}"
-    if _FORKED is not None:
-        raise RuntimeError("run_chunks: called again from inside one of its own workers")
-    if warm_up is not None:
-        function(*shared, *warm_up)
-    _FORKED = (function, shared, chunks)
-    try:
-        # the limit is set before the fork, so that the children inherit one BLAS thread
-        with threadpool_limits(limits=1), multiprocessing.get_context("fork").Pool(jobs) as pool:
-            out = pool.map(_forked_chunk, range(len(chunks)), chunksize=1)
-    finally:
-        _FORKED = None
-    return out, f"{jobs} forked processes"
+        return finish(out), f"joblib x {jobs}"
+    # the limit is set before the fork, so that the workers inherit one BLAS thread
+    with threadpool_limits(limits=1):
+        return _ForkedRun(function, shared, chunks, jobs, warm_up, rows).run(), f"{jobs} forked processes"
 
 
 BYTES_PER_NODE = 1200  # an estimate of the working arrays (targets, seeds, solutions) and columns per node
@@ -205,12 +368,11 @@ def cartesian_table(model: Robot, controller: Robot, box: tuple, step: float, rp
     say(f"grid {len(axes[0])} x {len(axes[1])} x {len(axes[2])} = {len(p)} nodes, chunks of {chunk}")
     # seeds: the centre's configuration, refined node by node in the chunks (_chunk_cartesian_seeded)
     seed_q = np.asarray(seed_q, dtype=float)
-    chunks = [(targets[i:i + chunk], seed_q) for i in range(0, len(p), chunk)]
+    chunks = [(targets[a:b], seed_q) for a, b in chunk_bounds(len(p), chunk, 1 if scheduler else jobs)]
     t0 = time.perf_counter()
-    parts, workers = run_chunks(_chunk_cartesian_seeded, chunks, jobs, scheduler, shared=(model, controller),
-                                warm_up=(targets[:2], seed_q))
+    res, workers = run_chunks(_chunk_cartesian_seeded, chunks, jobs, scheduler, shared=(model, controller),
+                              warm_up=(targets[:2], seed_q), rows=[len(c[0]) for c in chunks])
     seconds = time.perf_counter() - t0
-    res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
     quat = matrix_to_quaternion_wxyz(R)
     df = pd.DataFrame({"x_mm": p[:, 0] * 1e3, "y_mm": p[:, 1] * 1e3, "z_mm": p[:, 2] * 1e3,
                        "qw": quat[0], "qx": quat[1], "qy": quat[2], "qz": quat[3]})
@@ -240,12 +402,11 @@ def joint_table(model: Robot, controller: Robot, q_job: np.ndarray, step: float,
     mesh = np.meshgrid(*axes, indexing="ij")
     q = np.stack([m.ravel() for m in mesh], axis=1)
     say(f"joint grid {' x '.join(str(len(a)) for a in axes)} = {nodes} nodes, chunks of {chunk}")
-    chunks = [(q[i:i + chunk],) for i in range(0, len(q), chunk)]
+    chunks = [(q[a:b],) for a, b in chunk_bounds(len(q), chunk, 1 if scheduler else jobs)]
     t0 = time.perf_counter()
-    parts, workers = run_chunks(_chunk_joint, chunks, jobs, scheduler, shared=(model, controller),
-                                warm_up=(q[:2],))
+    res, workers = run_chunks(_chunk_joint, chunks, jobs, scheduler, shared=(model, controller),
+                              warm_up=(q[:2],), rows=[len(c[0]) for c in chunks])
     seconds = time.perf_counter() - t0
-    res = {k: np.concatenate([part[k] for part in parts]) for k in parts[0]}
     df = pd.DataFrame({f"q{i + 1}_deg": np.rad2deg(q[:, i]) for i in range(q.shape[1])})
     _fill(df, res, controller.n_joints, nominal_columns=False)
     _flag_region(df, model, res["q_cor"])
