@@ -4,9 +4,14 @@
 
 On the calibrated-style KR 210 model of benchmarks/correction.py, a Cartesian table
 (compensation.correction.table.cartesian_table, seeding and correction in the chunks) in one
-process and in ``jobs`` forked worker processes (run_chunks), in turn (A B B A ...), and, once,
+process and on ``jobs`` processes (run_chunks: this one and jobs - 1 forked from it, the
+results written into shared memory, guided chunk sizes at the end), in turn (A B B A ...),
+after one untimed first run (it loads the compiled kernels, or compiles them on a clean
+checkout: its seconds are printed apart and excluded), and, once,
 with joblib's spawned loky workers (the pre-fork path, which the table still takes where the
-platform cannot fork). For each run: the seconds of the chunks, the whole call, and the CPU
+platform cannot fork). For each run: the seconds of the chunks with their results gathered
+(TableResult.seconds; the one-process run concatenates its chunks' results inside this figure,
+which runs 1-7, before the shared-memory results, left outside), the whole call, and the CPU
 seconds of this process and of its children, so that a slow parallel run can be told apart
 from a busy machine (other users' load takes the second core: the CPU seconds stay the same,
 the wall seconds do not). Prints the speedup of each pair, their median, the ratio of the CPU
@@ -70,7 +75,10 @@ def main(argv=None) -> int:
              f"{nodes} nodes ({side}^3, step {step * 1e3:.2f} mm), chunks of {chunk}; load average at the start "
              f"{os.getloadavg()[0]:.2f} (other users' work takes cores too)"]
     print("\n".join(lines), flush=True)
-    reference, _, _ = run(1)  # warm-up, and the table every run is compared with
+    reference, first, _ = run(1)  # warm-up, and the table every run is compared with
+    lines.append(f"first run (loads the compiled kernels from their cache, or compiles them; excluded from the "
+                 f"timings): {first:.2f} s")
+    print(lines[-1], flush=True)
     ratios, ratios_whole, eff, identical = [], [], [], True
     for r in range(args.repeats):
         order = (1, args.jobs) if r % 2 == 0 else (args.jobs, 1)
@@ -83,8 +91,8 @@ def main(argv=None) -> int:
         ratios.append(r1.seconds / r2.seconds)
         ratios_whole.append(w1 / w2)
         eff.append(c1 / c2)
-        line = (f"pair {r + 1}: 1 process {r1.seconds:.2f} s (whole call {w1:.2f} s, CPU {c1:.2f} s); "
-                f"{r2.workers} {r2.seconds:.2f} s (whole call {w2:.2f} s, CPU {c2:.2f} s): "
+        line = (f"pair {r + 1}: 1 process {r1.seconds:.2f} s ({r1.chunks} chunks; whole call {w1:.2f} s, CPU {c1:.2f} s); "
+                f"{r2.workers} {r2.seconds:.2f} s ({r2.chunks} chunks; whole call {w2:.2f} s, CPU {c2:.2f} s): "
                 f"speedup {ratios[-1]:.2f} x (whole call {ratios_whole[-1]:.2f} x); load average {os.getloadavg()[0]:.2f}")
         print(line, flush=True)
         lines.append(line)
