@@ -5,7 +5,7 @@
 On the calibrated-style KR 210 model of benchmarks/correction.py, a Cartesian table
 (compensation.correction.table.cartesian_table, seeding and correction in the chunks) in one
 process and on ``jobs`` processes (run_chunks: this one and jobs - 1 forked from it, the
-results written into shared memory, guided chunk sizes at the end), in turn (A B B A ...),
+results written into shared memory), in turn (A B B A ...),
 after one untimed first run (it loads the compiled kernels, or compiles them on a clean
 checkout: its seconds are printed apart and excluded), and, once,
 with joblib's spawned loky workers (the pre-fork path, which the table still takes where the

@@ -12,8 +12,7 @@ from click.testing import CliRunner
 
 from compensation.cli import cli
 from compensation.correction.targets import correct_targets
-from compensation.correction.table import TableFileError, cartesian_table, chunk_bounds, joint_table, load, run_chunks, \
-    write_table
+from compensation.correction.table import TableFileError, cartesian_table, joint_table, load, run_chunks, write_table
 from robots.description import load_robot, save_robot
 from robots.error_model import ErrorTerms, with_error_terms
 from robots.kinematics import tool_pose
@@ -91,15 +90,23 @@ def test_cartesian_table_is_the_same_on_forked_and_spawned_workers(robots, monke
     pd.testing.assert_frame_equal(one.frame, spawned.frame)
 
 
-def test_guided_chunks_on_two_processes_give_the_one_process_table_to_the_bit(robots):
-    """Two processes take guided chunks (smaller at the end), one process plain ones: the same table,
-    bit for bit, since each node is its own solve."""
+def test_nodes_out_of_reach_are_refused_in_the_status_column(robots):
+    """A box reaching past the arm: the status column says refused exactly where the exact correction
+    of the node fails, ok elsewhere; the same table, bit for bit, on one process and on two (a refused
+    node's numbers depend on the chunk it was solved in, so the chunks must not depend on the processes)."""
     model, nominal = robots
     rpy = np.deg2rad([180, 0, 0])
-    one = cartesian_table(model, nominal, BOX, 0.025, rpy, chunk=100, holdout=0)
-    two = cartesian_table(model, nominal, BOX, 0.025, rpy, chunk=100, jobs=2, holdout=0)
-    assert two.chunks == len(chunk_bounds(len(one.frame), 100, 2)) > one.chunks == 5
+    box = (0.45, 1.25, -0.10, 0.10, 0.25, 0.40)
+    one = cartesian_table(model, nominal, box, 0.1, rpy, chunk=20, holdout=0)
+    two = cartesian_table(model, nominal, box, 0.1, rpy, chunk=20, jobs=2, holdout=0)
+    status = one.frame["status"].to_numpy()
+    assert set(status) == {"ok", "refused"}
     assert one.frame.equals(two.frame)
+    p = one.frame[["x_mm", "y_mm", "z_mm"]].to_numpy() * 1e-3
+    T = make_transform(np.broadcast_to(rpy_to_matrix(rpy), (len(p), 3, 3)), p)
+    q_start = one.frame[[f"qnom{i}_deg" for i in range(1, 7)]].to_numpy()
+    exact = correct_targets(model, nominal, T, np.deg2rad(q_start))
+    np.testing.assert_array_equal(status == "ok", exact.ok)
 
 
 def test_a_failing_chunk_fails_the_table_with_its_own_error():
@@ -185,8 +192,8 @@ def test_gathered_chunks_come_back_in_order_and_a_wrong_layout_is_named():
     def part(a, b):
         return {"x": np.arange(a, b, dtype=float)[:, None] * [1.0, -1.0], "ok": np.arange(a, b) % 3 == 0}
 
-    bounds = chunk_bounds(1000, 64, 2)
-    chunks = [(a, b) for a, b in bounds]
+    bounds = [(a, min(a + 64, 1000)) for a in range(0, 1000, 64)]
+    chunks = bounds
     rows = [b - a for a, b in bounds]
     one, label1 = run_chunks(part, chunks, jobs=1, rows=rows)
     two, label2 = run_chunks(part, chunks, jobs=2, rows=rows, warm_up=(0, 2))
@@ -205,19 +212,6 @@ def test_gathered_chunks_come_back_in_order_and_a_wrong_layout_is_named():
     k = next(i for i, (a, _) in enumerate(bounds) if a >= 500)
     with pytest.raises(ValueError, match=f"chunk {k}'s 'ok' is int64 .* expected bool"):
         run_chunks(wrong, chunks, jobs=2, rows=rows, warm_up=(0, 2))
-
-
-def test_chunk_bounds_cover_the_rows_and_shrink_at_the_end_on_several_processes():
-    for rows, chunk, jobs in ((250047, 20000, 1), (250047, 20000, 2), (441, 100, 2), (7, 100, 2), (1000, 64, -1)):
-        bounds = chunk_bounds(rows, chunk, jobs)
-        sizes = [b - a for a, b in bounds]
-        assert bounds[0][0] == 0 and bounds[-1][1] == rows and all(b == c for (_, b), (c, _) in zip(bounds, bounds[1:]))
-        assert max(sizes) <= chunk and min(sizes) > 0
-    assert [b - a for a, b in chunk_bounds(250047, 20000, 1)] == [20000] * 12 + [10047]
-    guided = [b - a for a, b in chunk_bounds(250047, 20000, 2)]
-    # full chunks while more than 4 chunks are left, then a quarter of the rest each, down to 2500
-    assert guided[:9] == [20000] * 9 and guided[9] == -(-(250047 - 180000) // 4) and min(guided) == 250047 - sum(guided[:-1])
-    assert all(a >= b for a, b in zip(guided, guided[1:])) and guided[-2] == 2500
 
 
 def test_table_on_a_dask_local_cluster_is_identical(robots):

@@ -17,7 +17,7 @@ model's calibration data, as predict and correct flag it) when the model records
 
 ``load(T)(x)`` interpolates a table (scipy's RegularGridInterpolator, linear) at
 positions (N, 3) or poses (N, 4, 4) for a Cartesian table, at controller angles (N, n)
-for a joint table. The work is cut in chunks (chunk_bounds) that run in this process and
+for a joint table. The work is cut in chunks of ``chunk`` nodes that run in this process and
 processes forked from it (run_chunks; joblib's spawned workers where the platform cannot
 fork), or on a Dask cluster (``scheduler``: the address of a dask.distributed scheduler;
 dask is an optional dependency, imported only then).
@@ -227,34 +227,6 @@ class _ForkedRun:
         return payload
 
 
-def processes(jobs: int) -> int:
-    """The number of processes ``jobs`` asks for: itself, or joblib's convention when negative
-    (-1 one a core, -2 all but one, ...); at least 1."""
-    if jobs < 0:
-        import os  # noqa: PLC0415
-        return max(1, (os.cpu_count() or 1) + 1 + int(jobs))
-    return max(1, int(jobs))
-
-
-def chunk_bounds(rows: int, chunk: int, jobs: int = 1) -> list[tuple[int, int]]:
-    """Row ranges [begin, end) of at most ``chunk`` rows that cover ``rows`` rows, in order. On
-    one process, steps of ``chunk`` rows. On several (``jobs``, as run_chunks takes it), guided
-    sizes: once fewer rows are left than 2 x jobs chunks, each range takes 1 / (2 jobs) of the
-    rows left, down to chunk / 8, so that processes handed the ranges one at a time finish within
-    a small range of each other (13 equal chunks on 2 processes left one idle for half a chunk,
-    the table's whole parallel overhead on the reference machine). The rows' results do not
-    depend on the ranges (each node is its own solve), only the number of chunks does."""
-    jobs = processes(jobs)
-    if jobs <= 1:
-        return [(i, min(i + chunk, rows)) for i in range(0, rows, chunk)]
-    bounds, begin, smallest = [], 0, max(1, chunk // 8)
-    while begin < rows:
-        size = min(chunk, max(smallest, -(-(rows - begin) // (2 * jobs))))
-        bounds.append((begin, min(begin + size, rows)))
-        begin += size
-    return bounds
-
-
 def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | None = None, shared: tuple = (),
                warm_up: tuple | None = None, rows: list[int] | None = None):
     """[function(*shared, *args) for args in chunks], on a Dask cluster (``scheduler``: the
@@ -301,7 +273,10 @@ def run_chunks(function, chunks: list[tuple], jobs: int = 1, scheduler: str | No
             futures = [client.submit(function, *shared_futures, *args, pure=False) for args in chunks]
             n_workers = len(client.scheduler_info().get("workers", {}))
             return finish(client.gather(futures)), f"dask {scheduler} ({n_workers} workers)"
-    jobs = min(processes(jobs), len(chunks))
+    if jobs < 0:  # joblib's convention: -1 every core, -2 all but one, ...
+        import os  # noqa: PLC0415
+        jobs = max(1, (os.cpu_count() or 1) + 1 + int(jobs))
+    jobs = min(int(jobs), len(chunks))
     if jobs <= 1:
         return finish([_call(function, shared, chunks, i) for i in range(len(chunks))]), "1 process"
     import multiprocessing  # noqa: PLC0415
@@ -368,15 +343,15 @@ def cartesian_table(model: Robot, controller: Robot, box: tuple, step: float, rp
     say(f"grid {len(axes[0])} x {len(axes[1])} x {len(axes[2])} = {len(p)} nodes, chunks of {chunk}")
     # seeds: the centre's configuration, refined node by node in the chunks (_chunk_cartesian_seeded)
     seed_q = np.asarray(seed_q, dtype=float)
-    chunks = [(targets[a:b], seed_q) for a, b in chunk_bounds(len(p), chunk, 1 if scheduler else jobs)]
+    chunks = [(targets[i:i + chunk], seed_q) for i in range(0, len(p), chunk)]
     t0 = time.perf_counter()
     res, workers = run_chunks(_chunk_cartesian_seeded, chunks, jobs, scheduler, shared=(model, controller),
                               warm_up=(targets[:2], seed_q), rows=[len(c[0]) for c in chunks])
     seconds = time.perf_counter() - t0
     quat = matrix_to_quaternion_wxyz(R)
     df = pd.DataFrame({"x_mm": p[:, 0] * 1e3, "y_mm": p[:, 1] * 1e3, "z_mm": p[:, 2] * 1e3,
-                       "qw": quat[0], "qx": quat[1], "qy": quat[2], "qz": quat[3]})
-    _fill(df, res, controller.n_joints)
+                       "qw": quat[0], "qx": quat[1], "qy": quat[2], "qz": quat[3],
+                       **_result_columns(res, controller.n_joints)})
     _flag_region(df, model, res["q_cor"])
     out = TableResult(frame=df, kind="cartesian", seconds=seconds, chunks=len(chunks), workers=workers)
     if holdout:
@@ -402,13 +377,13 @@ def joint_table(model: Robot, controller: Robot, q_job: np.ndarray, step: float,
     mesh = np.meshgrid(*axes, indexing="ij")
     q = np.stack([m.ravel() for m in mesh], axis=1)
     say(f"joint grid {' x '.join(str(len(a)) for a in axes)} = {nodes} nodes, chunks of {chunk}")
-    chunks = [(q[a:b],) for a, b in chunk_bounds(len(q), chunk, 1 if scheduler else jobs)]
+    chunks = [(q[i:i + chunk],) for i in range(0, len(q), chunk)]
     t0 = time.perf_counter()
     res, workers = run_chunks(_chunk_joint, chunks, jobs, scheduler, shared=(model, controller),
                               warm_up=(q[:2],), rows=[len(c[0]) for c in chunks])
     seconds = time.perf_counter() - t0
-    df = pd.DataFrame({f"q{i + 1}_deg": np.rad2deg(q[:, i]) for i in range(q.shape[1])})
-    _fill(df, res, controller.n_joints, nominal_columns=False)
+    df = pd.DataFrame({**{f"q{i + 1}_deg": np.rad2deg(q[:, i]) for i in range(q.shape[1])},
+                       **_result_columns(res, controller.n_joints, nominal_columns=False)})
     _flag_region(df, model, res["q_cor"])
     out = TableResult(frame=df, kind="joint", seconds=seconds, chunks=len(chunks), workers=workers)
     if holdout:
@@ -418,16 +393,21 @@ def joint_table(model: Robot, controller: Robot, q_job: np.ndarray, step: float,
     return out
 
 
-def _fill(df: pd.DataFrame, res: dict, n: int, nominal_columns: bool = True) -> None:
+def _result_columns(res: dict, n: int, nominal_columns: bool = True) -> dict:
+    """The table's result columns from the gathered chunks, for one DataFrame call with the grid's
+    columns (inserted one by one into the frame, each made pandas copy its blocks: 0.13 s on
+    250,000 nodes, a sixth of the 2-process table)."""
+    columns = {}
     if nominal_columns:
-        for i in range(n):
-            df[f"qnom{i + 1}_deg"] = np.rad2deg(res["q_nom"][:, i])
-    dq = res["q_cor"] - res["q_nom"]
-    for i in range(n):
-        df[f"dq{i + 1}_deg"] = np.rad2deg(dq[:, i])
-    for k, a in enumerate("xyz"):
-        df[f"d{a}_mm"] = res["dxyz"][:, k] * 1e3
-    df["status"] = np.where(res["ok"], "ok", "refused")
+        q_nom = np.rad2deg(res["q_nom"])
+        columns.update({f"qnom{i + 1}_deg": q_nom[:, i] for i in range(n)})
+    dq = np.rad2deg(res["q_cor"] - res["q_nom"])
+    columns.update({f"dq{i + 1}_deg": dq[:, i] for i in range(n)})
+    dxyz = res["dxyz"] * 1e3
+    columns.update({f"d{a}_mm": dxyz[:, k] for k, a in enumerate("xyz")})
+    # the same words as np.where(ok, "ok", "refused") gave, without a new str object per node
+    columns["status"] = np.array(["refused", "ok"], dtype=object)[np.asarray(res["ok"], dtype=np.intp)]
+    return columns
 
 
 def _flag_region(df: pd.DataFrame, model: Robot, q_corrected: np.ndarray) -> None:
