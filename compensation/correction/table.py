@@ -395,8 +395,7 @@ def joint_table(model: Robot, controller: Robot, q_job: np.ndarray, step: float,
 
 def _result_columns(res: dict, n: int, nominal_columns: bool = True) -> dict:
     """The table's result columns from the gathered chunks, for one DataFrame call with the grid's
-    columns (inserted one by one into the frame, each made pandas copy its blocks: 0.13 s on
-    250,000 nodes, a sixth of the 2-process table)."""
+    columns (inserted one by one, the frame took 65 ms on 250,000 nodes; in one call, 43 ms)."""
     columns = {}
     if nominal_columns:
         q_nom = np.rad2deg(res["q_nom"])
