@@ -1,6 +1,9 @@
 """Compensation tables: grids, CSV/Parquet files, the interpolator, held-out error, chunks."""
 import builtins
 import importlib.util
+import os
+import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -87,6 +90,25 @@ def test_cartesian_table_is_the_same_on_forked_and_spawned_workers(robots, monke
     pd.testing.assert_frame_equal(one.frame, spawned.frame)
 
 
+def test_nodes_out_of_reach_are_refused_in_the_status_column(robots):
+    """A box reaching past the arm: the status column says refused exactly where the exact correction
+    of the node fails, ok elsewhere; the same table, bit for bit, on one process and on two (a refused
+    node's numbers depend on the chunk it was solved in, so the chunks must not depend on the processes)."""
+    model, nominal = robots
+    rpy = np.deg2rad([180, 0, 0])
+    box = (0.45, 1.25, -0.10, 0.10, 0.25, 0.40)
+    one = cartesian_table(model, nominal, box, 0.1, rpy, chunk=20, holdout=0)
+    two = cartesian_table(model, nominal, box, 0.1, rpy, chunk=20, jobs=2, holdout=0)
+    status = one.frame["status"].to_numpy()
+    assert set(status) == {"ok", "refused"}
+    assert one.frame.equals(two.frame)
+    p = one.frame[["x_mm", "y_mm", "z_mm"]].to_numpy() * 1e-3
+    T = make_transform(np.broadcast_to(rpy_to_matrix(rpy), (len(p), 3, 3)), p)
+    q_start = one.frame[[f"qnom{i}_deg" for i in range(1, 7)]].to_numpy()
+    exact = correct_targets(model, nominal, T, np.deg2rad(q_start))
+    np.testing.assert_array_equal(status == "ok", exact.ok)
+
+
 def test_a_failing_chunk_fails_the_table_with_its_own_error():
     def boom(x):  # a local function: the forked workers inherit it, nothing is pickled
         if x == 2:
@@ -97,6 +119,99 @@ def test_a_failing_chunk_fails_the_table_with_its_own_error():
     assert run_chunks(boom, [(1,), (3,)], jobs=-1)[0] == [1, 3]  # joblib's -1: one a core
     with pytest.raises(ValueError, match="chunk 2 is bad"):
         run_chunks(boom, [(1,), (2,), (3,)], jobs=2)
+
+
+def _children() -> set[int]:
+    """The processes whose parent is this one (zombies included), from /proc."""
+    me, found = os.getpid(), set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == me:
+                found.add(int(stat.parent.name))
+        except (OSError, IndexError, ValueError):
+            continue
+    return found
+
+
+def _in_parent_wait_for(marker: Path) -> None:
+    """In the calling process: wait until a forked worker has written ``marker`` (it took a chunk)."""
+    t0 = time.monotonic()
+    while not marker.exists():
+        assert time.monotonic() - t0 < 60, "no forked worker took a chunk"
+        time.sleep(0.005)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="the forked path needs fork")
+def test_a_failing_chunk_is_named_and_no_worker_is_left_behind(tmp_path):
+    """A chunk's exception, in this process or in a forked worker, reaches the caller as itself with
+    a note naming the chunk; a worker that dies is named with its chunk; after every run, success
+    or failure, no worker process is left (running or zombie)."""
+    before = _children()
+    parent = os.getpid()
+    for where in ("parent", "worker"):
+        marker = tmp_path / f"{where}.taken"
+
+        def fails(x, where=where, marker=marker):
+            if os.getpid() != parent:
+                marker.touch()
+                if where == "worker":
+                    raise KeyError(f"bad row in chunk argument {x}")
+                time.sleep(0.05)
+                return x
+            _in_parent_wait_for(marker)
+            if where == "parent":
+                raise KeyError(f"bad row in chunk argument {x}")
+            return x
+
+        with pytest.raises(KeyError, match="bad row in chunk argument") as info:
+            run_chunks(fails, [(k,) for k in range(4)], jobs=2)
+        notes = "\n".join(info.value.__notes__)
+        assert f"in chunk {info.value.args[0].split()[-1]} of 4" in notes
+        assert ("worker traceback" in notes) == (where == "worker")
+        assert _children() <= before
+
+    marker = tmp_path / "died.taken"
+
+    def dies(x):
+        if os.getpid() != parent:
+            marker.touch()
+            os._exit(3)
+        _in_parent_wait_for(marker)
+        return x
+
+    with pytest.raises(RuntimeError, match=r"worker process \d+ died \(exit code 3\) in chunk [0-3] of 4"):
+        run_chunks(dies, [(k,) for k in range(4)], jobs=2)
+    assert _children() <= before
+    assert run_chunks(lambda x: x * 2, [(k,) for k in range(5)], jobs=2) == ([0, 2, 4, 6, 8], "2 forked processes")
+    assert _children() <= before
+
+
+def test_gathered_chunks_come_back_in_order_and_a_wrong_layout_is_named():
+    """rows: the chunks' dicts of arrays gathered in chunk order, through shared memory on the forked
+    path, by concatenation in one process; a chunk whose arrays differ from the warm-up's is named."""
+    def part(a, b):
+        return {"x": np.arange(a, b, dtype=float)[:, None] * [1.0, -1.0], "ok": np.arange(a, b) % 3 == 0}
+
+    bounds = [(a, min(a + 64, 1000)) for a in range(0, 1000, 64)]
+    chunks = bounds
+    rows = [b - a for a, b in bounds]
+    one, label1 = run_chunks(part, chunks, jobs=1, rows=rows)
+    two, label2 = run_chunks(part, chunks, jobs=2, rows=rows, warm_up=(0, 2))
+    assert (label1, label2) == ("1 process", "2 forked processes")
+    np.testing.assert_array_equal(two["x"][:, 0], np.arange(1000.0))
+    np.testing.assert_array_equal(two["x"], one["x"])
+    np.testing.assert_array_equal(two["ok"], np.arange(1000) % 3 == 0)
+    assert two["ok"].dtype == bool
+
+    def wrong(a, b):
+        out = part(a, b)
+        if a >= 500:
+            out["ok"] = out["ok"].astype(int)
+        return out
+
+    k = next(i for i, (a, _) in enumerate(bounds) if a >= 500)
+    with pytest.raises(ValueError, match=f"chunk {k}'s 'ok' is int64 .* expected bool"):
+        run_chunks(wrong, chunks, jobs=2, rows=rows, warm_up=(0, 2))
 
 
 def test_table_on_a_dask_local_cluster_is_identical(robots):
