@@ -333,7 +333,7 @@ def cartesian_table(model: Robot, controller: Robot, box: tuple, step: float, rp
     p = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
     R = rpy_to_matrix(np.asarray(rpy, dtype=float))
     F = np.eye(4) if frame is None else np.asarray(frame, dtype=float)
-    targets = F @ make_transform(np.broadcast_to(R, (len(p), 3, 3)), p)
+    targets = _posed_grid(F, R, p)
     centre = F @ make_transform(R, p.mean(axis=0))
     if seed_q is None:
         try:
@@ -349,16 +349,15 @@ def cartesian_table(model: Robot, controller: Robot, box: tuple, step: float, rp
                               warm_up=(targets[:2], seed_q), rows=[len(c[0]) for c in chunks])
     seconds = time.perf_counter() - t0
     quat = matrix_to_quaternion_wxyz(R)
-    df = pd.DataFrame({"x_mm": p[:, 0] * 1e3, "y_mm": p[:, 1] * 1e3, "z_mm": p[:, 2] * 1e3,
-                       "qw": quat[0], "qx": quat[1], "qy": quat[2], "qz": quat[3],
-                       **_result_columns(res, controller.n_joints)})
+    df = _table_frame({"x_mm": p[:, 0] * 1e3, "y_mm": p[:, 1] * 1e3, "z_mm": p[:, 2] * 1e3,
+                       "qw": quat[0], "qx": quat[1], "qy": quat[2], "qz": quat[3]}, res, controller.n_joints)
     _flag_region(df, model, res["q_cor"])
     out = TableResult(frame=df, kind="cartesian", seconds=seconds, chunks=len(chunks), workers=workers)
     if holdout:
         rng = np.random.default_rng(seed)
         lo, hi = np.array([a[0] for a in axes]), np.array([a[-1] for a in axes])
         ph = rng.uniform(lo, hi, size=(holdout, 3))
-        th = F @ make_transform(np.broadcast_to(R, (holdout, 3, 3)), ph)
+        th = _posed_grid(F, R, ph)
         lookup = TableInterpolator(df)
         out.holdout = _holdout(model, controller, lambda T: lookup(np.linalg.solve(F, T) if frame is not None else T),
                                th, np.broadcast_to(seed_q, (holdout, controller.n_joints)))
@@ -382,8 +381,8 @@ def joint_table(model: Robot, controller: Robot, q_job: np.ndarray, step: float,
     res, workers = run_chunks(_chunk_joint, chunks, jobs, scheduler, shared=(model, controller),
                               warm_up=(q[:2],), rows=[len(c[0]) for c in chunks])
     seconds = time.perf_counter() - t0
-    df = pd.DataFrame({**{f"q{i + 1}_deg": np.rad2deg(q[:, i]) for i in range(q.shape[1])},
-                       **_result_columns(res, controller.n_joints, nominal_columns=False)})
+    df = _table_frame({f"q{i + 1}_deg": np.rad2deg(q[:, i]) for i in range(q.shape[1])}, res, controller.n_joints,
+                      nominal_columns=False)
     _flag_region(df, model, res["q_cor"])
     out = TableResult(frame=df, kind="joint", seconds=seconds, chunks=len(chunks), workers=workers)
     if holdout:
@@ -393,20 +392,38 @@ def joint_table(model: Robot, controller: Robot, q_job: np.ndarray, step: float,
     return out
 
 
-def _result_columns(res: dict, n: int, nominal_columns: bool = True) -> dict:
-    """The table's result columns from the gathered chunks, for one DataFrame call with the grid's
-    columns (inserted one by one, the frame took 65 ms on 250,000 nodes; in one call, 43 ms)."""
-    columns = {}
+def _posed_grid(F: np.ndarray, R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(n, 4, 4) poses F @ [R p; 0 1] of grid points p (n, 3) with one orientation R: the rotation
+    is the same for every node, so it is made once and the points are moved as an (n, 3) product
+    (the stacked 4 x 4 products took 32 ms on 250,000 nodes, this takes a few)."""
+    out = np.empty((len(p), 4, 4))
+    out[:] = F @ make_transform(R, np.zeros(3))
+    out[:, :3, 3] = p @ F[:3, :3].T + F[:3, 3]
+    return out
+
+
+def _table_frame(grid_columns: dict, res: dict, n: int, nominal_columns: bool = True) -> pd.DataFrame:
+    """The table's frame: the grid's columns, then the results gathered from the chunks (nominal
+    command, joint correction, position error, status). The numeric columns are written into one
+    column-major array that the frame takes as its block without a copy (a frame built from a dict
+    of columns stacked them into that block: 40 ms of the 250,000-node table, on one core)."""
+    names = list(grid_columns)
+    names += [f"qnom{i + 1}_deg" for i in range(n)] if nominal_columns else []
+    names += [f"dq{i + 1}_deg" for i in range(n)] + [f"d{a}_mm" for a in "xyz"]
+    rows = len(res["ok"])
+    block = np.empty((rows, len(names)), order="F")
+    for k, column in enumerate(grid_columns.values()):
+        block[:, k] = column
+    k = len(grid_columns)
     if nominal_columns:
-        q_nom = np.rad2deg(res["q_nom"])
-        columns.update({f"qnom{i + 1}_deg": q_nom[:, i] for i in range(n)})
-    dq = np.rad2deg(res["q_cor"] - res["q_nom"])
-    columns.update({f"dq{i + 1}_deg": dq[:, i] for i in range(n)})
-    dxyz = res["dxyz"] * 1e3
-    columns.update({f"d{a}_mm": dxyz[:, k] for k, a in enumerate("xyz")})
+        np.rad2deg(res["q_nom"], out=block[:, k:k + n])
+        k += n
+    np.rad2deg(res["q_cor"] - res["q_nom"], out=block[:, k:k + n])
+    np.multiply(res["dxyz"], 1e3, out=block[:, k + n:k + n + 3])
+    df = pd.DataFrame(block, columns=names, copy=False)
     # the same words as np.where(ok, "ok", "refused") gave, without a new str object per node
-    columns["status"] = np.array(["refused", "ok"], dtype=object)[np.asarray(res["ok"], dtype=np.intp)]
-    return columns
+    df["status"] = np.array(["refused", "ok"], dtype=object)[np.asarray(res["ok"], dtype=np.intp)]
+    return df
 
 
 def _flag_region(df: pd.DataFrame, model: Robot, q_corrected: np.ndarray) -> None:
