@@ -121,11 +121,11 @@ def observations_of_frames(camera: CameraModel, detections: list[dict[int, np.nd
     counts = np.array([4 * len(i) for i in tag_ids], dtype=int)
     if not counts.sum():
         return [FrameObservations.empty() for _ in detections]
-    px = _stacked_corners([d[i] for d, frame_ids in zip(detections, tag_ids) for i in frame_ids])
+    px = stacked_corners([d[i] for d, frame_ids in zip(detections, tag_ids) for i in frame_ids])
     z_all = undistort_pixels(camera, px)
     D_all = distortion_jacobian(camera, z_all)
     ids = np.array([i for frame_ids in tag_ids for i in frame_ids], dtype=int)
-    found, P_w = _known_corners(ids, known)
+    found, P_w = corners_of_known_tags(ids, known)
     tag, corner, is_known = np.repeat(ids, 4), np.tile(np.arange(4), len(ids)), np.repeat(found, 4)
     vel = np.zeros((len(px), 2))
     out = []
@@ -139,7 +139,7 @@ def observations_of_frames(camera: CameraModel, detections: list[dict[int, np.nd
     return out
 
 
-def _stacked_corners(corners: list) -> np.ndarray:
+def stacked_corners(corners: list) -> np.ndarray:
     """(4 n, 2) float pixels of n tags' (4, 2) corners (any array of 8 values each)."""
     try:
         px = np.array(corners, dtype=float)
@@ -150,7 +150,7 @@ def _stacked_corners(corners: list) -> np.ndarray:
     return px.reshape(-1, 2)
 
 
-def _known_corners(ids: np.ndarray, known: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def corners_of_known_tags(ids: np.ndarray, known: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """(found (n,) bool, P_w (4 n, 3)) of tag ids: whether each is a known board's tag, and
     its (4, 3) world corners (NaN for the others)."""
     P_w = np.full((len(ids), 4, 3), np.nan)

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from compensation.vision.frontend import _known_corners, _stacked_corners, board_corners
+from compensation.vision.frontend import corners_of_known_tags, stacked_corners, board_corners
 from compensation.vision.pnp import solve_pnp
 from robots.transforms import (boxminus, boxplus, conjugation_jacobian, invert_transform, make_transform,
                                matrix_to_rotvec, mean_pose)
@@ -81,8 +81,8 @@ def tag_correspondences_of_frames(detections: list[dict], known: list[dict[int, 
     if not counts.sum():
         return [[empty for _ in known] for _ in detections]
     all_ids = np.concatenate(ids)
-    px = _stacked_corners([c for d in detections if d for c in d.values()]).reshape(-1, 4, 2)
-    looked_up = [_known_corners(all_ids, w) for w in known]
+    px = stacked_corners([c for d in detections if d for c in d.values()]).reshape(-1, 4, 2)
+    looked_up = [corners_of_known_tags(all_ids, w) for w in known]
     looked_up = [(found, P_w.reshape(-1, 4, 3)) for found, P_w in looked_up]
     out = []
     ends = np.cumsum(counts)
