@@ -170,6 +170,9 @@ class _DampedSolver:
     def solve(self, state: ModelState, active: np.ndarray, robust_on: bool, iterations: int, deviation: np.ndarray):
         """Iterate from state on the rows in active (IRLS weights when robust_on): (state, e, J, deviation).
 
+        Past 80 lines: one LM iteration whose closures (solve_damped, try_step) share its normal equations,
+        gradient, cost and the steps already solved; split, every piece would pass them all.
+
         Each iteration re-weights the rows by the loss of their normalised residual norms, takes one damped
         step on the column-scaled weighted normal equations (Marquardt damping, the prior on the deviation
         from the start), and stops when the step is tiny or the cost stops falling (IRLS: by 1e-4 of it; it
