@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from compensation.vio.kernels import gyro_at
 from compensation.vio.marginalization import _pinv_sym
 from compensation.vio.solve import covariance
 from robots.transforms import so3_exp
@@ -60,9 +61,7 @@ class LandmarkTracks:
         # the camera pose at the observation's time stamp + td (the state is at stamp + td_ref):
         # moved along the body's velocity and gyro rate (no depth needed, unlike the image velocity)
         shift = win.td - f.td_ref
-        k = int(np.clip(np.searchsorted(imu.t, f.t), 1, len(imu.t) - 1))
-        a = (f.t - imu.t[k - 1]) / (imu.t[k] - imu.t[k - 1])
-        w_b = (1 - a) * imu.gyro[k - 1] + a * imu.gyro[k] - x.bg[slot]
+        w_b = gyro_at(float(f.t), int(np.searchsorted(imu.t, f.t)), imu.t, imu.gyro, x.bg[slot])
         R_wb = x.R[slot] @ so3_exp(w_b * shift)
         p_wb = x.p[slot] + x.v[slot] * shift
         R_wc = R_wb @ win.R_bc
