@@ -34,10 +34,8 @@ def _log_rel(R0: np.ndarray, R: np.ndarray) -> np.ndarray:
 
 
 # the prior's block kinds (window_kernels.prior_offsets): 0 a frame, 1 the extrinsic, 2 td,
-# 3 the tilt, 4 a landmark; their sizes, and the globals' offsets from g0
+# 3 the tilt, 4 a landmark (their places in the window: Window.block)
 _KIND = {"ext": 1, "td": 2, "grav": 3}
-_BLOCK_SIZE = np.array([FRAME_DIM, 6, 1, 2, 3], np.int64)
-_GLOBAL_START = np.array([0, 0, 6, GRAV.start, 0], np.int64)
 
 
 def _factor_rows(factor: ImuFactor) -> dict:
@@ -361,12 +359,11 @@ class Window(WindowFactors):
         if placed is None or placed[0] != self._layout:
             slot = {f.index: s for s, f in enumerate(self.frames)}
             lm = {k: i for i, k in enumerate(self.lm_keys)} if self.lm_keys else {}
-            g0 = self.g0
             src = np.array([slot[k[1]] if kd == 0 else lm[k[1]] if kd == 4 else 0
                             for k, kd in zip(pr.keys, kind.tolist())], np.int64)
-            starts = np.where(kind == 0, FRAME_DIM * src, np.where(kind == 4, g0 + GLOBAL_DIM + 3 * src,
-                                                                    g0 + _GLOBAL_START[kind]))
-            sizes = _BLOCK_SIZE[kind]
+            # block(key), without its search per frame key
+            starts, sizes = np.array([(FRAME_DIM * j, FRAME_DIM) if kd == 0 else self.block(k)
+                                      for k, kd, j in zip(pr.keys, kind.tolist(), src.tolist())], np.int64).T
             ends = np.cumsum(sizes)
             idx = np.arange(ends[-1]) + np.repeat(starts - (ends - sizes), sizes)
             placed = pr._stacked[2] = (self._layout, src, (ends - sizes).astype(np.int64), idx)
