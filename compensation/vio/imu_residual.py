@@ -126,11 +126,17 @@ def imu_residual_jacobians(pre: Preintegrated, xi: ImuState, xj: ImuState, gravi
     return _evaluate(pre, xi, xj, gravity, True)
 
 
-def imu_covariance(pre: Preintegrated) -> np.ndarray:
-    """Covariance (..., 15, 15) of r_B: preintegration [p, v, theta] and bias random walk."""
+def _bias_walk_variances(pre: Preintegrated) -> np.ndarray:
+    """The bias random walks' variances (..., 6) over each interval; refused unless positive."""
     walk = pre.noise.bias_walk_variances(pre.dt)
     if np.any(walk <= 0):
         raise ValueError("the bias random walks must be positive to weight the bias terms")
+    return walk
+
+
+def imu_covariance(pre: Preintegrated) -> np.ndarray:
+    """Covariance (..., 15, 15) of r_B: preintegration [p, v, theta] and bias random walk."""
+    walk = _bias_walk_variances(pre)
     cov = np.zeros(np.shape(pre.dt) + (15, 15))
     cov[..., :9, :9] = pre.cov
     idx = np.arange(9, 15)
@@ -148,9 +154,7 @@ def imu_sqrt_information(pre: Preintegrated) -> np.ndarray:
     """L^T (..., 15, 15), L the lower Cholesky factor of the information (L L^T = info).
     The covariance (``imu_covariance``) is block diagonal, the preintegration's 9 x 9 and the
     bias walks' diagonal: so are the information and L, factored per block."""
-    walk = pre.noise.bias_walk_variances(pre.dt)
-    if np.any(walk <= 0):
-        raise ValueError("the bias random walks must be positive to weight the bias terms")
+    walk = _bias_walk_variances(pre)
     info = np.linalg.inv(pre.cov)
     Lt = np.zeros(np.shape(pre.dt) + (15, 15))
     Lt[..., :9, :9] = _T(np.linalg.cholesky(0.5 * (info + _T(info))))
